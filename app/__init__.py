@@ -1,0 +1,1 @@
+"""The application: pipeline, CLI and daemon."""

@@ -1,0 +1,50 @@
+"""Where frames come from: a camera URI or a recording path, and frame ranges."""
+
+from __future__ import annotations
+
+from hw.camera import Camera, open_camera
+from hw.errors import ConfigError, EndOfStream
+from hw.frame import Frame
+
+
+def to_uri(source: str) -> str:
+    """A camera URI as given, or ``replay://`` for a path to a recording."""
+    return source if "://" in source else f"replay://{source}"
+
+
+def parse_range(text: str) -> tuple[int, int]:
+    """``"A:B"`` (frame positions, B exclusive) or ``"N"`` (the first N)."""
+    try:
+        if ":" in text:
+            a, b = text.split(":", 1)
+            start, stop = int(a or 0), int(b)
+        else:
+            start, stop = 0, int(text)
+    except ValueError:
+        raise ConfigError(f"--frames {text!r}: expected START:STOP or N (whole numbers)") from None
+    if start < 0 or stop <= start:
+        raise ConfigError(f"--frames {text!r}: need 0 <= START < STOP")
+    return start, stop
+
+
+def grab_range(camera: Camera, start: int, stop: int, timeout_s: float = 5.0) -> list[Frame]:
+    """Frames at positions ``start`` .. ``stop - 1`` of an open camera's stream."""
+    frames = []
+    for i in range(stop):
+        try:
+            f = camera.grab(timeout_s)
+        except EndOfStream:
+            break
+        if i >= start:
+            frames.append(f)
+    if len(frames) < stop - start:
+        raise ConfigError(
+            f"{camera.uri}: asked for frames {start}:{stop}, the stream has only "
+            f"{start + len(frames)}"
+        )
+    return frames
+
+
+def grab_frames(source: str, start: int, stop: int) -> list[Frame]:
+    with open_camera(to_uri(source)) as cam:
+        return grab_range(cam, start, stop)

@@ -1,0 +1,1 @@
+"""Belt calibration: robust plane, belt region, belt frame, surface model, report."""

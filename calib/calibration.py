@@ -1,0 +1,415 @@
+"""Belt calibration from frames of the empty belt, and its versioned JSON file.
+
+Belt frame: x downstream along the belt (the direction whose image points toward
+``downstream``, default ``+u`` = image right), y across the belt (z x x, to the
+left looking downstream), z up from the belt plane toward the camera. The origin
+is on the belt centreline (midway between the fitted belt edges), at the point
+closest to the foot of the camera (the camera centre projected onto the plane).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.plane import Plane, ransac_plane
+from calib.region import fit_edges, hull_polygon, largest_component, mbr, polygon_mask
+from calib.surface import SurfaceModel, fit_surface
+from hw.errors import CalibrationError, ConfigError
+from hw.frame import Frame
+from hw.intrinsics import Intrinsics, depth_to_points
+
+FORMAT = "tofcell.calibration"
+VERSION = 1
+SOFTWARE_VERSION = "0.1.0"
+_DOWNSTREAM = {"+u": (1.0, 0.0), "-u": (-1.0, 0.0), "+v": (0.0, 1.0), "-v": (0.0, -1.0)}
+
+
+@dataclass(frozen=True)
+class CalibrationParams:
+    """Settings of :func:`calibrate` (lengths in metres)."""
+
+    ransac_threshold_m: float = 0.005
+    ransac_iterations: int = 300
+    seed: int = 0
+    min_valid_share: float = 0.30
+    #: a pixel enters the temporal average if valid in at least this share of frames
+    min_pixel_valid_share: float = 0.5
+    max_tilt_deg: float = 45.0
+    min_inlier_share: float = 0.95
+    #: a frame with this many belt pixels this far above the plane has objects on it
+    object_height_m: float = 0.010
+    object_min_pixels: int = 40
+    surface_degree: int = 3
+    downstream: str = "+u"
+    #: belt region shrunk by this many pixels for the object check (mixed pixels at rails)
+    edge_margin_px: int = 6
+
+
+@dataclass(frozen=True)
+class BeltCalibration:
+    """Everything the pipeline needs to measure in the belt frame."""
+
+    camera: Intrinsics
+    plane: Plane
+    T_belt_from_camera: NDArray[np.float64]
+    pixel_polygon: NDArray[np.float64]  # (K, 2) u, v
+    belt_polygon_m: NDArray[np.float64]  # (K, 2) x, y
+    belt_mbr: dict[str, Any]
+    belt_width_m: float
+    surface: SurfaceModel
+    quality: dict[str, float]
+    source: dict[str, Any] = field(default_factory=dict)
+
+    # -- geometry ------------------------------------------------------------------------
+    def to_belt(self, points_cam: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Camera-frame points (..., 3) to the belt frame."""
+        R = self.T_belt_from_camera[:3, :3]
+        return np.asarray(points_cam @ R.T + self.T_belt_from_camera[:3, 3])
+
+    def region_mask(self, margin_px: int = 0) -> NDArray[np.bool_]:
+        """Pixels (H, W) inside the belt region, optionally shrunk by ``margin_px``."""
+        m = polygon_mask(self.pixel_polygon, self.camera.shape)
+        if margin_px > 0:
+            k = 2 * margin_px + 1
+            m = cv2.erode(m.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        return m
+
+    def height_above_belt(self, depth_m: NDArray[np.float32]) -> NDArray[np.float64]:
+        """Height (m) of every pixel's point above the modelled belt surface (NaN invalid)."""
+        p = self.to_belt(depth_to_points(depth_m, self.camera.normalized_rays()))
+        return np.asarray(p[..., 2] - self.surface(p[..., 0], p[..., 1]))
+
+    # -- file ----------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "software_version": SOFTWARE_VERSION,
+            "frame_convention": (
+                "belt frame: x downstream, y across (left looking downstream), z up from the "
+                "belt plane; origin on the belt centreline closest to the camera's foot point; "
+                "metres"
+            ),
+            "camera": self.camera.to_dict(),
+            "plane": {"normal_cam": self.plane.normal.tolist(), "distance_m": self.plane.offset},
+            "T_belt_from_camera": self.T_belt_from_camera.tolist(),
+            "belt_region": {
+                "pixel_polygon": self.pixel_polygon.tolist(),
+                "belt_polygon_m": self.belt_polygon_m.tolist(),
+                "mbr": self.belt_mbr,
+                "width_m": self.belt_width_m,
+            },
+            "surface_model": self.surface.to_dict(),
+            "quality": self.quality,
+            "source": self.source,
+        }
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
+
+
+def load_calibration(path: str | os.PathLike[str]) -> BeltCalibration:
+    """Read and check a calibration file; every error names the file and field."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise CalibrationError(f"{p}: cannot read ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise CalibrationError(f"{p}: not JSON ({e.msg} at line {e.lineno})") from None
+    return from_dict(d, str(p))
+
+
+def _get(d: Any, key: str, where: str) -> Any:
+    if not isinstance(d, dict) or key not in d:
+        raise CalibrationError(f"{where}: missing field {key!r}")
+    return d[key]
+
+
+def _array(value: Any, shape: tuple[int | None, ...], where: str) -> NDArray[np.float64]:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{where}: expected numbers") from None
+    if a.ndim != len(shape) or any(
+        s is not None and s != n for s, n in zip(shape, a.shape, strict=True)
+    ):
+        raise CalibrationError(f"{where}: expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise CalibrationError(f"{where}: values must be finite")
+    return a
+
+
+def from_dict(d: Any, where: str) -> BeltCalibration:
+    if _get(d, "format", where) != FORMAT:
+        raise CalibrationError(f"{where}: field 'format' is {d['format']!r}, not {FORMAT!r}")
+    version = _get(d, "version", where)
+    if version != VERSION:
+        raise CalibrationError(f"{where}: version {version!r} is not supported (this is {VERSION})")
+    try:
+        camera = Intrinsics.from_dict(_get(d, "camera", where), f"{where}: camera")
+    except ConfigError as e:
+        raise CalibrationError(str(e)) from None
+    plane_d = _get(d, "plane", where)
+    normal = _array(
+        _get(plane_d, "normal_cam", f"{where}: plane"), (3,), f"{where}: plane.normal_cam"
+    )
+    if abs(np.linalg.norm(normal) - 1.0) > 1e-6:
+        raise CalibrationError(f"{where}: plane.normal_cam is not a unit vector")
+    distance = float(
+        _array(_get(plane_d, "distance_m", f"{where}: plane"), (), f"{where}: plane.distance_m")
+    )
+    if not distance > 0:
+        raise CalibrationError(f"{where}: plane.distance_m must be > 0")
+    T = _array(_get(d, "T_belt_from_camera", where), (4, 4), f"{where}: T_belt_from_camera")
+    R = T[:3, :3]
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        raise CalibrationError(f"{where}: T_belt_from_camera is not a rigid transform")
+    region = _get(d, "belt_region", where)
+    pix = _array(
+        _get(region, "pixel_polygon", f"{where}: belt_region"),
+        (None, 2),
+        f"{where}: belt_region.pixel_polygon",
+    )
+    poly = _array(
+        _get(region, "belt_polygon_m", f"{where}: belt_region"),
+        (None, 2),
+        f"{where}: belt_region.belt_polygon_m",
+    )
+    if len(pix) < 3 or len(poly) < 3:
+        raise CalibrationError(f"{where}: belt_region polygons need at least 3 vertices")
+    surface = SurfaceModel.from_dict(_get(d, "surface_model", where), f"{where}: surface_model")
+    quality = _get(d, "quality", where)
+    if not isinstance(quality, dict):
+        raise CalibrationError(f"{where}: quality must be an object")
+    return BeltCalibration(
+        camera=camera,
+        plane=Plane(normal, distance),
+        T_belt_from_camera=T,
+        pixel_polygon=pix,
+        belt_polygon_m=poly,
+        belt_mbr=_get(region, "mbr", f"{where}: belt_region"),
+        belt_width_m=float(_get(region, "width_m", f"{where}: belt_region")),
+        surface=surface,
+        quality=quality,
+        source=d.get("source", {}),
+    )
+
+
+# ----------------------------------------------------------------------------------------
+
+
+def average_depth(frames: list[Frame], min_pixel_valid_share: float) -> NDArray[np.float32]:
+    """Per-pixel temporal mean of the depth (NaN where valid in too few frames)."""
+    stack = np.stack([f.depth_m for f in frames])
+    valid = np.isfinite(stack)
+    count = valid.sum(axis=0)
+    total = np.where(valid, stack, 0.0).sum(axis=0, dtype=np.float64)
+    mean = np.where(
+        count >= max(1, math.ceil(min_pixel_valid_share * len(frames))),
+        total / np.maximum(count, 1),
+        np.nan,
+    )
+    return mean.astype(np.float32)
+
+
+def calibrate(
+    frames: list[Frame],
+    roi_uv: NDArray[np.float64] | None = None,
+    params: CalibrationParams | None = None,
+    source: dict[str, Any] | None = None,
+) -> BeltCalibration:
+    """Calibrate the belt from frames of the empty belt.
+
+    Steps: (1) temporal mean depth per pixel; (2) RANSAC + PCA plane on the points
+    (inside ``roi_uv`` if given: the paper's manual selection); (3) belt region =
+    largest connected set of plane inliers, its convex hull in the image; (4)
+    refuse frames with objects on the belt, too few valid pixels or a tilt beyond
+    limits; (5) belt axis from straight-line fits to both belt edges, origin on
+    the centreline; (6) polynomial surface model of the residual heights; (7)
+    quality figures.
+
+    Raises:
+        CalibrationError: with the reason, when the frames are not an empty belt.
+    """
+    p = params or CalibrationParams()
+    if p.downstream not in _DOWNSTREAM:
+        raise ConfigError(f"downstream {p.downstream!r}: use one of {sorted(_DOWNSTREAM)}")
+    if not frames:
+        raise CalibrationError("no frames to calibrate from")
+    cam = frames[0].intrinsics
+    for f in frames:
+        if f.intrinsics != cam:
+            raise CalibrationError(
+                f"frame {f.counter}: intrinsics differ from frame "
+                f"{frames[0].counter}; calibrate one camera setting at a time"
+            )
+    depth = average_depth(frames, p.min_pixel_valid_share)
+    valid = np.isfinite(depth)
+    valid_share = float(valid.mean())
+    if valid_share < p.min_valid_share:
+        raise CalibrationError(
+            f"too few valid pixels: {valid_share:.0%} < {p.min_valid_share:.0%} "
+            "(lens covered, camera too far, or the belt too dark)"
+        )
+    rays = cam.normalized_rays()
+    points = depth_to_points(depth, rays)
+    cand = valid.copy()
+    if roi_uv is not None:
+        cand &= polygon_mask(roi_uv, cam.shape)
+        if np.count_nonzero(cand) < 1000:
+            raise CalibrationError(
+                f"the region of interest holds only {np.count_nonzero(cand)} "
+                "valid pixels (need 1000)"
+            )
+    rng = np.random.default_rng(p.seed)
+    try:
+        plane, inl = ransac_plane(points[cand], p.ransac_threshold_m, p.ransac_iterations, rng)
+    except ValueError as e:
+        raise CalibrationError(f"no belt plane found: {e}") from None
+    tilt = math.degrees(math.acos(min(1.0, max(-1.0, -float(plane.normal[2])))))
+    if tilt > p.max_tilt_deg:
+        raise CalibrationError(
+            f"the plane found is tilted {tilt:.1f} deg from the optical axis "
+            f"(limit {p.max_tilt_deg:.0f}): is the camera looking at the belt?"
+        )
+    inlier_img = np.zeros(cam.shape, dtype=bool)
+    inlier_img[cand] = inl
+    region = largest_component(inlier_img)
+    if np.count_nonzero(region) < 1000:
+        raise CalibrationError("the belt region is smaller than 1000 pixels")
+    polygon = hull_polygon(region)
+    hull_mask = polygon_mask(polygon, cam.shape)
+    if roi_uv is not None:
+        hull_mask &= polygon_mask(roi_uv, cam.shape)
+
+    # objects on the belt, frame by frame
+    check = hull_mask.copy()
+    if p.edge_margin_px > 0:
+        k = 2 * p.edge_margin_px + 1
+        check = cv2.erode(check.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    busy = []
+    for f in frames:
+        h = plane.signed_distance(depth_to_points(f.depth_m, rays)[check])
+        n_high = int(np.count_nonzero(h > p.object_height_m))
+        if n_high >= p.object_min_pixels:
+            busy.append((f.counter, n_high))
+    if busy:
+        listed = ", ".join(f"{c} ({n} px)" for c, n in busy[:5])
+        more = f" and {len(busy) - 5} more" if len(busy) > 5 else ""
+        raise CalibrationError(
+            f"objects on the belt: {len(busy)} of {len(frames)} frames have pixels more than "
+            f"{p.object_height_m * 1000:.0f} mm above the belt plane (frame: pixels {listed}"
+            f"{more}); calibrate on an empty belt"
+        )
+    in_hull = hull_mask & valid
+    inlier_share = np.count_nonzero(region & in_hull) / max(1, int(np.count_nonzero(in_hull)))
+    if inlier_share < p.min_inlier_share:
+        raise CalibrationError(
+            f"only {inlier_share:.1%} of the belt region fits the plane "
+            f"(need {p.min_inlier_share:.0%}): belt not flat, or objects on it"
+        )
+
+    # belt frame
+    n = plane.normal
+    foot = -plane.offset * n
+    du, dv = _DOWNSTREAM[p.downstream]
+    cu, cv_ = cam.cx, cam.cy
+    ends = np.array([[cu, cv_], [cu + 20 * du, cv_ + 20 * dv]])
+    from hw.intrinsics import undistort_normalized
+
+    xy = undistort_normalized(
+        (ends[:, 0] - cam.cx) / cam.fx, (ends[:, 1] - cam.cy) / cam.fy, cam.distortion
+    )
+    ray_pts = np.concatenate([xy, np.ones((2, 1))], axis=1)
+    hits = ray_pts * (plane.offset / -(ray_pts @ n))[:, None]  # ray-plane intersections
+    e1 = hits[1] - hits[0]
+    e1 -= (e1 @ n) * n
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    q = points[region] - foot
+    a, b = q @ e1, q @ e2
+    try:
+        edges = fit_edges(a, b)
+    except ValueError as e:
+        raise CalibrationError(f"belt edges not found: {e}") from None
+    theta = math.atan(edges.slope)
+    x_axis = math.cos(theta) * e1 + math.sin(theta) * e2
+    y_axis = np.cross(n, x_axis)
+    c_mid = 0.5 * (edges.b_left + edges.b_right)
+    m = edges.slope
+    a0, b0 = -m * c_mid / (1 + m * m), c_mid / (1 + m * m)
+    origin = foot + a0 * e1 + b0 * e2
+    R = np.stack([x_axis, y_axis, n])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ origin
+
+    belt_pts = points[region] @ R.T + T[:3, 3]
+    hull_xy = cv2.convexHull(belt_pts[:, :2].astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    rect = mbr(belt_pts[:, :2])
+    sx = max(0.5 * max(rect["size_m"]), 1e-3)
+    sy = max(0.5 * edges.width_m, 1e-3)
+    surface = fit_surface(belt_pts[:, 0], belt_pts[:, 1], belt_pts[:, 2], p.surface_degree, sx, sy)
+    plane_rms = float(np.sqrt(np.mean(belt_pts[:, 2] ** 2)))
+    resid = belt_pts[:, 2] - surface(belt_pts[:, 0], belt_pts[:, 1])
+    quality = {
+        "plane_rms_mm": plane_rms * 1000,
+        "surface_rms_mm": float(np.sqrt(np.mean(resid**2))) * 1000,
+        "inlier_share": float(inlier_share),
+        "tilt_deg": tilt,
+        "belt_width_m": edges.width_m,
+        "valid_share": valid_share,
+        "n_frames": float(len(frames)),
+        "n_points": float(belt_pts.shape[0]),
+    }
+    src = dict(source or {})
+    src["frames"] = [int(frames[0].counter), int(frames[-1].counter)]
+    if roi_uv is not None:
+        src["roi"] = np.asarray(roi_uv).tolist()
+    return BeltCalibration(
+        cam, plane, T, polygon, hull_xy, rect, edges.width_m, surface, quality, src
+    )
+
+
+@dataclass(frozen=True)
+class DriftReport:
+    """How far the belt seen in one frame is from the calibration."""
+
+    offset_mm: float  # median height of belt pixels above the surface model
+    tilt_deg: float  # tilt of the plane fitted to them in the belt frame
+    belt_share: float  # share of belt-region pixels that look like belt
+
+    def moved(self, offset_limit_mm: float = 3.0, tilt_limit_deg: float = 0.3) -> bool:
+        return abs(self.offset_mm) > offset_limit_mm or self.tilt_deg > tilt_limit_deg
+
+
+def check_drift(
+    frame: Frame, cal: BeltCalibration, search_m: float = 0.03, margin_px: int = 6
+) -> DriftReport:
+    """Compare the free belt in ``frame`` with the calibration (has the camera moved?).
+
+    Belt pixels are those of the shrunk belt region within ``search_m`` of the
+    modelled surface (objects are higher); a plane ``z = a x + b y + c`` is fitted
+    to their heights.
+    """
+    region = cal.region_mask(margin_px)
+    p = cal.to_belt(depth_to_points(frame.depth_m, cal.camera.normalized_rays()))[region]
+    h = p[:, 2] - cal.surface(p[:, 0], p[:, 1])
+    ok = np.abs(h) < search_m
+    share = float(np.count_nonzero(ok)) / max(1, region.sum())
+    if np.count_nonzero(ok) < 100:
+        return DriftReport(float("nan"), float("nan"), share)
+    A = np.stack([p[ok, 0], p[ok, 1], np.ones(np.count_nonzero(ok))], axis=1)
+    coef, *_ = np.linalg.lstsq(A, h[ok], rcond=None)
+    tilt = math.degrees(math.atan(math.hypot(coef[0], coef[1])))
+    return DriftReport(float(np.median(h[ok])) * 1000, tilt, share)

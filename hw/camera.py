@@ -1,0 +1,174 @@
+"""The camera interface and the URI that chooses its backend.
+
+Every camera kind is a subclass of :class:`Camera` living in its own module; the
+table :data:`BACKENDS` maps a URI scheme to ``(module, class)`` and is imported
+lazily, so a backend whose library is missing breaks only that backend (the
+python-can pattern). The public :meth:`Camera.grab` validates what a backend's
+``_grab_internal`` returns and keeps the stream's counters and clocks monotonic.
+
+URIs::
+
+    sim://SCENARIO?seed=N&realtime=0|1      simulated cell (hw.sim)
+    replay://PATH.mcap?realtime=0|1&depth_topic=...&amplitude_topic=...&info_topic=...
+"""
+
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from types import TracebackType
+from typing import Self
+from urllib.parse import parse_qsl, unquote, urlsplit
+
+import numpy as np
+
+from hw.errors import CameraError, ConfigError, FrameError
+from hw.frame import Frame
+
+#: URI scheme -> (module, class). Imported only when a URI of that scheme is opened.
+BACKENDS: dict[str, tuple[str, str]] = {
+    "sim": ("hw.sim.backend", "SimCamera"),
+    "replay": ("hw.replay", "ReplayCamera"),
+}
+
+DEFAULT_TIMEOUT_S = 2.0
+
+
+class Camera(ABC):
+    """A depth camera stream: ``open`` / ``grab(timeout)`` / ``close``, or ``with``."""
+
+    uri: str
+
+    def __init__(self, uri: str) -> None:
+        self.uri = uri
+        self._is_open = False
+        self._last_counter: int | None = None
+        self._last_device_ns: int | None = None
+
+    # -- lifecycle -------------------------------------------------------------
+    def open(self) -> None:
+        """Open the device or file. Idempotent."""
+        if not self._is_open:
+            self._open_internal()
+            self._is_open = True
+
+    def close(self) -> None:
+        """Release the device or file. Idempotent."""
+        if self._is_open:
+            self._is_open = False
+            self._close_internal()
+
+    def __enter__(self) -> Self:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # -- frames ------------------------------------------------------------------
+    def grab(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Frame:
+        """Return the next frame.
+
+        Raises:
+            FrameTimeout: no frame within ``timeout_s`` seconds.
+            EndOfStream: a finite source has no more frames.
+            FrameError: the backend produced a malformed frame (the stream stays usable).
+        """
+        if not self._is_open:
+            raise CameraError(f"{self.uri}: grab() on a camera that is not open")
+        frame = self._grab_internal(timeout_s)
+        self._check(frame)
+        self._last_counter = frame.counter
+        self._last_device_ns = frame.device_ns
+        return frame
+
+    def _check(self, frame: Frame) -> None:
+        shape = frame.intrinsics.shape
+        d = frame.depth_m
+        if d.dtype != np.float32 or d.shape != shape:
+            raise FrameError(
+                f"{self.uri}: frame {frame.counter}: depth is {d.dtype} {d.shape}, "
+                f"expected float32 {shape}"
+            )
+        a = frame.amplitude
+        if a is not None and (a.dtype != np.float32 or a.shape != shape):
+            raise FrameError(
+                f"{self.uri}: frame {frame.counter}: amplitude is {a.dtype} {a.shape}, "
+                f"expected float32 {shape}"
+            )
+        if self._last_counter is not None and frame.counter <= self._last_counter:
+            raise FrameError(
+                f"{self.uri}: frame counter went from {self._last_counter} to {frame.counter}"
+            )
+        if self._last_device_ns is not None and frame.device_ns < self._last_device_ns:
+            raise FrameError(
+                f"{self.uri}: frame {frame.counter}: device time went back "
+                f"({self._last_device_ns} -> {frame.device_ns} ns)"
+            )
+
+    # -- what a backend implements ---------------------------------------------
+    @abstractmethod
+    def _open_internal(self) -> None: ...
+
+    @abstractmethod
+    def _close_internal(self) -> None: ...
+
+    @abstractmethod
+    def _grab_internal(self, timeout_s: float) -> Frame: ...
+
+
+def parse_uri(uri: str) -> tuple[str, str, dict[str, str]]:
+    """Split ``scheme://target?k=v`` into ``(scheme, target, params)``."""
+    parts = urlsplit(uri)
+    if not parts.scheme:
+        raise ConfigError(f"camera URI {uri!r}: no scheme (expected one of {sorted(BACKENDS)})")
+    target = unquote(parts.netloc + parts.path)
+    params = dict(parse_qsl(parts.query, keep_blank_values=True))
+    return parts.scheme, target, params
+
+
+def open_camera(uri: str) -> Camera:
+    """Create the backend for ``uri`` (not yet opened: use ``with`` or ``.open()``)."""
+    scheme, target, params = parse_uri(uri)
+    if scheme not in BACKENDS:
+        raise ConfigError(
+            f"camera URI {uri!r}: unknown scheme {scheme!r} (known: {sorted(BACKENDS)})"
+        )
+    module_name, class_name = BACKENDS[scheme]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:  # a missing optional library breaks only this backend
+        raise CameraError(f"camera URI {uri!r}: backend {scheme!r} is unavailable: {e}") from e
+    cls = getattr(module, class_name)
+    camera: Camera = cls.from_uri(uri, target, params)
+    return camera
+
+
+def bool_param(params: dict[str, str], name: str, default: bool, uri: str) -> bool:
+    """Read a 0/1/true/false URI parameter."""
+    value = params.get(name)
+    if value is None:
+        return default
+    if value.lower() in ("1", "true", "yes", "on"):
+        return True
+    if value.lower() in ("0", "false", "no", "off"):
+        return False
+    raise ConfigError(f"camera URI {uri!r}: parameter {name}={value!r} is not 0/1")
+
+
+def int_param(params: dict[str, str], name: str, default: int, uri: str) -> int:
+    """Read an integer URI parameter."""
+    value = params.get(name)
+    if value is None:
+        return default
+    try:
+        return int(value)
+    except ValueError:
+        raise ConfigError(
+            f"camera URI {uri!r}: parameter {name}={value!r} is not an integer"
+        ) from None

@@ -1,0 +1,277 @@
+"""MCAP recordings of ToF frames in Foxglove conventions.
+
+Layout (any tool may write it; tofcell writes it so):
+
+* ``/tof/depth`` — ``foxglove.RawImage``, z-depth, ``32FC1`` in metres (NaN or 0
+  invalid) or ``16UC1`` in millimetres (0 invalid). ``timestamp`` = device time of
+  the capture; the MCAP log time = host time; the MCAP ``sequence`` = frame counter.
+* ``/tof/amplitude`` — ``foxglove.RawImage`` (``32FC1``, ``16UC1``/``mono16`` or
+  ``mono8``), same ``timestamp`` as its depth image. Optional.
+* ``/tof/camera_info`` — ``foxglove.CameraCalibration`` (K, D, plumb_bob), at
+  least once before the first depth image.
+
+Encodings read: ``protobuf`` (foxglove-schemas-protobuf) and ``json`` (Foxglove's
+JSON schemas, ``bytes`` fields in base64). Topic names are configurable.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, Self
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from mcap_protobuf.writer import Writer as ProtobufWriter
+from numpy.typing import NDArray
+
+from hw.errors import ConfigError
+from hw.frame import Frame
+from hw.intrinsics import DISTORTION_MODEL, Intrinsics
+
+DEPTH_ENCODINGS = ("32FC1", "16UC1")
+
+
+@dataclass(frozen=True)
+class Topics:
+    depth: str = "/tof/depth"
+    amplitude: str = "/tof/amplitude"
+    camera_info: str = "/tof/camera_info"
+
+
+def _stamp(msg: Any, ns: int) -> None:
+    msg.timestamp.seconds = ns // 1_000_000_000
+    msg.timestamp.nanos = ns % 1_000_000_000
+
+
+def raw_image(image: NDArray[Any], encoding: str, stamp_ns: int, frame_id: str) -> RawImage:
+    """Encode an (H, W) array as a ``foxglove.RawImage`` (little-endian)."""
+    msg = RawImage()
+    _stamp(msg, stamp_ns)
+    msg.frame_id = frame_id
+    msg.height, msg.width = image.shape
+    msg.encoding = encoding
+    data = np.ascontiguousarray(image).astype(image.dtype.newbyteorder("<"), copy=False)
+    msg.step = data.strides[0]
+    msg.data = data.tobytes()
+    return msg
+
+
+def camera_calibration(intr: Intrinsics, stamp_ns: int, frame_id: str) -> CameraCalibration:
+    msg = CameraCalibration()
+    _stamp(msg, stamp_ns)
+    msg.frame_id = frame_id
+    msg.width, msg.height = intr.width, intr.height
+    msg.distortion_model = DISTORTION_MODEL
+    msg.D.extend(intr.distortion)
+    msg.K.extend(intr.K.ravel().tolist())
+    msg.R.extend(np.eye(3).ravel().tolist())
+    P = np.zeros((3, 4))
+    P[:, :3] = intr.K
+    msg.P.extend(P.ravel().tolist())
+    return msg
+
+
+def depth_to_u16_mm(depth_m: NDArray[np.float32]) -> NDArray[np.uint16]:
+    """z-depth in metres (NaN invalid) to ``16UC1`` millimetres (0 invalid)."""
+    mm = np.rint(np.nan_to_num(depth_m, nan=0.0) * 1000.0)
+    return np.clip(mm, 0, 65535).astype(np.uint16)
+
+
+class RecordingWriter:
+    """Writes frames to an MCAP file as ``foxglove.RawImage`` + ``CameraCalibration``.
+
+    ``depth_encoding`` ``32FC1`` (default) keeps every bit of the float32 depth;
+    ``16UC1`` stores whole millimetres, as most ToF cameras deliver.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        topics: Topics | None = None,
+        depth_encoding: str = "32FC1",
+    ) -> None:
+        if depth_encoding not in DEPTH_ENCODINGS:
+            raise ConfigError(f"depth encoding {depth_encoding!r}: use one of {DEPTH_ENCODINGS}")
+        self.path = Path(path)
+        self.topics = topics or Topics()
+        self.depth_encoding = depth_encoding
+        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = ProtobufWriter(self._file)
+        self._last_intrinsics: Intrinsics | None = None
+        self.n_frames = 0
+
+    def write(self, frame: Frame) -> None:
+        t = frame.host_ns
+        if frame.intrinsics != self._last_intrinsics:
+            self._writer.write_message(
+                self.topics.camera_info,
+                camera_calibration(frame.intrinsics, frame.device_ns, frame.frame_id),
+                log_time=t,
+                publish_time=t,
+            )
+            self._last_intrinsics = frame.intrinsics
+        seq = frame.counter & 0xFFFFFFFF
+        if self.depth_encoding == "32FC1":
+            depth = raw_image(frame.depth_m, "32FC1", frame.device_ns, frame.frame_id)
+        else:
+            depth = raw_image(
+                depth_to_u16_mm(frame.depth_m), "16UC1", frame.device_ns, frame.frame_id
+            )
+        self._writer.write_message(
+            self.topics.depth, depth, log_time=t, publish_time=t, sequence=seq
+        )
+        if frame.amplitude is not None:
+            amp = raw_image(frame.amplitude, "32FC1", frame.device_ns, frame.frame_id)
+            self._writer.write_message(
+                self.topics.amplitude, amp, log_time=t, publish_time=t, sequence=seq
+            )
+        self.n_frames += 1
+
+    def attach(
+        self, name: str, data: bytes, media_type: str = "application/json", log_time_ns: int = 0
+    ) -> None:
+        self._writer.add_attachment(0, log_time_ns, name, media_type, data)
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._writer.finish()
+            self._file.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------------------
+# decoding
+
+
+@dataclass(frozen=True)
+class DecodedImage:
+    stamp_ns: int
+    width: int
+    height: int
+    encoding: str
+    step: int
+    data: bytes
+    frame_id: str
+
+
+def _json_stamp(d: Any) -> int:
+    if not isinstance(d, dict):
+        return 0
+    return int(d.get("sec", 0)) * 1_000_000_000 + int(d.get("nsec", d.get("nanos", 0)) or 0)
+
+
+def decode_image(encoding: str, schema_name: str, data: bytes) -> DecodedImage:
+    """Decode a ``foxglove.RawImage`` in protobuf or JSON encoding."""
+    if schema_name != "foxglove.RawImage":
+        raise ValueError(f"schema {schema_name!r} is not foxglove.RawImage")
+    if encoding == "protobuf":
+        m = RawImage.FromString(data)
+        return DecodedImage(
+            m.timestamp.seconds * 1_000_000_000 + m.timestamp.nanos,
+            m.width,
+            m.height,
+            m.encoding,
+            m.step,
+            m.data,
+            m.frame_id,
+        )
+    if encoding == "json":
+        d = json.loads(data)
+        return DecodedImage(
+            _json_stamp(d.get("timestamp")),
+            int(d["width"]),
+            int(d["height"]),
+            str(d["encoding"]),
+            int(d["step"]),
+            base64.b64decode(d["data"]),
+            str(d.get("frame_id", "")),
+        )
+    raise ValueError(f"message encoding {encoding!r} is not supported (protobuf, json)")
+
+
+def decode_calibration(encoding: str, schema_name: str, data: bytes) -> Intrinsics:
+    """Decode a ``foxglove.CameraCalibration`` (protobuf or JSON) to :class:`Intrinsics`."""
+    if schema_name != "foxglove.CameraCalibration":
+        raise ValueError(f"schema {schema_name!r} is not foxglove.CameraCalibration")
+    if encoding == "protobuf":
+        m = CameraCalibration.FromString(data)
+        d: dict[str, Any] = {
+            "width": m.width,
+            "height": m.height,
+            "K": list(m.K),
+            "D": list(m.D),
+            "distortion_model": m.distortion_model,
+        }
+    elif encoding == "json":
+        d = json.loads(data)
+    else:
+        raise ValueError(f"message encoding {encoding!r} is not supported (protobuf, json)")
+    model = d.get("distortion_model") or DISTORTION_MODEL
+    if not d.get("D"):
+        d["D"] = [0.0] * 5
+    d["distortion_model"] = model
+    try:
+        return Intrinsics.from_dict(d, where="camera calibration")
+    except ConfigError as e:
+        raise ValueError(str(e)) from None
+
+
+_PIXEL: dict[str, np.dtype[Any]] = {
+    "32FC1": np.dtype("<f4"),
+    "16UC1": np.dtype("<u2"),
+    "mono16": np.dtype("<u2"),
+    "mono8": np.dtype("u1"),
+}
+
+
+def image_array(img: DecodedImage, allowed: tuple[str, ...]) -> NDArray[Any]:
+    """The pixels of a decoded image as an (H, W) array, checking size and step."""
+    if img.encoding not in allowed:
+        raise ValueError(f"image encoding {img.encoding!r} is not one of {', '.join(allowed)}")
+    dt = _PIXEL[img.encoding]
+    row = img.width * dt.itemsize
+    if img.width <= 0 or img.height <= 0:
+        raise ValueError(f"image size {img.width}x{img.height} is empty")
+    if img.step < row:
+        raise ValueError(f"step {img.step} is less than width*{dt.itemsize} = {row}")
+    if len(img.data) < img.step * (img.height - 1) + row:
+        raise ValueError(
+            f"data has {len(img.data)} bytes, {img.width}x{img.height} {img.encoding} "
+            f"with step {img.step} needs {img.step * img.height}"
+        )
+    buf = np.frombuffer(img.data, dtype=np.uint8, count=img.step * (img.height - 1) + row)
+    rows = np.lib.stride_tricks.as_strided(buf, (img.height, row), (img.step, 1))
+    return np.ascontiguousarray(rows).view(dt).reshape(img.height, img.width)
+
+
+def depth_from_image(img: DecodedImage) -> NDArray[np.float32]:
+    """z-depth in metres, float32, NaN invalid, from ``32FC1`` (m) or ``16UC1`` (mm)."""
+    a = image_array(img, DEPTH_ENCODINGS)
+    if img.encoding == "16UC1":
+        d = a.astype(np.float32) * np.float32(0.001)
+        d[a == 0] = np.nan
+        return d
+    d = a.astype(np.float32)
+    d[~(d > 0)] = np.nan  # 0, negative and NaN are invalid
+    d[np.isinf(d)] = np.nan
+    return d
+
+
+def amplitude_from_image(img: DecodedImage) -> NDArray[np.float32]:
+    return image_array(img, ("32FC1", "16UC1", "mono16", "mono8")).astype(np.float32)

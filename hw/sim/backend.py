@@ -1,0 +1,89 @@
+"""``sim://SCENARIO?seed=N&realtime=0|1&frames=N`` — the simulated cell as a camera.
+
+``SCENARIO`` is a shipped scenario name or a path to a TOML file. ``realtime=1``
+paces frames at the scenario's fps and, like a real camera, drops the frames a
+slow reader missed (the counter then skips); the default ``0`` renders every frame
+as fast as asked (tests, recordings). ``frames`` limits the stream (default: the
+scenario's ``duration_s``; ``frames=0`` streams forever). Timestamps are synthetic
+and deterministic: ``device_ns = i * 1e9 / fps`` and ``host_ns = EPOCH_NS +
+device_ns``, so the same URI always produces the same bytes.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from hw.camera import Camera, bool_param, int_param
+from hw.errors import EndOfStream
+from hw.frame import Frame
+from hw.sim.cell import SimCell
+from hw.sim.scenario import Scenario, load_scenario
+
+#: host clock of simulated frames starts at 2026-01-01T00:00:00Z
+EPOCH_NS = 1_767_225_600_000_000_000
+
+
+class SimCamera(Camera):
+    """A camera whose frames are rendered by :class:`SimCell`."""
+
+    def __init__(
+        self,
+        uri: str,
+        scenario: Scenario,
+        seed: int = 0,
+        realtime: bool = False,
+        frames: int | None = None,
+    ) -> None:
+        super().__init__(uri)
+        self.scenario = scenario
+        self.seed = seed
+        self.realtime = realtime
+        self.n_frames = scenario.n_frames if frames is None else frames
+        self.cell: SimCell | None = None
+        self._index = 0
+        self._t0 = 0.0
+
+    @classmethod
+    def from_uri(cls, uri: str, target: str, params: dict[str, str]) -> SimCamera:
+        scenario = load_scenario(target or "default")
+        frames = params.get("frames")
+        return cls(
+            uri,
+            scenario,
+            seed=int_param(params, "seed", 0, uri),
+            realtime=bool_param(params, "realtime", False, uri),
+            frames=None if frames is None else int_param(params, "frames", 0, uri),
+        )
+
+    def _open_internal(self) -> None:
+        if self.cell is None:
+            self.cell = SimCell(self.scenario, self.seed)
+        self._index = 0
+        self._t0 = time.monotonic()
+
+    def _close_internal(self) -> None:
+        pass
+
+    def _grab_internal(self, timeout_s: float) -> Frame:
+        assert self.cell is not None
+        i = self._index
+        if self.realtime:
+            behind = int((time.monotonic() - self._t0) * self.scenario.fps)
+            i = max(i, behind)  # frames nobody grabbed in time are gone
+        if self.n_frames and i >= self.n_frames:
+            raise EndOfStream(f"{self.uri}: end of scenario after {i} frames")
+        if self.realtime:
+            delay = self._t0 + i / self.scenario.fps - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        depth, amp = self.cell.render(i)
+        self._index = i + 1
+        device_ns = round(i * 1e9 / self.scenario.fps)
+        return Frame(depth, amp, device_ns, EPOCH_NS + device_ns, i, self.cell.intrinsics)
+
+    def ground_truth(self) -> dict[str, Any]:
+        """JSON-ready ground truth of the whole run (see :meth:`SimCell.ground_truth`)."""
+        if self.cell is None:
+            self.cell = SimCell(self.scenario, self.seed)
+        return self.cell.ground_truth()
