@@ -15,10 +15,10 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 import numpy as np
-from mcap.reader import make_reader
+from mcap.reader import McapReader, NonSeekingReader, make_reader
 from numpy.typing import NDArray
 
 from hw.camera import Camera, bool_param
@@ -65,11 +65,20 @@ def _frames(path: Path, f: IO[bytes], topics: Topics) -> Iterator[Frame]:
 
     where = "the file header"
     try:
-        reader = make_reader(f)
-        amp_channel = _lists_channel(reader, topics.amplitude)
-        messages = reader.iter_messages(
-            topics=[topics.depth, topics.amplitude, topics.camera_info], log_time_order=True
-        )
+        wanted = [topics.depth, topics.amplitude, topics.camera_info]
+        reader: McapReader = make_reader(f)
+        try:
+            summary = reader.get_summary()
+        except Exception:  # noqa: BLE001 - no readable summary (a cut file): stream it
+            summary = None
+        if summary is None:
+            # file order; what precedes a cut or a corrupt record is still delivered
+            f.seek(0)
+            messages = NonSeekingReader(f).iter_messages(topics=wanted, log_time_order=False)
+            amp_channel = None
+        else:
+            messages = reader.iter_messages(topics=wanted, log_time_order=True)
+            amp_channel = topics.amplitude in {c.topic for c in summary.channels.values()}
         for schema, channel, message in messages:
             topic = channel.topic
             i = index[topic]
@@ -129,17 +138,6 @@ def _frames(path: Path, f: IO[bytes], topics: Topics) -> Iterator[Frame]:
         raise RecordingError(f"{path}: no depth images on topic {topics.depth}")
 
 
-def _lists_channel(reader: Any, topic: str) -> bool | None:
-    """Whether the file's summary lists ``topic`` (None if the file has no summary)."""
-    try:
-        summary = reader.get_summary()
-    except Exception:
-        return None
-    if summary is None:
-        return None
-    return topic in {c.topic for c in summary.channels.values()}
-
-
 def _check_size(
     amp: NDArray[np.float32], depth: NDArray[np.float32], path: Path, where: str
 ) -> None:
@@ -153,7 +151,18 @@ def _check_size(
 def _describe(e: Exception) -> str:
     name = type(e).__name__
     text = str(e) or name
-    if name in ("EndOfFile", "InvalidMagic", "error", "EOFError") or "truncat" in text.lower():
+    if (
+        name
+        in (
+            "EndOfFile",
+            "InvalidMagic",
+            "RecordLengthLimitExceeded",
+            "error",
+            "EOFError",
+            "ZstdError",
+        )
+        or "truncat" in text.lower()
+    ):
         return f"file is truncated or corrupt ({text})"
     if name == "DecodeError":
         return f"message cannot be decoded ({text})"

@@ -262,14 +262,20 @@ class SimCell:
 
     # -- ground truth ----------------------------------------------------------------------
     def plane_truth(self) -> dict[str, Any]:
-        """The belt plane (z = 0 of the world) in camera coordinates."""
-        R_wc = self._R_wc
-        n_cam = R_wc.T @ np.array([0.0, 0.0, 1.0])
-        distance = float(self._cam[2])
+        """The belt plane (z = 0 of the world) in camera coordinates, and the belt frame.
+
+        A calibration puts the belt-frame origin on the centreline below the camera's
+        foot point, i.e. at world x = camera x: ``x_belt = x_world - belt_origin_x_world_m``.
+        """
+        n_cam = self._R_wc.T @ np.array([0.0, 0.0, 1.0])
+        T_belt = self.T_world_from_camera.copy()
+        T_belt[0, 3] -= self._cam[0]
         return {
             "normal_cam": n_cam.tolist(),
-            "distance_m": distance,
-            "T_belt_from_camera": self.T_world_from_camera.tolist(),
+            "distance_m": float(self._cam[2]),
+            "T_belt_from_camera": T_belt.tolist(),
+            "T_world_from_camera": self.T_world_from_camera.tolist(),
+            "belt_origin_x_world_m": float(self._cam[0]),
         }
 
     def truth(self, index: int) -> list[dict[str, Any]]:

@@ -1,0 +1,56 @@
+"""Shared fixtures: small simulator recordings written through the real CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+from hw.frame import Frame
+from hw.sim.backend import EPOCH_NS
+from hw.sim.cell import SimCell
+from hw.sim.scenario import Scenario, load_scenario
+
+
+@pytest.fixture(scope="session")
+def empty_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """20 frames of the empty default cell, seed 1, written by ``tofcell sim``."""
+    path = tmp_path_factory.mktemp("rec") / "empty.mcap"
+    assert (
+        main(
+            ["sim", "--scenario", "empty", "--seed", "1", "--duration", "0.667", "--out", str(path)]
+        )
+        == 0
+    )
+    return path
+
+
+def render_frames(scenario: Scenario, seed: int, n: int, start: int = 0) -> list[Frame]:
+    """Frames ``start .. start + n - 1`` of a scenario, as the sim backend stamps them."""
+    cell = SimCell(scenario, seed)
+    out = []
+    for i in range(start, start + n):
+        depth, amp = cell.render(i)
+        ns = round(i * 1e9 / scenario.fps)
+        out.append(Frame(depth, amp, ns, EPOCH_NS + ns, i, cell.intrinsics))
+    return out
+
+
+def quiet(s: Scenario) -> Scenario:
+    """The scenario without noise and without any ToF artefact (exact geometry)."""
+    tof = dataclasses.replace(
+        s.tof,
+        sigma_1m_mm=0.0,
+        flying_pixel_share=0.0,
+        multipath_mm=0.0,
+        wiggle_mm=0.0,
+        amplitude_min=0.0,
+    )
+    return dataclasses.replace(s, tof=tof, belt=dataclasses.replace(s.belt, sag_mm=0.0))
+
+
+@pytest.fixture()
+def default_scenario() -> Scenario:
+    return load_scenario("default")

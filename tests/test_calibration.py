@@ -1,0 +1,233 @@
+"""Belt calibration against the simulator's ground truth, and its refusals."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.sources import grab_frames
+from calib.calibration import (
+    CalibrationParams,
+    calibrate,
+    check_drift,
+    load_calibration,
+)
+from calib.region import parse_roi
+from calib.report import render_report
+from hw.errors import CalibrationError, ConfigError
+from hw.sim.cell import SimCell
+from hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
+from tests.conftest import render_frames
+
+POSES = {
+    "default": ((0.0, 0.01, 1.0), (3.0, -2.0, 2.0)),
+    "high-skewed": ((0.05, -0.03, 1.1), (5.0, 4.0, -5.0)),
+    "low-rolled": ((-0.02, 0.02, 0.9), (-4.0, 10.0, 3.0)),
+}
+
+
+def posed(position: tuple[float, ...], tilt: tuple[float, ...]) -> Scenario:
+    s = load_scenario("empty")
+    return dataclasses.replace(
+        s, camera=dataclasses.replace(s.camera, position_m=position, tilt_deg=tilt)
+    )
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return math.degrees(math.acos(min(1.0, abs(float(a @ b)))))
+
+
+def check_against_truth(cal, truth: dict) -> None:  # type: ignore[no-untyped-def]
+    n_true = np.asarray(truth["normal_cam"])
+    assert angle_deg(cal.plane.normal, n_true) < 0.1
+    assert float(cal.plane.normal @ n_true) > 0  # toward the camera, as the truth
+    assert abs(cal.plane.offset - truth["distance_m"]) < 1e-3
+    assert cal.quality["surface_rms_mm"] < 1.0
+    T_true = np.asarray(truth["T_belt_from_camera"])
+    R_err = cal.T_belt_from_camera[:3, :3] @ T_true[:3, :3].T
+    assert math.degrees(math.acos(min(1.0, (np.trace(R_err) - 1) / 2))) < 0.3
+    assert np.abs(cal.T_belt_from_camera[:3, 3] - T_true[:3, 3]).max() < 5e-3
+    assert abs(cal.belt_width_m - 0.60) < 0.01
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("pose", sorted(POSES))
+def test_calibration_recovers_the_true_belt_plane(pose: str, seed: int) -> None:
+    s = posed(*POSES[pose])
+    frames = render_frames(s, seed, 20)
+    cal = calibrate(frames)
+    check_against_truth(cal, SimCell(s, seed).plane_truth())
+
+
+def test_calibration_from_a_replayed_recording(empty_recording: Path) -> None:
+    frames = grab_frames(str(empty_recording), 0, 20)
+    cal = calibrate(frames)
+    check_against_truth(cal, SimCell(load_scenario("empty"), 1).plane_truth())
+
+
+def test_calibration_is_deterministic() -> None:
+    frames = render_frames(load_scenario("empty"), 1, 5)
+    a, b = calibrate(frames), calibrate(frames)
+    assert json.dumps(a.to_dict()) == json.dumps(b.to_dict())
+
+
+def test_manual_region_of_interest_limits_the_belt_region() -> None:
+    s = load_scenario("empty")
+    frames = render_frames(s, 1, 20)
+    roi = parse_roi("150,150 500,150 500,330 150,330")
+    cal = calibrate(frames, roi_uv=roi)
+    u, v = cal.pixel_polygon[:, 0], cal.pixel_polygon[:, 1]
+    assert u.min() >= 149 and u.max() <= 501 and v.min() >= 149 and v.max() <= 331
+    n_true = np.asarray(SimCell(s, 1).plane_truth()["normal_cam"])
+    assert angle_deg(cal.plane.normal, n_true) < 0.1
+
+
+def test_objects_on_the_belt_are_refused_with_the_frames_named() -> None:
+    s = load_scenario("empty")
+    t_enter = -(0.0 - s.stream.spawn_x_m) / s.belt.speed_m_s
+    s = dataclasses.replace(
+        s,
+        stream=StreamConfig(
+            objects=(ObjectSpec("box", size_m=(0.2, 0.15, 0.05), t_enter_s=t_enter),)
+        ),
+    )
+    with pytest.raises(
+        CalibrationError, match=r"objects on the belt: 5 of 5 frames.*\(frame: pixels 0 \("
+    ):
+        calibrate(render_frames(s, 1, 5))
+
+
+def test_low_objects_on_the_belt_are_refused_too() -> None:
+    s = load_scenario("empty")
+    t_enter = -(0.1 - s.stream.spawn_x_m) / s.belt.speed_m_s
+    s = dataclasses.replace(
+        s, stream=StreamConfig(objects=(ObjectSpec("plate", t_enter_s=t_enter),))
+    )
+    with pytest.raises(CalibrationError, match="objects on the belt"):
+        calibrate(render_frames(s, 1, 3))
+
+
+def test_too_few_valid_pixels_and_tilt_are_refused() -> None:
+    s = load_scenario("empty")
+    dark = dataclasses.replace(s, tof=dataclasses.replace(s.tof, amplitude_min=5000.0))
+    with pytest.raises(CalibrationError, match="too few valid pixels: 0% < 30%"):
+        calibrate(render_frames(dark, 1, 2))
+    with pytest.raises(CalibrationError, match=r"tilted 3\.6 deg .*limit 2"):
+        calibrate(render_frames(s, 1, 2), params=CalibrationParams(max_tilt_deg=2.0))
+    with pytest.raises(CalibrationError, match="no frames"):
+        calibrate([])
+
+
+def test_calibration_file_round_trip_and_bad_files(tmp_path: Path) -> None:
+    cal = calibrate(render_frames(load_scenario("empty"), 1, 5))
+    path = tmp_path / "calib.json"
+    cal.save(path)
+    d = json.loads(path.read_text())
+    for key in ("plane", "T_belt_from_camera", "belt_region", "surface_model", "quality", "camera"):
+        assert key in d
+    assert set(d["plane"]) >= {"normal_cam", "distance_m"}
+    back = load_calibration(path)
+    assert back.to_dict() == cal.to_dict()
+
+    def broken(change, match: str) -> None:  # type: ignore[no-untyped-def]
+        dd = json.loads(path.read_text())
+        change(dd)
+        p = tmp_path / "bad.json"
+        p.write_text(json.dumps(dd))
+        with pytest.raises(CalibrationError, match=match):
+            load_calibration(p)
+
+    broken(lambda dd: dd.pop("surface_model"), r"bad\.json: missing field 'surface_model'")
+    broken(lambda dd: dd["plane"].pop("normal_cam"), r"plane: missing field 'normal_cam'")
+    broken(lambda dd: dd.update(version=99), "version 99 is not supported")
+    broken(lambda dd: dd["plane"].update(normal_cam=[0, 0, 2]), "not a unit vector")
+    broken(
+        lambda dd: dd.update(T_belt_from_camera=[[1, 0], [0, 1]]),
+        r"T_belt_from_camera: expected shape",
+    )
+    broken(
+        lambda dd: dd["surface_model"].update(coefficients_m=[0.0]),
+        "coefficients_m: degree 3 needs 10",
+    )
+    (tmp_path / "nojson.json").write_text("{")
+    with pytest.raises(CalibrationError, match="not JSON"):
+        load_calibration(tmp_path / "nojson.json")
+
+
+def test_report_image_shows_the_belt(tmp_path: Path) -> None:
+    frames = render_frames(load_scenario("empty"), 1, 5)
+    cal = calibrate(frames)
+    img = render_report(cal, frames[0].depth_m, frames[0].amplitude)
+    assert img.shape == (480 + 90, 640, 3) and img.dtype == np.uint8
+    centre = img[240, 320]
+    assert not (centre[0] == centre[1] == centre[2])  # heat-mapped, not grey
+
+
+def test_drift_check_notices_a_moved_camera() -> None:
+    s = load_scenario("empty")
+    cal = calibrate(render_frames(s, 1, 10))
+    same = check_drift(render_frames(s, 5, 1, start=30)[0], cal)
+    assert not same.moved() and abs(same.offset_mm) < 0.5
+    lowered = posed((0.0, 0.01, 0.995), s.camera.tilt_deg)
+    moved = check_drift(render_frames(lowered, 5, 1)[0], cal)
+    assert moved.moved() and moved.offset_mm == pytest.approx(5.0, abs=1.0)
+
+
+def test_cli_calibrate_writes_json_and_report(
+    empty_recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, rep = tmp_path / "c.json", tmp_path / "c.png"
+    assert (
+        main(
+            [
+                "calibrate",
+                "--input",
+                str(empty_recording),
+                "--frames",
+                "0:10",
+                "--out",
+                str(out),
+                "--report",
+                str(rep),
+            ]
+        )
+        == 0
+    )
+    assert "camera-to-belt distance" in capsys.readouterr().out
+    assert load_calibration(out).quality["n_frames"] == 10
+    assert cv2.imread(str(rep)) is not None
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (["--frames", "5:2"], "--frames '5:2': need 0 <= START < STOP"),
+        (["--frames", "0:50"], "has only 20"),
+        (["--roi", "1,2 3"], "--roi vertex 2 '3'"),
+    ],
+)
+def test_cli_calibrate_bad_arguments(
+    empty_recording: Path,
+    tmp_path: Path,
+    args: list[str],
+    match: str,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    code = main(
+        ["calibrate", "--input", str(empty_recording), "--out", str(tmp_path / "c.json"), *args]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and match in err[0]
+
+
+def test_roi_parsing() -> None:
+    assert parse_roi("1,2 3,4 5,6").shape == (3, 2)
+    with pytest.raises(ConfigError, match="at least 3"):
+        parse_roi("1,2 3,4")
