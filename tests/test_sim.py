@@ -11,6 +11,7 @@ import pytest
 
 from hw.camera import open_camera
 from hw.errors import ConfigError, EndOfStream
+from hw.sim import _render
 from hw.sim.cell import SimCell
 from hw.sim.scenario import (
     BeltConfig,
@@ -234,3 +235,24 @@ def test_scenario_errors_name_the_file_and_key(tmp_path: Path) -> None:
         load_scenario(str(bad))
     with pytest.raises(ConfigError, match="unknown scenario 'nope'"):
         load_scenario("nope")
+
+
+def test_numba_sensor_model_matches_its_numpy_twin() -> None:
+    from hw.sim.reference import sense_reference
+
+    s = load_scenario("default")
+    s = with_objects(
+        s,
+        ObjectSpec("box", size_m=(0.3, 0.2, 0.15), reflectivity=0.08, t_enter_s=at_x(0.0, s)),
+        ObjectSpec("helmet", "upside_down", y_m=0.15, t_enter_s=at_x(0.3, s)),
+    )
+    cell = SimCell(s, 9)
+    depth, amp = cell.render(3)
+    key = np.uint64(_render.frame_key(9, 3))
+    d_ref, a_ref = sense_reference(
+        cell._t, cell._cos, cell._rho, cell._ray_norm, cell._illum, cell._bias, cell._tof, key
+    )
+    both = np.isfinite(depth) & np.isfinite(d_ref)
+    assert np.count_nonzero(np.isfinite(depth) != np.isfinite(d_ref)) <= 10  # threshold ties
+    assert np.abs(depth[both] - d_ref[both]).max() < 1e-5
+    assert np.abs(amp - a_ref).max() < 1e-2

@@ -45,27 +45,34 @@ def _uniform(key: np.uint64) -> float:
     return (float(_mix(key) >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
 
 
+def mix_array(x: np.ndarray) -> np.ndarray:
+    """splitmix64 finaliser over a uint64 array (the numpy twin of ``_mix``)."""
+    with np.errstate(over="ignore"):
+        z = x + _GOLDEN
+        z = (z ^ (z >> np.uint64(30))) * _M1
+        z = (z ^ (z >> np.uint64(27))) * _M2
+        return z ^ (z >> np.uint64(31))
+
+
+def uniform_array(keys: np.ndarray) -> np.ndarray:
+    """Uniforms in (0, 1) from uint64 keys (the numpy twin of ``_uniform``)."""
+    return ((mix_array(keys) >> np.uint64(11)).astype(np.float64) + 0.5) / 9007199254740992.0
+
+
 def _normal_table(bits: int = 16) -> np.ndarray:
     """2**bits standard normal samples, a pure function of ``bits`` (no global RNG)."""
-    n = 1 << bits
-    i = np.arange(n, dtype=np.uint64)
-    with np.errstate(over="ignore"):
-
-        def mix(x: np.ndarray) -> np.ndarray:
-            z = x + _GOLDEN
-            z = (z ^ (z >> np.uint64(30))) * _M1
-            z = (z ^ (z >> np.uint64(27))) * _M2
-            return z ^ (z >> np.uint64(31))
-
-        u1 = ((mix(2 * i) >> np.uint64(11)).astype(np.float64) + 0.5) / 9007199254740992.0
-        u2 = ((mix(2 * i + 1) >> np.uint64(11)).astype(np.float64) + 0.5) / 9007199254740992.0
-    out = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
-    return out.astype(np.float32)
+    i = np.arange(1 << bits, dtype=np.uint64)
+    u1 = uniform_array(np.uint64(2) * i)
+    u2 = uniform_array(np.uint64(2) * i + np.uint64(1))
+    return (np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)).astype(np.float32)
 
 
 NORMALS = _normal_table()
 _NORMAL_MASK = np.uint64(NORMALS.size - 1)
 SINE = np.sin(np.linspace(0.0, 2.0 * np.pi, 4097))
+#: multipath reaches this many decay lengths (exp(-4) = 1.8 % of its peak)
+MP_REACH = 4.0
+EXPNEG = np.exp(-np.linspace(0.0, MP_REACH, 4097))
 
 
 @njit(cache=True, inline="always")
@@ -77,6 +84,17 @@ def _normal(key: np.uint64, table: np.ndarray) -> float:
 def _sin2pi(x: float, table: np.ndarray) -> float:
     """sin(2 pi x) by table interpolation (error < 3e-7)."""
     f = (x - math.floor(x)) * 4096.0
+    i = int(f)
+    w = f - i
+    return table[i] * (1.0 - w) + table[i + 1] * w
+
+
+@njit(cache=True, inline="always")
+def _expneg(x: float, table: np.ndarray) -> float:
+    """exp(-x) for 0 <= x < MP_REACH by table interpolation (0 beyond)."""
+    if x >= MP_REACH:
+        return 0.0
+    f = x * (4096.0 / MP_REACH)
     i = int(f)
     w = f - i
     return table[i] * (1.0 - w) + table[i + 1] * w
@@ -245,6 +263,33 @@ _FAST = {"contract", "arcp", "afn", "reassoc"}  # no nnan/ninf: NaN tests must s
 
 
 @njit(cache=True, fastmath=_FAST)
+def add_multipath(rect, obj, belt_xy, id_buf, lam, expneg, bias):
+    """Add each object's multipath range bias to the belt pixels of its rectangle.
+
+    ``obj`` rows: cx, cy, cos_yaw, sin_yaw, half_length, half_width, bias_m at the
+    foot of the object; it decays as exp(-d / lam) with the distance d (m) from
+    the object's footprint rectangle.
+    """
+    for j in range(obj.shape[0]):
+        cx = obj[j, 0]
+        cy = obj[j, 1]
+        c = obj[j, 2]
+        s = obj[j, 3]
+        hl = obj[j, 4]
+        hw = obj[j, 5]
+        w = obj[j, 6]
+        for v in range(rect[j, 2], rect[j, 3]):
+            for u in range(rect[j, 0], rect[j, 1]):
+                if id_buf[v, u] != BELT_ID:
+                    continue
+                ex = belt_xy[v, u, 0] - cx
+                ey = belt_xy[v, u, 1] - cy
+                qx = max(abs(c * ex + s * ey) - hl, 0.0)
+                qy = max(abs(-s * ex + c * ey) - hw, 0.0)
+                bias[v, u] += w * _expneg(math.sqrt(qx * qx + qy * qy) / lam, expneg)
+
+
+@njit(cache=True, fastmath=_FAST)
 def sense(
     t_buf,
     cos_buf,
@@ -252,9 +297,7 @@ def sense(
     id_buf,
     ray_norm,
     illum,
-    belt_xy,
-    bg_bias,
-    obj_mp,
+    bias,
     tof,
     key,
     normals,
@@ -264,12 +307,12 @@ def sense(
     out_depth,
     out_amp,
 ):
-    """ToF sensor model: multipath, amplitude, mixed pixels, wiggling, noise, invalidation.
+    """ToF sensor model: amplitude, mixed pixels, wiggling, noise, invalidation.
 
-    ``illum`` is the illumination falloff cos(alpha)**n per pixel.
+    ``bias`` is the multipath range bias (m) per pixel, ``illum`` the illumination
+    falloff cos(alpha)**n per pixel.
     ``tof`` = [amplitude_1m, amplitude_min, falloff, sigma_1m_m, a_ref, exponent,
     flying_share, edge_m, mp_length_m, wiggle_m, wiggle_period_m, max_range_m].
-    ``obj_mp`` rows: cx, cy, cos_yaw, sin_yaw, half_length, half_width, bias_m.
     Writes z-depth (m, NaN invalid) and amplitude (counts) as float32.
     """
     H, W = t_buf.shape
@@ -280,12 +323,9 @@ def sense(
     expo = tof[5]
     fly = tof[6]
     edge = tof[7]
-    lam = tof[8]
     wig = tof[9]
     wper = tof[10]
     rmax = tof[11]
-    n_obj = obj_mp.shape[0]
-    reach = 6.0 * lam
     for v in range(H):
         for u in range(W):
             r = t_buf[v, u]
@@ -293,19 +333,7 @@ def sense(
                 r_work[v, u] = np.nan
                 a_work[v, u] = 0.0
                 continue
-            if id_buf[v, u] == BELT_ID:
-                bias = bg_bias[v, u]
-                bx = belt_xy[v, u, 0]
-                by = belt_xy[v, u, 1]
-                for j in range(n_obj):
-                    ex = bx - obj_mp[j, 0]
-                    ey = by - obj_mp[j, 1]
-                    qx = abs(obj_mp[j, 2] * ex + obj_mp[j, 3] * ey) - obj_mp[j, 4]
-                    qy = abs(-obj_mp[j, 3] * ex + obj_mp[j, 2] * ey) - obj_mp[j, 5]
-                    if qx < reach and qy < reach:
-                        d = math.sqrt(max(qx, 0.0) ** 2 + max(qy, 0.0) ** 2)
-                        bias += obj_mp[j, 6] * math.exp(-d / lam)
-                r += bias
+            r += bias[v, u]
             a_work[v, u] = a1 * rho_buf[v, u] * max(cos_buf[v, u], 1e-3) * illum[v, u] / (r * r)
             r_work[v, u] = r
     for v in range(H):

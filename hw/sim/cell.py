@@ -13,6 +13,7 @@ from hw.sim.scenario import PlacedObject, Scenario, generate_objects
 from hw.sim.shapes import BOX
 
 _EDGE_SAMPLES = 12
+_CUBE = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
 
 
 class SimCell:
@@ -63,66 +64,50 @@ class SimCell:
         self._cos = np.empty((H, W))
         self._rho = np.empty((H, W))
         self._id = np.empty((H, W), dtype=np.int64)
+        self._bias = np.empty((H, W))
         self._r_work = np.empty((H, W))
         self._a_work = np.empty((H, W))
 
     # -- geometry ----------------------------------------------------------------------
     def _prims_in_camera(
-        self,
-        kinds: NDArray[np.int64],
-        R_w: NDArray[np.float64],
-        c_w: NDArray[np.float64],
-        radius: NDArray[np.float64],
-        full: bool = False,
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
-        """Primitive rotations (local_from_camera), ray origins in local frames and pixel rects."""
-        R_cw = self._R_wc.T
-        c_c = (c_w - self._cam) @ R_cw.T  # (n, 3) centres in camera frame
+        self, R_w: NDArray[np.float64], c_w: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Rotations local_from_camera, ray origins in the local frames, centres in camera."""
+        c_c = (c_w - self._cam) @ self._R_wc  # (n, 3) centres in the camera frame
         R_lc = np.einsum("nji,jk->nik", R_w, self._R_wc)  # R_w^T @ R_wc
         o_l = -np.einsum("nij,nj->ni", R_lc, c_c)
+        return np.ascontiguousarray(R_lc), np.ascontiguousarray(o_l), c_c
+
+    def _rects(self, corners_c: NDArray[np.float64]) -> NDArray[np.int64]:
+        """Pixel rectangles ``u0, u1, v0, v1`` (end exclusive) holding the image of each
+        convex set given by its corners (n, k, 3) in the camera frame: their pinhole
+        bounds, traced along the edges through the distortion, plus 2 pixels."""
         H, W = self.intrinsics.shape
-        rect = np.zeros((len(kinds), 4), dtype=np.int64)
+        rect = np.zeros((corners_c.shape[0], 4), dtype=np.int64)
         rect[:, 1] = W
         rect[:, 3] = H
-        if full:
-            return R_lc, o_l, rect
-        s = np.array([-1.0, 1.0])
-        corners = c_c[:, None, :] + radius[:, None, None] * np.stack(
-            np.meshgrid(s, s, s, indexing="ij"), -1
-        ).reshape(1, 8, 3)
-        z = corners[..., 2]
-        ok = z.min(axis=1) > 1e-3
-        xn = np.where(ok[:, None], corners[..., 0] / np.where(ok[:, None], z, 1.0), 0.0)
-        yn = np.where(ok[:, None], corners[..., 1] / np.where(ok[:, None], z, 1.0), 0.0)
+        z = corners_c[..., 2]
+        ok = z.min(axis=1) > 1e-3  # a set reaching behind the camera keeps the full image
+        zs = np.where(ok[:, None], z, 1.0)
+        xn, yn = corners_c[..., 0] / zs, corners_c[..., 1] / zs
         x0, x1, y0, y1 = xn.min(1), xn.max(1), yn.min(1), yn.max(1)
         f = np.linspace(0.0, 1.0, _EDGE_SAMPLES)
-        for k in np.flatnonzero(ok):
-            xs = np.concatenate(
-                [
-                    x0[k] + (x1[k] - x0[k]) * f,
-                    np.full_like(f, x1[k]),
-                    x1[k] - (x1[k] - x0[k]) * f,
-                    np.full_like(f, x0[k]),
-                ]
-            )
-            ys = np.concatenate(
-                [
-                    np.full_like(f, y0[k]),
-                    y0[k] + (y1[k] - y0[k]) * f,
-                    np.full_like(f, y1[k]),
-                    y1[k] - (y1[k] - y0[k]) * f,
-                ]
-            )
-            uv = self.intrinsics.project(np.stack([xs, ys, np.ones_like(xs)], axis=1))
-            rect[k] = (
-                max(0, int(np.floor(uv[:, 0].min())) - 2),
-                min(W, int(np.ceil(uv[:, 0].max())) + 3),
-                max(0, int(np.floor(uv[:, 1].min())) - 2),
-                min(H, int(np.ceil(uv[:, 1].max())) + 3),
-            )
+        one, zero = np.ones_like(f), np.zeros_like(f)
+        ex = np.concatenate([f, one, 1 - f, zero])  # unit square traced along its edges
+        ey = np.concatenate([zero, f, one, 1 - f])
+        idx = np.flatnonzero(ok)
+        xs = x0[idx, None] + (x1 - x0)[idx, None] * ex
+        ys = y0[idx, None] + (y1 - y0)[idx, None] * ey
+        uv = self.intrinsics.project(
+            np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=1)
+        ).reshape(len(idx), -1, 2)
+        rect[idx, 0] = np.maximum(0, np.floor(uv[..., 0].min(1)).astype(np.int64) - 2)
+        rect[idx, 1] = np.minimum(W, np.ceil(uv[..., 0].max(1)).astype(np.int64) + 3)
+        rect[idx, 2] = np.maximum(0, np.floor(uv[..., 1].min(1)).astype(np.int64) - 2)
+        rect[idx, 3] = np.minimum(H, np.ceil(uv[..., 1].max(1)).astype(np.int64) + 3)
         rect[:, 1] = np.maximum(rect[:, 1], rect[:, 0])
         rect[:, 3] = np.maximum(rect[:, 3], rect[:, 2])
-        return R_lc, o_l, rect
+        return rect
 
     def _render_background(self) -> None:
         b = self.scenario.belt
@@ -148,7 +133,8 @@ class SimCell:
         )
         kinds = np.full(4, BOX, dtype=np.int64)
         R_w = np.repeat(np.eye(3)[None], 4, axis=0)
-        R_lc, o_l, rect = self._prims_in_camera(kinds, R_w, c, np.zeros(4), full=True)
+        R_lc, o_l, _ = self._prims_in_camera(R_w, c)
+        rect = np.array([[0, W, 0, H]] * 4, dtype=np.int64)
         refl = np.array(
             [b.reflectivity, b.rail_reflectivity, b.rail_reflectivity, b.floor_reflectivity]
         )
@@ -171,9 +157,9 @@ class SimCell:
         tof = self.scenario.tof
         dist = np.maximum(hw - np.abs(y), 0.0)
         rail_w = tof.multipath_mm * 1e-3 * (b.rail_height_m / 0.1) * (b.rail_reflectivity / 0.5)
-        self._bg_bias = np.where(belt, rail_w * np.exp(-dist / tof.multipath_length_m), 0.0)
+        bias = np.where(belt, rail_w * np.exp(-dist / tof.multipath_length_m), 0.0)
         self._belt_xy = np.ascontiguousarray(np.where(belt[..., None], p[..., :2], 0.0))
-        self._bg = (t, cos, rho, sid)
+        self._bg = (t, cos, rho, sid, bias)
 
     # -- frames --------------------------------------------------------------------------
     def time_s(self, index: int) -> float:
@@ -191,51 +177,15 @@ class SimCell:
         return out
 
     def render(self, index: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Depth (z, m, float32, NaN invalid) and amplitude (counts, float32) of frame ``index``."""
         H, W = self.intrinsics.shape
         present = self.objects_at(self.time_s(index))
-        t_bg, cos_bg, rho_bg, id_bg = self._bg
-        np.copyto(self._t, t_bg)
-        np.copyto(self._cos, cos_bg)
-        np.copyto(self._rho, rho_bg)
-        np.copyto(self._id, id_bg)
-        obj_mp = np.zeros((len(present), 7))
+        for buf, bg in zip(
+            (self._t, self._cos, self._rho, self._id, self._bias), self._bg, strict=True
+        ):
+            np.copyto(buf, bg)
         if present:
-            kinds = np.concatenate([o.prim_kind for o, _ in present])
-            R_w = np.concatenate([o.prim_R for o, _ in present])
-            c_w = np.concatenate([o.prim_offset + np.array([x, o.y_m, 0.0]) for o, x in present])
-            params = np.concatenate([o.prim_params for o, _ in present])
-            radius = np.concatenate([o.prim_radius for o, _ in present])
-            refl = np.concatenate([np.full(len(o.prim_kind), o.reflectivity) for o, _ in present])
-            ids = np.concatenate(
-                [np.full(len(o.prim_kind), o.id, dtype=np.int64) for o, _ in present]
-            )
-            R_lc, o_l, rect = self._prims_in_camera(kinds, R_w, c_w, radius)
-            _render.cast_primitives(
-                self._dirs,
-                kinds,
-                np.ascontiguousarray(R_lc),
-                np.ascontiguousarray(o_l),
-                params,
-                rect,
-                refl,
-                ids,
-                self._t,
-                self._cos,
-                self._rho,
-                self._id,
-            )
-            mp = self.scenario.tof.multipath_mm * 1e-3
-            for j, (o, x) in enumerate(present):
-                a = np.radians(o.yaw_deg)
-                obj_mp[j] = (
-                    x,
-                    o.y_m,
-                    np.cos(a),
-                    np.sin(a),
-                    o.size_m[0] / 2,
-                    o.size_m[1] / 2,
-                    mp * (o.size_m[2] / 0.1) * (o.reflectivity / 0.5),
-                )
+            self._cast_objects(present)
         depth = np.empty((H, W), dtype=np.float32)
         amp = np.empty((H, W), dtype=np.float32)
         key = np.uint64(_render.frame_key(self.seed, index))
@@ -246,9 +196,7 @@ class SimCell:
             self._id,
             self._ray_norm,
             self._illum,
-            self._belt_xy,
-            self._bg_bias,
-            obj_mp,
+            self._bias,
             self._tof,
             key,
             _render.NORMALS,
@@ -259,6 +207,56 @@ class SimCell:
             amp,
         )
         return depth, amp
+
+    def _cast_objects(self, present: list[tuple[PlacedObject, float]]) -> None:
+        kinds = np.concatenate([o.prim_kind for o, _ in present])
+        R_w = np.concatenate([o.prim_R for o, _ in present])
+        c_w = np.concatenate([o.prim_offset + np.array([x, o.y_m, 0.0]) for o, x in present])
+        n_prim = [len(o.prim_kind) for o, _ in present]
+        refl = np.repeat([o.reflectivity for o, _ in present], n_prim)
+        ids = np.repeat(np.array([o.id for o, _ in present], dtype=np.int64), n_prim)
+        R_lc, o_l, _ = self._prims_in_camera(R_w, c_w)
+        box_c = np.concatenate([o.prim_box_centre for o, _ in present])
+        box_h = np.concatenate([o.prim_box_half for o, _ in present])
+        local = box_c[:, None, :] + box_h[:, None, :] * _CUBE  # (n, 8, 3)
+        corners_w = c_w[:, None, :] + np.einsum("nij,nkj->nki", R_w, local)
+        rect = self._rects((corners_w - self._cam) @ self._R_wc)
+        params = np.concatenate([o.prim_params for o, _ in present])
+        _render.cast_primitives(
+            self._dirs,
+            kinds,
+            R_lc,
+            o_l,
+            params,
+            rect,
+            refl,
+            ids,
+            self._t,
+            self._cos,
+            self._rho,
+            self._id,
+        )
+        tof = self.scenario.tof
+        if tof.multipath_mm <= 0:
+            return
+        # multipath: each object biases the belt around its footprint, within MP_REACH lengths
+        lam = tof.multipath_length_m
+        obj = np.zeros((len(present), 7))
+        corners_w = np.zeros((len(present), 4, 3))
+        for j, (o, x) in enumerate(present):
+            a = np.radians(o.yaw_deg)
+            c, s = np.cos(a), np.sin(a)
+            hl, hw = o.size_m[0] / 2, o.size_m[1] / 2
+            weight = tof.multipath_mm * 1e-3 * (o.size_m[2] / 0.1) * (o.reflectivity / 0.5)
+            obj[j] = (x, o.y_m, c, s, hl, hw, weight)
+            e = _render.MP_REACH * lam
+            for k, (sx, sy) in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
+                lx, ly = sx * (hl + e), sy * (hw + e)
+                corners_w[j, k] = (x + c * lx - s * ly, o.y_m + s * lx + c * ly, 0.0)
+        mp_rect = self._rects((corners_w - self._cam) @ self._R_wc)
+        _render.add_multipath(
+            mp_rect, obj, self._belt_xy, self._id, lam, _render.EXPNEG, self._bias
+        )
 
     # -- ground truth ----------------------------------------------------------------------
     def plane_truth(self) -> dict[str, Any]:

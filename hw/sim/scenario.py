@@ -318,7 +318,8 @@ class PlacedObject:
     prim_R: NDArray[np.float64]  # (n, 3, 3) world_from_primitive
     prim_offset: NDArray[np.float64]  # (n, 3) from the reference point
     prim_params: NDArray[np.float64]  # (n, 3)
-    prim_radius: NDArray[np.float64]  # (n,)
+    prim_box_centre: NDArray[np.float64]  # (n, 3) bounding box centre, primitive frame
+    prim_box_half: NDArray[np.float64]  # (n, 3) bounding box half extents
     footprint_radius_m: float
 
     @property
@@ -352,13 +353,13 @@ def place(spec: ObjectSpec, obj_id: int) -> PlacedObject:
         shape = TOOL_SHAPES[spec.kind]
         pose = spec.pose or next(iter(shape.poses))
     R_pose = shape.pose_rotation(pose)
-    kinds, Rs, centres, params, radii = [], [], [], [], []
+    kinds, Rs, centres, params, boxes = [], [], [], [], []
     for p in shape.primitives:
         kinds.append(p.kind)
         Rs.append(R_pose @ p.R)
         centres.append(R_pose @ np.asarray(p.centre, dtype=np.float64))
         params.append(p.params())
-        radii.append(p.bounding_radius())
+        boxes.append(p.local_box())
     lo = np.empty(3)
     hi = np.empty(3)
     for axis in range(3):
@@ -390,7 +391,8 @@ def place(spec: ObjectSpec, obj_id: int) -> PlacedObject:
         prim_R=prim_R,
         prim_offset=prim_offset,
         prim_params=np.asarray(params, dtype=np.float64),
-        prim_radius=np.asarray(radii, dtype=np.float64),
+        prim_box_centre=np.asarray([b[0] for b in boxes], dtype=np.float64),
+        prim_box_half=np.asarray([b[1] for b in boxes], dtype=np.float64),
         footprint_radius_m=float(np.hypot(size[0], size[1]) / 2),
     )
 

@@ -65,13 +65,14 @@ class Primitive:
             return (self.size[0], self.size[1] / 2, 0.0)
         return (self.size[0], self.size[1], 0.0)
 
-    def bounding_radius(self) -> float:
-        p = self.params()
+    def local_box(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """Bounding box in the primitive's own frame: (centre, half extents)."""
+        a, b, c = self.params()
         if self.kind == BOX:
-            return float(np.linalg.norm(p))
+            return (0.0, 0.0, 0.0), (a, b, c)
         if self.kind == CYLINDER:
-            return float(np.hypot(p[0], p[1]))
-        return p[0]
+            return (0.0, 0.0, 0.0), (a, a, b)
+        return (0.0, 0.0, a / 2), (a, a, a / 2)
 
 
 def extent_along(kind: int, params: tuple[float, float, float], R: Mat3, e: Vec3) -> float:
