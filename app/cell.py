@@ -127,7 +127,8 @@ def _stream(
         except FrameError as e:
             stats.bad_frames += 1
             stats.reasons[type(e).__name__] = stats.reasons.get(type(e).__name__, 0) + 1
-            log.warning("bad frame skipped: %s", e)
+            if stats.bad_frames <= 10 or stats.bad_frames % 100 == 0:  # no log flood
+                log.warning("bad frame skipped (%d so far): %s", stats.bad_frames, e)
             continue
         if frame.intrinsics != cal.camera:
             raise CalibrationError(

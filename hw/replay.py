@@ -15,14 +15,14 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 from mcap.reader import McapReader, NonSeekingReader, make_reader
 from numpy.typing import NDArray
 
 from hw.camera import Camera, bool_param
-from hw.errors import EndOfStream, RecordingError
+from hw.errors import EndOfStream, FrameError, RecordingError
 from hw.frame import Frame
 from hw.intrinsics import Intrinsics
 from hw.recording import (
@@ -35,8 +35,29 @@ from hw.recording import (
 )
 
 
-def read_frames(path: str | Path, topics: Topics | None = None) -> Iterator[Frame]:
-    """Yield the frames of an MCAP recording in log-time order."""
+class BadMessage(RecordingError):
+    """One message of a recording cannot be used; the messages after it still may be."""
+
+
+def read_frames(
+    path: str | Path, topics: Topics | None = None, skip_bad: bool = False
+) -> Iterator[Frame]:
+    """Yield the frames of an MCAP recording in log-time order.
+
+    A message that cannot be used raises :class:`BadMessage`, or with ``skip_bad``
+    is passed over. A file that cannot be read on (cut, corrupt) raises
+    :class:`RecordingError` after the frames before the damage.
+    """
+    for item in read_items(path, topics):
+        if isinstance(item, BadMessage):
+            if not skip_bad:
+                raise item
+            continue
+        yield item
+
+
+def read_items(path: str | Path, topics: Topics | None = None) -> Iterator[Frame | BadMessage]:
+    """Frames, and a :class:`BadMessage` in place of each message that cannot be used."""
     topics = topics or Topics()
     path = Path(path)
     try:
@@ -44,28 +65,53 @@ def read_frames(path: str | Path, topics: Topics | None = None) -> Iterator[Fram
     except OSError as e:
         raise RecordingError(f"{path}: cannot open ({e.strerror})") from None
     with f:
-        yield from _frames(path, f, topics)
+        yield from _Assembler(path, topics).run(f)
 
 
-def _frames(path: Path, f: IO[bytes], topics: Topics) -> Iterator[Frame]:
-    intr: Intrinsics | None = None
-    pending: tuple[NDArray[np.float32], DecodedImage, int, int, int] | None = None
-    amps: dict[int, NDArray[np.float32]] = {}
-    counter = -1
-    n_depth = 0
-    index = {topics.depth: 0, topics.amplitude: 0, topics.camera_info: 0}
-    seen_amplitude = False
+_Pending = tuple[NDArray[np.float32], DecodedImage, int, int]  # depth, image, log ns, counter
 
-    def frame_of(
-        p: tuple[NDArray[np.float32], DecodedImage, int, int, int], amp: NDArray[np.float32] | None
-    ) -> Frame:
-        depth, img, log_ns, cnt, _ = p
-        assert intr is not None
-        return Frame(depth, amp, img.stamp_ns, log_ns, cnt, intr, img.frame_id or "tof")
 
-    where = "the file header"
-    try:
-        wanted = [topics.depth, topics.amplitude, topics.camera_info]
+class _Assembler:
+    """Pairs depth and amplitude images (by timestamp) into frames."""
+
+    def __init__(self, path: Path, topics: Topics) -> None:
+        self.path = path
+        self.topics = topics
+        self.intr: Intrinsics | None = None
+        self.pending: _Pending | None = None
+        self.amps: dict[int, NDArray[np.float32]] = {}
+        self.counter = -1
+        self.n_depth = 0
+        self.index = {topics.depth: 0, topics.amplitude: 0, topics.camera_info: 0}
+        self.seen_amplitude = False
+        self.amp_channel: bool | None = None
+
+    def run(self, f: IO[bytes]) -> Iterator[Frame | BadMessage]:
+        t = self.topics
+        where = "the file header"
+        try:
+            messages = self._messages(f)
+            for schema, channel, message in messages:
+                topic = channel.topic
+                i = self.index[topic]
+                self.index[topic] = i + 1
+                where = f"topic {topic} message {i}"
+                try:
+                    out = self._handle(schema, channel, message, topic)
+                except Exception as e:  # noqa: BLE001 - any fault of one message is reported
+                    yield BadMessage(f"{self.path}: {where}: {_describe(e)}")
+                    continue
+                yield from out
+        except Exception as e:
+            raise RecordingError(f"{self.path}: {where}: {_describe(e)}") from e
+        if self.pending is not None:
+            yield self._frame(self.pending, None)
+        if self.n_depth == 0:
+            raise RecordingError(f"{self.path}: no depth images on topic {t.depth}")
+
+    def _messages(self, f: IO[bytes]) -> Iterator[Any]:
+        t = self.topics
+        wanted = [t.depth, t.amplitude, t.camera_info]
         reader: McapReader = make_reader(f)
         try:
             summary = reader.get_summary()
@@ -74,76 +120,67 @@ def _frames(path: Path, f: IO[bytes], topics: Topics) -> Iterator[Frame]:
         if summary is None:
             # file order; what precedes a cut or a corrupt record is still delivered
             f.seek(0)
-            messages = NonSeekingReader(f).iter_messages(topics=wanted, log_time_order=False)
-            amp_channel = None
+            return NonSeekingReader(f).iter_messages(topics=wanted, log_time_order=False)
+        self.amp_channel = t.amplitude in {c.topic for c in summary.channels.values()}
+        return reader.iter_messages(topics=wanted, log_time_order=True)
+
+    def _frame(self, p: _Pending, amp: NDArray[np.float32] | None) -> Frame:
+        depth, img, log_ns, counter = p
+        assert self.intr is not None
+        return Frame(depth, amp, img.stamp_ns, log_ns, counter, self.intr, img.frame_id or "tof")
+
+    def _handle(self, schema: Any, channel: Any, message: Any, topic: str) -> list[Frame]:
+        enc = channel.message_encoding
+        sname = schema.name if schema is not None else ""
+        if topic == self.topics.camera_info:
+            self.intr = decode_calibration(enc, sname, message.data)
+            return []
+        img = decode_image(enc, sname, message.data)
+        if topic == self.topics.amplitude:
+            self.seen_amplitude = True
+            amp = amplitude_from_image(img)
+            if self.pending is not None and self.pending[1].stamp_ns == img.stamp_ns:
+                p, self.pending = self.pending, None
+                _check_size(amp, p[0])
+                return [self._frame(p, amp)]
+            self.amps[img.stamp_ns] = amp
+            while len(self.amps) > 8:
+                self.amps.pop(next(iter(self.amps)))
+            return []
+        if self.intr is None:
+            raise ValueError(
+                f"no foxglove.CameraCalibration on {self.topics.camera_info} "
+                "before this image (missing calibration)"
+            )
+        depth = depth_from_image(img)
+        if depth.shape != self.intr.shape:
+            raise ValueError(
+                f"image is {img.width}x{img.height} but the camera calibration "
+                f"says {self.intr.width}x{self.intr.height}"
+            )
+        self.n_depth += 1
+        out = []
+        if self.pending is not None:
+            out.append(self._frame(self.pending, None))
+            self.pending = None
+        seq = message.sequence
+        self.counter = seq if seq > self.counter else self.counter + 1
+        entry = (depth, img, message.log_time, self.counter)
+        amp_now = self.amps.pop(img.stamp_ns, None)
+        if amp_now is not None:
+            _check_size(amp_now, depth)
+            out.append(self._frame(entry, amp_now))
+        elif not self.seen_amplitude and self.amp_channel is False:
+            out.append(self._frame(entry, None))
         else:
-            messages = reader.iter_messages(topics=wanted, log_time_order=True)
-            amp_channel = topics.amplitude in {c.topic for c in summary.channels.values()}
-        for schema, channel, message in messages:
-            topic = channel.topic
-            i = index[topic]
-            index[topic] = i + 1
-            where = f"topic {topic} message {i}"
-            enc = channel.message_encoding
-            sname = schema.name if schema is not None else ""
-            if topic == topics.camera_info:
-                intr = decode_calibration(enc, sname, message.data)
-                continue
-            img = decode_image(enc, sname, message.data)
-            if topic == topics.amplitude:
-                seen_amplitude = True
-                amp = amplitude_from_image(img)
-                if pending is not None and pending[1].stamp_ns == img.stamp_ns:
-                    _check_size(amp, pending[0], path, where)
-                    yield frame_of(pending, amp)
-                    pending = None
-                else:
-                    amps[img.stamp_ns] = amp
-                    while len(amps) > 8:
-                        amps.pop(next(iter(amps)))
-                continue
-            # depth
-            if intr is None:
-                raise ValueError(
-                    f"no foxglove.CameraCalibration on {topics.camera_info} before this image "
-                    "(missing calibration)"
-                )
-            depth = depth_from_image(img)
-            if depth.shape != intr.shape:
-                raise ValueError(
-                    f"image is {img.width}x{img.height} but the camera calibration says "
-                    f"{intr.width}x{intr.height}"
-                )
-            n_depth += 1
-            if pending is not None:
-                yield frame_of(pending, None)
-                pending = None
-            counter = message.sequence if message.sequence > counter else counter + 1
-            entry = (depth, img, message.log_time, counter, i)
-            amp_now = amps.pop(img.stamp_ns, None)
-            if amp_now is not None:
-                _check_size(amp_now, depth, path, where)
-                yield frame_of(entry, amp_now)
-            elif not seen_amplitude and amp_channel is False:
-                yield frame_of(entry, None)
-            else:
-                pending = entry
-    except RecordingError:
-        raise
-    except Exception as e:
-        raise RecordingError(f"{path}: {where}: {_describe(e)}") from e
-    if pending is not None:
-        yield frame_of(pending, None)
-    if n_depth == 0:
-        raise RecordingError(f"{path}: no depth images on topic {topics.depth}")
+            self.pending = entry
+        return out
 
 
-def _check_size(
-    amp: NDArray[np.float32], depth: NDArray[np.float32], path: Path, where: str
-) -> None:
+def _check_size(amp: NDArray[np.float32], depth: NDArray[np.float32]) -> None:
     if amp.shape != depth.shape:
-        raise RecordingError(
-            f"{path}: {where}: amplitude image {amp.shape[1]}x{amp.shape[0]} does not match "
+        raise ValueError(
+            f"amplitude image {amp.shape[1]}x{amp.shape[0]} does not match "
             f"depth image {depth.shape[1]}x{depth.shape[0]} (size mismatch)"
         )
 
@@ -177,7 +214,7 @@ class ReplayCamera(Camera):
         self.path = path
         self.topics = topics
         self.realtime = realtime
-        self._it: Iterator[Frame] | None = None
+        self._it: Iterator[Frame | BadMessage] | None = None
         self._first_log: int | None = None
         self._t0 = 0.0
 
@@ -194,7 +231,7 @@ class ReplayCamera(Camera):
     def _open_internal(self) -> None:
         if not self.path.is_file():
             raise RecordingError(f"{self.path}: no such recording")
-        self._it = read_frames(self.path, self.topics)
+        self._it = read_items(self.path, self.topics)
         self._first_log = None
 
     def _close_internal(self) -> None:
@@ -208,6 +245,8 @@ class ReplayCamera(Camera):
             frame = next(self._it)
         except StopIteration:
             raise EndOfStream(f"{self.uri}: end of recording") from None
+        if isinstance(frame, BadMessage):
+            raise FrameError(str(frame))  # this frame is lost; the stream goes on
         if self.realtime:
             if self._first_log is None:
                 self._first_log, self._t0 = frame.host_ns, time.monotonic()

@@ -1,0 +1,82 @@
+"""The main job and the CLI, end to end on real files."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cell import RunConfig, run
+from app.cli import main
+from hw.camera import open_camera
+from hw.errors import EndOfStream, FrameError
+from hw.recording import RecordingWriter, raw_image
+from hw.sim.scenario import load_scenario
+from tests.conftest import render_frames
+
+
+def test_run_calibrates_then_streams(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO)
+    stats = run(
+        RunConfig(
+            camera_uri="sim://empty?seed=1&frames=45", calibration_frames=20, status_every_s=0.0
+        )
+    )
+    assert stats.frames == 25 and stats.bad_frames == 0
+    text = caplog.text
+    assert "calibration: normal_cam=" in text and "belt width=" in text
+    assert "frame     44" in text and "valid" in text
+
+
+def bad_middle_recording(path: Path) -> None:
+    """25 frames of the empty cell with an undecodable depth image after frame 21."""
+    frames = render_frames(load_scenario("empty"), 1, 25)
+    with RecordingWriter(path) as w:
+        for f in frames[:22]:
+            w.write(f)
+        bad = raw_image(np.ones((10, 10), np.float32), "32FC1", frames[21].device_ns + 1, "tof")
+        w._writer.write_message(
+            w.topics.depth,
+            bad,
+            log_time=frames[21].host_ns + 1,
+            publish_time=frames[21].host_ns + 1,
+            sequence=999,
+        )
+        for f in frames[22:]:
+            w.write(f)
+
+
+def test_replay_skips_one_bad_message_and_goes_on(tmp_path: Path) -> None:
+    path = tmp_path / "bad.mcap"
+    bad_middle_recording(path)
+    got, errors = [], []
+    with open_camera(f"replay://{path}") as cam:
+        while True:
+            try:
+                got.append(cam.grab().counter)
+            except FrameError as e:
+                errors.append(str(e))
+            except EndOfStream:
+                break
+    assert len(got) == 25 and got == sorted(got)
+    assert len(errors) == 1 and "topic /tof/depth message 22" in errors[0]
+    stats = run(RunConfig(camera_uri=f"replay://{path}", calibration_frames=20))
+    assert stats.frames == 5 and stats.bad_frames == 1
+
+
+def test_scenarios_and_help(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    assert "default" in out and "flat_target" in out
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    assert "calibrate" in capsys.readouterr().out
+
+
+def test_unknown_camera_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--camera", "gige://x", "--duration", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown scheme 'gige'" in err[0]
