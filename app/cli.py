@@ -117,6 +117,29 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from app.offline import replay
+    from calib.calibration import load_calibration
+
+    cal = load_calibration(args.calibration)
+    out_path = Path(args.results)
+    with out_path.open("w", encoding="utf-8") as out:
+        s = replay(Path(args.recording), cal, out)
+    sys.stdout.write(
+        f"{s.frames} frames ({s.bad_frames} bad), {s.results} objects finalised "
+        f"({s.boxes} boxes, {s.truncated} truncated) -> {out_path}\n"
+    )
+    if s.reasons:
+        sys.stdout.write(
+            "frames without objects by reason: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(s.reasons.items()))
+            + "\n"
+        )
+    return 0
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from hw.sim.scenario import list_scenarios, load_scenario
 
@@ -207,6 +230,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True, help="calibration JSON to write")
     c.add_argument("--report", help="calibration report PNG to write")
     c.set_defaults(func=cmd_calibrate)
+
+    rp = sub.add_parser(
+        "replay",
+        help="measure the objects of a recording, one JSON line each",
+        description="Run the per-frame pipeline and the tracker over a "
+        "recording and write one JSON line per finalised object.",
+    )
+    rp.add_argument("recording", help="recording .mcap")
+    rp.add_argument("--calibration", required=True, help="calibration JSON")
+    rp.add_argument("--results", required=True, help="JSON-lines file to write")
+    rp.set_defaults(func=cmd_replay)
 
     sc = sub.add_parser("scenarios", help="list the shipped simulator scenarios")
     sc.set_defaults(func=cmd_scenarios)

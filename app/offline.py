@@ -1,0 +1,91 @@
+"""``tofcell replay``: the pipeline and the tracker over a recording, results as JSON lines."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from app.pipeline import Pipeline, PipelineConfig
+from app.progress import Progress
+from app.tracking import Tracker, TrackerConfig, TrackResult
+from calib.calibration import BeltCalibration
+from hw.camera import open_camera
+from hw.errors import CalibrationError, EndOfStream, FrameError
+from hw.recording import Topics
+
+log = logging.getLogger("tofcell.replay")
+
+
+@dataclass
+class ReplaySummary:
+    frames: int = 0
+    bad_frames: int = 0
+    results: int = 0
+    boxes: int = 0
+    truncated: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+
+
+def count_frames(path: Path, topics: Topics) -> int:
+    """Depth messages in a recording (from its summary; 0 if it has none)."""
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - only for the progress bar
+        return 0
+    if summary is None or summary.statistics is None:
+        return 0
+    ids = [c.id for c in summary.channels.values() if c.topic == topics.depth]
+    return sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
+
+
+def replay(
+    path: Path,
+    cal: BeltCalibration,
+    out: IO[str],
+    pipeline_config: PipelineConfig | None = None,
+    tracker_config: TrackerConfig | None = None,
+) -> ReplaySummary:
+    """Run a recording through the pipeline; write one JSON line per finalised object."""
+    pipe = Pipeline(cal, pipeline_config)
+    tracker = Tracker(tracker_config)
+    summary = ReplaySummary()
+    progress = Progress(count_frames(path, Topics()), "replay")
+
+    def emit(results: list[TrackResult]) -> None:
+        for r in results:
+            out.write(json.dumps(r.to_dict()) + "\n")
+            summary.results += 1
+            summary.boxes += r.kind == "box"
+            summary.truncated += r.truncated
+
+    with open_camera(f"replay://{path}") as cam:
+        while True:
+            try:
+                frame = cam.grab()
+            except EndOfStream:
+                break
+            except FrameError as e:
+                summary.bad_frames += 1
+                summary.reasons["bad_message"] = summary.reasons.get("bad_message", 0) + 1
+                log.warning("%s", e)
+                continue
+            if frame.intrinsics != cal.camera:
+                raise CalibrationError(
+                    f"{path}: frame {frame.counter} was taken with other "
+                    "intrinsics than the calibration's camera"
+                )
+            found = pipe.process(frame)
+            if found.reason:
+                summary.reasons[found.reason] = summary.reasons.get(found.reason, 0) + 1
+            emit(tracker.update(frame.device_ns, found.objects))
+            summary.frames += 1
+            progress.update(summary.frames)
+    emit(tracker.flush())
+    progress.close()
+    return summary

@@ -1,0 +1,356 @@
+"""The per-frame pipeline: Frame -> belt-frame points -> height grid -> object mask ->
+objects -> measurements. Each stage is one public function; :class:`Pipeline`
+holds what is computed once from the calibration and runs them in order.
+
+Steps (the conveyor paper, with the changes noted):
+
+1. Points: ``depth * ray_belt + t`` per pixel, rays precomputed in the belt frame;
+   points outside the belt polygon are dropped (the paper's convex-hull test, done
+   in belt coordinates as a cell mask, so tall objects near the rails, which the
+   camera sees outside the belt's image, keep their tops).
+2. Height grid (2-D occupancy grid): mean height above the belt surface model per
+   cell, with the point count (numba, one pass with step 1).
+3. Object mask: hysteresis on the height (cells above ``high_m``, grown through
+   cells above ``low_m``: thin and low parts stay attached), majority filter, holes
+   filled.
+4. Objects: connected components (OpenCV, 8-connected), the area filter (the
+   paper's ``bwareaopen``), then touching boxes split on height steps: a component
+   holding two or more flat plateaus (each at least ``plateau_min_width_m`` wide,
+   ``plateau_min_area_m2`` large and ``plateau_min_height_m`` high) separated by
+   steps of more than ``step_m`` is cut between them. Thin walls, low bases and
+   curved tops are never plateaus, so a U-channel or a rod on washers stays whole.
+5. Measurements: :func:`app.measure.measure_object` on each object's points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from app import _grid
+from app.measure import ObjectMeasurement, measure_object
+from calib.calibration import BeltCalibration
+from hw.frame import Frame
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Settings of the per-frame pipeline (metres)."""
+
+    cell_m: float = 0.005
+    high_m: float = 0.005
+    low_m: float = 0.003
+    majority: bool = True
+    min_area_m2: float = 0.0008
+    #: the belt polygon shrunk by this much (mixed pixels at the rails)
+    belt_margin_m: float = 0.005
+    #: touching objects: split at height steps larger than this between plateaus ...
+    step_m: float = 0.012
+    #: ... of at least this width, area and height, and flat within plateau_flat_m (std)
+    plateau_min_width_m: float = 0.04
+    plateau_min_area_m2: float = 0.004
+    plateau_min_height_m: float = 0.02
+    plateau_flat_m: float = 0.004
+
+
+@dataclass
+class HeightGrid:
+    """Mean height above the belt surface per cell (NaN where no point fell)."""
+
+    height_m: NDArray[np.float64]  # (nx, ny)
+    count: NDArray[np.int32]
+    x0_m: float
+    y0_m: float
+    cell_m: float
+
+    def centres(self, flat_index: NDArray[np.int64]) -> NDArray[np.float64]:
+        ny = self.height_m.shape[1]
+        i, j = np.divmod(flat_index, ny)
+        return np.stack(
+            [self.x0_m + (i + 0.5) * self.cell_m, self.y0_m + (j + 0.5) * self.cell_m], axis=1
+        )
+
+
+@dataclass
+class FrameObjects:
+    """What the pipeline found in one frame."""
+
+    counter: int
+    device_ns: int
+    objects: list[ObjectMeasurement] = field(default_factory=list)
+    #: why the frame gave no objects, if it was unusable ("" when fine)
+    reason: str = ""
+
+
+class Pipeline:
+    """Per-frame pipeline for one calibration. Not thread-safe (reuses buffers)."""
+
+    def __init__(self, cal: BeltCalibration, config: PipelineConfig | None = None) -> None:
+        self.cal = cal
+        self.config = c = config or PipelineConfig()
+        cam = cal.camera
+        H, W = cam.shape
+        R = cal.T_belt_from_camera[:3, :3]
+        rays = cam.normalized_rays()
+        ray3 = np.concatenate([rays, np.ones((H, W, 1))], axis=2)
+        self.ray_belt = np.ascontiguousarray(ray3 @ R.T)
+        self.t_belt = np.ascontiguousarray(cal.T_belt_from_camera[:3, 3])
+        poly = cal.belt_polygon_m
+        x0, y0 = poly.min(axis=0)
+        x1, y1 = poly.max(axis=0)
+        self.x0, self.y0 = float(x0), float(y0)
+        self.nx = int(np.ceil((x1 - x0) / c.cell_m))
+        self.ny = int(np.ceil((y1 - y0) / c.cell_m))
+        xc = self.x0 + (np.arange(self.nx) + 0.5) * c.cell_m
+        yc = self.y0 + (np.arange(self.ny) + 0.5) * c.cell_m
+        XC, YC = np.meshgrid(xc, yc, indexing="ij")
+        self.surface = np.ascontiguousarray(cal.surface(XC, YC))
+        self.belt_cells = _inside_polygon(poly, XC, YC, c.belt_margin_m)
+        self.in_view = self.belt_cells & self._cells_in_view(XC, YC)
+        # footprint area of each pixel on a plane parallel to the belt: D^2 * coef
+        n = cal.plane.normal
+        jac = _pixel_jacobian(rays)
+        self.area_coef = jac / np.abs(ray3 @ n) ** 3
+        self.camera_height_m = float(cal.plane.offset)
+        self._sum = np.zeros((self.nx, self.ny))
+        self._count = np.zeros((self.nx, self.ny), dtype=np.int32)
+        self._cell_of_pixel = np.empty((H, W), dtype=np.int64)
+        self._points = np.zeros((H, W, 3))
+        self._H, self._W = H, W
+
+    def _cells_in_view(self, XC: NDArray[np.float64], YC: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Cells whose belt-level centre the camera sees (inside the image, 2 px in)."""
+        T_cb = np.linalg.inv(self.cal.T_belt_from_camera)
+        pts = np.stack([XC.ravel(), YC.ravel(), np.zeros(XC.size)], axis=1)
+        cam = pts @ T_cb[:3, :3].T + T_cb[:3, 3]
+        uv = self.cal.camera.project(cam)
+        H, W = self.cal.camera.shape
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok = (cam[:, 2] > 0) & (u >= 2) & (u < W - 2) & (v >= 2) & (v < H - 2)
+        return ok.reshape(XC.shape)
+
+    # -- stages ------------------------------------------------------------------------
+    def height_grid(self, frame: Frame) -> HeightGrid:
+        """Stages 1-2: belt-frame points and the height grid."""
+        self._sum.fill(0.0)
+        self._count.fill(0)
+        _grid.project_to_grid(
+            frame.depth_m,
+            self.ray_belt,
+            self.t_belt,
+            self.belt_cells,
+            self.x0,
+            self.y0,
+            1.0 / self.config.cell_m,
+            self._sum,
+            self._count,
+            self.surface,
+            self._cell_of_pixel,
+            self._points,
+        )
+        with np.errstate(invalid="ignore", divide="ignore"):
+            h = np.where(self._count > 0, self._sum / self._count, np.nan)
+        return HeightGrid(h, self._count.copy(), self.x0, self.y0, self.config.cell_m)
+
+    def process(self, frame: Frame) -> FrameObjects:
+        """All stages; an unusable frame gives no objects and the reason."""
+        out = FrameObjects(frame.counter, frame.device_ns)
+        if frame.depth_m.shape != self.cal.camera.shape:
+            out.reason = "wrong_shape"
+            return out
+        grid = self.height_grid(frame)
+        if not np.any(self._count):
+            out.reason = "no_valid_pixels"
+            return out
+        labels, n = label_objects(
+            object_mask(grid.height_m, self.config), self.config.min_area_m2, self.config.cell_m
+        )
+        labels, n = split_on_steps(labels, n, grid.height_m, self.config)
+        if n == 0:
+            return out
+        out.objects = self.measure(grid, labels, n)
+        return out
+
+    def measure(
+        self, grid: HeightGrid, labels: NDArray[np.int32], n: int
+    ) -> list[ObjectMeasurement]:
+        """Stage 5 for every labelled object."""
+        cop = self._cell_of_pixel.ravel()
+        used = np.flatnonzero(cop >= 0)
+        lab = labels.ravel()[cop[used]]
+        sel = lab > 0
+        pix, lab = used[sel], lab[sel]
+        order = np.argsort(lab, kind="stable")
+        pix, lab = pix[order], lab[order]
+        bounds = np.searchsorted(lab, np.arange(1, n + 2))
+        pts_all = self._points.reshape(-1, 3)
+        coef_all = self.area_coef.ravel()
+        flat_labels = labels.ravel()
+        outside = ~self.in_view
+        result = []
+        for k in range(1, n + 1):
+            p = pix[bounds[k - 1] : bounds[k]]
+            if p.size < 10:
+                continue
+            cells = np.flatnonzero(flat_labels == k)
+            mask = (labels == k).astype(np.uint8)
+            grown = cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
+            u, v = p % self._W, p // self._W
+            at_image_edge = bool(
+                np.any((u < 1) | (u >= self._W - 1) | (v < 1) | (v >= self._H - 1))
+            )
+            truncated = bool(np.any(grown & outside)) or _touches_border(mask) or at_image_edge
+            result.append(
+                measure_object(
+                    pts_all[p],
+                    coef_all[p],
+                    self.camera_height_m,
+                    grid.centres(cells),
+                    grid.height_m.ravel()[cells],
+                    grid.cell_m,
+                    truncated,
+                )
+            )
+        return result
+
+
+def _inside_polygon(
+    poly: NDArray[np.float64], X: NDArray[np.float64], Y: NDArray[np.float64], margin_m: float
+) -> NDArray[np.bool_]:
+    """Points (X, Y) inside a convex polygon by more than ``margin_m``."""
+    contour = poly.astype(np.float32).reshape(-1, 1, 2)
+    pts = np.stack([X.ravel(), Y.ravel()], axis=1)
+    d = np.array([cv2.pointPolygonTest(contour, (float(x), float(y)), True) for x, y in pts])
+    return (d > margin_m).reshape(X.shape)
+
+
+def _touches_border(mask: NDArray[np.uint8]) -> bool:
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
+def _pixel_jacobian(rays: NDArray[np.float64]) -> NDArray[np.float64]:
+    """|det d(x/z, y/z) / d(u, v)| per pixel, from the ray grid (central differences)."""
+    dx_du = np.gradient(rays[..., 0], axis=1)
+    dx_dv = np.gradient(rays[..., 0], axis=0)
+    dy_du = np.gradient(rays[..., 1], axis=1)
+    dy_dv = np.gradient(rays[..., 1], axis=0)
+    return np.abs(dx_du * dy_dv - dx_dv * dy_du)
+
+
+def object_mask(height_m: NDArray[np.float64], config: PipelineConfig) -> NDArray[np.uint8]:
+    """Stage 3: cells that belong to objects (uint8 0/1, same shape as the grid).
+
+    Hysteresis: components of cells above ``low_m`` that hold a cell above
+    ``high_m``; then a 3x3 majority filter (a cell is set when 5 of the 9 are) and
+    hole filling.
+    """
+    h = np.nan_to_num(height_m, nan=0.0)
+    weak = (h > config.low_m).astype(np.uint8)
+    strong = h > config.high_m
+    n, lab = cv2.connectedComponents(weak, connectivity=8)
+    keep = np.zeros(n, dtype=bool)
+    keep[np.unique(lab[strong])] = True
+    keep[0] = False
+    mask = keep[lab].astype(np.uint8)
+    if config.majority:
+        votes = cv2.boxFilter(
+            mask, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
+        )
+        mask = (votes >= 5).astype(np.uint8)
+    return fill_holes(mask)
+
+
+def fill_holes(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """Set the cells of a 0/1 mask that no path of unset cells connects to the border."""
+    padded = np.pad(mask, 1)
+    flood = padded.copy()
+    ff = np.zeros((padded.shape[0] + 2, padded.shape[1] + 2), np.uint8)
+    cv2.floodFill(flood, ff, (0, 0), 1)
+    holes = flood[1:-1, 1:-1] == 0
+    out = mask.copy()
+    out[holes] = 1
+    return out
+
+
+def label_objects(
+    mask: NDArray[np.uint8], min_area_m2: float, cell_m: float
+) -> tuple[NDArray[np.int32], int]:
+    """Stage 4: 8-connected components of at least ``min_area_m2``; labels 1..n."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    min_cells = int(np.ceil(min_area_m2 / (cell_m * cell_m)))
+    keep = np.zeros(n, dtype=np.int32)
+    k = 0
+    for i in range(1, n):
+        if stats[i, cv2.CC_STAT_AREA] >= min_cells:
+            k += 1
+            keep[i] = k
+    return keep[lab], k
+
+
+def split_on_steps(
+    labels: NDArray[np.int32], n: int, height_m: NDArray[np.float64], config: PipelineConfig
+) -> tuple[NDArray[np.int32], int]:
+    """Cut components that hold several plateaus apart at the height steps between them.
+
+    In each component, cells with a 4-neighbour more than ``step_m`` higher or lower
+    are step cells; the rest fall into connected pieces. A piece is a plateau when it
+    is wide, large, high and flat enough (see :class:`PipelineConfig`). With two or
+    more plateaus, every cell of the component goes to the plateau whose level is
+    nearest its own height among the plateaus within 3 cells, else to the nearest
+    plateau. Returns new labels 1..n'.
+    """
+    c = config.cell_m
+    h = np.nan_to_num(height_m, nan=0.0)
+    out = np.zeros_like(labels)
+    k = 0
+    for lab in range(1, n + 1):
+        comp = labels == lab
+        big = comp.sum() * c * c >= 2 * config.plateau_min_area_m2
+        pieces = _plateaus(comp, h, config) if big else []
+        if len(pieces) < 2:
+            k += 1
+            out[comp] = k
+            continue
+        levels = np.array([float(np.median(h[p])) for p in pieces])
+        dists = np.stack(
+            [cv2.distanceTransform((~p).astype(np.uint8), cv2.DIST_L2, 3) for p in pieces]
+        )
+        err = np.abs(h[None] - levels[:, None, None])
+        score = np.where(dists <= 3.0, err, np.inf)
+        choice = np.where(
+            np.isfinite(score.min(axis=0)), score.argmin(axis=0), dists.argmin(axis=0)
+        )
+        for j in range(len(pieces)):
+            out[comp & (choice == j)] = k + 1 + j
+        k += len(pieces)
+    return out, k
+
+
+def _plateaus(
+    comp: NDArray[np.bool_], h: NDArray[np.float64], config: PipelineConfig
+) -> list[NDArray[np.bool_]]:
+    """The flat, wide, high pieces of a component between its height steps."""
+    c = config.cell_m
+    pad = np.pad(np.where(comp, h, np.nan), 1, constant_values=np.nan)
+    centre = pad[1:-1, 1:-1]
+    step = np.zeros(h.shape, dtype=bool)
+    for nb in (pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]):
+        step |= np.abs(nb - centre) > config.step_m  # NaN compares False
+    rest = (comp & ~step).astype(np.uint8)
+    m, lab, stats, _ = cv2.connectedComponentsWithStats(rest, connectivity=4)
+    out = []
+    for i in range(1, m):
+        if stats[i, cv2.CC_STAT_AREA] * c * c < config.plateau_min_area_m2:
+            continue
+        piece = lab == i
+        vals = h[piece]
+        if np.median(vals) < config.plateau_min_height_m or vals.std() > config.plateau_flat_m:
+            continue
+        (_, _), (w1, w2), _ = cv2.minAreaRect(np.argwhere(piece).astype(np.float32))
+        if min(w1, w2) * c < config.plateau_min_width_m:
+            continue
+        out.append(piece)
+    return out

@@ -1,0 +1,108 @@
+"""Accuracy of fused results against the simulator's ground truth.
+
+    python benchmarks/accuracy.py [--duration 60] [--seeds 1]
+
+For each scenario (boxes, touching, tools) and resolution (640x480, 320x240):
+render the run, calibrate on its first 20 frames (empty belt), run the pipeline
+and the tracker, match the results to the true objects, and report per-axis
+errors of the fused box dimensions (p50, p95, max of |error|), missed and
+phantom objects, and the share of touching pairs reported as two objects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+
+import numpy as np
+
+from app.pipeline import Pipeline
+from app.tracking import Tracker
+from calib.calibration import calibrate
+from hw.frame import Frame
+from hw.sim.backend import EPOCH_NS
+from hw.sim.cell import SimCell
+from hw.sim.scenario import Scenario, load_scenario
+from hw.sim.score import Score, score
+
+
+def scaled(s: Scenario, factor: int) -> Scenario:
+    c = s.camera
+    cam = dataclasses.replace(
+        c,
+        width=c.width // factor,
+        height=c.height // factor,
+        fx=c.fx / factor,
+        fy=c.fy / factor,
+        cx=(c.cx + 0.5) / factor - 0.5,
+        cy=(c.cy + 0.5) / factor - 0.5,
+    )
+    return dataclasses.replace(s, camera=cam)
+
+
+def run(s: Scenario, seed: int, duration_s: float) -> tuple[Score, int]:
+    cell = SimCell(s, seed)
+    n = round(duration_s * s.fps)
+
+    def frame(i: int) -> Frame:
+        d, a = cell.render(i)
+        ns = round(i * 1e9 / s.fps)
+        return Frame(d, a, ns, EPOCH_NS + ns, i, cell.intrinsics)
+
+    cal = calibrate([frame(i) for i in range(20)])
+    pipe, tracker = Pipeline(cal), Tracker()
+    results = []
+    for i in range(20, n):
+        f = frame(i)
+        results += [r.to_dict() for r in tracker.update(f.device_ns, pipe.process(f).objects)]
+    results += [r.to_dict() for r in tracker.flush()]
+    return score(results, cell.ground_truth(), 20 / s.fps, n / s.fps), len(results)
+
+
+def pct(a: np.ndarray) -> str:
+    if a.size == 0:
+        return "-"
+    b = np.abs(a)
+    return f"{np.percentile(b, 50):.2f} / {np.percentile(b, 95):.2f} / {b.max():.2f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--seeds", type=int, default=1)
+    ap.add_argument("--scenarios", default="boxes,touching,tools")
+    args = ap.parse_args()
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
+        f"{platform.python_version()}; {args.duration:.0f} s per run, seeds 1..{args.seeds}"
+    )
+    print(
+        "| scenario | resolution | objects | boxes measured | length err p50/p95/max mm "
+        "| width err | height err | bias L/W/H mm | missed | phantoms |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name in args.scenarios.split(","):
+        for factor in (1, 2):
+            s = scaled(load_scenario(name), factor)
+            sc_all = Score()
+            for seed in range(1, args.seeds + 1):
+                sc, _ = run(s, seed, args.duration)
+                sc_all.matched += sc.matched
+                sc_all.missed += sc.missed
+                sc_all.phantoms += sc.phantoms
+            e = sc_all.box_errors_mm()
+            bias = " / ".join(
+                f"{np.mean(e[k]):+.2f}" if e[k].size else "-" for k in ("length", "width", "height")
+            )
+            print(
+                f"| {name} | {s.camera.width}x{s.camera.height} | "
+                f"{len(sc_all.matched) + len(sc_all.missed)} | {e['length'].size} | "
+                f"{pct(e['length'])} | {pct(e['width'])} | {pct(e['height'])} | {bias} | "
+                f"{len(sc_all.missed)} | {len(sc_all.phantoms)} |"
+            )
+
+
+if __name__ == "__main__":
+    main()
