@@ -16,7 +16,9 @@ from types import FrameType
 
 import numpy as np
 
+from app.pipeline import Pipeline
 from app.sources import grab_range
+from app.tracking import Tracker, TrackResult
 from calib.calibration import BeltCalibration, CalibrationParams, calibrate, check_drift
 from hw.camera import Camera, open_camera
 from hw.errors import CalibrationError, EndOfStream, FrameError, FrameTimeout
@@ -31,6 +33,7 @@ class RunStats:
     bad_frames: int = 0
     timeouts: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
+    results: list[TrackResult] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,9 @@ def _stream(
     cam: Camera, cal: BeltCalibration, config: RunConfig, stats: RunStats, stop: _Stop
 ) -> None:
     region = cal.region_mask(margin_px=6)
+    pipe = Pipeline(cal)
+    tracker = Tracker()
+    in_view = 0
     t_start = time.monotonic()
     t_status = t_start
     n_status = 0
@@ -138,26 +144,58 @@ def _stream(
         stats.frames += 1
         n_status += 1
         last = frame
+        found = pipe.process(frame)
+        if found.reason:
+            stats.reasons[found.reason] = stats.reasons.get(found.reason, 0) + 1
+        in_view = len(found.objects)
+        _report(tracker.update(frame.device_ns, found.objects), stats)
         now = time.monotonic()
         if now - t_status >= config.status_every_s and last is not None:
-            _status(last, cal, region, n_status / (now - t_status), config)
+            _status(last, cal, region, n_status / (now - t_status), in_view, config)
             t_status, n_status = now, 0
+    _report(tracker.flush(), stats)
+
+
+def _report(results: list[TrackResult], stats: RunStats) -> None:
+    for r in results:
+        stats.results.append(r)
+        log.info(
+            "object %d: %s %.1f x %.1f x %.1f mm, yaw %+.1f deg, at x=%.0f y=%.0f mm, "
+            "%.0f mm/s, %d frames%s",
+            r.track_id,
+            r.kind,
+            r.length_m * 1000,
+            r.width_m * 1000,
+            r.height_m * 1000,
+            r.yaw_deg,
+            r.x_m * 1000,
+            r.y_m * 1000,
+            r.speed_m_s * 1000,
+            r.n_frames,
+            " (truncated)" if r.truncated else "",
+        )
 
 
 def _status(
-    frame: Frame, cal: BeltCalibration, region: np.ndarray, fps: float, config: RunConfig
+    frame: Frame,
+    cal: BeltCalibration,
+    region: np.ndarray,
+    fps: float,
+    in_view: int,
+    config: RunConfig,
 ) -> None:
     h = cal.height_above_belt(frame.depth_m)[region]
     occupied = float(np.count_nonzero(h > config.occupied_height_m)) / max(1, h.size)
     drift = check_drift(frame, cal)
     moved = "  CAMERA MOVED?" if drift.moved() else ""
     log.info(
-        "frame %6d  %5.1f fps  valid %5.1f%%  occupied %5.1f%%  belt offset %+5.2f mm  "
-        "tilt %.3f deg%s",
+        "frame %6d  %5.1f fps  valid %5.1f%%  occupied %5.1f%%  objects %d  "
+        "belt offset %+5.2f mm  tilt %.3f deg%s",
         frame.counter,
         fps,
         100 * frame.valid_share,
         100 * occupied,
+        in_view,
         drift.offset_mm,
         drift.tilt_deg,
         moved,

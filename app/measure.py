@@ -86,10 +86,15 @@ def yaw_of(angle_rad: float) -> float:
 
 
 def rectangle(
-    xy: NDArray[np.float64], area_m2: float | None
+    xy: NDArray[np.float64], area_m2: float | None, outline: NDArray[np.float64] | None = None
 ) -> tuple[float, float, float, tuple[float, float]]:
-    """Length, width, yaw (deg) and centre of the rectangle that the points sample."""
-    (_, _), (_, _), ang = cv2.minAreaRect(xy.astype(np.float32))
+    """Length, width, yaw (deg) and centre of the rectangle that the points sample.
+
+    ``outline`` (a subset of the points holding their convex hull, e.g. the boundary
+    pixels) makes the orientation search cheaper; it does not change the result.
+    """
+    hull_src = xy if outline is None or len(outline) < 3 else outline
+    (_, _), (_, _), ang = cv2.minAreaRect(hull_src.astype(np.float32))
     theta = math.radians(ang)
     c, s = math.cos(theta), math.sin(theta)
     a = xy @ np.array([c, s])
@@ -118,6 +123,7 @@ def measure_object(
     cell_h: NDArray[np.float64],
     cell_m: float,
     truncated: bool,
+    pixel_uv: NDArray[np.int64] | None = None,
 ) -> ObjectMeasurement:
     """Measure one object.
 
@@ -138,7 +144,8 @@ def measure_object(
     cells_area = cell_xy.shape[0] * cell_m * cell_m
     is_box = False
     if top_xy.shape[0] >= 20:
-        L, W, yaw, centre = rectangle(top_xy, area)
+        outline = None if pixel_uv is None else top_xy[_boundary(pixel_uv[top])]
+        L, W, yaw, centre = rectangle(top_xy, area, outline)
         fill = area / max(L * W, 1e-12)
         top_share = top_xy.shape[0] / h.size
         cover = area / max(cells_area, 1e-12)  # the top face is the whole footprint
@@ -167,7 +174,7 @@ def measure_object(
         cog_z = 0.5 * float((ch * ch).sum()) / wsum
     else:
         cog_xy, cog_z = cell_xy.mean(axis=0), 0.0
-    hull = cv2.convexHull(xy.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    hull = cv2.convexHull(cell_xy.astype(np.float32)).reshape(-1, 2).astype(np.float64)
     return ObjectMeasurement(
         length_m=float(L),
         width_m=float(W),
@@ -185,3 +192,13 @@ def measure_object(
         truncated=truncated,
         hull_m=hull,
     )
+
+
+def _boundary(uv: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Which of a set of pixels (N, 2) as (u, v) lie on its outline (4-neighbourhood)."""
+    u0, v0 = uv.min(axis=0)
+    w, h = uv.max(axis=0) - (u0, v0) + 1
+    mask = np.zeros((h + 2, w + 2), np.uint8)
+    mask[uv[:, 1] - v0 + 1, uv[:, 0] - u0 + 1] = 1
+    inner = cv2.erode(mask, np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8))
+    return np.asarray(inner[uv[:, 1] - v0 + 1, uv[:, 0] - u0 + 1] == 0)

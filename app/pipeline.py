@@ -212,6 +212,7 @@ class Pipeline:
                     grid.height_m.ravel()[cells],
                     grid.cell_m,
                     truncated,
+                    np.stack([u, v], axis=1),
                 )
             )
         return result

@@ -6,7 +6,9 @@ slope of x over time), unless it is configured. Each detection goes to the
 nearest predicted track within ``gate_m`` (greedy, nearest pair first). A track's
 dimensions are fused over the frames in which it was whole (not truncated), by the
 median; a result is finalised exactly once, when the track's centre passes
-``trigger_x_m`` or the track is lost (not seen for ``max_missed`` frames).
+``trigger_x_m`` or the track is lost (not seen for ``max_missed`` frames). A track
+never seen whole (a fragment at the edge of the view, or an object the stream
+ended on) gives no result.
 """
 
 from __future__ import annotations
@@ -162,6 +164,8 @@ class Tracker:
         self._next_id = 1
         self._speeds: list[float] = []
         self._last_ns: int | None = None
+        #: tracks ended without a result (never seen whole)
+        self.dropped = 0
 
     @property
     def speed_m_s(self) -> float:
@@ -222,7 +226,12 @@ class Tracker:
             if s is not None and tr.n_frames >= 5:
                 self._speeds.append(s)
                 del self._speeds[:-50]
-            if tr.n_frames >= self.config.min_frames:
-                out.append(fuse(tr, s if s is not None else self.speed_m_s))
+            if tr.n_frames < self.config.min_frames or not tr.whole:
+                # never seen whole: a piece of an object at the edge of the view that
+                # another track took over, or an object the stream ended on: not an object
+                # to report (it would be a phantom at the PLC)
+                self.dropped += 1
+                continue
+            out.append(fuse(tr, s if s is not None else self.speed_m_s))
         self.tracks = [t for t in self.tracks if not t.finalised]
         return out
