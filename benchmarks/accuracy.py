@@ -42,7 +42,7 @@ def scaled(s: Scenario, factor: int) -> Scenario:
     return dataclasses.replace(s, camera=cam)
 
 
-def run(s: Scenario, seed: int, duration_s: float) -> tuple[Score, int]:
+def run(s: Scenario, seed: int, duration_s: float) -> tuple[Score, tuple[int, int, int, int]]:
     cell = SimCell(s, seed)
     n = round(duration_s * s.fps)
 
@@ -58,7 +58,12 @@ def run(s: Scenario, seed: int, duration_s: float) -> tuple[Score, int]:
         f = frame(i)
         results += [r.to_dict() for r in tracker.update(f.device_ns, pipe.process(f).objects)]
     results += [r.to_dict() for r in tracker.flush()]
-    return score(results, cell.ground_truth(), 20 / s.fps, n / s.fps), len(results)
+    truth, t0, t1 = cell.ground_truth(), 20 / s.fps, n / s.fps
+    sc = score(results, truth, t0, t1)
+    return sc, (
+        *sc.pairs_separated(truth, "step", t0, t1),
+        *sc.pairs_separated(truth, "similar", t0, t1),
+    )
 
 
 def pct(a: np.ndarray) -> str:
@@ -87,8 +92,10 @@ def main() -> None:
         for factor in (1, 2):
             s = scaled(load_scenario(name), factor)
             sc_all = Score()
+            pairs = np.zeros(4, dtype=int)
             for seed in range(1, args.seeds + 1):
-                sc, _ = run(s, seed, args.duration)
+                sc, p = run(s, seed, args.duration)
+                pairs += p
                 sc_all.matched += sc.matched
                 sc_all.missed += sc.missed
                 sc_all.phantoms += sc.phantoms

@@ -320,7 +320,10 @@ class PlacedObject:
     prim_params: NDArray[np.float64]  # (n, 3)
     prim_box_centre: NDArray[np.float64]  # (n, 3) bounding box centre, primitive frame
     prim_box_half: NDArray[np.float64]  # (n, 3) bounding box half extents
-    footprint_radius_m: float
+    #: objects placed together (a touching pair) share a group number; -1 = alone
+    group: int = -1
+    #: for a touching pair: "step" (heights >= 20 mm apart) or "similar" (<= 3 mm)
+    touching: str = ""
 
     @property
     def is_box(self) -> bool:
@@ -340,6 +343,8 @@ class PlacedObject:
             "y_m": self.y_m,
             "t_enter_s": self.t_enter_s,
             "reflectivity": self.reflectivity,
+            "group": self.group,
+            "touching": self.touching,
         }
 
 
@@ -393,7 +398,6 @@ def place(spec: ObjectSpec, obj_id: int) -> PlacedObject:
         prim_params=np.asarray(params, dtype=np.float64),
         prim_box_centre=np.asarray([b[0] for b in boxes], dtype=np.float64),
         prim_box_half=np.asarray([b[1] for b in boxes], dtype=np.float64),
-        footprint_radius_m=float(np.hypot(size[0], size[1]) / 2),
     )
 
 
@@ -415,6 +419,7 @@ def generate_objects(s: Scenario, seed: int) -> list[PlacedObject]:
     half_belt = s.belt.width_m / 2 - 0.02
     cursor = 0.0
     n_groups = 0
+    pair_kind = ""
     while n_groups < r.count:
         n_groups += 1
         kind = str(rng.choice(list(r.kinds)))
@@ -424,6 +429,7 @@ def generate_objects(s: Scenario, seed: int) -> list[PlacedObject]:
             refl = _reflectivity(rng, r)
             if u < r.touching_share + r.similar_share:
                 similar = u >= r.touching_share
+                pair_kind = "similar" if similar else "step"
                 yaw = float(rng.uniform(-20, 20))
                 la, lb = _u(rng, r.box_length_m), _u(rng, r.box_length_m)
                 wb_max = min(r.box_width_m[1], 0.24)
@@ -496,7 +502,10 @@ def generate_objects(s: Scenario, seed: int) -> list[PlacedObject]:
         for spec, dx in specs:
             s_m = cursor - dx
             t_enter = s.stream.empty_s + s_m / v
-            objects.append(place(dataclasses.replace(spec, t_enter_s=t_enter), len(objects)))
+            placed = place(dataclasses.replace(spec, t_enter_s=t_enter), len(objects))
+            if len(specs) == 2:
+                placed = dataclasses.replace(placed, group=n_groups, touching=pair_kind)
+            objects.append(placed)
         cursor += hx
     return objects
 

@@ -19,6 +19,19 @@ class Score:
     missed: list[dict[str, Any]] = field(default_factory=list)
     phantoms: list[dict[str, Any]] = field(default_factory=list)
 
+    def pairs_separated(
+        self, truth: dict[str, Any], kind: str, t0_s: float, t1_s: float
+    ) -> tuple[int, int]:
+        """(separated, total) touching pairs of ``kind`` ("step"/"similar") that crossed
+        the centre of the view during the run: separated = both reported, apart."""
+        matched = {t["id"] for _, t in self.matched}
+        groups: dict[int, list[dict[str, Any]]] = {}
+        for o in truth["objects"]:
+            if o.get("touching") == kind and _crossed(o, truth, t0_s, t1_s):
+                groups.setdefault(o["group"], []).append(o)
+        pairs = [g for g in groups.values() if len(g) == 2]
+        return sum(all(o["id"] in matched for o in g) for g in pairs), len(pairs)
+
     def box_errors_mm(self) -> dict[str, np.ndarray]:
         """Signed errors (result - truth) of boxes that were measured whole."""
         rows = [
@@ -43,8 +56,6 @@ def truth_xy(obj: dict[str, Any], t_s: float, truth: dict[str, Any]) -> tuple[fl
 
 def score(results: list[dict[str, Any]], truth: dict[str, Any], t0_s: float, t1_s: float) -> Score:
     """Match results to the objects of a run that lasted from ``t0_s`` to ``t1_s``."""
-    b = truth["belt"]
-    v = b["speed_m_s"]
     out = Score()
     taken: set[int] = set()
     for r in sorted(results, key=lambda r: r["t_last_ns"]):
@@ -61,9 +72,14 @@ def score(results: list[dict[str, Any]], truth: dict[str, Any], t0_s: float, t1_
             taken.add(best["id"])
             out.matched.append((r, best))
     for o in truth["objects"]:
-        # centre inside |x| < CENTRE_X_M for the whole crossing, within the run
-        t_in = o["t_enter_s"] + (-CENTRE_X_M - b["spawn_x_m"]) / v
-        t_out = o["t_enter_s"] + (CENTRE_X_M - b["spawn_x_m"]) / v
-        if t_in >= t0_s and t_out <= t1_s and o["id"] not in taken:
+        if _crossed(o, truth, t0_s, t1_s) and o["id"] not in taken:
             out.missed.append(o)
     return out
+
+
+def _crossed(o: dict[str, Any], truth: dict[str, Any], t0_s: float, t1_s: float) -> bool:
+    """Whether the object's centre crossed |x| < CENTRE_X_M wholly within the run."""
+    b = truth["belt"]
+    t_in = o["t_enter_s"] + (-CENTRE_X_M - b["spawn_x_m"]) / b["speed_m_s"]
+    t_out = o["t_enter_s"] + (CENTRE_X_M - b["spawn_x_m"]) / b["speed_m_s"]
+    return t_in >= t0_s and t_out <= t1_s
