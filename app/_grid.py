@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 from numba import njit
 
 
@@ -58,4 +59,59 @@ def project_to_grid(
             points[v, u, 1] = y
             points[v, u, 2] = h
             n += 1
+    return n
+
+
+@njit(cache=True)
+def bin_voxels(points, used, x0, y0, inv, low, nz, counts):
+    """Count the points (rows ``used`` of (N, 3) x, y, height) above ``low`` per voxel."""
+    nx, ny, _ = counts.shape
+    for p in range(used.shape[0]):
+        q = used[p]
+        x = points[q, 0]
+        y = points[q, 1]
+        h = points[q, 2]
+        if h <= low:
+            continue
+        i = int((x - x0) * inv)
+        j = int((y - y0) * inv)
+        k = int(h * inv)
+        if 0 <= i < nx and 0 <= j < ny and 0 <= k < nz:
+            counts[i, j, k] += 1
+
+
+@njit(cache=True)
+def label6(full, labels):
+    """6-connected labelling of a 3-D boolean grid by breadth-first search; returns n."""
+    nx, ny, nz = full.shape
+    queue = np.empty((nx * ny * nz, 3), dtype=np.int32)
+    n = 0
+    for i0 in range(nx):
+        for j0 in range(ny):
+            for k0 in range(nz):
+                if not full[i0, j0, k0] or labels[i0, j0, k0] != 0:
+                    continue
+                n += 1
+                labels[i0, j0, k0] = n
+                head = 0
+                tail = 1
+                queue[0, 0] = i0
+                queue[0, 1] = j0
+                queue[0, 2] = k0
+                while head < tail:
+                    i = queue[head, 0]
+                    j = queue[head, 1]
+                    k = queue[head, 2]
+                    head += 1
+                    for d in range(6):
+                        a = i + (d == 0) - (d == 1)
+                        b = j + (d == 2) - (d == 3)
+                        c = k + (d == 4) - (d == 5)
+                        inside = 0 <= a < nx and 0 <= b < ny and 0 <= c < nz
+                        if inside and full[a, b, c] and labels[a, b, c] == 0:
+                            labels[a, b, c] = n
+                            queue[tail, 0] = a
+                            queue[tail, 1] = b
+                            queue[tail, 2] = c
+                            tail += 1
     return n

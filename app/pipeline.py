@@ -32,7 +32,9 @@ from numpy.typing import NDArray
 
 from app import _grid
 from app.measure import ObjectMeasurement, measure_object
+from app.voxels import VoxelConfig, voxel_objects
 from calib.calibration import BeltCalibration
+from hw.errors import ConfigError
 from hw.frame import Frame
 
 
@@ -54,6 +56,10 @@ class PipelineConfig:
     plateau_min_area_m2: float = 0.004
     plateau_min_height_m: float = 0.02
     plateau_flat_m: float = 0.004
+    #: "grid2d": the conveyor paper's height grid (boxes, tools); "voxel3d": Teizer's
+    #: 3-D occupancy grid (irregular objects, obstacles), see app.voxels
+    mode: str = "grid2d"
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
 
 
 @dataclass
@@ -91,6 +97,8 @@ class Pipeline:
     def __init__(self, cal: BeltCalibration, config: PipelineConfig | None = None) -> None:
         self.cal = cal
         self.config = c = config or PipelineConfig()
+        if c.mode not in ("grid2d", "voxel3d"):
+            raise ConfigError(f"pipeline mode {c.mode!r}: use 'grid2d' or 'voxel3d'")
         cam = cal.camera
         H, W = cam.shape
         R = cal.T_belt_from_camera[:3, :3]
@@ -164,6 +172,20 @@ class Pipeline:
         grid = self.height_grid(frame)
         if not np.any(self._count):
             out.reason = "no_valid_pixels"
+            return out
+        if self.config.mode == "voxel3d":
+            used = np.flatnonzero(self._cell_of_pixel.ravel() >= 0)
+            c = self.config.cell_m
+            out.objects = voxel_objects(
+                self._points.reshape(-1, 3),
+                used,
+                self.x0,
+                self.y0,
+                (self.nx * c, self.ny * c),
+                self.config.voxel,
+                self.in_view,
+                c,
+            )
             return out
         labels, n = label_objects(
             object_mask(grid.height_m, self.config), self.config.min_area_m2, self.config.cell_m

@@ -50,15 +50,20 @@ class Track:
     def n_frames(self) -> int:
         return len(self.times_ns)
 
-    def speed_m_s(self) -> float | None:
-        """Least-squares slope of x over time in the frames where the object was whole
-        (while it enters or leaves the view its centre moves slower than the belt)."""
+    def velocity_m_s(self) -> tuple[float, float] | None:
+        """Least-squares slopes of x and y over time in the frames where the object was
+        whole (while it enters or leaves the view its centre moves slower than the belt)."""
         t = [ti for ti, m in zip(self.times_ns, self.all, strict=True) if not m.truncated]
-        x = [m.centre_m[0] for m in self.all if not m.truncated]
+        xy = np.asarray([m.centre_m for m in self.all if not m.truncated])
         if len(t) < 3 or t[-1] <= t[0]:
             return None
         tt = (np.asarray(t) - t[0]) * 1e-9
-        return float(np.polyfit(tt, np.asarray(x), 1)[0])
+        return float(np.polyfit(tt, xy[:, 0], 1)[0]), float(np.polyfit(tt, xy[:, 1], 1)[0])
+
+    def speed_m_s(self) -> float | None:
+        """Speed along the belt (x), see :meth:`velocity_m_s`."""
+        v = self.velocity_m_s()
+        return None if v is None else v[0]
 
     def add(self, t_ns: int, m: ObjectMeasurement) -> None:
         self.t_last_ns = t_ns
@@ -90,6 +95,8 @@ class TrackResult:
     x_m: float  # at t_last_ns
     y_m: float
     speed_m_s: float
+    #: direction of motion in the belt plane, degrees from belt x (0 = downstream)
+    heading_deg: float
     quality: float
     truncated: bool
 
@@ -109,6 +116,7 @@ class TrackResult:
             "x_mm": round(self.x_m * 1000, 2),
             "y_mm": round(self.y_m * 1000, 2),
             "speed_mm_s": round(self.speed_m_s * 1000, 2),
+            "heading_deg": round(self.heading_deg, 2),
             "quality": round(self.quality, 3),
             "truncated": self.truncated,
         }
@@ -135,6 +143,8 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
     k = max(i for i, m in enumerate(track.all) if m is ms[-1])
     x_w, y_last = ms[-1].centre_m
     x_last = x_w + speed_m_s * (track.t_last_ns - track.times_ns[k]) * 1e-9
+    vel = track.velocity_m_s()
+    heading = 0.0 if vel is None else float(np.degrees(np.arctan2(vel[1], vel[0])))
     return TrackResult(
         track_id=track.track_id,
         t_first_ns=track.t_first_ns,
@@ -150,6 +160,7 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
         x_m=x_last,
         y_m=y_last,
         speed_m_s=speed_m_s,
+        heading_deg=heading,
         quality=float(np.median([m.quality for m in use])),
         truncated=not track.whole,
     )

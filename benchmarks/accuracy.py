@@ -85,9 +85,10 @@ def main() -> None:
     )
     print(
         "| scenario | resolution | objects | boxes measured | length err p50/p95/max mm "
-        "| width err | height err | bias L/W/H mm | missed | phantoms |"
+        "| width err | height err | bias L/W/H mm | missed | phantoms "
+        "| touching pairs apart: step / similar |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in args.scenarios.split(","):
         for factor in (1, 2):
             s = scaled(load_scenario(name), factor)
@@ -107,7 +108,8 @@ def main() -> None:
                 f"| {name} | {s.camera.width}x{s.camera.height} | "
                 f"{len(sc_all.matched) + len(sc_all.missed)} | {e['length'].size} | "
                 f"{pct(e['length'])} | {pct(e['width'])} | {pct(e['height'])} | {bias} | "
-                f"{len(sc_all.missed)} | {len(sc_all.phantoms)} |"
+                f"{len(sc_all.missed)} | {len(sc_all.phantoms)} | "
+                f"{pairs[0]}/{pairs[1]} / {pairs[2]}/{pairs[3]} |"
             )
 
 

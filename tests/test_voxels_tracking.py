@@ -1,0 +1,123 @@
+"""Teizer's 3-D occupancy grid mode, and the tracker (association, fusion, exactly once)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from app.measure import ObjectMeasurement
+from app.pipeline import Pipeline, PipelineConfig
+from app.tracking import Tracker, TrackerConfig
+from calib.calibration import calibrate
+from hw.errors import ConfigError
+from hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
+from hw.sim.shapes import TOOL_SHAPES
+from tests.conftest import render_frames
+
+DEFAULT = load_scenario("default")
+
+
+def at_x(x_m: float) -> float:
+    return -(x_m - DEFAULT.stream.spawn_x_m) / DEFAULT.belt.speed_m_s
+
+
+def scene(*objects: ObjectSpec) -> Scenario:
+    return dataclasses.replace(DEFAULT, stream=StreamConfig(objects=objects))
+
+
+@pytest.fixture(scope="module")
+def voxel_pipe() -> Pipeline:
+    cal = calibrate(render_frames(load_scenario("empty"), 1, 20))
+    return Pipeline(cal, PipelineConfig(mode="voxel3d"))
+
+
+def test_voxel_mode_finds_nothing_on_the_empty_belt(voxel_pipe: Pipeline) -> None:
+    for f in render_frames(load_scenario("empty"), 5, 3, start=10):
+        assert voxel_pipe.process(f).objects == []
+
+
+@pytest.mark.parametrize(
+    ("kind", "pose"), [(k, p) for k, s in TOOL_SHAPES.items() for p in s.poses]
+)
+def test_voxel_mode_keeps_each_tool_whole(voxel_pipe: Pipeline, kind: str, pose: str) -> None:
+    f = render_frames(scene(ObjectSpec(kind, pose, yaw_deg=25.0, t_enter_s=at_x(0.0))), 2, 1)[0]
+    assert len(voxel_pipe.process(f).objects) == 1
+
+
+def test_voxel_centre_of_gravity_speed_and_direction(voxel_pipe: Pipeline) -> None:
+    s = scene(ObjectSpec("box", size_m=(0.2, 0.2, 0.1), y_m=0.05, t_enter_s=at_x(-0.2)))
+    frames = render_frames(s, 3, 30)
+    (o,) = voxel_pipe.process(frames[0]).objects
+    assert np.allclose(o.cog_m, (-0.2, 0.05, 0.05), atol=0.008)
+    assert abs(o.volume_grid_m3 - 0.004) < 0.0008  # 10 mm voxels: up to a voxel per side
+    tracker = Tracker()
+    for f in frames:
+        assert tracker.update(f.device_ns, voxel_pipe.process(f).objects) == []
+    (r,) = tracker.flush()
+    assert abs(r.speed_m_s - 0.25) < 0.01 and abs(r.heading_deg) < 2.0
+    assert r.n_frames == 30
+
+
+def test_unknown_mode_is_refused(voxel_pipe: Pipeline) -> None:
+    with pytest.raises(ConfigError, match="pipeline mode 'lidar'"):
+        Pipeline(voxel_pipe.cal, PipelineConfig(mode="lidar"))
+
+
+def m(x: float, y: float, L: float = 0.3, truncated: bool = False) -> ObjectMeasurement:
+    return ObjectMeasurement(
+        L,
+        0.2,
+        0.1,
+        0.0,
+        (x, y),
+        (x, y, 0.05),
+        L * 0.02,
+        L * 0.02,
+        L * 0.2,
+        1000,
+        100,
+        0.9,
+        True,
+        truncated,
+        np.zeros((0, 2)),
+    )
+
+
+def test_tracker_finalises_each_object_exactly_once_with_fused_dimensions() -> None:
+    tracker = Tracker(TrackerConfig(trigger_x_m=0.3))
+    results = []
+    dt_ns = 33_333_333
+    for k in range(150):
+        t = k * dt_ns
+        x = -0.6 + 0.25 * t * 1e-9
+        objs = [
+            m(x, 0.1, L=0.30 + 0.002 * ((-1) ** k), truncated=x < -0.45),
+            m(x - 0.5, -0.1, L=0.25),
+        ]
+        results += tracker.update(t, [o for o in objs if -0.7 < o.centre_m[0] < 0.7])
+    results += tracker.flush()
+    assert [r.track_id for r in results] == sorted({r.track_id for r in results})
+    first = results[0]
+    assert first.x_m >= 0.3 - 0.01  # finalised at the trigger line, once
+    assert first.length_m == pytest.approx(0.30, abs=0.0021)
+    assert first.speed_m_s == pytest.approx(0.25, abs=1e-6) and first.n_whole < first.n_frames
+    assert len(results) == 2 and results[1].length_m == pytest.approx(0.25)
+
+
+def test_tracker_drops_tracks_never_seen_whole() -> None:
+    tracker = Tracker()
+    out = []
+    for k in range(10):
+        out += tracker.update(k * 33_333_333, [m(-0.6, 0.0, truncated=True)])
+    out += tracker.flush()
+    assert out == [] and tracker.dropped == 1
+
+
+def test_tracker_uses_configured_belt_speed_for_association() -> None:
+    tracker = Tracker(TrackerConfig(speed_m_s=1.0, gate_m=0.02))
+    for k in range(10):
+        tracker.update(k * 100_000_000, [m(-0.5 + 0.1 * k, 0.0)])
+    (r,) = tracker.flush()
+    assert r.n_frames == 10 and r.speed_m_s == pytest.approx(1.0)
