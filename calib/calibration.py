@@ -45,8 +45,9 @@ class CalibrationParams:
     min_pixel_valid_share: float = 0.5
     max_tilt_deg: float = 45.0
     min_inlier_share: float = 0.95
-    #: a frame with this many belt pixels this far above the plane has objects on it
-    object_height_m: float = 0.010
+    #: a frame with this many belt pixels this far above the plane, in patches of at
+    #: least 3x3, has objects on it
+    object_height_m: float = 0.004
     object_min_pixels: int = 40
     surface_degree: int = 3
     downstream: str = "+u"
@@ -298,9 +299,13 @@ def calibrate(
         k = 2 * p.edge_margin_px + 1
         check = cv2.erode(check.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
     busy = []
+    kernel = np.ones((3, 3), np.uint8)
     for f in frames:
-        h = plane.signed_distance(depth_to_points(f.depth_m, rays)[check])
-        n_high = int(np.count_nonzero(h > p.object_height_m))
+        with np.errstate(invalid="ignore"):
+            high = plane.signed_distance(depth_to_points(f.depth_m, rays)) > p.object_height_m
+        # an object is a patch of high pixels; noise is scattered: a 3x3 opening keeps patches
+        patch = cv2.morphologyEx((high & check).astype(np.uint8), cv2.MORPH_OPEN, kernel)
+        n_high = int(np.count_nonzero(patch))
         if n_high >= p.object_min_pixels:
             busy.append((f.counter, n_high))
     if busy:
