@@ -11,8 +11,8 @@ Steps (the conveyor paper, with the changes noted):
 2. Height grid (2-D occupancy grid): mean height above the belt surface model per
    cell, with the point count (numba, one pass with step 1).
 3. Object mask: hysteresis on the height (cells above ``high_m``, grown through
-   cells above ``low_m``: thin and low parts stay attached), majority filter, holes
-   filled.
+   cells above ``low_m``: thin and low parts stay attached), empty cells (occlusion
+   shadows) bridged by a closing, majority filter, holes filled.
 4. Objects: connected components (OpenCV, 8-connected), the area filter (the
    paper's ``bwareaopen``), then touching boxes split on height steps: a component
    holding two or more flat plateaus (each at least ``plateau_min_width_m`` wide,
@@ -45,6 +45,8 @@ class PipelineConfig:
     cell_m: float = 0.005
     high_m: float = 0.005
     low_m: float = 0.003
+    #: size (cells) of the closing that lets empty cells bridge parts of one object
+    bridge_cells: int = 9
     majority: bool = True
     min_area_m2: float = 0.0008
     #: the belt polygon shrunk by this much (mixed pixels at the rails)
@@ -278,6 +280,14 @@ def object_mask(height_m: NDArray[np.float64], config: PipelineConfig) -> NDArra
     keep[np.unique(lab[strong])] = True
     keep[0] = False
     mask = keep[lab].astype(np.uint8)
+    # cells without any point (the shadow a tall part casts, seen from the camera, or a
+    # cell no pixel ray hit) do not cut an object: they join it where a closing of the
+    # mask reaches them; cells that saw the belt stay free
+    unknown = np.isnan(height_m)
+    if config.bridge_cells > 1 and unknown.any():
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.bridge_cells,) * 2)
+        closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+        mask = np.where(unknown & (closed > 0), 1, mask).astype(np.uint8)
     if config.majority:
         votes = cv2.boxFilter(
             mask, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
