@@ -190,7 +190,10 @@ class Pipeline:
             )
             return out
         labels, n = label_objects(
-            object_mask(grid.height_m, self.config), self.config.min_area_m2, self.config.cell_m
+            object_mask(grid.height_m, self.config),
+            self.config.min_area_m2,
+            self.config.cell_m,
+            grid.count > 0,
         )
         labels, n = split_on_steps(labels, n, grid.height_m, self.config)
         if n == 0:
@@ -214,12 +217,13 @@ class Pipeline:
         coef_all = self.area_coef.ravel()
         flat_labels = labels.ravel()
         outside = ~self.in_view
+        seen = grid.count.ravel() > 0
         result = []
         for k in range(1, n + 1):
             p = pix[bounds[k - 1] : bounds[k]]
             if p.size < 10:
                 continue
-            cells = np.flatnonzero(flat_labels == k)
+            cells = np.flatnonzero((flat_labels == k) & seen)  # not the shadow cells
             mask = (labels == k).astype(np.uint8)
             grown = cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
             u, v = p % self._W, p // self._W
@@ -309,15 +313,24 @@ def fill_holes(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
 
 
 def label_objects(
-    mask: NDArray[np.uint8], min_area_m2: float, cell_m: float
+    mask: NDArray[np.uint8],
+    min_area_m2: float,
+    cell_m: float,
+    seen: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.int32], int]:
-    """Stage 4: 8-connected components of at least ``min_area_m2``; labels 1..n."""
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    """Stage 4: 8-connected components of at least ``min_area_m2``; labels 1..n.
+
+    With ``seen`` (cells that got points), only those count toward the area, so cells
+    bridged in without any point do not make a speck an object.
+    """
+    n, lab = cv2.connectedComponents(mask, connectivity=8)
+    weights = None if seen is None else seen.ravel().astype(np.float64)
+    area = np.bincount(lab.ravel(), weights=weights, minlength=n)
     min_cells = int(np.ceil(min_area_m2 / (cell_m * cell_m)))
     keep = np.zeros(n, dtype=np.int32)
     k = 0
     for i in range(1, n):
-        if stats[i, cv2.CC_STAT_AREA] >= min_cells:
+        if area[i] >= min_cells:
             k += 1
             keep[i] = k
     return keep[lab], k

@@ -86,7 +86,7 @@ def stages(pipe: Pipeline, frames: list[Frame], repeat: int) -> dict[str, np.nda
             t1 = time.perf_counter()
             m = object_mask(g.height_m, cfg)
             t2 = time.perf_counter()
-            lab, n = label_objects(m, cfg.min_area_m2, cfg.cell_m)
+            lab, n = label_objects(m, cfg.min_area_m2, cfg.cell_m, g.count > 0)
             lab, n = split_on_steps(lab, n, g.height_m, cfg)
             t3 = time.perf_counter()
             pipe.measure(g, lab, n)
