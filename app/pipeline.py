@@ -45,8 +45,11 @@ class PipelineConfig:
     cell_m: float = 0.005
     high_m: float = 0.005
     low_m: float = 0.003
-    #: size (cells) of the closing that lets empty cells bridge parts of one object
-    bridge_cells: int = 9
+    #: parts whose pixels touch in the image with a depth step below this are one object
+    #: (a wall and the base it stands on, across the wall's occlusion shadow) ...
+    join_step_m: float = 0.08
+    #: ... where they touch along at least this many pixel pairs
+    join_min_pairs: int = 3
     majority: bool = True
     min_area_m2: float = 0.0008
     #: the belt polygon shrunk by this much (mixed pixels at the rails)
@@ -189,11 +192,13 @@ class Pipeline:
                 c,
             )
             return out
+        cfg = self.config
         labels, n = label_objects(
-            object_mask(grid.height_m, self.config),
-            self.config.min_area_m2,
-            self.config.cell_m,
+            object_mask(grid.height_m, cfg),
+            cfg.min_area_m2,
+            cfg.cell_m,
             grid.count > 0,
+            (self._cell_of_pixel, frame.depth_m, cfg.join_step_m, cfg.join_min_pairs),
         )
         labels, n = split_on_steps(labels, n, grid.height_m, self.config)
         if n == 0:
@@ -215,22 +220,37 @@ class Pipeline:
         bounds = np.searchsorted(lab, np.arange(1, n + 2))
         pts_all = self._points.reshape(-1, 3)
         coef_all = self.area_coef.ravel()
-        flat_labels = labels.ravel()
-        outside = ~self.in_view
-        seen = grid.count.ravel() > 0
+        # a bounding box per label (one pass), then work on the crops
+        ii, jj = np.nonzero(labels)
+        ll = labels[ii, jj]
+        lo_i = np.full(n + 1, labels.shape[0])
+        lo_j = np.full(n + 1, labels.shape[1])
+        hi_i = np.zeros(n + 1, dtype=np.int64)
+        hi_j = np.zeros(n + 1, dtype=np.int64)
+        np.minimum.at(lo_i, ll, ii)
+        np.minimum.at(lo_j, ll, jj)
+        np.maximum.at(hi_i, ll, ii)
+        np.maximum.at(hi_j, ll, jj)
+        nx, ny = labels.shape
         result = []
         for k in range(1, n + 1):
             p = pix[bounds[k - 1] : bounds[k]]
             if p.size < 10:
                 continue
-            cells = np.flatnonzero((flat_labels == k) & seen)  # not the shadow cells
-            mask = (labels == k).astype(np.uint8)
+            i0, i1 = max(lo_i[k] - 1, 0), min(hi_i[k] + 2, nx)
+            j0, j1 = max(lo_j[k] - 1, 0), min(hi_j[k] + 2, ny)
+            mask = (labels[i0:i1, j0:j1] == k).astype(np.uint8)
+            seen = grid.count[i0:i1, j0:j1] > 0
+            ci, cj = np.nonzero(mask.astype(bool) & seen)  # not the shadow cells
+            cells = (ci + i0) * ny + (cj + j0)
             grown = cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
+            at_grid_edge = lo_i[k] == 0 or lo_j[k] == 0 or hi_i[k] == nx - 1 or hi_j[k] == ny - 1
             u, v = p % self._W, p // self._W
             at_image_edge = bool(
                 np.any((u < 1) | (u >= self._W - 1) | (v < 1) | (v >= self._H - 1))
             )
-            truncated = bool(np.any(grown & outside)) or _touches_border(mask) or at_image_edge
+            off_view = bool(np.any(grown & ~self.in_view[i0:i1, j0:j1]))
+            truncated = off_view or bool(at_grid_edge) or at_image_edge
             result.append(
                 measure_object(
                     pts_all[p],
@@ -254,10 +274,6 @@ def _inside_polygon(
     pts = np.stack([X.ravel(), Y.ravel()], axis=1)
     d = np.array([cv2.pointPolygonTest(contour, (float(x), float(y)), True) for x, y in pts])
     return (d > margin_m).reshape(X.shape)
-
-
-def _touches_border(mask: NDArray[np.uint8]) -> bool:
-    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
 
 
 def _pixel_jacobian(rays: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -284,14 +300,6 @@ def object_mask(height_m: NDArray[np.float64], config: PipelineConfig) -> NDArra
     keep[np.unique(lab[strong])] = True
     keep[0] = False
     mask = keep[lab].astype(np.uint8)
-    # cells without any point (the shadow a tall part casts, seen from the camera, or a
-    # cell no pixel ray hit) do not cut an object: they join it where a closing of the
-    # mask reaches them; cells that saw the belt stay free
-    unknown = np.isnan(height_m)
-    if config.bridge_cells > 1 and unknown.any():
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.bridge_cells,) * 2)
-        closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
-        mask = np.where(unknown & (closed > 0), 1, mask).astype(np.uint8)
     if config.majority:
         votes = cv2.boxFilter(
             mask, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
@@ -317,13 +325,18 @@ def label_objects(
     min_area_m2: float,
     cell_m: float,
     seen: NDArray[np.bool_] | None = None,
+    join: tuple[NDArray[np.int64], NDArray[np.float32], float, int] | None = None,
 ) -> tuple[NDArray[np.int32], int]:
     """Stage 4: 8-connected components of at least ``min_area_m2``; labels 1..n.
 
-    With ``seen`` (cells that got points), only those count toward the area, so cells
-    bridged in without any point do not make a speck an object.
+    ``join`` = (cell_of_pixel, depth_m, step_m, min_pairs) first joins parts that touch
+    in the image (:func:`join_touching_in_image`). With ``seen`` (cells that got
+    points), only those count toward the area.
     """
     n, lab = cv2.connectedComponents(mask, connectivity=8)
+    if join is not None:
+        lab, m = join_touching_in_image(np.asarray(lab, dtype=np.int32), n - 1, *join)
+        n = m + 1
     weights = None if seen is None else seen.ravel().astype(np.float64)
     area = np.bincount(lab.ravel(), weights=weights, minlength=n)
     min_cells = int(np.ceil(min_area_m2 / (cell_m * cell_m)))
@@ -334,6 +347,56 @@ def label_objects(
             k += 1
             keep[i] = k
     return keep[lab], k
+
+
+def join_touching_in_image(
+    parts: NDArray[np.int32],
+    n: int,
+    cell_of_pixel: NDArray[np.int64],
+    depth_m: NDArray[np.float32],
+    step_m: float,
+    min_pairs: int,
+) -> tuple[NDArray[np.int32], int]:
+    """Join grid parts whose pixels are 4-neighbours in the image across a small depth step.
+
+    A tall part (a U-channel's wall, an angle's upright leg) hides the belt behind it,
+    so on the grid it is cut off from the low part it stands on by the empty cells of
+    its shadow; in the image the two touch, pixel next to pixel, with a depth step of
+    their height difference: the 3-D connection the grid does not show. Parts touching
+    along at least ``min_pairs`` pixel pairs with a step below ``step_m`` become one.
+    Returns labels 1..n' (0 = no object).
+    """
+    if n < 2:
+        return parts, n
+    cop = cell_of_pixel.ravel()
+    lab_pix = np.where(cop >= 0, parts.ravel()[np.maximum(cop, 0)], 0).reshape(depth_m.shape)
+    found = []
+    for a, b, da, db in (
+        (lab_pix[:, :-1], lab_pix[:, 1:], depth_m[:, :-1], depth_m[:, 1:]),
+        (lab_pix[:-1], lab_pix[1:], depth_m[:-1], depth_m[1:]),
+    ):
+        m = (a > 0) & (b > 0) & (a != b) & (np.abs(da - db) < step_m)
+        found.append(np.stack([np.minimum(a[m], b[m]), np.maximum(a[m], b[m])], axis=1))
+    both = np.concatenate(found)
+    if both.size == 0:
+        return parts, n
+    uniq, counts = np.unique(both, axis=0, return_counts=True)
+    parent = list(range(n + 1))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for (a_, b_), c in zip(uniq.tolist(), counts.tolist(), strict=True):
+        if c >= min_pairs:
+            ra, rb = root(a_), root(b_)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([root(i) for i in range(n + 1)])
+    _, new = np.unique(roots, return_inverse=True)  # root 0 (no object) stays 0
+    return new[parts].astype(np.int32), int(new.max())
 
 
 def split_on_steps(
@@ -353,24 +416,32 @@ def split_on_steps(
     out = np.zeros_like(labels)
     k = 0
     for lab in range(1, n + 1):
-        comp = labels == lab
-        big = comp.sum() * c * c >= 2 * config.plateau_min_area_m2
-        pieces = _plateaus(comp, h, config) if big else []
+        ii, jj = np.nonzero(labels == lab)
+        if ii.size == 0:
+            continue
+        i0, i1, j0, j1 = ii.min(), ii.max() + 1, jj.min(), jj.max() + 1
+        comp_full = np.zeros_like(labels, dtype=bool)
+        comp_full[ii, jj] = True
+        big = ii.size * c * c >= 2 * config.plateau_min_area_m2
+        pieces = _plateaus(comp_full[i0:i1, j0:j1], h[i0:i1, j0:j1], config) if big else []
         if len(pieces) < 2:
             k += 1
-            out[comp] = k
+            out[ii, jj] = k
             continue
-        levels = np.array([float(np.median(h[p])) for p in pieces])
+        comp = comp_full[i0:i1, j0:j1]
+        hc = h[i0:i1, j0:j1]
+        levels = np.array([float(np.median(hc[p])) for p in pieces])
         dists = np.stack(
             [cv2.distanceTransform((~p).astype(np.uint8), cv2.DIST_L2, 3) for p in pieces]
         )
-        err = np.abs(h[None] - levels[:, None, None])
+        err = np.abs(hc[None] - levels[:, None, None])
         score = np.where(dists <= 3.0, err, np.inf)
         choice = np.where(
             np.isfinite(score.min(axis=0)), score.argmin(axis=0), dists.argmin(axis=0)
         )
+        view = out[i0:i1, j0:j1]
         for j in range(len(pieces)):
-            out[comp & (choice == j)] = k + 1 + j
+            view[comp & (choice == j)] = k + 1 + j
         k += len(pieces)
     return out, k
 

@@ -28,7 +28,13 @@ sys.path.insert(0, str(Path(__file__).parent))
 import numpy as np
 from sim_speed import scene
 
-from app.pipeline import HeightGrid, Pipeline, label_objects, object_mask, split_on_steps
+from app.pipeline import (
+    HeightGrid,
+    Pipeline,
+    label_objects,
+    object_mask,
+    split_on_steps,
+)
 from calib.calibration import calibrate
 from hw.frame import Frame
 from hw.sim.backend import EPOCH_NS
@@ -86,7 +92,8 @@ def stages(pipe: Pipeline, frames: list[Frame], repeat: int) -> dict[str, np.nda
             t1 = time.perf_counter()
             m = object_mask(g.height_m, cfg)
             t2 = time.perf_counter()
-            lab, n = label_objects(m, cfg.min_area_m2, cfg.cell_m, g.count > 0)
+            join = (pipe._cell_of_pixel, f.depth_m, cfg.join_step_m, cfg.join_min_pairs)
+            lab, n = label_objects(m, cfg.min_area_m2, cfg.cell_m, g.count > 0, join)
             lab, n = split_on_steps(lab, n, g.height_m, cfg)
             t3 = time.perf_counter()
             pipe.measure(g, lab, n)
