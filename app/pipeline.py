@@ -55,7 +55,7 @@ class PipelineConfig:
     #: the belt polygon shrunk by this much (mixed pixels at the rails)
     belt_margin_m: float = 0.005
     #: touching objects: split at height steps larger than this between plateaus ...
-    step_m: float = 0.012
+    step_m: float = 0.008
     #: ... of at least this width, area and height, and flat within plateau_flat_m (std)
     plateau_min_width_m: float = 0.04
     plateau_min_area_m2: float = 0.004
