@@ -115,3 +115,35 @@ def label6(full, labels):
                             queue[tail, 2] = c
                             tail += 1
     return n
+
+
+@njit(cache=True)
+def touch_counts(parts, cell_of_pixel, depth, step, counts):
+    """counts[a, b] += 1 for every pair of 4-neighbour pixels of parts a != b (cells'
+    labels in ``parts``, flat cell index per pixel in ``cell_of_pixel``) whose depths
+    differ by less than ``step``."""
+    H, W = depth.shape
+    flat = parts.ravel()
+    for v in range(H):
+        for u in range(W):
+            c = cell_of_pixel[v, u]
+            if c < 0:
+                continue
+            a = flat[c]
+            if a == 0:
+                continue
+            for q in range(2):
+                vv = v + q
+                uu = u + 1 - q
+                if vv >= H or uu >= W:
+                    continue
+                c2 = cell_of_pixel[vv, uu]
+                if c2 < 0:
+                    continue
+                b = flat[c2]
+                if b == 0 or b == a or not abs(depth[v, u] - depth[vv, uu]) < step:
+                    continue
+                if a < b:
+                    counts[a, b] += 1
+                else:
+                    counts[b, a] += 1

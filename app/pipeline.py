@@ -368,19 +368,10 @@ def join_touching_in_image(
     """
     if n < 2:
         return parts, n
-    cop = cell_of_pixel.ravel()
-    lab_pix = np.where(cop >= 0, parts.ravel()[np.maximum(cop, 0)], 0).reshape(depth_m.shape)
-    found = []
-    for a, b, da, db in (
-        (lab_pix[:, :-1], lab_pix[:, 1:], depth_m[:, :-1], depth_m[:, 1:]),
-        (lab_pix[:-1], lab_pix[1:], depth_m[:-1], depth_m[1:]),
-    ):
-        m = (a > 0) & (b > 0) & (a != b) & (np.abs(da - db) < step_m)
-        found.append(np.stack([np.minimum(a[m], b[m]), np.maximum(a[m], b[m])], axis=1))
-    both = np.concatenate(found)
-    if both.size == 0:
+    counts = np.zeros((n + 1, n + 1), dtype=np.int32)
+    _grid.touch_counts(np.ascontiguousarray(parts), cell_of_pixel, depth_m, step_m, counts)
+    if not counts.any():
         return parts, n
-    uniq, counts = np.unique(both, axis=0, return_counts=True)
     parent = list(range(n + 1))
 
     def root(i: int) -> int:
@@ -389,11 +380,10 @@ def join_touching_in_image(
             i = parent[i]
         return i
 
-    for (a_, b_), c in zip(uniq.tolist(), counts.tolist(), strict=True):
-        if c >= min_pairs:
-            ra, rb = root(a_), root(b_)
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
+    for a_, b_ in np.argwhere(counts >= min_pairs).tolist():
+        ra, rb = root(a_), root(b_)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
     roots = np.array([root(i) for i in range(n + 1)])
     _, new = np.unique(roots, return_inverse=True)  # root 0 (no object) stays 0
     return new[parts].astype(np.int32), int(new.max())
