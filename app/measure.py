@@ -19,6 +19,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from app import _measure
+
 #: share of points trimmed at each end when taking extents along an axis
 EXTENT_QUANTILE = 0.002
 
@@ -62,17 +64,16 @@ def top_face(h: NDArray[np.float64]) -> tuple[float, float, NDArray[np.bool_]]:
     """Height (m), noise (m) and members of the top face among point heights ``h``.
 
     The upper half of the points (above half the 99th percentile) gives a first
-    level; points within 3 robust sigmas (at least 3 mm) of it are the top face.
+    level; points within 3 robust sigmas (at least 3 mm) of it are the top face, and
+    their median the level (quantiles from fine histograms, numba).
     """
-    h99 = float(np.quantile(h, 0.99))
-    upper = h[h >= 0.5 * h99]
-    level = float(np.median(upper)) if upper.size else h99
-    near = np.abs(h - level) < 0.010
-    sigma = 1.4826 * float(np.median(np.abs(h[near] - level))) if near.any() else 0.003
-    top = np.abs(h - level) < max(3.0 * sigma, 0.003)
-    if top.sum() >= 3:
-        level = float(np.median(h[top]))
-    return level, sigma, top
+    if h.size == 0:
+        raise ValueError("top_face needs at least one point")
+    hh = np.ascontiguousarray(h, dtype=np.float64)
+    level, sigma, band = _measure.top_face_level(hh)
+    first = level
+    top = np.abs(hh - first) < band
+    return float(level), float(sigma), top
 
 
 def yaw_of(angle_rad: float) -> float:
@@ -196,9 +197,6 @@ def measure_object(
 
 def _boundary(uv: NDArray[np.int64]) -> NDArray[np.bool_]:
     """Which of a set of pixels (N, 2) as (u, v) lie on its outline (4-neighbourhood)."""
-    u0, v0 = uv.min(axis=0)
-    w, h = uv.max(axis=0) - (u0, v0) + 1
-    mask = np.zeros((h + 2, w + 2), np.uint8)
-    mask[uv[:, 1] - v0 + 1, uv[:, 0] - u0 + 1] = 1
-    inner = cv2.erode(mask, np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8))
-    return np.asarray(inner[uv[:, 1] - v0 + 1, uv[:, 0] - u0 + 1] == 0)
+    return np.asarray(
+        _measure.outline(np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]))
+    )
