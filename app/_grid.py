@@ -147,3 +147,28 @@ def touch_counts(parts, cell_of_pixel, depth, step, counts):
                     counts[a, b] += 1
                 else:
                     counts[b, a] += 1
+
+
+@njit(cache=True)
+def bucket_pixels(cell_of_pixel, labels_flat, n):
+    """Flat pixel indices grouped by the label (1..n) of their cell, and the bounds:
+    the pixels of label k are ``pix[bounds[k - 1]:bounds[k]]`` (counting sort)."""
+    cop = cell_of_pixel.ravel()
+    counts = np.zeros(n + 1, dtype=np.int64)
+    for p in range(cop.shape[0]):
+        c = cop[p]
+        if c >= 0:
+            counts[labels_flat[c]] += 1
+    bounds = np.zeros(n + 1, dtype=np.int64)
+    for k in range(1, n + 1):
+        bounds[k] = bounds[k - 1] + counts[k]
+    pix = np.empty(bounds[n], dtype=np.int64)
+    fill = bounds.copy()
+    for p in range(cop.shape[0]):
+        c = cop[p]
+        if c >= 0:
+            k = labels_flat[c]
+            if k > 0:
+                pix[fill[k - 1]] = p
+                fill[k - 1] += 1
+    return pix, bounds

@@ -210,14 +210,7 @@ class Pipeline:
         self, grid: HeightGrid, labels: NDArray[np.int32], n: int
     ) -> list[ObjectMeasurement]:
         """Stage 5 for every labelled object."""
-        cop = self._cell_of_pixel.ravel()
-        used = np.flatnonzero(cop >= 0)
-        lab = labels.ravel()[cop[used]]
-        sel = lab > 0
-        pix, lab = used[sel], lab[sel]
-        order = np.argsort(lab, kind="stable")
-        pix, lab = pix[order], lab[order]
-        bounds = np.searchsorted(lab, np.arange(1, n + 2))
+        pix, bounds = _grid.bucket_pixels(self._cell_of_pixel, labels.ravel(), n)
         pts_all = self._points.reshape(-1, 3)
         coef_all = self.area_coef.ravel()
         # a bounding box per label (one pass), then work on the crops
