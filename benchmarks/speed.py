@@ -23,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # Open3D too runs on one thread
 sys.path.insert(0, str(Path(__file__).parent))
 
 import numpy as np
@@ -142,6 +143,92 @@ def main() -> None:
         import open3d  # noqa: F401
     except ImportError:
         print("\nOpen3D pipeline: not run (open3d is not installed; it is optional)")
+        return
+    print(
+        "\nSame frames, ours against Open3D's usual pipeline (crop to the belt, "
+        "voxel_down_sample 5 mm, segment_plane, cluster_dbscan, oriented bounding box); "
+        "box dimension error = mean |error| over the boxes in view, single frames"
+    )
+    print(
+        "| objects | ours median ms | Open3D median ms | ratio | ours box error L/W/H mm "
+        "| Open3D box error L/W/H mm |"
+    )
+    print("|---|---|---|---|---|---|")
+    for n in (1, 5, 10):
+        cell = scene(n)
+        frames = frames_of(cell, 1, max(5, args.frames // 3))
+        ours_ms = timed(pipe.process, frames, 1)
+        o3d_ms = timed(lambda f: open3d_pipeline(f, cal), frames, 1)
+        e_ours = box_errors(
+            cell,
+            [
+                [(o.centre_m, (o.length_m, o.width_m, o.height_m)) for o in pipe.process(f).objects]
+                for f in frames
+            ],
+            frames,
+        )
+        e_o3d = box_errors(cell, [open3d_pipeline(f, cal) for f in frames], frames)
+        fmt = lambda e: " / ".join(f"{v:.1f}" for v in e)  # noqa: E731
+        print(
+            f"| {n} | {np.median(ours_ms):.1f} | {np.median(o3d_ms):.0f} | "
+            f"{np.median(o3d_ms) / np.median(ours_ms):.1f}x | {fmt(e_ours)} | {fmt(e_o3d)} |"
+        )
+
+
+def open3d_pipeline(
+    frame: Frame, cal: object
+) -> list[tuple[tuple[float, float], tuple[float, float, float]]]:
+    """Open3D's usual steps; returns (centre xy, (L, W, H)) per cluster in the belt frame."""
+    import open3d as o3d
+
+    from calib.calibration import BeltCalibration
+    from hw.intrinsics import depth_to_points
+
+    assert isinstance(cal, BeltCalibration)
+    p = depth_to_points(frame.depth_m, cal.camera.normalized_rays())
+    p = cal.to_belt(p[np.isfinite(p[..., 2])])
+    lo, hi = cal.belt_polygon_m.min(axis=0), cal.belt_polygon_m.max(axis=0)
+    keep = (p[:, 0] > lo[0]) & (p[:, 0] < hi[0]) & (p[:, 1] > lo[1]) & (p[:, 1] < hi[1])
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p[keep]))
+    pcd = pcd.voxel_down_sample(0.005)
+    _, inliers = pcd.segment_plane(distance_threshold=0.005, ransac_n=3, num_iterations=200)
+    objs = pcd.select_by_index(inliers, invert=True)
+    labels = np.asarray(objs.cluster_dbscan(eps=0.012, min_points=10))
+    pts = np.asarray(objs.points)
+    out = []
+    for k in range(labels.max() + 1 if labels.size else 0):
+        c = pts[labels == k]
+        if len(c) < 50:
+            continue
+        obb = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c)).get_oriented_bounding_box()
+        # the extent closest to the vertical axis is the height
+        R = np.asarray(obb.R)
+        k_up = int(np.argmax(np.abs(R[2])))
+        e = np.asarray(obb.extent)
+        h = float(e[k_up])
+        lw = sorted((float(v) for i, v in enumerate(e) if i != k_up), reverse=True)
+        out.append(((float(obb.center[0]), float(obb.center[1])), (lw[0], lw[1], h)))
+    return out
+
+
+def box_errors(
+    cell: SimCell,
+    found: list[list[tuple[tuple[float, float], tuple[float, float, float]]]],
+    frames: list[Frame],
+) -> tuple[float, float, float]:
+    """Mean |error| (mm) of L, W, H of the boxes, matching by the nearest centre (< 50 mm)."""
+    errs = []
+    for f, objs in zip(frames, found, strict=True):
+        t = f.counter / cell.scenario.fps
+        for o, x in cell.objects_at(t):
+            if o.kind != "box":
+                continue
+            near = [(np.hypot(c[0] - x, c[1] - o.y_m), d) for c, d in objs]
+            if near and min(near)[0] < 0.05:
+                d = min(near)[1]
+                errs.append([abs(d[i] - o.size_m[i]) * 1000 for i in range(3)])
+    a = np.asarray(errs).reshape(-1, 3)
+    return tuple(float(v) for v in a.mean(axis=0)) if len(a) else (float("nan"),) * 3
 
 
 if __name__ == "__main__":
