@@ -80,3 +80,13 @@ def test_unknown_camera_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", "--camera", "gige://x", "--duration", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown scheme 'gige'" in err[0]
+
+
+def test_run_reports_finalised_objects_live(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO)
+    scenario = Path(__file__).parent / "data" / "e2e.toml"
+    stats = run(RunConfig(camera_uri=f"sim://{scenario}?seed=4", calibration_frames=20))
+    kinds = sorted(r.kind for r in stats.results)
+    assert kinds == ["box", "box", "object"]
+    for r in stats.results:
+        assert f"object {r.track_id}: {r.kind} " in caplog.text
