@@ -24,6 +24,7 @@ Steps (the conveyor paper, with the changes noted):
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import cv2
@@ -36,6 +37,8 @@ from app.voxels import VoxelConfig, voxel_objects
 from calib.calibration import BeltCalibration
 from hw.errors import ConfigError
 from hw.frame import Frame
+
+log = logging.getLogger("tofcell.pipeline")
 
 
 @dataclass(frozen=True)
@@ -133,6 +136,8 @@ class Pipeline:
         self._cell_of_pixel = np.empty((H, W), dtype=np.int64)
         self._points = np.zeros((H, W, 3))
         self._H, self._W = H, W
+        #: objects that could not be measured (degenerate shapes), since construction
+        self.measure_errors = 0
 
     def _cells_in_view(self, XC: NDArray[np.float64], YC: NDArray[np.float64]) -> NDArray[np.bool_]:
         """Cells whose belt-level centre the camera sees (inside the image, 2 px in)."""
@@ -244,8 +249,10 @@ class Pipeline:
             )
             off_view = bool(np.any(grown & ~self.in_view[i0:i1, j0:j1]))
             truncated = off_view or bool(at_grid_edge) or at_image_edge
-            result.append(
-                measure_object(
+            if cells.size < 3:
+                continue
+            try:
+                m = measure_object(
                     pts_all[p],
                     coef_all[p],
                     self.camera_height_m,
@@ -255,7 +262,11 @@ class Pipeline:
                     truncated,
                     np.stack([u, v], axis=1),
                 )
-            )
+            except Exception:
+                self.measure_errors += 1
+                log.debug("object %d of a frame could not be measured", k, exc_info=True)
+                continue
+            result.append(m)
         return result
 
 
