@@ -33,7 +33,12 @@ class Score:
         return sum(all(o["id"] in matched for o in g) for g in pairs), len(pairs)
 
     def box_errors_mm(self) -> dict[str, np.ndarray]:
-        """Signed errors (result - truth) of boxes that were measured whole."""
+        """Signed errors (result - truth) of boxes that were measured whole, leaving out
+        touching pairs reported as one object (their error is the merge, counted apart)."""
+        in_group: dict[int, int] = {}
+        for _, t in self.matched:
+            if t.get("group", -1) >= 0:
+                in_group[t["group"]] = in_group.get(t["group"], 0) + 1
         rows = [
             (
                 r["length_mm"] - 1000 * t["size_m"][0],
@@ -41,7 +46,7 @@ class Score:
                 r["height_mm"] - 1000 * t["size_m"][2],
             )
             for r, t in self.matched
-            if t["is_box"] and not r["truncated"]
+            if t["is_box"] and not r["truncated"] and in_group.get(t.get("group", -1), 2) == 2
         ]
         a = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
         return {"length": a[:, 0], "width": a[:, 1], "height": a[:, 2]}
