@@ -21,8 +21,6 @@ import numpy as np
 from app.pipeline import Pipeline
 from app.tracking import Tracker
 from calib.calibration import calibrate
-from hw.frame import Frame
-from hw.sim.backend import EPOCH_NS
 from hw.sim.cell import SimCell
 from hw.sim.scenario import Scenario, load_scenario
 from hw.sim.score import Score, score
@@ -46,10 +44,7 @@ def run(s: Scenario, seed: int, duration_s: float) -> tuple[Score, tuple[int, in
     cell = SimCell(s, seed)
     n = round(duration_s * s.fps)
 
-    def frame(i: int) -> Frame:
-        d, a = cell.render(i)
-        ns = round(i * 1e9 / s.fps)
-        return Frame(d, a, ns, EPOCH_NS + ns, i, cell.intrinsics)
+    frame = cell.frame
 
     cal = calibrate([frame(i) for i in range(20)])
     pipe, tracker = Pipeline(cal), Tracker()

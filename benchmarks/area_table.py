@@ -19,7 +19,6 @@ import numpy as np
 from app.pipeline import Pipeline
 from calib.calibration import calibrate
 from hw.frame import Frame
-from hw.sim.backend import EPOCH_NS
 from hw.sim.cell import SimCell
 from hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
 
@@ -29,12 +28,7 @@ YAWS = (0.0, 30.0, 60.0)
 
 def frames(s: Scenario, seed: int, start: int, n: int) -> list[Frame]:
     cell = SimCell(s, seed)
-    out = []
-    for i in range(start, start + n):
-        d, a = cell.render(i)
-        ns = round(i * 1e9 / s.fps)
-        out.append(Frame(d, a, ns, EPOCH_NS + ns, i, cell.intrinsics))
-    return out
+    return [cell.frame(i) for i in range(start, start + n)]
 
 
 def areas(base: Scenario, speed: float, yaw: float, seed: int) -> np.ndarray:

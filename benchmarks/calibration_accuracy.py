@@ -20,8 +20,6 @@ import time
 import numpy as np
 
 from calib.calibration import calibrate
-from hw.frame import Frame
-from hw.sim.backend import EPOCH_NS
 from hw.sim.cell import SimCell
 from hw.sim.scenario import load_scenario
 
@@ -56,11 +54,7 @@ def main() -> None:
         rows = []
         for seed in range(1, args.seeds + 1):
             cell = SimCell(s, seed)
-            frames = []
-            for i in range(args.frames):
-                d, a = cell.render(i)
-                ns = round(i * 1e9 / s.fps)
-                frames.append(Frame(d, a, ns, EPOCH_NS + ns, i, cell.intrinsics))
+            frames = [cell.frame(i) for i in range(args.frames)]
             t = time.perf_counter()
             cal = calibrate(frames)
             dt = time.perf_counter() - t

@@ -38,17 +38,11 @@ from app.pipeline import (
 )
 from calib.calibration import calibrate
 from hw.frame import Frame
-from hw.sim.backend import EPOCH_NS
 from hw.sim.cell import SimCell
 
 
 def frames_of(cell: SimCell, start: int, n: int) -> list[Frame]:
-    out = []
-    for i in range(start, start + n):
-        d, a = cell.render(i)
-        ns = round(i * 1e9 / cell.scenario.fps)
-        out.append(Frame(d, a, ns, EPOCH_NS + ns, i, cell.intrinsics))
-    return out
+    return [cell.frame(i) for i in range(start, start + n)]
 
 
 def numpy_height_grid(pipe: Pipeline, frame: Frame) -> HeightGrid:

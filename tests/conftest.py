@@ -9,7 +9,6 @@ import pytest
 
 from app.cli import main
 from hw.frame import Frame
-from hw.sim.backend import EPOCH_NS
 from hw.sim.cell import SimCell
 from hw.sim.scenario import Scenario, load_scenario
 
@@ -30,12 +29,7 @@ def empty_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def render_frames(scenario: Scenario, seed: int, n: int, start: int = 0) -> list[Frame]:
     """Frames ``start .. start + n - 1`` of a scenario, as the sim backend stamps them."""
     cell = SimCell(scenario, seed)
-    out = []
-    for i in range(start, start + n):
-        depth, amp = cell.render(i)
-        ns = round(i * 1e9 / scenario.fps)
-        out.append(Frame(depth, amp, ns, EPOCH_NS + ns, i, cell.intrinsics))
-    return out
+    return [cell.frame(i) for i in range(start, start + n)]
 
 
 def quiet(s: Scenario) -> Scenario:

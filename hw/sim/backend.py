@@ -20,9 +20,6 @@ from hw.frame import Frame
 from hw.sim.cell import SimCell
 from hw.sim.scenario import Scenario, load_scenario
 
-#: host clock of simulated frames starts at 2026-01-01T00:00:00Z
-EPOCH_NS = 1_767_225_600_000_000_000
-
 
 class SimCamera(Camera):
     """A camera whose frames are rendered by :class:`SimCell`."""
@@ -77,10 +74,8 @@ class SimCamera(Camera):
             delay = self._t0 + i / self.scenario.fps - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-        depth, amp = self.cell.render(i)
         self._index = i + 1
-        device_ns = round(i * 1e9 / self.scenario.fps)
-        return Frame(depth, amp, device_ns, EPOCH_NS + device_ns, i, self.cell.intrinsics)
+        return self.cell.frame(i)
 
     def ground_truth(self) -> dict[str, Any]:
         """JSON-ready ground truth of the whole run (see :meth:`SimCell.ground_truth`)."""

@@ -7,11 +7,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hw.frame import Frame
 from hw.intrinsics import Intrinsics
 from hw.sim import _render
 from hw.sim.scenario import PlacedObject, Scenario, generate_objects
 from hw.sim.shapes import BOX
 
+#: host clock of simulated frames starts at 2026-01-01T00:00:00Z
+EPOCH_NS = 1_767_225_600_000_000_000
 _EDGE_SAMPLES = 12
 _CUBE = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
 
@@ -175,6 +178,13 @@ class SimCell:
             if st.spawn_x_m <= x <= st.exit_x_m:
                 out.append((o, x))
         return out
+
+    def frame(self, index: int) -> Frame:
+        """Frame ``index`` as the ``sim://`` camera delivers it: synthetic, deterministic
+        stamps ``device_ns = index * 1e9 / fps``, ``host_ns = EPOCH_NS + device_ns``."""
+        depth, amp = self.render(index)
+        device_ns = round(index * 1e9 / self.scenario.fps)
+        return Frame(depth, amp, device_ns, EPOCH_NS + device_ns, index, self.intrinsics)
 
     def render(self, index: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """Depth (z, m, float32, NaN invalid) and amplitude (counts, float32) of frame ``index``."""
