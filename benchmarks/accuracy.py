@@ -88,6 +88,7 @@ def main() -> None:
         for factor in (1, 2):
             s = scaled(load_scenario(name), factor)
             sc_all = Score()
+            errs: list[dict[str, np.ndarray]] = []
             pairs = np.zeros(4, dtype=int)
             for seed in range(1, args.seeds + 1):
                 sc, p = run(s, seed, args.duration)
@@ -95,7 +96,8 @@ def main() -> None:
                 sc_all.matched += sc.matched
                 sc_all.missed += sc.missed
                 sc_all.phantoms += sc.phantoms
-            e = sc_all.box_errors_mm()
+                errs.append(sc.box_errors_mm())  # per run: pair groups are per run
+            e = {k: np.concatenate([x[k] for x in errs]) for k in ("length", "width", "height")}
             bias = " / ".join(
                 f"{np.mean(e[k]):+.2f}" if e[k].size else "-" for k in ("length", "width", "height")
             )
