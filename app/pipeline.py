@@ -25,6 +25,7 @@ Steps (the conveyor paper, with the changes noted):
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -64,6 +65,9 @@ class PipelineConfig:
     plateau_min_area_m2: float = 0.004
     plateau_min_height_m: float = 0.02
     plateau_flat_m: float = 0.004
+    #: equal-height touching boxes: split where the reflectance of one plateau falls
+    #: into two rectangles differing by this ratio (see split_on_seam)
+    seam_contrast: float = 1.3
     #: "grid2d": the conveyor paper's height grid (boxes, tools); "voxel3d": Teizer's
     #: 3-D occupancy grid (irregular objects, obstacles), see app.voxels
     mode: str = "grid2d"
@@ -205,11 +209,38 @@ class Pipeline:
             grid.count > 0,
             (self._cell_of_pixel, frame.depth_m, cfg.join_step_m, cfg.join_min_pairs),
         )
-        labels, n = split_on_steps(labels, n, grid.height_m, self.config)
+        labels, n = split_on_steps(
+            labels, n, grid.height_m, cfg, self._reflectance(frame, labels, n)
+        )
         if n == 0:
             return out
         out.objects = self.measure(grid, labels, n)
         return out
+
+    def _reflectance(
+        self, frame: Frame, labels: NDArray[np.int32], n: int
+    ) -> Callable[[int], NDArray[np.float64]] | None:
+        """Per label, the grid of the mean of amplitude x depth^2 over its pixels (the
+        reflectivity up to the illumination falloff), computed only when asked."""
+        if frame.amplitude is None or n == 0:
+            return None
+        amp = frame.amplitude
+        pix, bounds = _grid.bucket_pixels(self._cell_of_pixel, labels.ravel(), n)
+        cop = self._cell_of_pixel.ravel()
+        size = self.nx * self.ny
+
+        def grid_of(lab: int) -> NDArray[np.float64]:
+            p = pix[bounds[lab - 1] : bounds[lab]]
+            a = amp.ravel()[p].astype(np.float64)
+            d = frame.depth_m.ravel()[p].astype(np.float64)
+            ok = np.isfinite(a)
+            cells = cop[p][ok]
+            s = np.bincount(cells, weights=a[ok] * d[ok] ** 2, minlength=size)
+            k = np.bincount(cells, minlength=size)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return np.where(k > 0, s / k, np.nan).reshape(self.nx, self.ny)
+
+        return grid_of
 
     def measure(
         self, grid: HeightGrid, labels: NDArray[np.int32], n: int
@@ -394,7 +425,11 @@ def join_touching_in_image(
 
 
 def split_on_steps(
-    labels: NDArray[np.int32], n: int, height_m: NDArray[np.float64], config: PipelineConfig
+    labels: NDArray[np.int32],
+    n: int,
+    height_m: NDArray[np.float64],
+    config: PipelineConfig,
+    reflectance: Callable[[int], NDArray[np.float64]] | None = None,
 ) -> tuple[NDArray[np.int32], int]:
     """Cut components that hold several plateaus apart at the height steps between them.
 
@@ -403,7 +438,9 @@ def split_on_steps(
     is wide, large, high and flat enough (see :class:`PipelineConfig`). With two or
     more plateaus, every cell of the component goes to the plateau whose level is
     nearest its own height among the plateaus within 3 cells, else to the nearest
-    plateau. Returns new labels 1..n'.
+    plateau. A component with one plateau large enough for two boxes is cut where
+    the amplitude shows a seam (:func:`split_on_seam`), given ``reflectance(label)``,
+    the grid of mean reflectance of that label's pixels. Returns new labels 1..n'.
     """
     c = config.cell_m
     h = np.nan_to_num(height_m, nan=0.0)
@@ -418,6 +455,15 @@ def split_on_steps(
         comp_full[ii, jj] = True
         big = ii.size * c * c >= 2 * config.plateau_min_area_m2
         pieces = _plateaus(comp_full[i0:i1, j0:j1], h[i0:i1, j0:j1], config) if big else []
+        by_seam = False
+        if (
+            len(pieces) == 1
+            and reflectance is not None
+            and pieces[0].sum() * c * c >= 2 * config.plateau_min_area_m2
+        ):
+            halves = split_on_seam(pieces[0], reflectance(lab)[i0:i1, j0:j1], config)
+            if halves:
+                pieces, by_seam = halves, True
         if len(pieces) < 2:
             k += 1
             out[ii, jj] = k
@@ -429,7 +475,7 @@ def split_on_steps(
             [cv2.distanceTransform((~p).astype(np.uint8), cv2.DIST_L2, 3) for p in pieces]
         )
         err = np.abs(hc[None] - levels[:, None, None])
-        score = np.where(dists <= 3.0, err, np.inf)
+        score = np.where(dists <= 3.0, err, np.inf) if not by_seam else np.full(err.shape, np.inf)
         choice = np.where(
             np.isfinite(score.min(axis=0)), score.argmin(axis=0), dists.argmin(axis=0)
         )
@@ -438,6 +484,52 @@ def split_on_steps(
             view[comp & (choice == j)] = k + 1 + j
         k += len(pieces)
     return out, k
+
+
+def split_on_seam(
+    plateau: NDArray[np.bool_], reflectance: NDArray[np.float64], config: PipelineConfig
+) -> list[NDArray[np.bool_]]:
+    """Two boxes of one height side by side, told apart by the amplitude.
+
+    The plateau's cells are split at the reflectance threshold that best separates
+    two classes (Otsu); it is a seam when the classes differ by ``seam_contrast``
+    (ratio of medians) and each is one connected, rectangular (fill >= 0.85), wide
+    and large enough piece. Returns the two pieces, or [] where the sensor shows no
+    seam (boxes of about the same reflectivity are not told apart).
+    """
+    ok = plateau & np.isfinite(reflectance)
+    vals = np.sort(reflectance[ok])
+    if vals.size < 20:
+        return []
+    best, thr = -1.0, 0.0
+    for q in np.linspace(0.1, 0.9, 33):
+        t = float(np.quantile(vals, q))
+        lo, hi = vals[vals <= t], vals[vals > t]
+        if lo.size == 0 or hi.size == 0:
+            continue
+        score = lo.size * hi.size * (hi.mean() - lo.mean()) ** 2
+        if score > best:
+            best, thr = score, t
+    lo_m = ok & (reflectance <= thr)
+    hi_m = ok & (reflectance > thr)
+    if np.median(reflectance[hi_m]) < config.seam_contrast * np.median(reflectance[lo_m]):
+        return []
+    out = []
+    c = config.cell_m
+    for g in (lo_m, hi_m):
+        m, lab, stats, _ = cv2.connectedComponentsWithStats(g.astype(np.uint8), connectivity=4)
+        if m < 2:
+            return []
+        big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        piece = lab == big
+        area = int(stats[big, cv2.CC_STAT_AREA])
+        if area < 0.9 * g.sum() or area * c * c < config.plateau_min_area_m2:
+            return []
+        (_, _), (w1, w2), _ = cv2.minAreaRect(np.argwhere(piece).astype(np.float32))
+        if min(w1, w2) * c < config.plateau_min_width_m or area < 0.85 * (w1 + 1) * (w2 + 1):
+            return []
+        out.append(piece)
+    return out
 
 
 def _plateaus(

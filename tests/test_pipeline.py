@@ -71,6 +71,35 @@ def test_touching_boxes_of_different_height_are_two(pipe: Pipeline) -> None:
     assert abs(objs[0].width_m - 0.15) < 0.006 and abs(objs[1].width_m - 0.12) < 0.006
 
 
+@pytest.mark.parametrize(("refl_a", "refl_b", "expected"), [(0.3, 0.6, 2), (0.5, 0.55, 1)])
+def test_touching_boxes_of_equal_height_split_where_the_amplitude_shows_a_seam(
+    pipe: Pipeline, refl_a: float, refl_b: float, expected: int
+) -> None:
+    f = one_frame(
+        ObjectSpec(
+            "box",
+            size_m=(0.30, 0.15, 0.12),
+            yaw_deg=10,
+            y_m=0.075,
+            reflectivity=refl_a,
+            t_enter_s=at_x(0.0),
+        ),
+        ObjectSpec(
+            "box",
+            size_m=(0.25, 0.12, 0.121),
+            yaw_deg=10,
+            y_m=-0.06,
+            reflectivity=refl_b,
+            t_enter_s=at_x(0.0),
+        ),
+    )
+    objs = sorted(pipe.process(f).objects, key=lambda o: -o.length_m)
+    assert len(objs) == expected
+    if expected == 2:
+        assert abs(objs[0].length_m - 0.30) < 0.005 and abs(objs[0].width_m - 0.15) < 0.005
+        assert abs(objs[1].length_m - 0.25) < 0.005 and abs(objs[1].width_m - 0.12) < 0.005
+
+
 def test_box_cut_by_the_field_of_view_is_truncated(pipe: Pipeline) -> None:
     f = one_frame(ObjectSpec("box", size_m=(0.30, 0.20, 0.10), t_enter_s=at_x(0.62)))
     (o,) = pipe.process(f).objects
