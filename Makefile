@@ -23,9 +23,14 @@ test: $(STAMP)
 	$(BIN)/mypy
 	$(BIN)/pytest -q
 
-## bench: the benchmarks (numbers go to docs/benchmarks.md by hand)
+## bench: every benchmark (about an hour; numbers go to docs/benchmarks.md by hand)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/sim_speed.py
+	$(BIN)/python benchmarks/calibration_accuracy.py
+	$(BIN)/python benchmarks/accuracy.py --seeds 2
+	$(BIN)/python benchmarks/area_table.py
+	$(BIN)/python benchmarks/cell_size.py
+	$(BIN)/python benchmarks/speed.py --frames 30 --repeat 3
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
