@@ -111,6 +111,7 @@ def _stream(
 ) -> None:
     region = cal.region_mask(margin_px=6)
     pipe = Pipeline(cal)
+    pipe.warm_up()
     tracker = Tracker()
     in_view = 0
     t_start = time.monotonic()

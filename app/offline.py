@@ -53,6 +53,7 @@ def replay(
 ) -> ReplaySummary:
     """Run a recording through the pipeline; write one JSON line per finalised object."""
     pipe = Pipeline(cal, pipeline_config)
+    pipe.warm_up()
     tracker = Tracker(tracker_config)
     summary = ReplaySummary()
     progress = Progress(count_frames(path, Topics()), "replay")

@@ -143,6 +143,22 @@ class Pipeline:
         #: objects that could not be measured (degenerate shapes), since construction
         self.measure_errors = 0
 
+    def warm_up(self) -> FrameObjects:
+        """Run every stage once on a synthetic frame (the empty belt with a 100 mm box
+        under the camera) so that no numba kernel compiles or loads on a live frame."""
+        cam = self.cal.camera
+        rays = cam.normalized_rays()
+        ray3 = np.concatenate([rays, np.ones((*cam.shape, 1))], axis=2)
+        denom = -(ray3 @ self.cal.plane.normal)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.where(denom > 1e-6, self.cal.plane.offset / denom, np.nan)
+        H, W = cam.shape
+        box = (slice(H // 3, 2 * H // 3), slice(W // 3, 2 * W // 3))
+        depth[box] *= (self.cal.plane.offset - 0.1) / self.cal.plane.offset
+        depth32 = depth.astype(np.float32)
+        amp = np.full(cam.shape, 500.0, np.float32)
+        return self.process(Frame(depth32, amp, 0, 0, 0, cam))
+
     def _cells_in_view(self, XC: NDArray[np.float64], YC: NDArray[np.float64]) -> NDArray[np.bool_]:
         """Cells whose belt-level centre the camera sees (inside the image, 2 px in)."""
         T_cb = np.linalg.inv(self.cal.T_belt_from_camera)

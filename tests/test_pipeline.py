@@ -40,6 +40,11 @@ def one_frame(*objects: ObjectSpec, seed: int = 3) -> Frame:
     return render_frames(scene(*objects), seed, 1)[0]
 
 
+def test_warm_up_runs_every_stage_on_a_synthetic_box(pipe: Pipeline) -> None:
+    (o,) = pipe.warm_up().objects  # the synthetic box, 100 mm high, noise-free
+    assert o.is_box and abs(o.height_m - 0.1) < 0.001
+
+
 def test_empty_belt_has_no_objects(pipe: Pipeline) -> None:
     for f in render_frames(load_scenario("empty"), 7, 3, start=20):
         found = pipe.process(f)
