@@ -517,15 +517,13 @@ def split_on_seam(
     vals = np.sort(reflectance[ok])
     if vals.size < 20:
         return []
-    best, thr = -1.0, 0.0
-    for q in np.linspace(0.1, 0.9, 33):
-        t = float(np.quantile(vals, q))
-        lo, hi = vals[vals <= t], vals[vals > t]
-        if lo.size == 0 or hi.size == 0:
-            continue
-        score = lo.size * hi.size * (hi.mean() - lo.mean()) ** 2
-        if score > best:
-            best, thr = score, t
+    # Otsu on the sorted values: the split i maximising i (n - i) (mean_hi - mean_lo)^2
+    n = vals.size
+    csum = np.cumsum(vals)
+    i = np.arange(1, n)
+    m_lo = csum[:-1] / i
+    m_hi = (csum[-1] - csum[:-1]) / (n - i)
+    thr = float(vals[int(np.argmax(i * (n - i) * (m_hi - m_lo) ** 2))])
     lo_m = ok & (reflectance <= thr)
     hi_m = ok & (reflectance > thr)
     if np.median(reflectance[hi_m]) < config.seam_contrast * np.median(reflectance[lo_m]):
