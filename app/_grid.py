@@ -20,6 +20,8 @@ def project_to_grid(
     surface,
     cell_of_pixel,
     points,
+    amplitude,
+    sum_r,
 ):
     """Depth (H, W) -> belt-frame points and a height grid, in one pass.
 
@@ -29,7 +31,8 @@ def project_to_grid(
     convex-hull test, done in belt coordinates) add their height above the surface
     model (``point.z - surface[i, j]``) to ``sum_h[i, j]`` and one to ``count``;
     ``cell_of_pixel`` gets the flat cell index (or -1) and ``points`` the point
-    (x, y, height above the surface). Returns the number of pixels used.
+    (x, y, height above the surface); ``sum_r`` accumulates the reflectance proxy
+    ``amplitude * depth**2`` (NaN amplitudes add nothing). Returns the pixels used.
     """
     H, W = depth.shape
     nx, ny = sum_h.shape
@@ -54,6 +57,9 @@ def project_to_grid(
             h = z - surface[i, j]
             sum_h[i, j] += h
             count[i, j] += 1
+            a = amplitude[v, u]
+            if a == a:
+                sum_r[i, j] += a * d * d
             cell_of_pixel[v, u] = i * ny + j
             points[v, u, 0] = x
             points[v, u, 1] = y

@@ -25,7 +25,6 @@ Steps (the conveyor paper, with the changes noted):
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -136,6 +135,8 @@ class Pipeline:
         self.area_coef = jac / np.abs(ray3 @ n) ** 3
         self.camera_height_m = float(cal.plane.offset)
         self._sum = np.zeros((self.nx, self.ny))
+        self._sum_r = np.zeros((self.nx, self.ny))
+        self._no_amplitude = np.full((H, W), np.nan, dtype=np.float32)
         self._count = np.zeros((self.nx, self.ny), dtype=np.int32)
         self._cell_of_pixel = np.empty((H, W), dtype=np.int64)
         self._points = np.zeros((H, W, 3))
@@ -174,6 +175,7 @@ class Pipeline:
     def height_grid(self, frame: Frame) -> HeightGrid:
         """Stages 1-2: belt-frame points and the height grid."""
         self._sum.fill(0.0)
+        self._sum_r.fill(0.0)
         self._count.fill(0)
         _grid.project_to_grid(
             frame.depth_m,
@@ -188,6 +190,8 @@ class Pipeline:
             self.surface,
             self._cell_of_pixel,
             self._points,
+            frame.amplitude if frame.amplitude is not None else self._no_amplitude,
+            self._sum_r,
         )
         with np.errstate(invalid="ignore", divide="ignore"):
             h = np.where(self._count > 0, self._sum / self._count, np.nan)
@@ -225,38 +229,19 @@ class Pipeline:
             grid.count > 0,
             (self._cell_of_pixel, frame.depth_m, cfg.join_step_m, cfg.join_min_pairs),
         )
-        labels, n = split_on_steps(
-            labels, n, grid.height_m, cfg, self._reflectance(frame, labels, n)
-        )
+        labels, n = split_on_steps(labels, n, grid.height_m, cfg, self.reflectance_grid(frame))
         if n == 0:
             return out
         out.objects = self.measure(grid, labels, n)
         return out
 
-    def _reflectance(
-        self, frame: Frame, labels: NDArray[np.int32], n: int
-    ) -> Callable[[int], NDArray[np.float64]] | None:
-        """Per label, the grid of the mean of amplitude x depth^2 over its pixels (the
-        reflectivity up to the illumination falloff), computed only when asked."""
-        if frame.amplitude is None or n == 0:
+    def reflectance_grid(self, frame: Frame) -> NDArray[np.float64] | None:
+        """Mean amplitude x depth^2 per cell (the reflectivity up to the illumination
+        falloff), accumulated by the grid pass of ``frame``; None without amplitude."""
+        if frame.amplitude is None:
             return None
-        amp = frame.amplitude
-        pix, bounds = _grid.bucket_pixels(self._cell_of_pixel, labels.ravel(), n)
-        cop = self._cell_of_pixel.ravel()
-        size = self.nx * self.ny
-
-        def grid_of(lab: int) -> NDArray[np.float64]:
-            p = pix[bounds[lab - 1] : bounds[lab]]
-            a = amp.ravel()[p].astype(np.float64)
-            d = frame.depth_m.ravel()[p].astype(np.float64)
-            ok = np.isfinite(a)
-            cells = cop[p][ok]
-            s = np.bincount(cells, weights=a[ok] * d[ok] ** 2, minlength=size)
-            k = np.bincount(cells, minlength=size)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                return np.where(k > 0, s / k, np.nan).reshape(self.nx, self.ny)
-
-        return grid_of
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self._count > 0, self._sum_r / self._count, np.nan)
 
     def measure(
         self, grid: HeightGrid, labels: NDArray[np.int32], n: int
@@ -445,7 +430,7 @@ def split_on_steps(
     n: int,
     height_m: NDArray[np.float64],
     config: PipelineConfig,
-    reflectance: Callable[[int], NDArray[np.float64]] | None = None,
+    reflectance: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.int32], int]:
     """Cut components that hold several plateaus apart at the height steps between them.
 
@@ -455,8 +440,8 @@ def split_on_steps(
     more plateaus, every cell of the component goes to the plateau whose level is
     nearest its own height among the plateaus within 3 cells, else to the nearest
     plateau. A component with one plateau large enough for two boxes is cut where
-    the amplitude shows a seam (:func:`split_on_seam`), given ``reflectance(label)``,
-    the grid of mean reflectance of that label's pixels. Returns new labels 1..n'.
+    the amplitude shows a seam (:func:`split_on_seam`), given ``reflectance``, the grid
+    of mean reflectance per cell. Returns new labels 1..n'.
     """
     c = config.cell_m
     h = np.nan_to_num(height_m, nan=0.0)
@@ -477,7 +462,7 @@ def split_on_steps(
             and reflectance is not None
             and pieces[0].sum() * c * c >= 2 * config.plateau_min_area_m2
         ):
-            halves = split_on_seam(pieces[0], reflectance(lab)[i0:i1, j0:j1], config)
+            halves = split_on_seam(pieces[0], reflectance[i0:i1, j0:j1], config)
             if halves:
                 pieces, by_seam = halves, True
         if len(pieces) < 2:

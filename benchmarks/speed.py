@@ -50,7 +50,7 @@ def numpy_height_grid(pipe: Pipeline, frame: Frame) -> HeightGrid:
     d = frame.depth_m.astype(np.float64)
     ok = d > 0
     p = d[ok][:, None] * pipe.ray_belt[ok] + pipe.t_belt
-    i = np.floor((p[:, 0] - pipe.x0) / pipe.config.cell_m).astype(np.int64)
+    i = np.floor((p[:, 0] - pipe.x0) / pipe.config.cell_m).astype(np.int64)  # (no reflectance)
     j = np.floor((p[:, 1] - pipe.y0) / pipe.config.cell_m).astype(np.int64)
     inside = (i >= 0) & (i < pipe.nx) & (j >= 0) & (j < pipe.ny)
     i, j, p = i[inside], j[inside], p[inside]
@@ -89,7 +89,7 @@ def stages(pipe: Pipeline, frames: list[Frame], repeat: int) -> dict[str, np.nda
             t2 = time.perf_counter()
             join = (pipe._cell_of_pixel, f.depth_m, cfg.join_step_m, cfg.join_min_pairs)
             lab, n = label_objects(m, cfg.min_area_m2, cfg.cell_m, g.count > 0, join)
-            lab, n = split_on_steps(lab, n, g.height_m, cfg, pipe._reflectance(f, lab, n))
+            lab, n = split_on_steps(lab, n, g.height_m, cfg, pipe.reflectance_grid(f))
             t3 = time.perf_counter()
             pipe.measure(g, lab, n)
             t4 = time.perf_counter()
