@@ -145,12 +145,7 @@ def _stream(
         stats.frames += 1
         n_status += 1
         last = frame
-        try:
-            found = pipe.process(frame)
-        except Exception:
-            stats.reasons["pipeline_error"] = stats.reasons.get("pipeline_error", 0) + 1
-            log.exception("frame %d could not be processed", frame.counter)
-            continue
+        found = pipe.process(frame)
         if found.reason:
             stats.reasons[found.reason] = stats.reasons.get(found.reason, 0) + 1
         in_view = len(found.objects)

@@ -71,8 +71,7 @@ def top_face(h: NDArray[np.float64]) -> tuple[float, float, NDArray[np.bool_]]:
         raise ValueError("top_face needs at least one point")
     hh = np.ascontiguousarray(h, dtype=np.float64)
     level, sigma, band = _measure.top_face_level(hh)
-    first = level
-    top = np.abs(hh - first) < band
+    top = np.abs(hh - level) < band
     return float(level), float(sigma), top
 
 
@@ -161,7 +160,6 @@ def measure_object(
             * np.clip(top_xy.shape[0] / 500.0, 0, 1)
         )
     else:
-        ch = np.maximum(cell_h, 0.0)
         L, W, yaw, centre = rectangle(cell_xy, cells_area)
         height = float(np.quantile(h, 0.995))
         quality = float(

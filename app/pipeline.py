@@ -198,15 +198,24 @@ class Pipeline:
         return HeightGrid(h, self._count.copy(), self.x0, self.y0, self.config.cell_m)
 
     def process(self, frame: Frame) -> FrameObjects:
-        """All stages; an unusable frame gives no objects and the reason."""
+        """All stages; an unusable frame gives no objects and the reason, never an
+        exception (a fault inside a stage is logged and counted as ``pipeline_error``)."""
         out = FrameObjects(frame.counter, frame.device_ns)
         if frame.depth_m.shape != self.cal.camera.shape:
             out.reason = "wrong_shape"
             return out
+        try:
+            self._stages(frame, out)
+        except Exception:
+            log.exception("frame %d could not be processed", frame.counter)
+            out.objects, out.reason = [], "pipeline_error"
+        return out
+
+    def _stages(self, frame: Frame, out: FrameObjects) -> None:
         grid = self.height_grid(frame)
         if not np.any(self._count):
             out.reason = "no_valid_pixels"
-            return out
+            return
         if self.config.mode == "voxel3d":
             used = np.flatnonzero(self._cell_of_pixel.ravel() >= 0)
             c = self.config.cell_m
@@ -220,7 +229,7 @@ class Pipeline:
                 self.in_view,
                 c,
             )
-            return out
+            return
         cfg = self.config
         labels, n = label_objects(
             object_mask(grid.height_m, cfg),
@@ -231,9 +240,8 @@ class Pipeline:
         )
         labels, n = split_on_steps(labels, n, grid.height_m, cfg, self.reflectance_grid(frame))
         if n == 0:
-            return out
+            return
         out.objects = self.measure(grid, labels, n)
-        return out
 
     def reflectance_grid(self, frame: Frame) -> NDArray[np.float64] | None:
         """Mean amplitude x depth^2 per cell (the reflectivity up to the illumination
@@ -452,10 +460,10 @@ def split_on_steps(
         if ii.size == 0:
             continue
         i0, i1, j0, j1 = ii.min(), ii.max() + 1, jj.min(), jj.max() + 1
-        comp_full = np.zeros_like(labels, dtype=bool)
-        comp_full[ii, jj] = True
+        comp = labels[i0:i1, j0:j1] == lab
+        hc = h[i0:i1, j0:j1]
         big = ii.size * c * c >= 2 * config.plateau_min_area_m2
-        pieces = _plateaus(comp_full[i0:i1, j0:j1], h[i0:i1, j0:j1], config) if big else []
+        pieces = _plateaus(comp, hc, config) if big else []
         by_seam = False
         if (
             len(pieces) == 1
@@ -469,8 +477,6 @@ def split_on_steps(
             k += 1
             out[ii, jj] = k
             continue
-        comp = comp_full[i0:i1, j0:j1]
-        hc = h[i0:i1, j0:j1]
         levels = np.array([float(np.median(hc[p])) for p in pieces])
         dists = np.stack(
             [cv2.distanceTransform((~p).astype(np.uint8), cv2.DIST_L2, 3) for p in pieces]

@@ -25,7 +25,7 @@ from calib.region import fit_edges, hull_polygon, largest_component, mbr, polygo
 from calib.surface import SurfaceModel, fit_surface
 from hw.errors import CalibrationError, ConfigError
 from hw.frame import Frame
-from hw.intrinsics import Intrinsics, depth_to_points
+from hw.intrinsics import Intrinsics, depth_to_points, undistort_normalized
 
 FORMAT = "tofcell.calibration"
 VERSION = 1
@@ -330,8 +330,6 @@ def calibrate(
     du, dv = _DOWNSTREAM[p.downstream]
     cu, cv_ = cam.cx, cam.cy
     ends = np.array([[cu, cv_], [cu + 20 * du, cv_ + 20 * dv]])
-    from hw.intrinsics import undistort_normalized
-
     xy = undistort_normalized(
         (ends[:, 0] - cam.cx) / cam.fx, (ends[:, 1] - cam.cy) / cam.fy, cam.distortion
     )
