@@ -7,65 +7,77 @@ from numba import njit
 
 
 @njit(cache=True)
-def project_to_grid(
+def project_foreground(
     depth,
-    ray_belt,
+    amplitude,
+    ray,
     t_belt,
-    belt_cells,
+    d_lo,
+    d_hi,
+    static_cell,
+    belt_flat,
     x0,
     y0,
     inv_cell,
+    nx,
+    ny,
+    surface_flat,
     sum_h,
     count,
-    surface,
-    cell_of_pixel,
-    points,
-    amplitude,
     sum_r,
+    n_r,
+    cell_of_pixel,
+    fg_pix,
+    fg_pts,
 ):
-    """Depth (H, W) -> belt-frame points and a height grid, in one pass.
+    """The height grid from one frame, projecting only what differs from the belt.
 
-    ``ray_belt[v, u]`` is the pixel's ray (x/z, y/z, 1) rotated into the belt frame,
-    so the point is ``depth * ray_belt + t_belt``. Pixels with a valid depth (> 0)
-    whose point falls in a grid cell on the belt (``belt_cells``: the paper's
-    convex-hull test, done in belt coordinates) add their height above the surface
-    model (``point.z - surface[i, j]``) to ``sum_h[i, j]`` and one to ``count``;
-    ``cell_of_pixel`` gets the flat cell index (or -1) and ``points`` the point
-    (x, y, height above the surface); ``sum_r`` accumulates the reflectance proxy
-    ``amplitude * depth**2`` (NaN amplitudes add nothing). Returns the pixels used.
+    All arrays flat (one entry per pixel or per cell; ``ray`` is (H*W, 3), the pixel's
+    ray in the belt frame, so a point is ``depth * ray + t_belt``). A valid depth
+    (> 0) within ``[d_lo, d_hi]`` is the belt itself (within the foreground margin of
+    the surface model): one count to the pixel's cell at belt level, ``static_cell``
+    (-1 off the belt cells), height taken as 0. Any other valid depth is projected:
+    its point, if it falls in a belt cell (``belt_flat``), adds its height above the
+    surface model to ``sum_h``, one to ``count``, its reflectance proxy
+    ``amplitude * depth**2`` to ``sum_r`` (and one to ``n_r``) where the amplitude is
+    not NaN, and is appended to ``fg_pix`` (pixel index) and ``fg_pts`` (x, y, height).
+    ``cell_of_pixel`` gets every pixel's cell or -1. Returns the foreground count.
     """
-    H, W = depth.shape
-    nx, ny = sum_h.shape
-    n = 0
-    for v in range(H):
-        for u in range(W):
-            cell_of_pixel[v, u] = -1
-            d = depth[v, u]
-            if not d > 0.0:  # NaN and zero are invalid
-                continue
-            x = d * ray_belt[v, u, 0] + t_belt[0]
-            y = d * ray_belt[v, u, 1] + t_belt[1]
-            z = d * ray_belt[v, u, 2] + t_belt[2]
-            fi = (x - x0) * inv_cell
-            fj = (y - y0) * inv_cell
-            if fi < 0.0 or fj < 0.0:
-                continue
-            i = int(fi)
-            j = int(fj)
-            if i >= nx or j >= ny or not belt_cells[i, j]:
-                continue
-            h = z - surface[i, j]
-            sum_h[i, j] += h
-            count[i, j] += 1
-            a = amplitude[v, u]
-            if a == a:
-                sum_r[i, j] += a * d * d
-            cell_of_pixel[v, u] = i * ny + j
-            points[v, u, 0] = x
-            points[v, u, 1] = y
-            points[v, u, 2] = h
-            n += 1
-    return n
+    tx = t_belt[0]
+    ty = t_belt[1]
+    tz = t_belt[2]
+    n_fg = 0
+    for p in range(depth.shape[0]):
+        c = -1
+        d = depth[p]
+        if d > 0.0:  # NaN and zero are invalid
+            if d >= d_lo[p] and d <= d_hi[p]:
+                c = static_cell[p]
+                if c >= 0:
+                    count[c] += 1
+            else:
+                x = d * ray[p, 0] + tx
+                y = d * ray[p, 1] + ty
+                fi = (x - x0) * inv_cell
+                fj = (y - y0) * inv_cell
+                if fi >= 0.0 and fj >= 0.0 and fi < nx and fj < ny:
+                    cc = int(fi) * ny + int(fj)
+                    if belt_flat[cc]:
+                        h = d * ray[p, 2] + tz - surface_flat[cc]
+                        sum_h[cc] += h
+                        count[cc] += 1
+                        a = amplitude[p]
+                        if a == a:
+                            sum_r[cc] += a * d * d
+                            n_r[cc] += 1
+                        fg_pix[n_fg] = p
+                        fg_pts[n_fg, 0] = x
+                        fg_pts[n_fg, 1] = y
+                        fg_pts[n_fg, 2] = h
+                        n_fg += 1
+                        c = cc
+        cell_of_pixel[p] = c
+    return n_fg
 
 
 @njit(cache=True)
@@ -124,57 +136,122 @@ def label6(full, labels):
 
 
 @njit(cache=True)
-def touch_counts(parts, cell_of_pixel, depth, step, counts):
-    """counts[a, b] += 1 for every pair of 4-neighbour pixels of parts a != b (cells'
-    labels in ``parts``, flat cell index per pixel in ``cell_of_pixel``) whose depths
-    differ by less than ``step``."""
-    H, W = depth.shape
-    flat = parts.ravel()
-    for v in range(H):
-        for u in range(W):
-            c = cell_of_pixel[v, u]
-            if c < 0:
+def touch_counts(
+    parts_flat, border_flat, cell_of_pixel, depth, d_lo, d_hi, fg_pix, n_fg, W, step, counts
+):
+    """counts[a, b] += 1 for every pair of 4-neighbour pixels in cells of parts a != b
+    (labels ``parts_flat`` per cell) whose depths differ by less than ``step``, at
+    least one of them foreground (``fg_pix[:n_fg]``; pairs of two belt pixels are
+    next to each other on the grid already). Each pair is counted once. Only pixels
+    in ``border_flat`` cells (a part's cells within 2 cells of no part) are visited:
+    a pixel deeper inside has neighbours of its own part only."""
+    H = depth.shape[0] // W
+    for k in range(n_fg):
+        p = fg_pix[k]
+        cp = cell_of_pixel[p]
+        if not border_flat[cp]:
+            continue
+        a = parts_flat[cp]
+        if a == 0:
+            continue
+        v = p // W
+        u = p - v * W
+        for q in range(4):
+            if q == 0:
+                if u + 1 >= W:
+                    continue
+                r = p + 1
+            elif q == 1:
+                if v + 1 >= H:
+                    continue
+                r = p + W
+            elif q == 2:
+                if u == 0:
+                    continue
+                r = p - 1
+            else:
+                if v == 0:
+                    continue
+                r = p - W
+            c2 = cell_of_pixel[r]
+            if c2 < 0:
                 continue
-            a = flat[c]
-            if a == 0:
+            b = parts_flat[c2]
+            if b == 0 or b == a:
                 continue
-            for q in range(2):
-                vv = v + q
-                uu = u + 1 - q
-                if vv >= H or uu >= W:
-                    continue
-                c2 = cell_of_pixel[vv, uu]
-                if c2 < 0:
-                    continue
-                b = flat[c2]
-                if b == 0 or b == a or not abs(depth[v, u] - depth[vv, uu]) < step:
-                    continue
-                if a < b:
-                    counts[a, b] += 1
-                else:
-                    counts[b, a] += 1
+            dr = depth[r]
+            if q >= 2 and not (dr >= d_lo[r] and dr <= d_hi[r]):
+                continue  # a foreground neighbour behind: counted from its side
+            if not abs(depth[p] - dr) < step:
+                continue
+            if a < b:
+                counts[a, b] += 1
+            else:
+                counts[b, a] += 1
 
 
 @njit(cache=True)
-def bucket_pixels(cell_of_pixel, labels_flat, n):
-    """Flat pixel indices grouped by the label (1..n) of their cell, and the bounds:
-    the pixels of label k are ``pix[bounds[k - 1]:bounds[k]]`` (counting sort)."""
-    cop = cell_of_pixel.ravel()
+def bucket_foreground(cell_of_pixel, fg_pix, n_fg, labels_flat, n):
+    """Indices into the foreground list grouped by the label (1..n) of their cell,
+    and the bounds: label k's are ``order[bounds[k - 1]:bounds[k]]`` (counting sort)."""
     counts = np.zeros(n + 1, dtype=np.int64)
-    for p in range(cop.shape[0]):
-        c = cop[p]
-        if c >= 0:
-            counts[labels_flat[c]] += 1
+    for k in range(n_fg):
+        counts[labels_flat[cell_of_pixel[fg_pix[k]]]] += 1
     bounds = np.zeros(n + 1, dtype=np.int64)
     for k in range(1, n + 1):
         bounds[k] = bounds[k - 1] + counts[k]
-    pix = np.empty(bounds[n], dtype=np.int64)
+    order = np.empty(bounds[n], dtype=np.int64)
     fill = bounds.copy()
-    for p in range(cop.shape[0]):
-        c = cop[p]
-        if c >= 0:
-            k = labels_flat[c]
-            if k > 0:
-                pix[fill[k - 1]] = p
-                fill[k - 1] += 1
-    return pix, bounds
+    for k in range(n_fg):
+        lab = labels_flat[cell_of_pixel[fg_pix[k]]]
+        if lab > 0:
+            order[fill[lab - 1]] = k
+            fill[lab - 1] += 1
+    return order, bounds
+
+
+@njit(cache=True)
+def step_cells(labels, h, step, out):
+    """out[i, j] = a 4-neighbour with the same (non-zero) label differs in ``h`` by
+    more than ``step``."""
+    nx, ny = labels.shape
+    for i in range(nx):
+        for j in range(ny):
+            lab = labels[i, j]
+            if lab == 0:
+                continue
+            v = h[i, j]
+            up = i > 0 and labels[i - 1, j] == lab and abs(h[i - 1, j] - v) > step
+            down = i + 1 < nx and labels[i + 1, j] == lab and abs(h[i + 1, j] - v) > step
+            left = j > 0 and labels[i, j - 1] == lab and abs(h[i, j - 1] - v) > step
+            right = j + 1 < ny and labels[i, j + 1] == lab and abs(h[i, j + 1] - v) > step
+            out[i, j] = up or down or left or right
+
+
+@njit(cache=True)
+def label_bounds(labels, out):
+    """out[k] = (i0, i1, j0, j1), the bounding window (exclusive ends) of label k > 0;
+    rows of absent labels stay as they are."""
+    nx, ny = labels.shape
+    n = out.shape[0]
+    seen = np.zeros(n, dtype=np.bool_)
+    for i in range(nx):
+        for j in range(ny):
+            k = labels[i, j]
+            if k <= 0 or k >= n:
+                continue
+            if not seen[k]:
+                seen[k] = True
+                out[k, 0] = i
+                out[k, 1] = i + 1
+                out[k, 2] = j
+                out[k, 3] = j + 1
+            else:
+                if i < out[k, 0]:
+                    out[k, 0] = i
+                if i + 1 > out[k, 1]:
+                    out[k, 1] = i + 1
+                if j < out[k, 2]:
+                    out[k, 2] = j
+                if j + 1 > out[k, 3]:
+                    out[k, 3] = j + 1

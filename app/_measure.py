@@ -79,3 +79,128 @@ def outline(u, v):
         if mask[r - 1, c] == 0 or mask[r + 1, c] == 0 or mask[r, c - 1] == 0 or mask[r, c + 1] == 0:
             out[i] = True
     return out
+
+
+@njit(cache=True)
+def extents(x, y, c, s, q, bin_m):
+    """(a0, a1, b0, b1): the q and 1-q quantiles of the points (x, y) along the axes
+    a = (c, s) and b = (-s, c), from histograms of ``bin_m`` bins (linear within a bin)."""
+    n = x.shape[0]
+    a = np.empty(n)
+    b = np.empty(n)
+    for i in range(n):
+        a[i] = x[i] * c + y[i] * s
+        b[i] = -x[i] * s + y[i] * c
+    a0, a1 = _hist_quantile_pair(a, q, bin_m)
+    b0, b1 = _hist_quantile_pair(b, q, bin_m)
+    return a0, a1, b0, b1
+
+
+@njit(cache=True)
+def _hist_quantile_pair(x, q, width):
+    """The q and 1-q quantiles of ``x`` from one histogram (linear within a bin)."""
+    lo = x.min()
+    n = max(1, int((x.max() - lo) / width) + 1)
+    hist = np.zeros(n, dtype=np.int64)
+    for i in range(x.shape[0]):
+        hist[min(int((x[i] - lo) / width), n - 1)] += 1
+    total = x.shape[0]
+    out = np.empty(2)
+    for t in range(2):
+        target = (q if t == 0 else 1.0 - q) * total
+        acc = 0.0
+        out[t] = lo + n * width
+        for k in range(n):
+            c = hist[k]
+            if acc + c >= target and c > 0:
+                out[t] = lo + (k + (target - acc) / c) * width
+                break
+            acc += c
+    return out[0], out[1]
+
+
+@njit(cache=True)
+def quantile(x, q, bin_m):
+    """The q-quantile of ``x`` from a histogram of ``bin_m`` bins (linear within a bin)."""
+    return _hist_quantile(x, q, x.min(), x.max() + 1e-9, bin_m)
+
+
+@njit(cache=True)
+def top_face_sums(h, coef, level, band):
+    """(members, number, sum of ``coef``) of the points within ``band`` of ``level``."""
+    n = h.shape[0]
+    top = np.zeros(n, dtype=np.bool_)
+    k = 0
+    s = 0.0
+    for i in range(n):
+        if abs(h[i] - level) < band:
+            top[i] = True
+            k += 1
+            s += coef[i]
+    return top, k, s
+
+
+@njit(cache=True)
+def height_moments(h):
+    """(sum of max(h, 0), sum of max(h, 0)^2) of cell heights (NaN counts as 0)."""
+    s1 = 0.0
+    s2 = 0.0
+    for i in range(h.shape[0]):
+        v = h[i]
+        if v > 0.0:
+            s1 += v
+            s2 += v * v
+    return s1, s2
+
+
+@njit(cache=True)
+def gather(sel, fg_pix, fg_pts, coef_all, W):
+    """An object's points from the foreground list: rows ``sel`` of it as contiguous
+    x, y, h, area coefficient, u, v."""
+    n = sel.shape[0]
+    x = np.empty(n)
+    y = np.empty(n)
+    h = np.empty(n)
+    coef = np.empty(n)
+    u = np.empty(n, dtype=np.int64)
+    v = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        k = sel[i]
+        p = fg_pix[k]
+        x[i] = fg_pts[k, 0]
+        y[i] = fg_pts[k, 1]
+        h[i] = fg_pts[k, 2]
+        coef[i] = coef_all[p]
+        v[i] = p // W
+        u[i] = p - v[i] * W
+    return x, y, h, coef, u, v
+
+
+@njit(cache=True)
+def top_face_points(x, y, h, coef, u, v, level, band):
+    """The top face's points (within ``band`` of ``level``): their x, y, the sum of
+    their ``coef`` and which of them lie on the top face's outline in the image (a
+    4-neighbour pixel is not on the top face)."""
+    n = h.shape[0]
+    top = np.zeros(n, dtype=np.bool_)
+    k = 0
+    s = 0.0
+    for i in range(n):
+        if abs(h[i] - level) < band:
+            top[i] = True
+            k += 1
+            s += coef[i]
+    tx = np.empty(k)
+    ty = np.empty(k)
+    tu = np.empty(k, dtype=np.int64)
+    tv = np.empty(k, dtype=np.int64)
+    j = 0
+    for i in range(n):
+        if top[i]:
+            tx[j] = x[i]
+            ty[j] = y[i]
+            tu[j] = u[i]
+            tv[j] = v[i]
+            j += 1
+    edge = outline(tu, tv)
+    return tx, ty, s, edge

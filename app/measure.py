@@ -23,6 +23,8 @@ from app import _measure
 
 #: share of points trimmed at each end when taking extents along an axis
 EXTENT_QUANTILE = 0.002
+#: histogram bin of the quantiles (m): the error it leaves is far below the noise
+EXTENT_BIN_M = 0.00005
 
 
 @dataclass(frozen=True)
@@ -71,7 +73,7 @@ def top_face(h: NDArray[np.float64]) -> tuple[float, float, NDArray[np.bool_]]:
         raise ValueError("top_face needs at least one point")
     hh = np.ascontiguousarray(h, dtype=np.float64)
     level, sigma, band = _measure.top_face_level(hh)
-    top = np.abs(hh - level) < band
+    top, _, _ = _measure.top_face_sums(hh, np.zeros_like(hh), level, band)
     return float(level), float(sigma), top
 
 
@@ -93,14 +95,21 @@ def rectangle(
     ``outline`` (a subset of the points holding their convex hull, e.g. the boundary
     pixels) makes the orientation search cheaper; it does not change the result.
     """
-    hull_src = xy if outline is None or len(outline) < 3 else outline
+    x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+    return _rectangle(x, y, area_m2, xy if outline is None or len(outline) < 3 else outline)
+
+
+def _rectangle(
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    area_m2: float | None,
+    hull_src: NDArray[np.float64],
+) -> tuple[float, float, float, tuple[float, float]]:
     (_, _), (_, _), ang = cv2.minAreaRect(hull_src.astype(np.float32))
     theta = math.radians(ang)
     c, s = math.cos(theta), math.sin(theta)
-    a = xy @ np.array([c, s])
-    b = xy @ np.array([-s, c])
     q = EXTENT_QUANTILE
-    (a0, a1), (b0, b1) = np.quantile(a, [q, 1 - q]), np.quantile(b, [q, 1 - q])
+    a0, a1, b0, b1 = _measure.extents(x, y, c, s, q, EXTENT_BIN_M)
     la, lb = (a1 - a0) / (1 - 2 * q), (b1 - b0) / (1 - 2 * q)
     ca, cb = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
     if area_m2 is not None and area_m2 > 0:
@@ -135,42 +144,82 @@ def measure_object(
         cell_xy, cell_h: centres (M, 2) and mean heights (M,) of the object's grid cells.
         cell_m: grid cell size.
         truncated: the object reaches beyond what the camera sees of the belt.
+        pixel_uv: (N, 2) image column and row of each point; without it the top
+            face's orientation is searched over all its points (same result, slower).
     """
-    h = points[:, 2]
-    level, sigma, top = top_face(h)
-    xy = points[:, :2]
-    top_xy = xy[top]
-    area = float(np.sum(point_area_coef[top])) * (camera_height_m - level) ** 2
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+        raise ValueError(f"points: need (N, 3) with N > 0, got {pts.shape}")
+    coef = np.ascontiguousarray(point_area_coef, dtype=np.float64)
+    if coef.shape != (pts.shape[0],):
+        raise ValueError(f"point_area_coef: need ({pts.shape[0]},), got {coef.shape}")
+    col = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+    u, v = (None, None) if pixel_uv is None else (col(pixel_uv[:, 0]), col(pixel_uv[:, 1]))
+    return measure_points(
+        np.ascontiguousarray(pts[:, 0]),
+        np.ascontiguousarray(pts[:, 1]),
+        np.ascontiguousarray(pts[:, 2]),
+        coef,
+        u,
+        v,
+        camera_height_m,
+        cell_xy,
+        cell_h,
+        cell_m,
+        truncated,
+    )
+
+
+def measure_points(
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    h: NDArray[np.float64],
+    coef: NDArray[np.float64],
+    u: NDArray[np.int64] | None,
+    v: NDArray[np.int64] | None,
+    camera_height_m: float,
+    cell_xy: NDArray[np.float64],
+    cell_h: NDArray[np.float64],
+    cell_m: float,
+    truncated: bool,
+) -> ObjectMeasurement:
+    """:func:`measure_object` on the points as contiguous columns (x, y, height, area
+    coefficient, pixel column u and row v or None), as the pipeline holds them."""
+    level, sigma, band = _measure.top_face_level(h)
+    if u is None or v is None:
+        top, n_top, coef_sum = _measure.top_face_sums(h, coef, level, band)
+        top_x, top_y = np.ascontiguousarray(x[top]), np.ascontiguousarray(y[top])
+        edge = np.ones(n_top, dtype=np.bool_)
+    else:
+        top_x, top_y, coef_sum, edge = _measure.top_face_points(x, y, h, coef, u, v, level, band)
+    n_top = top_x.shape[0]
+    area = float(coef_sum) * (camera_height_m - level) ** 2
     cells_area = cell_xy.shape[0] * cell_m * cell_m
     is_box = False
-    if top_xy.shape[0] >= 20:
-        outline = None if pixel_uv is None else top_xy[_boundary(pixel_uv[top])]
-        L, W, yaw, centre = rectangle(top_xy, area, outline)
+    if n_top >= 20:
+        outline = np.stack([top_x[edge], top_y[edge]], axis=1)
+        if outline.shape[0] < 3:
+            outline = np.stack([top_x, top_y], axis=1)
+        L, W, yaw, centre = _rectangle(top_x, top_y, area, outline)
         fill = area / max(L * W, 1e-12)
-        top_share = top_xy.shape[0] / h.size
+        top_share = n_top / h.size
         cover = area / max(cells_area, 1e-12)  # the top face is the whole footprint
         is_box = bool(
             fill > 0.92 and cover > 0.8 and top_share > 0.6 and sigma < 0.006 and level > 0.008
         )
     if is_box:
         height = level
-        quality = float(
-            np.clip(fill, 0, 1)
-            * np.clip(1.0 - sigma / 0.01, 0, 1)
-            * np.clip(top_xy.shape[0] / 500.0, 0, 1)
-        )
+        quality = _clip01(fill) * _clip01(1.0 - sigma / 0.01) * _clip01(n_top / 500.0)
     else:
         L, W, yaw, centre = rectangle(cell_xy, cells_area)
-        height = float(np.quantile(h, 0.995))
-        quality = float(
-            np.clip(cells_area / max(L * W, 1e-12), 0, 1) * np.clip(h.size / 500.0, 0, 1)
-        )
-    ch = np.maximum(np.nan_to_num(cell_h), 0.0)
-    vol = float(ch.sum()) * cell_m * cell_m
-    wsum = float(ch.sum())
+        height = float(_measure.quantile(h, 0.995, EXTENT_BIN_M))
+        quality = _clip01(cells_area / max(L * W, 1e-12)) * _clip01(h.size / 500.0)
+    ch = np.ascontiguousarray(cell_h, dtype=np.float64)
+    wsum, w2sum = _measure.height_moments(ch)
+    vol = wsum * cell_m * cell_m
     if wsum > 0:
-        cog_xy = (ch[:, None] * cell_xy).sum(axis=0) / wsum
-        cog_z = 0.5 * float((ch * ch).sum()) / wsum
+        cog_xy = np.maximum(np.nan_to_num(ch), 0.0) @ cell_xy / wsum
+        cog_z = 0.5 * w2sum / wsum
     else:
         cog_xy, cog_z = cell_xy.mean(axis=0), 0.0
     hull = cv2.convexHull(cell_xy.astype(np.float32)).reshape(-1, 2).astype(np.float64)
@@ -186,15 +235,12 @@ def measure_object(
         top_area_m2=area,
         n_points=int(h.size),
         n_cells=int(cell_xy.shape[0]),
-        quality=quality,
+        quality=float(quality),
         is_box=is_box,
         truncated=truncated,
         hull_m=hull,
     )
 
 
-def _boundary(uv: NDArray[np.int64]) -> NDArray[np.bool_]:
-    """Which of a set of pixels (N, 2) as (u, v) lie on its outline (4-neighbourhood)."""
-    return np.asarray(
-        _measure.outline(np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]))
-    )
+def _clip01(x: float) -> float:
+    return min(max(float(x), 0.0), 1.0)

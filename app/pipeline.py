@@ -4,12 +4,16 @@ holds what is computed once from the calibration and runs them in order.
 
 Steps (the conveyor paper, with the changes noted):
 
-1. Points: ``depth * ray_belt + t`` per pixel, rays precomputed in the belt frame;
-   points outside the belt polygon are dropped (the paper's convex-hull test, done
-   in belt coordinates as a cell mask, so tall objects near the rails, which the
-   camera sees outside the belt's image, keep their tops).
+1. Points: frame subtraction against the known scene (the Teizer paper): a pixel
+   whose depth lies within ``fg_margin_m`` (in height) of the calibrated belt
+   surface along its ray is the belt, counted in its cell at belt level with height
+   0; every other pixel becomes a point ``depth * ray_belt + t`` (rays precomputed in
+   the belt frame). Points outside the belt polygon are dropped (the paper's
+   convex-hull test, done in belt coordinates as a cell mask, so tall objects near
+   the rails, which the camera sees outside the belt's image, keep their tops).
 2. Height grid (2-D occupancy grid): mean height above the belt surface model per
-   cell, with the point count (numba, one pass with step 1).
+   cell, with the point count (numba, one pass over the pixels; the later passes
+   only visit the foreground points).
 3. Object mask: hysteresis on the height (cells above ``high_m``, grown through
    cells above ``low_m``: thin and low parts stay attached), empty cells (occlusion
    shadows) bridged by a closing, majority filter, holes filled.
@@ -25,14 +29,15 @@ Steps (the conveyor paper, with the changes noted):
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from app import _grid
-from app.measure import ObjectMeasurement, measure_object
+from app import _grid, _measure
+from app.measure import ObjectMeasurement, measure_points
 from app.voxels import VoxelConfig, voxel_objects
 from calib.calibration import BeltCalibration
 from hw.errors import ConfigError
@@ -57,6 +62,9 @@ class PipelineConfig:
     min_area_m2: float = 0.0008
     #: the belt polygon shrunk by this much (mixed pixels at the rails)
     belt_margin_m: float = 0.005
+    #: a pixel within this height of the belt surface (along its ray) is the belt,
+    #: height 0, not projected: symmetric, so the belt's noise averages out as before
+    fg_margin_m: float = 0.003
     #: touching objects: split at height steps larger than this between plateaus ...
     step_m: float = 0.008
     #: ... of at least this width, area and height, and flat within plateau_flat_m (std)
@@ -134,12 +142,23 @@ class Pipeline:
         jac = _pixel_jacobian(rays)
         self.area_coef = jac / np.abs(ray3 @ n) ** 3
         self.camera_height_m = float(cal.plane.offset)
-        self._sum = np.zeros((self.nx, self.ny))
-        self._sum_r = np.zeros((self.nx, self.ny))
-        self._no_amplitude = np.full((H, W), np.nan, dtype=np.float32)
-        self._count = np.zeros((self.nx, self.ny), dtype=np.int32)
-        self._cell_of_pixel = np.empty((H, W), dtype=np.int64)
-        self._points = np.zeros((H, W, 3))
+        self._ray = np.ascontiguousarray(self.ray_belt.reshape(-1, 3), dtype=np.float32)
+        self._static_cell, self._d_lo, self._d_hi = belt_depth_bounds(
+            self._ray, self.t_belt, poly, self.belt_cells, self.surface, self.x0, self.y0, c
+        )
+        self._belt_flat = np.ascontiguousarray(self.belt_cells.ravel())
+        self._surface_flat = np.ascontiguousarray(self.surface.ravel())
+        cells = self.nx * self.ny
+        self._sum = np.zeros(cells)
+        self._sum_r = np.zeros(cells)
+        self._n_r = np.zeros(cells, dtype=np.int32)
+        self._count = np.zeros(cells, dtype=np.int32)
+        self._no_amplitude = np.full(H * W, np.nan, dtype=np.float32)
+        self._cell_of_pixel = np.empty(H * W, dtype=np.int32)
+        self._fg_pix = np.empty(H * W, dtype=np.int32)
+        self._fg_pts = np.empty((H * W, 3))
+        self._n_fg = 0
+        self._depth = np.empty(H * W, dtype=np.float32)  # the frame's, flat
         self._H, self._W = H, W
         #: objects that could not be measured (degenerate shapes), since construction
         self.measure_errors = 0
@@ -173,29 +192,68 @@ class Pipeline:
 
     # -- stages ------------------------------------------------------------------------
     def height_grid(self, frame: Frame) -> HeightGrid:
-        """Stages 1-2: belt-frame points and the height grid."""
+        """Stages 1-2: the foreground points and the height grid."""
         self._sum.fill(0.0)
         self._sum_r.fill(0.0)
+        self._n_r.fill(0)
         self._count.fill(0)
-        _grid.project_to_grid(
-            frame.depth_m,
-            self.ray_belt,
+        self._depth = frame.depth_m.reshape(-1)
+        amp = self._no_amplitude if frame.amplitude is None else frame.amplitude.reshape(-1)
+        self._n_fg = _grid.project_foreground(
+            self._depth,
+            amp,
+            self._ray,
             self.t_belt,
-            self.belt_cells,
+            self._d_lo,
+            self._d_hi,
+            self._static_cell,
+            self._belt_flat,
             self.x0,
             self.y0,
             1.0 / self.config.cell_m,
+            self.nx,
+            self.ny,
+            self._surface_flat,
             self._sum,
             self._count,
-            self.surface,
-            self._cell_of_pixel,
-            self._points,
-            frame.amplitude if frame.amplitude is not None else self._no_amplitude,
             self._sum_r,
+            self._n_r,
+            self._cell_of_pixel,
+            self._fg_pix,
+            self._fg_pts,
         )
+        count = self._count.reshape(self.nx, self.ny).copy()
         with np.errstate(invalid="ignore", divide="ignore"):
-            h = np.where(self._count > 0, self._sum / self._count, np.nan)
-        return HeightGrid(h, self._count.copy(), self.x0, self.y0, self.config.cell_m)
+            h = np.where(count > 0, self._sum.reshape(count.shape) / count, np.nan)
+        return HeightGrid(h, count, self.x0, self.y0, self.config.cell_m)
+
+    def foreground(self) -> tuple[NDArray[np.int32], NDArray[np.float64]]:
+        """The last frame's foreground: flat pixel indices (N,) and points (N, 3) as
+        belt-frame x, y and height above the belt surface (views of reused buffers)."""
+        n = self._n_fg
+        return self._fg_pix[:n], self._fg_pts[:n]
+
+    def touch_counts(self, parts: NDArray[np.int32], n: int) -> NDArray[np.int32]:
+        """(n+1, n+1) upper-triangular counts of 4-neighbour pixel pairs of the last frame
+        between grid parts ``parts`` (labels 1..n per cell) across a depth step below
+        ``join_step_m`` (see :func:`join_touching_in_image`)."""
+        counts = np.zeros((n + 1, n + 1), dtype=np.int32)
+        inside = (parts > 0).astype(np.uint8)
+        border = inside & ~cv2.erode(inside, np.ones((5, 5), np.uint8))
+        _grid.touch_counts(
+            np.ascontiguousarray(parts, dtype=np.int32).ravel(),
+            border.astype(np.bool_).ravel(),
+            self._cell_of_pixel,
+            self._depth,
+            self._d_lo,
+            self._d_hi,
+            self._fg_pix,
+            self._n_fg,
+            self._W,
+            self.config.join_step_m,
+            counts,
+        )
+        return counts
 
     def process(self, frame: Frame) -> FrameObjects:
         """All stages; an unusable frame gives no objects and the reason, never an
@@ -213,15 +271,15 @@ class Pipeline:
 
     def _stages(self, frame: Frame, out: FrameObjects) -> None:
         grid = self.height_grid(frame)
-        if not np.any(self._count):
+        if not np.any(grid.count):
             out.reason = "no_valid_pixels"
             return
         if self.config.mode == "voxel3d":
-            used = np.flatnonzero(self._cell_of_pixel.ravel() >= 0)
+            _, pts = self.foreground()
             c = self.config.cell_m
             out.objects = voxel_objects(
-                self._points.reshape(-1, 3),
-                used,
+                pts,
+                np.arange(pts.shape[0]),
                 self.x0,
                 self.y0,
                 (self.nx * c, self.ny * c),
@@ -236,7 +294,8 @@ class Pipeline:
             cfg.min_area_m2,
             cfg.cell_m,
             grid.count > 0,
-            (self._cell_of_pixel, frame.depth_m, cfg.join_step_m, cfg.join_min_pairs),
+            self.touch_counts,
+            cfg.join_min_pairs,
         )
         labels, n = split_on_steps(labels, n, grid.height_m, cfg, self.reflectance_grid(frame))
         if n == 0:
@@ -245,62 +304,60 @@ class Pipeline:
 
     def reflectance_grid(self, frame: Frame) -> NDArray[np.float64] | None:
         """Mean amplitude x depth^2 per cell (the reflectivity up to the illumination
-        falloff), accumulated by the grid pass of ``frame``; None without amplitude."""
+        falloff) over the foreground points of ``frame`` (its last grid pass); None
+        without amplitude."""
         if frame.amplitude is None:
             return None
         with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(self._count > 0, self._sum_r / self._count, np.nan)
+            r = np.where(self._n_r > 0, self._sum_r / self._n_r, np.nan)
+        return r.reshape(self.nx, self.ny)
 
     def measure(
         self, grid: HeightGrid, labels: NDArray[np.int32], n: int
     ) -> list[ObjectMeasurement]:
-        """Stage 5 for every labelled object."""
-        pix, bounds = _grid.bucket_pixels(self._cell_of_pixel, labels.ravel(), n)
-        pts_all = self._points.reshape(-1, 3)
+        """Stage 5 for every labelled object, on its foreground points."""
+        fg_pix, fg_pts = self.foreground()
+        order, bounds = _grid.bucket_foreground(
+            self._cell_of_pixel, fg_pix, fg_pix.shape[0], labels.ravel(), n
+        )
         coef_all = self.area_coef.ravel()
-        # a bounding box per label (one pass), then work on the crops
-        ii, jj = np.nonzero(labels)
-        ll = labels[ii, jj]
-        lo_i = np.full(n + 1, labels.shape[0])
-        lo_j = np.full(n + 1, labels.shape[1])
-        hi_i = np.zeros(n + 1, dtype=np.int64)
-        hi_j = np.zeros(n + 1, dtype=np.int64)
-        np.minimum.at(lo_i, ll, ii)
-        np.minimum.at(lo_j, ll, jj)
-        np.maximum.at(hi_i, ll, ii)
-        np.maximum.at(hi_j, ll, jj)
+        bounds_ij = _label_bounds(labels, n)  # a window per label, then work on the crops
         nx, ny = labels.shape
         result = []
         for k in range(1, n + 1):
-            p = pix[bounds[k - 1] : bounds[k]]
-            if p.size < 10:
+            sel = order[bounds[k - 1] : bounds[k]]
+            if sel.size < 10:
                 continue
-            i0, i1 = max(lo_i[k] - 1, 0), min(hi_i[k] + 2, nx)
-            j0, j1 = max(lo_j[k] - 1, 0), min(hi_j[k] + 2, ny)
+            lo_i, hi_i, lo_j, hi_j = bounds_ij[k].tolist()
+            i0, i1 = max(lo_i - 1, 0), min(hi_i + 1, nx)
+            j0, j1 = max(lo_j - 1, 0), min(hi_j + 1, ny)
             mask = (labels[i0:i1, j0:j1] == k).astype(np.uint8)
             seen = grid.count[i0:i1, j0:j1] > 0
             ci, cj = np.nonzero(mask.astype(bool) & seen)  # not the shadow cells
             cells = (ci + i0) * ny + (cj + j0)
             grown = cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
-            at_grid_edge = lo_i[k] == 0 or lo_j[k] == 0 or hi_i[k] == nx - 1 or hi_j[k] == ny - 1
-            u, v = p % self._W, p // self._W
+            at_grid_edge = lo_i == 0 or lo_j == 0 or hi_i == nx or hi_j == ny
+            x, y, h, coef, u, v = _measure.gather(sel, fg_pix, fg_pts, coef_all, self._W)
             at_image_edge = bool(
-                np.any((u < 1) | (u >= self._W - 1) | (v < 1) | (v >= self._H - 1))
+                u.min() < 1 or u.max() >= self._W - 1 or v.min() < 1 or v.max() >= self._H - 1
             )
             off_view = bool(np.any(grown & ~self.in_view[i0:i1, j0:j1]))
             truncated = off_view or bool(at_grid_edge) or at_image_edge
             if cells.size < 3:
                 continue
             try:
-                m = measure_object(
-                    pts_all[p],
-                    coef_all[p],
+                m = measure_points(
+                    x,
+                    y,
+                    h,
+                    coef,
+                    u,
+                    v,
                     self.camera_height_m,
                     grid.centres(cells),
                     grid.height_m.ravel()[cells],
                     grid.cell_m,
                     truncated,
-                    np.stack([u, v], axis=1),
                 )
             except Exception:
                 self.measure_errors += 1
@@ -308,6 +365,81 @@ class Pipeline:
                 continue
             result.append(m)
         return result
+
+
+def belt_depth_bounds(
+    ray: NDArray[np.float32],
+    t_belt: NDArray[np.float64],
+    poly: NDArray[np.float64],
+    belt_cells: NDArray[np.bool_],
+    surface: NDArray[np.float64],
+    x0: float,
+    y0: float,
+    config: PipelineConfig,
+) -> tuple[NDArray[np.int32], NDArray[np.float32], NDArray[np.float32]]:
+    """The known scene per pixel, for frame subtraction: (static_cell, d_lo, d_hi).
+
+    ``static_cell``: the flat grid cell where the pixel's ray meets the belt surface
+    model, -1 where that is not a belt cell. A depth in ``[d_lo, d_hi]`` is within
+    ``fg_margin_m`` (in height) of the surface there: the belt, not projected. For a
+    pixel off the belt cells ``d_hi`` is infinite and ``d_lo`` the depth where its ray
+    leaves the column above the belt polygon (widened by what a cell holds beyond its
+    centre), 0 when it never enters it: a point beyond cannot fall in a belt cell.
+    ``ray`` is (H*W, 3) in the belt frame, ``t_belt`` the camera centre there.
+    """
+    c = config.cell_m
+    nx, ny = belt_cells.shape
+    r = ray.astype(np.float64)
+    tx, ty, tz = (float(v) for v in t_belt)
+    rz = r[:, 2]
+    down = rz < -1e-9
+    safe_rz = np.where(down, rz, -1.0)
+
+    def cell_at(level: NDArray[np.float64]) -> NDArray[np.int64]:
+        d = (level - tz) / safe_rz
+        i = np.floor((d * r[:, 0] + tx - x0) / c)
+        j = np.floor((d * r[:, 1] + ty - y0) / c)
+        ok = down & (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        flat = np.where(ok, i * ny + j, 0).astype(np.int64)
+        ok &= belt_cells.ravel()[flat]
+        return np.where(ok, flat, -1)
+
+    cell = cell_at(np.zeros(rz.shape))
+    s = np.where(cell >= 0, surface.ravel()[np.maximum(cell, 0)], 0.0)
+    cell = cell_at(s)  # once more at the surface model's level there
+    on_belt = cell >= 0
+    s = np.where(on_belt, surface.ravel()[np.maximum(cell, 0)], 0.0)
+    m = config.fg_margin_m
+    d_lo_belt = (s + m - tz) / safe_rz
+    d_hi_belt = (s - m - tz) / safe_rz
+    # off the belt cells: the depth interval inside the widened polygon's column
+    lo = np.zeros(rz.shape)
+    hi = np.full(rz.shape, np.inf)
+    pts = np.asarray(poly, dtype=np.float64)
+    if _signed_area(pts) < 0:
+        pts = pts[::-1]
+    widen = c / np.sqrt(2.0) - config.belt_margin_m + 1e-4
+    for k in range(len(pts)):
+        p, q = pts[k], pts[(k + 1) % len(pts)]
+        e = q - p
+        nrm = np.array([e[1], -e[0]]) / np.hypot(*e)  # outward for counter-clockwise
+        rhs = widen + nrm @ (p - np.array([tx, ty]))  # nrm . (t + d r) - nrm . p <= widen
+        slope = r[:, 0] * nrm[0] + r[:, 1] * nrm[1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = rhs / slope
+        hi = np.where(slope > 1e-12, np.minimum(hi, bound), hi)
+        lo = np.where(slope < -1e-12, np.maximum(lo, bound), lo)
+        never = (np.abs(slope) <= 1e-12) & (rhs < 0)
+        hi = np.where(never, -1.0, hi)
+    d_lo_off = np.where(lo <= hi, np.maximum(hi, 0.0), 0.0)
+    d_lo = np.where(on_belt, d_lo_belt, d_lo_off).astype(np.float32)
+    d_hi = np.where(on_belt, d_hi_belt, np.inf).astype(np.float32)
+    return cell.astype(np.int32), d_lo, d_hi
+
+
+def _signed_area(pts: NDArray[np.float64]) -> float:
+    x, y = pts[:, 0], pts[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
 def _inside_polygon(
@@ -369,52 +501,44 @@ def label_objects(
     min_area_m2: float,
     cell_m: float,
     seen: NDArray[np.bool_] | None = None,
-    join: tuple[NDArray[np.int64], NDArray[np.float32], float, int] | None = None,
+    touch: Callable[[NDArray[np.int32], int], NDArray[np.int32]] | None = None,
+    min_pairs: int = 3,
 ) -> tuple[NDArray[np.int32], int]:
     """Stage 4: 8-connected components of at least ``min_area_m2``; labels 1..n.
 
-    ``join`` = (cell_of_pixel, depth_m, step_m, min_pairs) first joins parts that touch
-    in the image (:func:`join_touching_in_image`). With ``seen`` (cells that got
-    points), only those count toward the area.
+    ``touch(parts, n)`` (e.g. :meth:`Pipeline.touch_counts`) first joins parts that
+    touch in the image along at least ``min_pairs`` pixel pairs
+    (:func:`join_touching_in_image`). With ``seen`` (cells that got points), only
+    those count toward the area.
     """
     n, lab = cv2.connectedComponents(mask, connectivity=8)
-    if join is not None:
-        lab, m = join_touching_in_image(np.asarray(lab, dtype=np.int32), n - 1, *join)
+    if touch is not None and n > 2:
+        parts = np.asarray(lab, dtype=np.int32)
+        lab, m = join_touching_in_image(parts, n - 1, touch(parts, n - 1), min_pairs)
         n = m + 1
     weights = None if seen is None else seen.ravel().astype(np.float64)
     area = np.bincount(lab.ravel(), weights=weights, minlength=n)
     min_cells = int(np.ceil(min_area_m2 / (cell_m * cell_m)))
     keep = np.zeros(n, dtype=np.int32)
-    k = 0
-    for i in range(1, n):
-        if area[i] >= min_cells:
-            k += 1
-            keep[i] = k
-    return keep[lab], k
+    big = np.flatnonzero(area[1:] >= min_cells) + 1
+    keep[big] = np.arange(1, big.size + 1, dtype=np.int32)
+    return keep[lab], int(big.size)
 
 
 def join_touching_in_image(
-    parts: NDArray[np.int32],
-    n: int,
-    cell_of_pixel: NDArray[np.int64],
-    depth_m: NDArray[np.float32],
-    step_m: float,
-    min_pairs: int,
+    parts: NDArray[np.int32], n: int, counts: NDArray[np.int32], min_pairs: int
 ) -> tuple[NDArray[np.int32], int]:
     """Join grid parts whose pixels are 4-neighbours in the image across a small depth step.
 
     A tall part (a U-channel's wall, an angle's upright leg) hides the belt behind it,
     so on the grid it is cut off from the low part it stands on by the empty cells of
     its shadow; in the image the two touch, pixel next to pixel, with a depth step of
-    their height difference: the 3-D connection the grid does not show. Parts touching
-    along at least ``min_pairs`` pixel pairs with a step below ``step_m`` become one.
-    Returns labels 1..n' (0 = no object).
+    their height difference: the 3-D connection the grid does not show. ``counts[a, b]``
+    (a < b) holds the pixel pairs of parts a and b with a step below the join step
+    (:meth:`Pipeline.touch_counts`); parts touching along at least ``min_pairs`` become
+    one. Returns labels 1..n' (0 = no object).
     """
-    if n < 2:
-        return parts, n
-    counts = np.zeros((n + 1, n + 1), dtype=np.int32)
-    _grid.touch_counts(np.ascontiguousarray(parts), cell_of_pixel, depth_m, step_m, counts)
-    if not counts.any():
+    if n < 2 or not counts.any():
         return parts, n
     parent = list(range(n + 1))
 
@@ -442,54 +566,57 @@ def split_on_steps(
 ) -> tuple[NDArray[np.int32], int]:
     """Cut components that hold several plateaus apart at the height steps between them.
 
-    In each component, cells with a 4-neighbour more than ``step_m`` higher or lower
-    are step cells; the rest fall into connected pieces. A piece is a plateau when it
-    is wide, large, high and flat enough (see :class:`PipelineConfig`). With two or
-    more plateaus, every cell of the component goes to the plateau whose level is
-    nearest its own height among the plateaus within 3 cells, else to the nearest
-    plateau. A component with one plateau large enough for two boxes is cut where
-    the amplitude shows a seam (:func:`split_on_seam`), given ``reflectance``, the grid
-    of mean reflectance per cell. Returns new labels 1..n'.
+    In each component, cells with a 4-neighbour of the same component more than
+    ``step_m`` higher or lower are step cells; the rest fall into connected pieces. A
+    piece is a plateau when it is wide, large, high and flat enough (see
+    :class:`PipelineConfig`; level and flatness are the piece's mean and standard
+    deviation). With two or more plateaus, every cell of the component goes to the
+    plateau whose level is nearest its own height among the plateaus within 3 cells,
+    else to the nearest plateau. A component with one plateau large enough for two
+    boxes is cut where the amplitude shows a seam (:func:`split_on_seam`), given
+    ``reflectance``, the grid of mean reflectance per cell. Returns new labels 1..n'.
     """
     c = config.cell_m
     h = np.nan_to_num(height_m, nan=0.0)
-    out = np.zeros_like(labels)
+    plateaus = _plateaus(labels, n, h, config)
+    remap = np.zeros(n + 1, dtype=np.int32)
+    cuts: list[tuple[int, int, tuple[slice, slice], list[NDArray[np.bool_]], bool]] = []
     k = 0
     for lab in range(1, n + 1):
-        ii, jj = np.nonzero(labels == lab)
-        if ii.size == 0:
-            continue
-        i0, i1, j0, j1 = ii.min(), ii.max() + 1, jj.min(), jj.max() + 1
-        comp = labels[i0:i1, j0:j1] == lab
-        hc = h[i0:i1, j0:j1]
-        big = ii.size * c * c >= 2 * config.plateau_min_area_m2
-        pieces = _plateaus(comp, hc, config) if big else []
+        pieces = plateaus.get(lab, [])
         by_seam = False
+        window = pieces[0][0] if pieces else (slice(0, 0), slice(0, 0))
+        masks = [m for _, m in pieces]
         if (
-            len(pieces) == 1
+            len(masks) == 1
             and reflectance is not None
-            and pieces[0].sum() * c * c >= 2 * config.plateau_min_area_m2
+            and masks[0].sum() * c * c >= 2 * (config.plateau_min_area_m2)
         ):
-            halves = split_on_seam(pieces[0], reflectance[i0:i1, j0:j1], config)
+            halves = split_on_seam(masks[0], reflectance[window], config)
             if halves:
-                pieces, by_seam = halves, True
-        if len(pieces) < 2:
+                masks, by_seam = halves, True
+        if len(masks) < 2:
             k += 1
-            out[ii, jj] = k
+            remap[lab] = k
             continue
-        levels = np.array([float(np.median(hc[p])) for p in pieces])
+        cuts.append((lab, k, window, masks, by_seam))
+        k += len(masks)
+    out = remap[labels]
+    for lab, k0, window, masks, by_seam in cuts:
+        comp = labels[window] == lab
+        hc = h[window]
+        levels = np.array([float(np.median(hc[p])) for p in masks])
         dists = np.stack(
-            [cv2.distanceTransform((~p).astype(np.uint8), cv2.DIST_L2, 3) for p in pieces]
+            [cv2.distanceTransform((~p).astype(np.uint8), cv2.DIST_L2, 3) for p in masks]
         )
         err = np.abs(hc[None] - levels[:, None, None])
         score = np.where(dists <= 3.0, err, np.inf) if not by_seam else np.full(err.shape, np.inf)
         choice = np.where(
             np.isfinite(score.min(axis=0)), score.argmin(axis=0), dists.argmin(axis=0)
         )
-        view = out[i0:i1, j0:j1]
-        for j in range(len(pieces)):
-            view[comp & (choice == j)] = k + 1 + j
-        k += len(pieces)
+        view = out[window]
+        for j in range(len(masks)):
+            view[comp & (choice == j)] = k0 + 1 + j
     return out, k
 
 
@@ -538,27 +665,52 @@ def split_on_seam(
 
 
 def _plateaus(
-    comp: NDArray[np.bool_], h: NDArray[np.float64], config: PipelineConfig
-) -> list[NDArray[np.bool_]]:
-    """The flat, wide, high pieces of a component between its height steps."""
+    labels: NDArray[np.int32], n: int, h: NDArray[np.float64], config: PipelineConfig
+) -> dict[int, list[tuple[tuple[slice, slice], NDArray[np.bool_]]]]:
+    """The flat, wide, high pieces between the height steps of every component, by
+    component: (the component's bounding window, the piece's mask in that window)."""
     c = config.cell_m
-    pad = np.pad(np.where(comp, h, np.nan), 1, constant_values=np.nan)
-    centre = pad[1:-1, 1:-1]
-    step = np.zeros(h.shape, dtype=bool)
-    for nb in (pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]):
-        step |= np.abs(nb - centre) > config.step_m  # NaN compares False
-    rest = (comp & ~step).astype(np.uint8)
-    m, lab, stats, _ = cv2.connectedComponentsWithStats(rest, connectivity=4)
-    out = []
-    for i in range(1, m):
-        if stats[i, cv2.CC_STAT_AREA] * c * c < config.plateau_min_area_m2:
-            continue
-        piece = lab == i
-        vals = h[piece]
-        if np.median(vals) < config.plateau_min_height_m or vals.std() > config.plateau_flat_m:
-            continue
+    step = np.zeros(labels.shape, dtype=np.bool_)
+    lab = np.ascontiguousarray(labels, dtype=np.int32)
+    _grid.step_cells(lab, np.ascontiguousarray(h), config.step_m, step)
+    rest = ((lab > 0) & ~step).astype(np.uint8)
+    m, plab, stats, _ = cv2.connectedComponentsWithStats(rest, connectivity=4)
+    if m < 2:
+        return {}
+    flat_p = plab.ravel()
+    area = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
+    s1 = np.bincount(flat_p, weights=h.ravel(), minlength=m)
+    s2 = np.bincount(flat_p, weights=(h * h).ravel(), minlength=m)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = s1 / area
+        std = np.sqrt(np.maximum(s2 / area - mean * mean, 0.0))
+    ok = (
+        (area * c * c >= config.plateau_min_area_m2)
+        & (mean >= config.plateau_min_height_m)
+        & (std <= config.plateau_flat_m)
+    )
+    ok[0] = False
+    cand = np.flatnonzero(ok)
+    if cand.size == 0:
+        return {}
+    comp_of = np.zeros(m, dtype=np.int32)
+    comp_of[flat_p] = lab.ravel()
+    bounds = _label_bounds(lab, n)
+    out: dict[int, list[tuple[tuple[slice, slice], NDArray[np.bool_]]]] = {}
+    for p in cand.tolist():
+        comp = int(comp_of[p])
+        i0, i1, j0, j1 = bounds[comp]
+        window = (slice(i0, i1), slice(j0, j1))
+        piece = plab[window] == p
         (_, _), (w1, w2), _ = cv2.minAreaRect(np.argwhere(piece).astype(np.float32))
         if min(w1, w2) * c < config.plateau_min_width_m:
             continue
-        out.append(piece)
+        out.setdefault(comp, []).append((window, piece))
+    return out
+
+
+def _label_bounds(labels: NDArray[np.int32], n: int) -> NDArray[np.int64]:
+    """(n + 1, 4) bounding windows i0, i1, j0, j1 (exclusive ends) of labels 1..n."""
+    out = np.zeros((n + 1, 4), dtype=np.int64)
+    _grid.label_bounds(np.ascontiguousarray(labels, dtype=np.int32), out)
     return out

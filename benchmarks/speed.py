@@ -87,8 +87,9 @@ def stages(pipe: Pipeline, frames: list[Frame], repeat: int) -> dict[str, np.nda
             t1 = time.perf_counter()
             m = object_mask(g.height_m, cfg)
             t2 = time.perf_counter()
-            join = (pipe._cell_of_pixel, f.depth_m, cfg.join_step_m, cfg.join_min_pairs)
-            lab, n = label_objects(m, cfg.min_area_m2, cfg.cell_m, g.count > 0, join)
+            lab, n = label_objects(
+                m, cfg.min_area_m2, cfg.cell_m, g.count > 0, pipe.touch_counts, cfg.join_min_pairs
+            )
             lab, n = split_on_steps(lab, n, g.height_m, cfg, pipe.reflectance_grid(f))
             t3 = time.perf_counter()
             pipe.measure(g, lab, n)
