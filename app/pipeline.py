@@ -239,10 +239,10 @@ class Pipeline:
         ``join_step_m`` (see :func:`join_touching_in_image`)."""
         counts = np.zeros((n + 1, n + 1), dtype=np.int32)
         inside = (parts > 0).astype(np.uint8)
-        border = inside & ~cv2.erode(inside, np.ones((5, 5), np.uint8))
+        border = (inside > 0) & (cv2.erode(inside, np.ones((5, 5), np.uint8)) == 0)
         _grid.touch_counts(
             np.ascontiguousarray(parts, dtype=np.int32).ravel(),
-            border.astype(np.bool_).ravel(),
+            border.ravel(),
             self._cell_of_pixel,
             self._depth,
             self._d_lo,
