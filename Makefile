@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint bench model clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,22 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/area_table.py
 	$(BIN)/python benchmarks/cell_size.py
 	$(BIN)/python benchmarks/speed.py --frames 30 --repeat 3
+
+## model: rebuild models/default, the shipped tool classifier, the way an operator
+## teaches one: a simulated run per tool class (random stable poses and yaw, seed 1),
+## a calibration of the empty cell, then tofcell train (about 15 minutes)
+MODEL_CLASSES := u_channel rod_washers plate helmet extrusion formwork_panel angle_bracket
+TEACH := build/teach
+model: $(STAMP)
+	mkdir -p $(TEACH)
+	$(BIN)/tofcell sim --scenario empty --seed 1 --duration 1 --out $(TEACH)/empty.mcap
+	$(BIN)/tofcell calibrate --input $(TEACH)/empty.mcap --out $(TEACH)/calibration.json
+	for k in $(MODEL_CLASSES); do \
+	  $(BIN)/tofcell sim --scenario tools --kinds $$k --count 10 --duration 40 --seed 1 \
+	    --out $(TEACH)/$$k.mcap || exit 1; \
+	done
+	$(BIN)/tofcell train $(foreach k,$(MODEL_CLASSES),--class $(k)=$(TEACH)/$(k).mcap) \
+	  --calibration $(TEACH)/calibration.json --with-dimensions --out models/default
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -7,13 +7,25 @@ from numba import njit
 
 
 @njit(cache=True)
+def off_belt(depth, d_lo, d_hi, out):
+    """Indices of the pixels whose depth is not within [d_lo, d_hi] (not the belt,
+    invalid ones included) into ``out``; returns their number (branch-free)."""
+    n = 0
+    for p in range(depth.shape[0]):
+        d = depth[p]
+        out[n] = p
+        n += not (d >= d_lo[p] and d <= d_hi[p])
+    return n
+
+
+@njit(cache=True)
 def project_foreground(
+    off,
+    n_off,
     depth,
     amplitude,
     ray,
     t_belt,
-    d_lo,
-    d_hi,
     static_cell,
     belt_flat,
     x0,
@@ -30,52 +42,52 @@ def project_foreground(
     fg_pix,
     fg_pts,
 ):
-    """The height grid from one frame, projecting only what differs from the belt.
+    """The height grid from one frame: projects the pixels that are not the belt.
 
     All arrays flat (one entry per pixel or per cell; ``ray`` is (H*W, 3), the pixel's
-    ray in the belt frame, so a point is ``depth * ray + t_belt``). A valid depth
-    (> 0) within ``[d_lo, d_hi]`` is the belt itself (within the foreground margin of
-    the surface model): one count to the pixel's cell at belt level, ``static_cell``
-    (-1 off the belt cells), height taken as 0. Any other valid depth is projected:
-    its point, if it falls in a belt cell (``belt_flat``), adds its height above the
-    surface model to ``sum_h``, one to ``count``, its reflectance proxy
-    ``amplitude * depth**2`` to ``sum_r`` (and one to ``n_r``) where the amplitude is
-    not NaN, and is appended to ``fg_pix`` (pixel index) and ``fg_pts`` (x, y, height).
-    ``cell_of_pixel`` gets every pixel's cell or -1. Returns the foreground count.
+    ray in the belt frame, so a point is ``depth * ray + t_belt``). On entry ``count``
+    holds every cell's pixels at belt level and ``cell_of_pixel`` the cell of every
+    pixel at belt level (``static_cell``, -1 off the belt cells): the belt as seen
+    when the frame is all belt. Each pixel ``off[:n_off]`` (not within the foreground
+    margin of the belt, see :func:`off_belt`) leaves its belt-level cell; if its depth
+    is valid (> 0) its point, if it falls in a belt cell (``belt_flat``), adds its
+    height above the surface model to ``sum_h``, one to ``count``, its reflectance
+    proxy ``amplitude * depth**2`` to ``sum_r`` (and one to ``n_r``) where the
+    amplitude is not NaN, and is appended to ``fg_pix`` (pixel index) and ``fg_pts``
+    (x, y, height). Returns the foreground count.
     """
     tx = t_belt[0]
     ty = t_belt[1]
     tz = t_belt[2]
     n_fg = 0
-    for p in range(depth.shape[0]):
+    for k in range(n_off):
+        p = off[k]
+        c0 = static_cell[p]
+        if c0 >= 0:
+            count[c0] -= 1
         c = -1
         d = depth[p]
         if d > 0.0:  # NaN and zero are invalid
-            if d >= d_lo[p] and d <= d_hi[p]:
-                c = static_cell[p]
-                if c >= 0:
-                    count[c] += 1
-            else:
-                x = d * ray[p, 0] + tx
-                y = d * ray[p, 1] + ty
-                fi = (x - x0) * inv_cell
-                fj = (y - y0) * inv_cell
-                if fi >= 0.0 and fj >= 0.0 and fi < nx and fj < ny:
-                    cc = int(fi) * ny + int(fj)
-                    if belt_flat[cc]:
-                        h = d * ray[p, 2] + tz - surface_flat[cc]
-                        sum_h[cc] += h
-                        count[cc] += 1
-                        a = amplitude[p]
-                        if a == a:
-                            sum_r[cc] += a * d * d
-                            n_r[cc] += 1
-                        fg_pix[n_fg] = p
-                        fg_pts[n_fg, 0] = x
-                        fg_pts[n_fg, 1] = y
-                        fg_pts[n_fg, 2] = h
-                        n_fg += 1
-                        c = cc
+            x = d * ray[p, 0] + tx
+            y = d * ray[p, 1] + ty
+            fi = (x - x0) * inv_cell
+            fj = (y - y0) * inv_cell
+            if fi >= 0.0 and fj >= 0.0 and fi < nx and fj < ny:
+                cc = int(fi) * ny + int(fj)
+                if belt_flat[cc]:
+                    h = d * ray[p, 2] + tz - surface_flat[cc]
+                    sum_h[cc] += h
+                    count[cc] += 1
+                    a = amplitude[p]
+                    if a == a:
+                        sum_r[cc] += a * d * d
+                        n_r[cc] += 1
+                    fg_pix[n_fg] = p
+                    fg_pts[n_fg, 0] = x
+                    fg_pts[n_fg, 1] = y
+                    fg_pts[n_fg, 2] = h
+                    n_fg += 1
+                    c = cc
         cell_of_pixel[p] = c
     return n_fg
 
@@ -255,3 +267,41 @@ def label_bounds(labels, out):
                     out[k, 2] = j
                 if j + 1 > out[k, 3]:
                     out[k, 3] = j + 1
+
+
+@njit(cache=True)
+def piece_moments(pieces, labels, h, m):
+    """Per piece label 0..m-1 of ``pieces``: cell count, sum and sum of squares of
+    ``h``, and the ``labels`` value of its cells (the component holding it)."""
+    area = np.zeros(m)
+    s1 = np.zeros(m)
+    s2 = np.zeros(m)
+    comp = np.zeros(m, dtype=np.int32)
+    nx, ny = pieces.shape
+    for i in range(nx):
+        for j in range(ny):
+            p = pieces[i, j]
+            if p == 0:
+                continue
+            v = h[i, j]
+            area[p] += 1.0
+            s1[p] += v
+            s2[p] += v * v
+            comp[p] = labels[i, j]
+    return area, s1, s2, comp
+
+
+@njit(cache=True)
+def keep_strong(labels, n, h, high, out):
+    """out = 1 where the cell's component (``labels`` 1..n-1, 0 = none) holds a cell
+    with ``h`` above ``high`` (NaN is not above), else 0."""
+    nx, ny = labels.shape
+    strong = np.zeros(n, dtype=np.bool_)
+    for i in range(nx):
+        for j in range(ny):
+            if h[i, j] > high:
+                strong[labels[i, j]] = True
+    strong[0] = False
+    for i in range(nx):
+        for j in range(ny):
+            out[i, j] = 1 if strong[labels[i, j]] else 0

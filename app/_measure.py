@@ -12,14 +12,15 @@ def _hist_quantile(x, q, lo, hi, width):
 
     Returns NaN when no value falls in the range.
     """
-    n = max(1, int((hi - lo) / width) + 1)
-    hist = np.zeros(n, dtype=np.int64)
+    inv = 1.0 / width
+    n = max(1, int((hi - lo) * inv) + 1)
+    hist = np.zeros(n, dtype=np.int32)
     total = 0
     for i in range(x.shape[0]):
         v = x[i]
         if lo <= v < hi:
-            k = min(int((v - lo) / width), n - 1)
-            hist[k] += 1
+            k = int((v - lo) * inv)
+            hist[k if k < n else n - 1] += 1
             total += 1
     if total == 0:
         return np.nan
@@ -34,6 +35,18 @@ def _hist_quantile(x, q, lo, hi, width):
 
 
 @njit(cache=True)
+def _min_max(x):
+    """(min, max) of a non-empty array without NaN, in one pass."""
+    lo = x[0]
+    hi = x[0]
+    for i in range(1, x.shape[0]):
+        v = x[i]
+        lo = min(lo, v)
+        hi = max(hi, v)
+    return lo, hi
+
+
+@njit(cache=True)
 def top_face_level(h):
     """(level, sigma, half band) of the top face among point heights ``h`` (metres).
 
@@ -43,8 +56,8 @@ def top_face_level(h):
     histograms (0.5 mm bins for the first level, 0.05 mm for the noise, 0.02 mm for
     the final level): O(n), no sort.
     """
-    lo = h.min()
-    hi = h.max() + 1e-9
+    lo, hi = _min_max(h)
+    hi += 1e-9
     h99 = _hist_quantile(h, 0.99, lo, hi, 0.0005)
     level = _hist_quantile(h, 0.5, 0.5 * h99, hi, 0.0005)
     if not np.isfinite(level):
@@ -99,11 +112,13 @@ def extents(x, y, c, s, q, bin_m):
 @njit(cache=True)
 def _hist_quantile_pair(x, q, width):
     """The q and 1-q quantiles of ``x`` from one histogram (linear within a bin)."""
-    lo = x.min()
-    n = max(1, int((x.max() - lo) / width) + 1)
-    hist = np.zeros(n, dtype=np.int64)
+    lo, hi = _min_max(x)
+    inv = 1.0 / width
+    n = max(1, int((hi - lo) * inv) + 1)
+    hist = np.zeros(n, dtype=np.int32)
     for i in range(x.shape[0]):
-        hist[min(int((x[i] - lo) / width), n - 1)] += 1
+        k = int((x[i] - lo) * inv)
+        hist[k if k < n else n - 1] += 1
     total = x.shape[0]
     out = np.empty(2)
     for t in range(2):
@@ -122,7 +137,8 @@ def _hist_quantile_pair(x, q, width):
 @njit(cache=True)
 def quantile(x, q, bin_m):
     """The q-quantile of ``x`` from a histogram of ``bin_m`` bins (linear within a bin)."""
-    return _hist_quantile(x, q, x.min(), x.max() + 1e-9, bin_m)
+    lo, hi = _min_max(x)
+    return _hist_quantile(x, q, lo, hi + 1e-9, bin_m)
 
 
 @njit(cache=True)

@@ -16,6 +16,7 @@ from types import FrameType
 
 import numpy as np
 
+from app.classify import TrackClassifier
 from app.pipeline import Pipeline
 from app.sources import grab_range
 from app.tracking import Tracker, TrackResult
@@ -44,6 +45,8 @@ class RunConfig:
     duration_s: float = 0.0  # 0: until stopped or the stream ends
     status_every_s: float = 1.0
     occupied_height_m: float = 0.010
+    #: tool classifier (None: results without class)
+    classifier: TrackClassifier | None = None
 
 
 def calibrate_from_camera(cam: Camera, n_frames: int) -> BeltCalibration:
@@ -110,9 +113,10 @@ def _stream(
     cam: Camera, cal: BeltCalibration, config: RunConfig, stats: RunStats, stop: _Stop
 ) -> None:
     region = cal.region_mask(margin_px=6)
-    pipe = Pipeline(cal)
+    clf = config.classifier
+    pipe = Pipeline(cal, features=None if clf is None else clf.model.features)
     pipe.warm_up()
-    tracker = Tracker()
+    tracker = Tracker(classifier=clf)
     in_view = 0
     t_start = time.monotonic()
     t_status = t_start
@@ -162,7 +166,7 @@ def _report(results: list[TrackResult], stats: RunStats) -> None:
         stats.results.append(r)
         log.info(
             "object %d: %s %.1f x %.1f x %.1f mm, yaw %+.1f deg, at x=%.0f y=%.0f mm, "
-            "%.0f mm/s, %d frames%s",
+            "%.0f mm/s, %d frames%s%s",
             r.track_id,
             r.kind,
             r.length_m * 1000,
@@ -174,6 +178,9 @@ def _report(results: list[TrackResult], stats: RunStats) -> None:
             r.speed_m_s * 1000,
             r.n_frames,
             " (truncated)" if r.truncated else "",
+            ""
+            if r.class_id is None
+            else f", class {r.class_id} {r.class_name} ({r.confidence or 0.0:.2f})",
         )
 
 

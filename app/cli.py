@@ -7,16 +7,30 @@ status 2; a traceback means a bug.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
+import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hw.errors import TofcellError
+
+if TYPE_CHECKING:
+    from app.classify import TrackClassifier
+
+# one BLAS thread (set before numpy loads): the eigen-solves of the shape features are
+# small, and a fixed thread count keeps replays byte-identical
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 log = logging.getLogger("tofcell")
 
 DEFAULT_CAMERA = "sim://default?realtime=1"
+#: the model shipped with the source, trained on the simulator's tool shapes
+DEFAULT_MODEL = str(Path(__file__).resolve().parent.parent / "models" / "default")
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -39,9 +53,26 @@ def cmd_run(args: argparse.Namespace) -> int:
             calibration=cal,
             calibration_frames=args.calibration_frames,
             duration_s=args.duration,
+            classifier=_classifier(args.model, args.average_frames),
         )
     )
     return 0 if stats.frames > 0 else 1
+
+
+def _classifier(model_dir: str, average_frames: int) -> TrackClassifier | None:
+    """The tool classifier of ``model_dir``; "none" runs without classes."""
+    from app.classify import TrackClassifier
+    from models.store import load_model
+
+    if model_dir == "none":
+        return None
+    model = load_model(model_dir)
+    log.info(
+        "model %s: classes %s",
+        model_dir,
+        ", ".join(f"{i} {n}" for n, i in sorted(model.class_ids.items(), key=lambda t: t[1])),
+    )
+    return TrackClassifier(model, average_frames)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -52,6 +83,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from hw.sim.backend import SimCamera
 
     uri = f"sim://{args.scenario}?seed={args.seed}"
+    if args.kinds:
+        uri += f"&kinds={args.kinds}"
+    if args.count is not None:
+        uri += f"&count={args.count}"
     cam = open_camera(uri)
     assert isinstance(cam, SimCamera)
     n = round(
@@ -118,15 +153,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from app.offline import replay
     from calib.calibration import load_calibration
 
     cal = load_calibration(args.calibration)
+    clf = _classifier(args.model, args.average_frames) if args.model else None
     out_path = Path(args.results)
     with out_path.open("w", encoding="utf-8") as out:
-        s = replay(Path(args.recording), cal, out)
+        s = replay(Path(args.recording), cal, out, classifier=clf)
     sys.stdout.write(
         f"{s.frames} frames ({s.bad_frames} bad), {s.results} objects finalised "
         f"({s.boxes} boxes, {s.truncated} truncated) -> {out_path}\n"
@@ -140,6 +174,86 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from app.teach import file_sha256, parse_class_args, tracks_of_recording, train_from_tracks
+    from calib.calibration import load_calibration
+    from models.laplacian import FeatureParams
+    from models.store import save_model
+
+    recs = parse_class_args(args.cls)
+    cal = load_calibration(args.calibration)
+    params = FeatureParams(with_dimensions=args.with_dimensions)
+    tracks = []
+    sources = []
+    for rec in recs:
+        found = tracks_of_recording(rec, cal, params)
+        n_obj = sum(t.kind == "object" for t in found)
+        sys.stdout.write(
+            f"{rec.path}: {len(found)} tracks ({n_obj} objects) for {rec.class_name}\n"
+        )
+        tracks += found
+        sources.append(
+            {"class": rec.class_name, "file": rec.path.name, "sha256": file_sha256(rec.path)}
+        )
+    classes = sorted({r.class_name for r in recs})
+    clf = train_from_tracks(
+        tracks,
+        classes,
+        seed=args.seed,
+        frame_step=args.frame_step,
+        dimension_check=not args.no_dimension_check,
+    )
+    digest = hashlib.sha256(
+        json.dumps(sorted(sources, key=lambda s: (s["class"], s["sha256"]))).encode()
+    ).hexdigest()
+    out = save_model(
+        Path(args.out),
+        clf,
+        params,
+        {
+            "digest": digest,
+            "recordings": sources,
+            "calibration": Path(args.calibration).name,
+            "tracks": len(tracks),
+        },
+    )
+    info = clf.info
+    sys.stdout.write(
+        f"model written to {out}: classes "
+        + ", ".join(f"{clf.class_id(n)} {n}" for n in clf.class_names)
+        + f"; C={info['C']:g} gamma={info['gamma']:g}, cross-validation success "
+        f"{float(info['cv_success']):.1%} ({info['cv_folds']} folds), "
+        f"{info['n_samples']} samples\n"
+    )
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from app.plots import confusion_png, eigenvalue_png, write_png
+    from app.teach import evaluate_tracks, parse_class_args, table2, tracks_of_recording
+    from calib.calibration import load_calibration
+    from models.store import load_model
+
+    recs = parse_class_args(args.cls)
+    cal = load_calibration(args.calibration)
+    model = load_model(args.model)
+    novel = [r.class_name for r in recs if r.class_name not in model.class_ids]
+    tracks = []
+    for rec in recs:
+        tracks += tracks_of_recording(rec, cal, model.features)
+    ev = evaluate_tracks(model, tracks, novel=novel)
+    sys.stdout.write(table2(model, ev, novel=novel) + "\n")
+    if novel:
+        sys.stdout.write(f"classes the model never learnt (unknown is right): {', '.join(novel)}\n")
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cols = ["unknown", "box", *model.classifier.class_names]
+    write_png(out_dir / "confusion.png", confusion_png(ev.confusion, cols))
+    write_png(out_dir / "eigenvalues.png", eigenvalue_png(ev.features, model.features.k))
+    sys.stdout.write(f"wrote {out_dir / 'confusion.png'} and {out_dir / 'eigenvalues.png'}\n")
+    return 0
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from hw.sim.scenario import list_scenarios, load_scenario
 
@@ -149,11 +263,38 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def _model_args(p: argparse.ArgumentParser, default: str | None) -> None:
+    p.add_argument(
+        "--model",
+        default=default,
+        help="tool classifier model directory"
+        + (f" (default {default}; 'none' for no classes)" if default else " (default: none)"),
+    )
+    p.add_argument(
+        "--average-frames",
+        type=int,
+        default=8,
+        help="frames whose features are averaged for a track's class (default 8)",
+    )
+
+
+def _class_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--class",
+        dest="cls",
+        action="append",
+        default=[],
+        metavar="NAME=REC.mcap",
+        help="a recording whose objects are all of class NAME (repeat for more)",
+    )
+    p.add_argument("--calibration", required=True, help="calibration JSON of the cell")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="tofcell",
-        description="Conveyor cell with a ToF camera: calibrate the belt, stream and "
-        "record frames.",
+        description="Conveyor cell with a ToF camera: calibrate the belt, measure and "
+        "classify the objects on it, record and replay.",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
@@ -181,6 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--duration", type=float, default=0.0, help="seconds to run, 0 = until stopped (default 0)"
     )
+    _model_args(r, DEFAULT_MODEL)
     r.set_defaults(func=cmd_run)
 
     s = sub.add_parser(
@@ -197,6 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     s.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    s.add_argument(
+        "--kinds", help="replace the kinds of the random stream: comma-separated shape names"
+    )
+    s.add_argument("--count", type=int, help="replace the number of objects of the random stream")
     s.add_argument("--out", required=True, help="output .mcap")
     s.add_argument(
         "--depth-encoding",
@@ -240,7 +386,50 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("recording", help="recording .mcap")
     rp.add_argument("--calibration", required=True, help="calibration JSON")
     rp.add_argument("--results", required=True, help="JSON-lines file to write")
+    _model_args(rp, None)
     rp.set_defaults(func=cmd_replay)
+    tr = sub.add_parser(
+        "train",
+        help="teach the tool classifier from recordings, one class each",
+        description="Replay each recording (every object tracked in it belongs to its "
+        "class), compute the shape features of every whole frame, train the one-vs-rest "
+        "RBF SVMs with cross-validated C and gamma, and write the model directory. "
+        "Class ids: 0 unknown, 1 box, then the classes in sorted name order from 2.",
+    )
+    _class_args(tr)
+    tr.add_argument("--out", required=True, help="model directory to write")
+    tr.add_argument("--seed", type=int, default=0, help="cross-validation seed (default 0)")
+    tr.add_argument(
+        "--frame-step",
+        type=int,
+        default=3,
+        help="use every N-th whole frame of a track for training (default 3)",
+    )
+    tr.add_argument(
+        "--with-dimensions",
+        action="store_true",
+        help="add length, width and height to the eigenvalues as features",
+    )
+    tr.add_argument(
+        "--no-dimension-check",
+        action="store_true",
+        help="the paper's decision rule alone: no check of an object's dimensions "
+        "against the taught examples (untaught shapes are then often given a class)",
+    )
+    tr.set_defaults(func=cmd_train)
+    ev = sub.add_parser(
+        "evaluate",
+        help="success rates of a model on labelled recordings (the paper's Table 2)",
+        description="Replay each recording, classify every whole frame and every track "
+        "(features averaged over its last 3, 5 and 8 frames), print the success rates "
+        "per class in the layout of the paper's Table 2, and write a confusion matrix "
+        "and a plot of the eigenvalue means and standard deviations per class as PNG. "
+        "A class the model does not know is scored on being reported unknown.",
+    )
+    _class_args(ev)
+    ev.add_argument("--model", required=True, help="model directory")
+    ev.add_argument("--out-dir", default=".", help="where to write the PNGs (default .)")
+    ev.set_defaults(func=cmd_evaluate)
 
     sc = sub.add_parser("scenarios", help="list the shipped simulator scenarios")
     sc.set_defaults(func=cmd_scenarios)

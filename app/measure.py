@@ -46,6 +46,9 @@ class ObjectMeasurement:
     is_box: bool
     truncated: bool
     hull_m: NDArray[np.float64] = field(repr=False, compare=False)  # (K, 2) footprint hull
+    #: shape features for the tool classifier (models.laplacian), when the pipeline
+    #: computes them: whole objects
+    features: NDArray[np.float64] | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -203,7 +206,11 @@ def measure_points(
         L, W, yaw, centre = _rectangle(top_x, top_y, area, outline)
         fill = area / max(L * W, 1e-12)
         top_share = n_top / h.size
-        cover = area / max(cells_area, 1e-12)  # the top face is the whole footprint
+        # the top face is the whole footprint: the object's cells hold it and a ring
+        # of about half a cell around it (edge cells, majority filter), whatever the
+        # cell size
+        ring = (L + W) * cell_m
+        cover = area / max(cells_area - ring, 1e-12)
         is_box = bool(
             fill > 0.92 and cover > 0.8 and top_share > 0.6 and sigma < 0.006 and level > 0.008
         )

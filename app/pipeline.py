@@ -28,6 +28,7 @@ Steps (the conveyor paper, with the changes noted):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -42,6 +43,7 @@ from app.voxels import VoxelConfig, voxel_objects
 from calib.calibration import BeltCalibration
 from hw.errors import ConfigError
 from hw.frame import Frame
+from models.laplacian import FeatureParams, feature_vector
 
 log = logging.getLogger("tofcell.pipeline")
 
@@ -113,8 +115,16 @@ class FrameObjects:
 class Pipeline:
     """Per-frame pipeline for one calibration. Not thread-safe (reuses buffers)."""
 
-    def __init__(self, cal: BeltCalibration, config: PipelineConfig | None = None) -> None:
+    def __init__(
+        self,
+        cal: BeltCalibration,
+        config: PipelineConfig | None = None,
+        features: FeatureParams | None = None,
+    ) -> None:
+        """``features``: compute the classifier's shape features (see
+        :func:`models.laplacian.feature_vector`) of every whole object."""
         self.cal = cal
+        self.features = features
         self.config = c = config or PipelineConfig()
         if c.mode not in ("grid2d", "voxel3d"):
             raise ConfigError(f"pipeline mode {c.mode!r}: use 'grid2d' or 'voxel3d'")
@@ -153,6 +163,9 @@ class Pipeline:
         self._sum_r = np.zeros(cells)
         self._n_r = np.zeros(cells, dtype=np.int32)
         self._count = np.zeros(cells, dtype=np.int32)
+        on = self._static_cell[self._static_cell >= 0]
+        self._static_count = np.bincount(on, minlength=cells).astype(np.int32)
+        self._off = np.empty(H * W, dtype=np.int32)
         self._no_amplitude = np.full(H * W, np.nan, dtype=np.float32)
         self._cell_of_pixel = np.empty(H * W, dtype=np.int32)
         self._fg_pix = np.empty(H * W, dtype=np.int32)
@@ -162,6 +175,8 @@ class Pipeline:
         self._H, self._W = H, W
         #: objects that could not be measured (degenerate shapes), since construction
         self.measure_errors = 0
+        #: objects too small for shape features, since construction
+        self.feature_errors = 0
 
     def warm_up(self) -> FrameObjects:
         """Run every stage once on a synthetic frame (the empty belt with a 100 mm box
@@ -196,16 +211,18 @@ class Pipeline:
         self._sum.fill(0.0)
         self._sum_r.fill(0.0)
         self._n_r.fill(0)
-        self._count.fill(0)
-        self._depth = frame.depth_m.reshape(-1)
+        np.copyto(self._count, self._static_count)
+        np.copyto(self._cell_of_pixel, self._static_cell)
+        self._depth = np.ascontiguousarray(frame.depth_m.reshape(-1), dtype=np.float32)
         amp = self._no_amplitude if frame.amplitude is None else frame.amplitude.reshape(-1)
+        n_off = _grid.off_belt(self._depth, self._d_lo, self._d_hi, self._off)
         self._n_fg = _grid.project_foreground(
+            self._off,
+            n_off,
             self._depth,
             amp,
             self._ray,
             self.t_belt,
-            self._d_lo,
-            self._d_hi,
             self._static_cell,
             self._belt_flat,
             self.x0,
@@ -363,8 +380,25 @@ class Pipeline:
                 self.measure_errors += 1
                 log.debug("object %d of a frame could not be measured", k, exc_info=True)
                 continue
+            if self.features is not None and not m.truncated:
+                m = self._with_features(m, x, y, h)
             result.append(m)
         return result
+
+    def _with_features(
+        self,
+        m: ObjectMeasurement,
+        x: NDArray[np.float64],
+        y: NDArray[np.float64],
+        h: NDArray[np.float64],
+    ) -> ObjectMeasurement:
+        assert self.features is not None
+        try:
+            f = feature_vector(np.stack([x, y, h], axis=1), m, self.features)
+        except ValueError:  # too few points for the graph: no features, still an object
+            self.feature_errors += 1
+            return m
+        return dataclasses.replace(m, features=f)
 
 
 def belt_depth_bounds(
@@ -468,14 +502,12 @@ def object_mask(height_m: NDArray[np.float64], config: PipelineConfig) -> NDArra
     ``high_m``; then a 3x3 majority filter (a cell is set when 5 of the 9 are) and
     hole filling.
     """
-    h = np.nan_to_num(height_m, nan=0.0)
-    weak = (h > config.low_m).astype(np.uint8)
-    strong = h > config.high_m
+    h = np.ascontiguousarray(height_m, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        weak = (h > config.low_m).astype(np.uint8)  # NaN (no points) is not
     n, lab = cv2.connectedComponents(weak, connectivity=8)
-    keep = np.zeros(n, dtype=bool)
-    keep[np.unique(lab[strong])] = True
-    keep[0] = False
-    mask = keep[lab].astype(np.uint8)
+    mask = np.empty(h.shape, dtype=np.uint8)
+    _grid.keep_strong(lab, n, h, config.high_m, mask)
     if config.majority:
         votes = cv2.boxFilter(
             mask, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
@@ -627,14 +659,19 @@ def split_on_seam(
 
     The plateau's cells are split at the reflectance threshold that best separates
     two classes (Otsu); it is a seam when the classes differ by ``seam_contrast``
-    (ratio of medians) and each is one connected, rectangular (fill >= 0.85), wide
-    and large enough piece. Returns the two pieces, or [] where the sensor shows no
-    seam (boxes of about the same reflectivity are not told apart).
+    (ratio of medians), each is one connected, rectangular (fill >= 0.85), wide
+    and large enough piece, and the contrast is a step at the boundary between
+    them: the cells within 3 cells of it differ by ``seam_contrast`` too (a smooth
+    change of amplitude along a long object, from the illumination falling off
+    towards the image corners, is not a seam). Returns the two pieces, or [] where
+    the sensor shows no seam (boxes of about the same reflectivity are not told
+    apart).
     """
     ok = plateau & np.isfinite(reflectance)
-    vals = np.sort(reflectance[ok])
-    if vals.size < 20:
-        return []
+    vals = reflectance[ok]
+    if vals.size < 20 or vals.max() < config.seam_contrast * vals.min():
+        return []  # (the medians of two classes lie between the extremes)
+    vals = np.sort(vals)
     # Otsu on the sorted values: the split i maximising i (n - i) (mean_hi - mean_lo)^2
     n = vals.size
     csum = np.cumsum(vals)
@@ -661,6 +698,11 @@ def split_on_seam(
         if min(w1, w2) * c < config.plateau_min_width_m or area < 0.85 * (w1 + 1) * (w2 + 1):
             return []
         out.append(piece)
+    near = np.ones((7, 7), np.uint8)
+    lo_band = out[0] & cv2.dilate(out[1].astype(np.uint8), near).astype(bool)
+    hi_band = out[1] & cv2.dilate(out[0].astype(np.uint8), near).astype(bool)
+    if np.median(reflectance[hi_band]) < config.seam_contrast * np.median(reflectance[lo_band]):
+        return []
     return out
 
 
@@ -674,16 +716,13 @@ def _plateaus(
     lab = np.ascontiguousarray(labels, dtype=np.int32)
     _grid.step_cells(lab, np.ascontiguousarray(h), config.step_m, step)
     rest = ((lab > 0) & ~step).astype(np.uint8)
-    m, plab, stats, _ = cv2.connectedComponentsWithStats(rest, connectivity=4)
+    m, plab = cv2.connectedComponents(rest, connectivity=4)
     if m < 2:
         return {}
-    flat_p = plab.ravel()
-    area = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
-    s1 = np.bincount(flat_p, weights=h.ravel(), minlength=m)
-    s2 = np.bincount(flat_p, weights=(h * h).ravel(), minlength=m)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = s1 / area
-        std = np.sqrt(np.maximum(s2 / area - mean * mean, 0.0))
+    area, s1, s2, comp_of = _grid.piece_moments(plab, lab, h, m)
+    area[0] = 1.0  # (the background, never a plateau)
+    mean = s1 / area
+    std = np.sqrt(np.maximum(s2 / area - mean * mean, 0.0))
     ok = (
         (area * c * c >= config.plateau_min_area_m2)
         & (mean >= config.plateau_min_height_m)
@@ -693,8 +732,6 @@ def _plateaus(
     cand = np.flatnonzero(ok)
     if cand.size == 0:
         return {}
-    comp_of = np.zeros(m, dtype=np.int32)
-    comp_of[flat_p] = lab.ravel()
     bounds = _label_bounds(lab, n)
     out: dict[int, list[tuple[tuple[slice, slice], NDArray[np.bool_]]]] = {}
     for p in cand.tolist():

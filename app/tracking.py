@@ -17,7 +17,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from app.classify import TrackClassifier
 from app.measure import ObjectMeasurement
 
 
@@ -99,8 +101,26 @@ class TrackResult:
     heading_deg: float
     quality: float
     truncated: bool
+    #: the classifier's decision (with a model; else None)
+    class_id: int | None = None
+    class_name: str | None = None
+    confidence: float | None = None
+    #: shape features of the frames in which the object was whole (oldest first), and
+    #: those frames' length, width, height (m)
+    frame_features: tuple[NDArray[np.float64], ...] = field(default=(), repr=False, compare=False)
+    frame_dims: tuple[tuple[float, float, float], ...] = field(
+        default=(), repr=False, compare=False
+    )
 
     def to_dict(self) -> dict[str, Any]:
+        d = self._fields()
+        if self.class_id is not None:
+            d["class_id"] = self.class_id
+            d["class_name"] = self.class_name
+            d["confidence"] = round(float(self.confidence or 0.0), 3)
+        return d
+
+    def _fields(self) -> dict[str, Any]:
         return {
             "track_id": self.track_id,
             "t_first_ns": self.t_first_ns,
@@ -129,7 +149,7 @@ def mean_yaw_deg(yaws: list[float]) -> float:
     return y + 180.0 if y <= -90.0 else y
 
 
-def fuse(track: Track, speed_m_s: float) -> TrackResult:
+def fuse(track: Track, speed_m_s: float, classifier: TrackClassifier | None = None) -> TrackResult:
     ms = track.whole or track.all
     boxes = [m for m in ms if m.is_box]
     is_box = len(boxes) * 2 > len(ms)
@@ -145,6 +165,11 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
     x_last = x_w + speed_m_s * (track.t_last_ns - track.times_ns[k]) * 1e-9
     vel = track.velocity_m_s()
     heading = 0.0 if vel is None else float(np.degrees(np.arctan2(vel[1], vel[0])))
+    with_f = [m for m in track.whole if m.features is not None]
+    feats = tuple(m.features for m in with_f if m.features is not None)
+    decision = None
+    if classifier is not None:
+        decision = classifier.for_track("box" if is_box else "object", feats, np.array([L, W, H]))
     return TrackResult(
         track_id=track.track_id,
         t_first_ns=track.t_first_ns,
@@ -163,14 +188,24 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
         heading_deg=heading,
         quality=float(np.median([m.quality for m in use])),
         truncated=not track.whole,
+        class_id=None if decision is None else decision.class_id,
+        class_name=None if decision is None else decision.class_name,
+        confidence=None if decision is None else decision.confidence,
+        frame_features=feats,
+        frame_dims=tuple((m.length_m, m.width_m, m.height_m) for m in with_f),
     )
 
 
 class Tracker:
     """Feeds per-frame measurements; returns the results finalised by each frame."""
 
-    def __init__(self, config: TrackerConfig | None = None) -> None:
+    def __init__(
+        self, config: TrackerConfig | None = None, classifier: TrackClassifier | None = None
+    ) -> None:
+        """``classifier``: give each result a class (tracks of non-boxes need the
+        pipeline to compute shape features)."""
         self.config = config or TrackerConfig()
+        self.classifier = classifier
         self.tracks: list[Track] = []
         self._next_id = 1
         self._speeds: list[float] = []
@@ -243,6 +278,6 @@ class Tracker:
                 # to report (it would be a phantom at the PLC)
                 self.dropped += 1
                 continue
-            out.append(fuse(tr, s if s is not None else self.speed_m_s))
+            out.append(fuse(tr, s if s is not None else self.speed_m_s, self.classifier))
         self.tracks = [t for t in self.tracks if not t.finalised]
         return out

@@ -45,3 +45,8 @@ class RecordingError(TofcellError):
 
 class CalibrationError(TofcellError):
     """Calibration was refused (with the reason) or a calibration file is invalid."""
+
+
+class ModelError(TofcellError):
+    """A classifier model directory is missing, tampered, incompatible or invalid, or
+    training was refused. The message names the file and the field."""

@@ -23,7 +23,7 @@ from hw.sim.scenario import (
     list_scenarios,
     load_scenario,
 )
-from hw.sim.shapes import TOOL_SHAPES
+from hw.sim.shapes import TRAINED_TOOLS
 from tests.conftest import quiet, render_frames
 
 
@@ -181,7 +181,7 @@ def test_objects_enter_upstream_and_leave_downstream() -> None:
     assert present[o.id] == pytest.approx(st.spawn_x_m + v * 1.0)
     t_exit = o.t_enter_s + (st.exit_x_m - st.spawn_x_m) / v
     assert not [q for q, _ in cell.objects_at(t_exit + 0.1) if q.id == o.id]
-    assert {ob.kind for ob in cell.objects} >= {"box", *TOOL_SHAPES}
+    assert {ob.kind for ob in cell.objects} >= {"box", *TRAINED_TOOLS}
 
 
 def test_random_stream_has_touching_pairs_and_dark_boxes() -> None:

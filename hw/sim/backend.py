@@ -1,4 +1,5 @@
-"""``sim://SCENARIO?seed=N&realtime=0|1&frames=N`` — the simulated cell as a camera.
+"""``sim://SCENARIO?seed=N&realtime=0|1&frames=N&kinds=A,B&count=N`` — the simulated
+cell as a camera.
 
 ``SCENARIO`` is a shipped scenario name or a path to a TOML file. ``realtime=1``
 paces frames at the scenario's fps and, like a real camera, drops the frames a
@@ -6,19 +7,40 @@ slow reader missed (the counter then skips); the default ``0`` renders every fra
 as fast as asked (tests, recordings). ``frames`` limits the stream (default: the
 scenario's ``duration_s``; ``frames=0`` streams forever). Timestamps are synthetic
 and deterministic: ``device_ns = i * 1e9 / fps`` and ``host_ns = EPOCH_NS +
-device_ns``, so the same URI always produces the same bytes.
+device_ns``, so the same URI always produces the same bytes. ``kinds`` and ``count``
+replace the kinds and the number of objects of the scenario's random stream (for
+example ``sim://tools?kinds=helmet&count=8``: a run of helmets to teach the
+classifier).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
 from hw.camera import Camera, bool_param, int_param
-from hw.errors import EndOfStream
+from hw.errors import ConfigError, EndOfStream
 from hw.frame import Frame
 from hw.sim.cell import SimCell
-from hw.sim.scenario import Scenario, load_scenario
+from hw.sim.scenario import Scenario, load_scenario, validate
+
+
+def _restream(s: Scenario, params: dict[str, str], uri: str) -> Scenario:
+    r = s.stream.random
+    if r is None:
+        raise ConfigError(
+            f"camera URI {uri!r}: kinds/count need a scenario with a random stream "
+            f"({s.name} has none)"
+        )
+    kinds = tuple(k for k in params.get("kinds", ",".join(r.kinds)).split(",") if k)
+    r = dataclasses.replace(r, kinds=kinds, count=int_param(params, "count", r.count, uri))
+    out = dataclasses.replace(s, stream=dataclasses.replace(s.stream, random=r))
+    try:
+        validate(out)
+    except ConfigError as e:
+        raise ConfigError(f"camera URI {uri!r}: {e}") from None
+    return out
 
 
 class SimCamera(Camera):
@@ -44,6 +66,8 @@ class SimCamera(Camera):
     @classmethod
     def from_uri(cls, uri: str, target: str, params: dict[str, str]) -> SimCamera:
         scenario = load_scenario(target or "default")
+        if "kinds" in params or "count" in params:
+            scenario = _restream(scenario, params, uri)
         frames = params.get("frames")
         return cls(
             uri,

@@ -207,6 +207,37 @@ def _angle_bracket() -> Shape:
     )
 
 
+def _pipe() -> Shape:
+    return Shape(
+        "pipe",
+        (_cyl_x(0.045, 0.35, (0.0, 0.0, 0.0)),),
+        {"lying": (0, 0, 0)},
+        "pipe 90 mm in diameter, 350 mm long",
+    )
+
+
+def _bowl() -> Shape:
+    return Shape(
+        "bowl",
+        (Primitive(HEMISHELL, (0.15, 0.14, 0.0), (0.0, 0.0, 0.0)),),
+        {"upside_down": (0, 0, 0), "upright": (180, 0, 0)},
+        "mixing bowl: 150 mm hemispherical shell, 10 mm wall",
+    )
+
+
+def _t_bar() -> Shape:
+    L, B, H, t = 0.30, 0.10, 0.10, 0.012
+    return Shape(
+        "t_bar",
+        (
+            _box((L, B, t), (0.0, 0.0, H - t / 2)),
+            _box((L, t, H - t), (0.0, 0.0, (H - t) / 2)),
+        ),
+        {"flange_down": (180, 0, 0), "on_side": (90, 0, 0)},
+        "T-bar 300 mm, 100 mm flange and stem, 12 mm thick",
+    )
+
+
 def box_shape(length: float, width: float, height: float) -> Shape:
     """A cuboid carton of the given full extents."""
     return Shape(
@@ -225,5 +256,21 @@ TOOL_SHAPES: dict[str, Shape] = {
         _extrusion(),
         _formwork_panel(),
         _angle_bracket(),
+        _pipe(),
+        _bowl(),
+        _t_bar(),
     )
 }
+
+#: The tool classes of the default model (the paper's set of six and the angle); the
+#: other shapes stay unseen in training: they measure how often a shape the model was
+#: never taught is reported as unknown.
+TRAINED_TOOLS: tuple[str, ...] = (
+    "u_channel",
+    "rod_washers",
+    "plate",
+    "helmet",
+    "extrusion",
+    "formwork_panel",
+    "angle_bracket",
+)

@@ -1,0 +1,61 @@
+"""Tool classes per track: the model's decision on features averaged over frames.
+
+As the conveyor paper, a track's class comes from its shape features averaged over
+its last ``average_frames`` whole frames (3, 5 or 8 in the paper), fed to the
+one-vs-rest SVMs (:mod:`models.classifier`). The class is decided once, when the
+track's result is finalised, so what reaches the PLC never flickers.
+
+Boxes: an object the cuboid test calls a box gets class "box" (id 1) unless exactly
+one SVM claims it for a trained class. Seen from above, some tools are cuboids (a
+U-channel lying open side down is a 400 x 100 x 60 mm block to the camera), and an
+operator who taught that tool expects it back; a carton that no SVM claims stays a
+box. ``docs/classification.md`` gives how often real boxes keep class box. A track
+without features (too small, never whole) is unknown (id 0) with confidence 0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hw.errors import ConfigError
+from models.classifier import BOX_ID, UNKNOWN_ID, Decision
+from models.store import Model
+
+#: the averaging windows of the paper's Table 2
+AVERAGE_CHOICES = (1, 3, 5, 8)
+
+
+class TrackClassifier:
+    """A loaded model and the averaging window."""
+
+    def __init__(self, model: Model, average_frames: int = 8) -> None:
+        if average_frames < 1:
+            raise ConfigError(f"average_frames: need >= 1, got {average_frames}")
+        self.model = model
+        self.average_frames = average_frames
+
+    def classify(
+        self, features: Sequence[NDArray[np.float64]], dims_m: NDArray[np.float64] | None
+    ) -> Decision:
+        """The class of a track from its per-frame features (oldest first) and its
+        length, width, height (m; None: no dimension check)."""
+        if not features:
+            return Decision(UNKNOWN_ID, "unknown", 0.0)
+        mean = np.mean(np.stack(features[-self.average_frames :]), axis=0)
+        return self.model.classifier.decide(mean, dims_m)[0]
+
+    def for_track(
+        self,
+        kind: str,
+        features: Sequence[NDArray[np.float64]],
+        dims_m: NDArray[np.float64] | None,
+    ) -> Decision:
+        """A trained class if the SVMs (and the dimension check) say so; else box for
+        a box (the cuboid test's kind), else unknown."""
+        d = self.classify(features, dims_m)
+        if d.class_id == UNKNOWN_ID and kind == "box":
+            return Decision(BOX_ID, "box", d.confidence if features else 1.0)
+        return d

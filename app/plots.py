@@ -1,0 +1,146 @@
+"""PNG figures of ``tofcell evaluate``, drawn with OpenCV (no plotting library)."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from hw.errors import ConfigError
+
+#: BGR colours for the classes of a plot (cycled)
+PALETTE = (
+    (180, 119, 31),
+    (14, 127, 255),
+    (44, 160, 44),
+    (40, 39, 214),
+    (189, 103, 148),
+    (75, 86, 140),
+    (194, 119, 227),
+    (127, 127, 127),
+    (34, 189, 188),
+    (207, 190, 23),
+)
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
+def confusion_png(
+    confusion: dict[str, dict[str, int]], predicted: Sequence[str]
+) -> NDArray[np.uint8]:
+    """Rows: true classes; columns: what the classifier said (single frames); cells
+    shaded by the row share, with the count."""
+    rows = list(confusion)
+    cols = list(predicted) + sorted({p for r in confusion.values() for p in r} - set(predicted))
+    cell, left, top = 64, 170, 120
+    img = np.full((top + cell * len(rows) + 20, left + cell * len(cols) + 20, 3), 255, np.uint8)
+    cv2.putText(
+        img,
+        "true class (rows) / reported (columns), single frames",
+        (10, 22),
+        FONT,
+        0.5,
+        (0, 0, 0),
+        1,
+        cv2.LINE_AA,
+    )
+    for j, c in enumerate(cols):
+        org = (left + j * cell + 6, top - 8)
+        _vertical_text(img, c[:14], org)
+    for i, r in enumerate(rows):
+        total = max(1, sum(confusion[r].values()))
+        cv2.putText(
+            img, r[:20], (6, top + i * cell + cell // 2 + 5), FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA
+        )
+        for j, c in enumerate(cols):
+            n = confusion[r].get(c, 0)
+            share = n / total
+            shade = int(255 - 200 * share)
+            x0, y0 = left + j * cell, top + i * cell
+            cv2.rectangle(img, (x0, y0), (x0 + cell - 2, y0 + cell - 2), (255, shade, shade), -1)
+            colour = (255, 255, 255) if share > 0.6 else (0, 0, 0)
+            cv2.putText(
+                img, str(n), (x0 + 6, y0 + cell // 2 + 5), FONT, 0.42, colour, 1, cv2.LINE_AA
+            )
+    return img
+
+
+def _vertical_text(img: NDArray[np.uint8], text: str, org: tuple[int, int]) -> None:
+    (w, h), _ = cv2.getTextSize(text, FONT, 0.42, 1)
+    patch = np.full((h + 6, w + 4, 3), 255, np.uint8)
+    cv2.putText(patch, text, (2, h + 2), FONT, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    rot = cv2.rotate(patch, cv2.ROTATE_90_COUNTERCLOCKWISE)
+    x, y = org
+    y0 = max(0, y - rot.shape[0])
+    img[y0 : y0 + rot.shape[0], x : x + rot.shape[1]] = rot[: y - y0]
+
+
+def eigenvalue_png(features: dict[str, list[NDArray[np.float64]]], k: int) -> NDArray[np.uint8]:
+    """The paper's Figure 10: mean and standard deviation of each eigenvalue per class."""
+    W, H, left, bottom, top = 760, 420, 60, 40, 30
+    img = np.full((H, W + 170, 3), 255, np.uint8)
+    stats = {
+        n: (np.mean(np.stack(f)[:, :k], axis=0), np.std(np.stack(f)[:, :k], axis=0))
+        for n, f in features.items()
+        if f
+    }
+    hi = max([float(np.max(m + s)) for m, s in stats.values()] + [1e-6]) * 1.05
+
+    def xy(i: float, v: float) -> tuple[int, int]:
+        return (
+            int(left + (W - left - 20) * i / max(1, k - 1)),
+            int(H - bottom - (H - bottom - top) * v / hi),
+        )
+
+    cv2.line(img, (left, H - bottom), (W - 20, H - bottom), (0, 0, 0), 1)
+    cv2.line(img, (left, top), (left, H - bottom), (0, 0, 0), 1)
+    for t in np.linspace(0, hi, 5):
+        x, y = xy(0, float(t))
+        cv2.putText(img, f"{t:.2f}", (6, y + 4), FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for i in range(k):
+        x, _ = xy(i, 0)
+        cv2.putText(img, str(i + 2), (x - 6, H - bottom + 16), FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(
+        img,
+        "eigenvalue index (beta_2 ...): mean +- std per class",
+        (left, 20),
+        FONT,
+        0.5,
+        (0, 0, 0),
+        1,
+        cv2.LINE_AA,
+    )
+    for c, (name, (m, s)) in enumerate(stats.items()):
+        col = PALETTE[c % len(PALETTE)]
+        off = (c - len(stats) / 2) * 0.04
+        pts = [xy(i + off, float(m[i])) for i in range(k)]
+        for a, b in itertools.pairwise(pts):
+            cv2.line(img, a, b, col, 1, cv2.LINE_AA)
+        for i in range(k):
+            x, y0 = xy(i + off, float(m[i] - s[i]))
+            _, y1 = xy(i + off, float(m[i] + s[i]))
+            cv2.line(img, (x, y0), (x, y1), col, 1)
+            cv2.circle(img, pts[i], 2, col, -1)
+        cv2.putText(
+            img,
+            f"{name[:18]} (n={len(features[name])})",
+            (W, top + 18 * c + 10),
+            FONT,
+            0.42,
+            col,
+            1,
+            cv2.LINE_AA,
+        )
+    return img
+
+
+def write_png(path: Path, img: NDArray[np.uint8]) -> None:
+    try:
+        ok = cv2.imwrite(str(path), img)
+    except cv2.error as e:
+        raise ConfigError(f"{path}: cannot write the PNG ({e})") from None
+    if not ok:
+        raise ConfigError(f"{path}: cannot write the PNG")

@@ -1,0 +1,243 @@
+"""Tool classification on simulator runs, in the layout of the paper's Table 2.
+
+    python benchmarks/classification.py [--duration 45] [--count 8] [--features eig|eig+dims]
+
+For each trained tool class (``hw.sim.shapes.TRAINED_TOOLS``: the paper's six kinds
+of object and an angle) a run of only that shape in random stable poses (flipped
+ones included) and random yaw: seed 1 to train, seed 2 to test. The shapes the
+model never sees (pipe, bowl, T-bar: seed 3) measure how often an untaught shape is
+reported as unknown. Every run goes through the real pipeline and tracker (as a
+replay of its recording would: replay is bit-exact); every object the tracker missed
+or split (matched against the simulator's ground truth) counts as a failed track.
+Prints the table beside the paper's figures (86.3 % single-frame test, 98.3 % with
+8-frame averaging) and the feature cost per object-frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+
+from app.offline import track_frames
+from app.teach import (
+    WINDOWS,
+    TrackFeatures,
+    evaluate_tracks,
+    table2,
+    tracks_from_results,
+    train_from_tracks,
+)
+from app.tracking import TrackResult
+from calib.calibration import BeltCalibration, calibrate
+from hw.sim.cell import SimCell
+from hw.sim.scenario import RandomStream, Scenario, load_scenario
+from hw.sim.score import score
+from hw.sim.shapes import TOOL_SHAPES, TRAINED_TOOLS
+from models.laplacian import FeatureParams
+from models.store import Model
+
+NOVEL = tuple(k for k in TOOL_SHAPES if k not in TRAINED_TOOLS)
+
+
+def shape_run(kind: str, duration_s: float, count: int) -> Scenario:
+    s = load_scenario("tools")
+    r = dataclasses.replace(s.stream.random or RandomStream(), kinds=(kind,), count=count)
+    return dataclasses.replace(
+        s, duration_s=duration_s, stream=dataclasses.replace(s.stream, random=r)
+    )
+
+
+def run_tracks(
+    s: Scenario,
+    seed: int,
+    cal: BeltCalibration,
+    params: FeatureParams,
+    label: str,
+    cache: Path | None = None,
+) -> tuple[list[TrackFeatures], int]:
+    """The labelled tracks of a run and the failures the ground truth shows (missed
+    objects and fragments); with ``cache``, kept there as JSON per run and feature
+    setting (delete it after changing the pipeline or the simulator)."""
+    key = f"{label}-{seed}-{s.duration_s:g}-{s.stream.random.count if s.stream.random else 0}"
+    path = None if cache is None else cache / f"{key}-{params.digest()}-v2.json"
+    if path is not None and path.is_file():
+        d = json.loads(path.read_text())
+        tracks = [
+            TrackFeatures(
+                label,
+                d["source"],
+                t["id"],
+                t["kind"],
+                [np.array(f) for f in t["f"]],
+                [tuple(x) for x in t["d"]],
+                tuple(t["td"]),
+            )
+            for t in d["tracks"]
+        ]
+        return tracks, int(d["failed"])
+    tracks, failed = _run_tracks(s, seed, cal, params, label)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rows = [
+            {
+                "id": t.track_id,
+                "kind": t.kind,
+                "f": [f.tolist() for f in t.features],
+                "d": t.dims,
+                "td": t.track_dims,
+            }
+            for t in tracks
+        ]
+        src = tracks[0].source if tracks else key
+        path.write_text(json.dumps({"source": src, "failed": failed, "tracks": rows}))
+    return tracks, failed
+
+
+def _run_tracks(
+    s: Scenario, seed: int, cal: BeltCalibration, params: FeatureParams, label: str
+) -> tuple[list[TrackFeatures], int]:
+    cell = SimCell(s, seed)
+    n = round(s.duration_s * s.fps)
+    results: list[TrackResult] = []
+    track_frames((cell.frame(i) for i in range(20, n)), cal, results.append, features=params)
+    sc = score([r.to_dict() for r in results], cell.ground_truth(), 20 / s.fps, n / s.fps)
+    return tracks_from_results(label, f"{s.name}-{label}-seed{seed}", results), len(
+        sc.missed
+    ) + len(sc.phantoms)
+
+
+def with_dims(tracks: list[TrackFeatures]) -> list[TrackFeatures]:
+    """The same tracks with length, width, height appended to each frame's features
+    (what ``FeatureParams(with_dimensions=True)`` computes in the pipeline)."""
+    return [
+        dataclasses.replace(
+            t, features=[np.concatenate([f, d]) for f, d in zip(t.features, t.dims, strict=True)]
+        )
+        for t in tracks
+    ]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--duration", type=float, default=45.0, help="seconds per run")
+    ap.add_argument("--count", type=int, default=10, help="objects per run")
+    ap.add_argument("--cache", type=Path, help="keep the runs' track features here")
+    args = ap.parse_args()
+    eig = FeatureParams()
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
+        f"{platform.python_version()}; {args.duration:.0f} s runs with {args.count} objects "
+        f"each; graph budget {eig.max_points} points, k = {eig.k}"
+    )
+    empty = SimCell(load_scenario("empty"), 0)
+    cal = calibrate([empty.frame(i) for i in range(20)])
+    train_tracks: list[TrackFeatures] = []
+    for kind in TRAINED_TOOLS:
+        tr, _ = run_tracks(
+            shape_run(kind, args.duration, args.count), 1, cal, eig, kind, args.cache
+        )
+        train_tracks += tr
+        print(f"  train {kind}: {len(tr)} tracks", file=sys.stderr)
+    test_tracks: list[TrackFeatures] = []
+    extra: dict[str, int] = {}
+    for kind in (*TRAINED_TOOLS, *NOVEL):
+        seed = 3 if kind in NOVEL else 2
+        tr, failed = run_tracks(
+            shape_run(kind, args.duration, args.count), seed, cal, eig, kind, args.cache
+        )
+        test_tracks += tr
+        extra[kind] = failed
+        print(f"  test {kind}: {len(tr)} tracks, {failed} missed or split", file=sys.stderr)
+    summary = [
+        "| features | decision | single-frame test | per track av 3 | av 5 | av 8 "
+        "| untaught shapes unknown (av 8) | C, gamma | train s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    main_table = ""
+    for feat_name, params, tr_tracks, te_tracks in (
+        ("eigenvalues (paper)", eig, train_tracks, test_tracks),
+        (
+            "eigenvalues + L, W, H",
+            FeatureParams(with_dimensions=True),
+            with_dims(train_tracks),
+            with_dims(test_tracks),
+        ),
+    ):
+        for rule, check in (("paper's rule", False), ("+ dimension check", True)):
+            t0 = time.perf_counter()
+            clf = train_from_tracks(tr_tracks, TRAINED_TOOLS, seed=0, dimension_check=check)
+            t_train = time.perf_counter() - t0
+            model = Model(clf, params, {})
+            ev = evaluate_tracks(model, te_tracks, novel=NOVEL)
+            for kind, n in extra.items():
+                ev.classes[kind].extra_failures = n
+            known = [ev.classes[k] for k in TRAINED_TOOLS]
+            frames = sum(r.frames_ok for r in known) / sum(r.n_frames for r in known)
+            rates = []
+            for w in WINDOWS:
+                ok = sum(r.tracks_ok[w] for r in known)
+                rates.append(ok / sum(r.n_tracks + r.extra_failures for r in known))
+            nov = [ev.classes[k] for k in NOVEL]
+            unk = sum(r.tracks_ok[8] for r in nov) / sum(r.n_tracks + r.extra_failures for r in nov)
+            summary.append(
+                f"| {feat_name} | {rule} | {frames:.1%} | "
+                + " | ".join(f"{x:.1%}" for x in rates)
+                + f" | {unk:.1%} | {clf.info['C']:g}, {clf.info['gamma']:g} | {t_train:.0f} |"
+            )
+            if params.with_dimensions and check:  # the shipped model's configuration
+                main_table = table2(model, ev, novel=NOVEL)
+    print(f"\n{len(train_tracks)} training tracks, {len(test_tracks)} test tracks\n")
+    print("\n".join(summary))
+    print("\nTable 2 layout, eigenvalues + L, W, H with the dimension check (the default model):\n")
+    print(main_table)
+    print(
+        "\nthe paper (Table 2, total): train 95.9 %, test 86.3 %, total 91.2 %, av 3 90.7 %, "
+        "av 5 94.1 %, av 8 98.3 %"
+    )
+    print()
+    print(feature_cost(cal, eig))
+
+
+def feature_cost(cal: BeltCalibration, params: FeatureParams) -> str:
+    """Feature cost per object-frame: the same frames of every tool shape through the
+    pipeline with and without features, in this process; the difference per object."""
+    from app.pipeline import Pipeline
+
+    frames = []
+    for kind in TOOL_SHAPES:
+        cell = SimCell(shape_run(kind, 20, 3), 9)
+        frames += [cell.frame(i) for i in range(150, 450, 25)]
+    plain, with_f = Pipeline(cal), Pipeline(cal, features=params)
+    plain.warm_up()
+    with_f.warm_up()
+    n_obj = sum(1 for f in frames for o in with_f.process(f).objects if o.features is not None)
+    t_plain, t_feat = [], []
+    for _ in range(3):
+        for f in frames:
+            t = time.perf_counter()
+            plain.process(f)
+            t_plain.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            with_f.process(f)
+            t_feat.append(time.perf_counter() - t)
+    per_obj = (sum(t_feat) - sum(t_plain)) / (3 * n_obj) * 1000
+    return (
+        f"feature cost: {per_obj:.2f} ms per object-frame (budget {params.max_points} points; "
+        f"{n_obj} objects in {len(frames)} frames; pipeline {1000 * np.median(t_plain):.1f} ms "
+        f"median per frame without features, {1000 * np.median(t_feat):.1f} ms with)"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""Shape features of one object's point cloud: eigenvalues of its graph Laplacian.
+
+As the conveyor paper: a graph on the object's points, weights
+``W_ij = exp(-|u_i - u_j|^2 / (2 sigma^2))`` (the heat kernel; the paper prints the
+distance unsquared, which is not a Gaussian), ``L = D - W`` with ``D_ii = sum_j W_ij``,
+the generalised problem ``L phi = beta D phi``; the eigenvalues
+``0 = beta_1 <= beta_2 <= ...`` without the zero one, the next ``k`` (paper: 14) are
+the feature vector. They lie in [0, 2].
+
+Construction, all deterministic:
+
+1. The cloud is centred on its centroid and turned into its principal axes (3-D PCA),
+   so that the sampling below, and with it the features, do not depend on where the
+   object lies or how it is turned (the eigenvalues of the full graph depend only on
+   the distances; the down-sampling is what would not be invariant).
+2. Down-sampling to at most ``max_points``: one point (the centroid) per occupied
+   voxel of a grid centred on the centroid. The voxel is ``voxel_m``, or coarser when
+   the object would have more voxels than the budget (then the voxel grows until it
+   fits, so the cost per object is bounded); beyond that, every j-th voxel in a fixed
+   order.
+3. The graph is complete (every pair an edge) with the heat-kernel weights;
+   ``sigma = sigma_voxels * voxel``, so neighbours a voxel apart are strongly joined
+   and points a few voxels apart hardly at all: a local graph, always connected.
+4. ``L phi = beta D phi`` is solved as the symmetric ``I - D^-1/2 W D^-1/2`` (same
+   eigenvalues), densely (LAPACK ``syevd`` through numpy): at the default budget a
+   dense solve costs less than building a sparse one (``docs/benchmarks.md``).
+
+Scale: the features are scale-sensitive. Objects small enough to keep the base voxel
+are sampled at a fixed metric resolution and ``sigma`` is metric, so a larger copy of
+a shape has smaller low eigenvalues (its graph is "longer"); for objects that need a
+coarser voxel, the sampling adapts to their size and part of the scale information
+goes; their point count at the budget and the coarser graph still differ. The
+classifier can add the object's dimensions as features where this matters
+(:class:`FeatureParams` ``with_dimensions``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models import _features
+
+
+class SupportsDimensions(Protocol):
+    """What :func:`feature_vector` reads of a measurement."""
+
+    @property
+    def length_m(self) -> float: ...
+    @property
+    def width_m(self) -> float: ...
+    @property
+    def height_m(self) -> float: ...
+
+
+#: bump when a change to this module changes the features of the same input
+FEATURE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FeatureParams:
+    """How features are computed; stored with a model and checked when it is loaded."""
+
+    #: eigenvalues kept after the zero one (the paper: 14)
+    k: int = 14
+    #: point budget after down-sampling (bounds the cost: a dense solve of this size)
+    max_points: int = 150
+    #: base voxel of the down-sampling (m)
+    voxel_m: float = 0.012
+    #: heat-kernel scale in voxels
+    sigma_voxels: float = 1.0
+    #: also use length, width, height (m) of the object as features (not the paper)
+    with_dimensions: bool = False
+
+    def to_dict(self) -> dict[str, float | int | bool]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, object], where: str) -> FeatureParams:
+        known = set(cls.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"{where}: unknown feature parameters {sorted(unknown)}")
+        try:
+            return cls(**d)  # type: ignore[arg-type]
+        except TypeError as e:
+            raise ValueError(f"{where}: {e}") from None
+
+    def digest(self) -> str:
+        """Short digest of the parameters and the feature version (for metadata)."""
+        blob = json.dumps({"v": FEATURE_VERSION, **self.to_dict()}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    @property
+    def n_features(self) -> int:
+        return self.k + (3 if self.with_dimensions else 0)
+
+
+def downsample(
+    points_m: NDArray[np.float64], params: FeatureParams
+) -> tuple[NDArray[np.float64], float]:
+    """The cloud centred, in its principal axes and down-sampled to at most
+    ``params.max_points`` voxel centroids (see the module docstring), and the voxel
+    used (m)."""
+    p = np.asarray(points_m, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points: need (N, 3), got {p.shape}")
+    if p.shape[0] < params.k + 2:
+        raise ValueError(f"points: need at least {params.k + 2}, got {p.shape[0]}")
+    q = p - p.mean(axis=0)
+    _, vecs = np.linalg.eigh(q.T @ q)
+    q = np.ascontiguousarray(q @ vecs[:, ::-1])  # largest spread first
+    voxel = params.voxel_m
+    cent = _features.voxel_centroids(q, voxel)
+    for _ in range(8):
+        if cent.shape[0] <= params.max_points:
+            break
+        # a surface seen from above: the voxel count goes with 1 / voxel^2
+        voxel *= max(1.05, float(np.sqrt(cent.shape[0] / params.max_points)))
+        cent = _features.voxel_centroids(q, voxel)
+    if cent.shape[0] > params.max_points:
+        step = int(np.ceil(cent.shape[0] / params.max_points))
+        cent = cent[::step]
+    return cent, voxel
+
+
+def laplacian_eigenvalues(
+    points_m: NDArray[np.float64], params: FeatureParams | None = None
+) -> NDArray[np.float64]:
+    """The ``k`` smallest non-zero eigenvalues of ``L phi = beta D phi`` of the
+    object's point cloud (N, 3), in metres (see the module docstring)."""
+    prm = params or FeatureParams()
+    u, voxel = downsample(points_m, prm)
+    n = u.shape[0]
+    if n < prm.k + 1:
+        raise ValueError(
+            f"points: {n} voxels after down-sampling, need at least {prm.k + 1} "
+            f"(object too small for voxel {prm.voxel_m * 1000:.0f} mm)"
+        )
+    sigma = prm.sigma_voxels * voxel
+    g = u @ u.T
+    sq = np.diag(g)
+    d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * g, 0.0)
+    w = np.exp(d2 * (-0.5 / (sigma * sigma)))
+    np.fill_diagonal(w, 0.0)
+    deg = w.sum(axis=1)
+    deg = np.maximum(deg, 1e-300)
+    s = 1.0 / np.sqrt(deg)
+    m = -(s[:, None] * w * s[None, :])
+    m[np.diag_indices(n)] += 1.0
+    beta = np.linalg.eigvalsh(m)
+    out = np.zeros(prm.k)
+    vals = np.clip(beta[1 : prm.k + 1], 0.0, 2.0)
+    out[: vals.size] = vals
+    return out
+
+
+def feature_vector(
+    points_m: NDArray[np.float64], dims: SupportsDimensions, params: FeatureParams
+) -> NDArray[np.float64]:
+    """The classifier's features of one object: its Laplacian eigenvalues, and its
+    length, width and height (m) with ``params.with_dimensions``."""
+    ev = laplacian_eigenvalues(points_m, params)
+    if not params.with_dimensions:
+        return ev
+    return np.concatenate([ev, [dims.length_m, dims.width_m, dims.height_m]])

@@ -1,0 +1,235 @@
+"""Model directories: the classifier as plain arrays plus metadata, never pickle.
+
+A model directory holds
+
+- ``model.npz``: the arrays (feature scaling, and per class the support vectors,
+  dual coefficients, intercept and gamma), read with ``allow_pickle=False``, so
+  loading a model cannot execute code;
+- ``model.json``: format and software version, class names and ids, feature
+  parameters with the feature version and digest, the training data digest,
+  cross-validation figures, the date, and the SHA-256 of ``model.npz``.
+
+:func:`load_model` checks all of it and refuses, with one line naming the file and
+field, a model whose arrays do not match their digest (tampered or damaged), whose
+format or feature version this software does not compute, or whose arrays do not
+fit together.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hw.errors import ModelError
+from models.classifier import (
+    BOX_ID,
+    DIMS_TOLERANCE,
+    FIRST_TOOL_ID,
+    UNKNOWN_ID,
+    BinarySvm,
+    ToolClassifier,
+)
+from models.laplacian import FEATURE_VERSION, FeatureParams
+
+FORMAT = "tofcell-model"
+FORMAT_VERSION = 1
+ARRAYS = "model.npz"
+META = "model.json"
+
+
+@dataclass
+class Model:
+    """A loaded model: the classifier, how its features are computed, its metadata."""
+
+    classifier: ToolClassifier
+    features: FeatureParams
+    meta: dict[str, Any]
+    path: Path | None = None
+
+    @property
+    def class_ids(self) -> dict[str, int]:
+        """Every class name the model reports, with its id (unknown and box included)."""
+        ids = {"unknown": UNKNOWN_ID, "box": BOX_ID}
+        ids.update({n: self.classifier.class_id(n) for n in self.classifier.class_names})
+        return ids
+
+
+def software_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("tofcell")
+    except PackageNotFoundError:  # running from a source tree
+        return "0+unknown"
+
+
+def save_model(
+    out_dir: Path,
+    classifier: ToolClassifier,
+    features: FeatureParams,
+    training: dict[str, Any],
+    date: str | None = None,
+) -> Path:
+    """Write ``out_dir/model.npz`` and ``out_dir/model.json``; returns ``out_dir``.
+
+    ``training`` describes the training data (at least ``digest``; e.g. the
+    recordings and their classes, sample counts). ``date`` defaults to today (UTC).
+    """
+    if classifier.n_features != features.n_features:
+        raise ModelError(
+            f"classifier takes {classifier.n_features} features, parameters give "
+            f"{features.n_features}"
+        )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    arrays: dict[str, np.ndarray] = {"mean": classifier.mean, "scale": classifier.scale}
+    for i, s in enumerate(classifier.svms):
+        arrays[f"sv_{i}"] = s.support_vectors
+        arrays[f"dual_{i}"] = s.dual_coef
+        arrays[f"intercept_{i}"] = np.array([s.intercept])
+        arrays[f"gamma_{i}"] = np.array([s.gamma])
+        if classifier.examples_dims:
+            arrays[f"examples_{i}"] = classifier.examples_dims[i]
+    buf = io.BytesIO()
+    np.savez(buf, allow_pickle=False, **arrays)
+    blob = buf.getvalue()
+    (out_dir / ARRAYS).write_bytes(blob)
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "software_version": software_version(),
+        "date": date or datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d"),
+        "classes": [
+            {"id": UNKNOWN_ID, "name": "unknown"},
+            {"id": BOX_ID, "name": "box"},
+            *({"id": FIRST_TOOL_ID + i, "name": n} for i, n in enumerate(classifier.class_names)),
+        ],
+        "features": {
+            "version": FEATURE_VERSION,
+            "digest": features.digest(),
+            "params": features.to_dict(),
+        },
+        "training": training,
+        "cross_validation": classifier.info,
+        "dimension_check": (
+            {
+                "tolerance_m": classifier.dims_tolerance[0],
+                "tolerance_rel": classifier.dims_tolerance[1],
+            }
+            if classifier.examples_dims
+            else None
+        ),
+        "arrays_sha256": hashlib.sha256(blob).hexdigest(),
+    }
+    (out_dir / META).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    return out_dir
+
+
+def load_model(model_dir: Path | str) -> Model:
+    """Load and check a model directory (see the module docstring); ModelError if
+    anything is missing, tampered or incompatible."""
+    d = Path(model_dir)
+    meta_path, arr_path = d / META, d / ARRAYS
+    for p in (meta_path, arr_path):
+        if not p.is_file():
+            raise ModelError(f"{p}: missing (not a model directory?)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ModelError(f"{meta_path}: not readable JSON ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ModelError(f"{meta_path}: field 'format' is not {FORMAT!r}")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ModelError(
+            f"{meta_path}: field 'format_version' is {meta.get('format_version')!r}, "
+            f"this software reads {FORMAT_VERSION}"
+        )
+    feat = _field(meta, "features", dict, meta_path)
+    if feat.get("version") != FEATURE_VERSION:
+        raise ModelError(
+            f"{meta_path}: field 'features.version' is {feat.get('version')!r}, this software "
+            f"computes features version {FEATURE_VERSION}: retrain the model"
+        )
+    try:
+        params = FeatureParams.from_dict(_field(feat, "params", dict, meta_path), str(meta_path))
+    except ValueError as e:
+        raise ModelError(f"{meta_path}: field 'features.params': {e}") from None
+    if feat.get("digest") != params.digest():
+        raise ModelError(f"{meta_path}: field 'features.digest' does not match 'features.params'")
+    blob = arr_path.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != meta.get("arrays_sha256"):
+        raise ModelError(
+            f"{arr_path}: SHA-256 does not match field 'arrays_sha256' of {META} "
+            "(tampered or damaged)"
+        )
+    classes = _field(meta, "classes", list, meta_path)
+    try:
+        ids = {int(c["id"]): str(c["name"]) for c in classes}
+    except (TypeError, KeyError, ValueError):
+        raise ModelError(f"{meta_path}: field 'classes': need a list of {{id, name}}") from None
+    if ids.get(UNKNOWN_ID) != "unknown" or ids.get(BOX_ID) != "box":
+        raise ModelError(f"{meta_path}: field 'classes': ids 0 and 1 must be unknown and box")
+    names = [ids[i] for i in sorted(ids) if i >= FIRST_TOOL_ID]
+    if sorted(ids) != list(range(FIRST_TOOL_ID + len(names))):
+        raise ModelError(f"{meta_path}: field 'classes': ids must run 0..n without gaps")
+    try:
+        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+            arrays = {k: np.asarray(z[k], dtype=np.float64) for k in z.files}
+    except (ValueError, OSError) as e:
+        raise ModelError(f"{arr_path}: not readable ({e})") from None
+    try:
+        svms = [
+            BinarySvm(
+                arrays[f"sv_{i}"],
+                arrays[f"dual_{i}"],
+                float(arrays[f"intercept_{i}"][0]),
+                float(arrays[f"gamma_{i}"][0]),
+            )
+            for i in range(len(names))
+        ]
+        mean, scale = arrays["mean"], arrays["scale"]
+    except KeyError as e:
+        raise ModelError(f"{arr_path}: array {e} missing") from None
+    n_feat = params.n_features
+    if mean.shape != (n_feat,) or scale.shape != (n_feat,) or np.any(scale <= 0):
+        raise ModelError(f"{arr_path}: scaling arrays do not fit {n_feat} features")
+    for i, s in enumerate(svms):
+        if s.support_vectors.ndim != 2 or s.support_vectors.shape[1] != n_feat:
+            raise ModelError(f"{arr_path}: array sv_{i} is not (m, {n_feat})")
+        if s.dual_coef.shape != (s.support_vectors.shape[0],):
+            raise ModelError(f"{arr_path}: array dual_{i} does not fit sv_{i}")
+    check = meta.get("dimension_check")
+    examples: list[np.ndarray] = []
+    tolerance = DIMS_TOLERANCE
+    if check is not None:
+        try:
+            tolerance = (float(check["tolerance_m"]), float(check["tolerance_rel"]))
+            examples = [arrays[f"examples_{i}"].reshape(-1, 3) for i in range(len(names))]
+        except (KeyError, TypeError, ValueError) as e:
+            raise ModelError(f"{meta_path}: field 'dimension_check' or its arrays: {e}") from None
+    try:
+        clf = ToolClassifier(
+            names,
+            mean,
+            scale,
+            svms,
+            dict(meta.get("cross_validation", {})),
+            examples_dims=examples,
+            dims_tolerance=tolerance,
+        )
+    except ValueError as e:
+        raise ModelError(f"{meta_path}: field 'classes': {e}") from None
+    return Model(clf, params, meta, d)
+
+
+def _field(d: dict[str, Any], key: str, kind: type, where: Path) -> Any:
+    v = d.get(key)
+    if not isinstance(v, kind):
+        raise ModelError(f"{where}: field {key!r} missing or not a {kind.__name__}")
+    return v
