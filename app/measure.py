@@ -25,6 +25,9 @@ from app import _measure
 EXTENT_QUANTILE = 0.002
 #: histogram bin of the quantiles (m): the error it leaves is far below the noise
 EXTENT_BIN_M = 0.00005
+#: the narrowest box the cuboid test accepts (a dimensioner's minimum object size): a
+#: thin rod or the upright leg of an angle has a flat, rectangular top too
+MIN_BOX_WIDTH_M = 0.04
 
 
 @dataclass(frozen=True)
@@ -199,21 +202,20 @@ def measure_points(
     area = float(coef_sum) * (camera_height_m - level) ** 2
     cells_area = cell_xy.shape[0] * cell_m * cell_m
     is_box = False
-    if n_top >= 20:
+    top_share = n_top / h.size
+    # the cheap parts of the cuboid test first: the rectangle only for candidates
+    if n_top >= 20 and top_share > 0.6 and sigma < 0.006 and level > 0.008:
         outline = np.stack([top_x[edge], top_y[edge]], axis=1)
         if outline.shape[0] < 3:
             outline = np.stack([top_x, top_y], axis=1)
         L, W, yaw, centre = _rectangle(top_x, top_y, area, outline)
         fill = area / max(L * W, 1e-12)
-        top_share = n_top / h.size
         # the top face is the whole footprint: the object's cells hold it and a ring
-        # of about half a cell around it (edge cells, majority filter), whatever the
-        # cell size
-        ring = (L + W) * cell_m
+        # of part-covered edge cells (mixed pixels, the majority filter) about one
+        # cell wide, whatever the cell size
+        ring = 2.0 * (L + W) * cell_m
         cover = area / max(cells_area - ring, 1e-12)
-        is_box = bool(
-            fill > 0.92 and cover > 0.8 and top_share > 0.6 and sigma < 0.006 and level > 0.008
-        )
+        is_box = bool(fill > 0.92 and cover > 0.8 and W >= MIN_BOX_WIDTH_M)
     if is_box:
         height = level
         quality = _clip01(fill) * _clip01(1.0 - sigma / 0.01) * _clip01(n_top / 500.0)

@@ -1,16 +1,21 @@
 """Tool classification on simulator runs, in the layout of the paper's Table 2.
 
-    python benchmarks/classification.py [--duration 45] [--count 8] [--features eig|eig+dims]
+    python benchmarks/classification.py [--duration 45] [--count 10] [--test-seeds 2]
+                                        [--cache DIR]
 
-For each trained tool class (``hw.sim.shapes.TRAINED_TOOLS``: the paper's six kinds
-of object and an angle) a run of only that shape in random stable poses (flipped
-ones included) and random yaw: seed 1 to train, seed 2 to test. The shapes the
-model never sees (pipe, bowl, T-bar: seed 3) measure how often an untaught shape is
-reported as unknown. Every run goes through the real pipeline and tracker (as a
-replay of its recording would: replay is bit-exact); every object the tracker missed
-or split (matched against the simulator's ground truth) counts as a failed track.
-Prints the table beside the paper's figures (86.3 % single-frame test, 98.3 % with
-8-frame averaging) and the feature cost per object-frame.
+For each taught tool class (``hw.sim.shapes.TRAINED_TOOLS``: the paper's six kinds
+of object and an angle) runs of only that shape in random stable poses (flipped
+ones included) and random yaw: seed 1 to train, seeds 2, 3, ... to test. The shapes
+the model never sees (pipe, bowl, T-bar; seeds 100, ...) measure how often an
+untaught shape is reported unknown, and runs of the boxes scenario (seeds 200, ...)
+how often a carton keeps class box. Every run goes through the real pipeline and
+tracker (as a replay of its recording would: replay is bit-exact); every object the
+tracker missed or split (matched against the simulator's ground truth) counts as a
+failed track. Four variants from the same runs: the paper's eigenvalues alone or
+with the object's length, width and height, each with the paper's decision rule
+alone or with the dimension check. Prints them, the Table 2 layout of the default
+configuration beside the paper's figures (86.3 % single-frame test, 98.3 % with
+8-frame averaging), and the feature cost per object-frame.
 """
 
 from __future__ import annotations
@@ -133,6 +138,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=45.0, help="seconds per run")
     ap.add_argument("--count", type=int, default=10, help="objects per run")
     ap.add_argument("--cache", type=Path, help="keep the runs' track features here")
+    ap.add_argument("--test-seeds", type=int, default=2, help="test runs per class")
     args = ap.parse_args()
     eig = FeatureParams()
     print(
@@ -152,26 +158,38 @@ def main() -> None:
     test_tracks: list[TrackFeatures] = []
     extra: dict[str, int] = {}
     for kind in (*TRAINED_TOOLS, *NOVEL):
-        seed = 3 if kind in NOVEL else 2
-        tr, failed = run_tracks(
-            shape_run(kind, args.duration, args.count), seed, cal, eig, kind, args.cache
-        )
-        test_tracks += tr
-        extra[kind] = failed
-        print(f"  test {kind}: {len(tr)} tracks, {failed} missed or split", file=sys.stderr)
+        extra[kind] = 0
+        for i in range(args.test_seeds):
+            seed = (100 if kind in NOVEL else 2) + i
+            tr, failed = run_tracks(
+                shape_run(kind, args.duration, args.count), seed, cal, eig, kind, args.cache
+            )
+            test_tracks += tr
+            extra[kind] += failed
+            print(
+                f"  test {kind} seed {seed}: {len(tr)} tracks, {failed} missed or split",
+                file=sys.stderr,
+            )
+    box_tracks: list[TrackFeatures] = []
+    for i in range(args.test_seeds):
+        s = dataclasses.replace(load_scenario("boxes"), duration_s=args.duration)
+        tr, _ = run_tracks(s, 200 + i, cal, eig, "box", args.cache)
+        box_tracks += [t for t in tr if t.kind == "box"]
+    print(f"  boxes: {len(box_tracks)} box tracks", file=sys.stderr)
     summary = [
         "| features | decision | single-frame test | per track av 3 | av 5 | av 8 "
-        "| untaught shapes unknown (av 8) | C, gamma | train s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| untaught shapes unknown (av 8) | boxes kept as box (av 8) | C, gamma | train s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     main_table = ""
-    for feat_name, params, tr_tracks, te_tracks in (
-        ("eigenvalues (paper)", eig, train_tracks, test_tracks),
+    for feat_name, params, tr_tracks, te_tracks, bx_tracks in (
+        ("eigenvalues (paper)", eig, train_tracks, test_tracks, box_tracks),
         (
             "eigenvalues + L, W, H",
             FeatureParams(with_dimensions=True),
             with_dims(train_tracks),
             with_dims(test_tracks),
+            with_dims(box_tracks),
         ),
     ):
         for rule, check in (("paper's rule", False), ("+ dimension check", True)):
@@ -190,10 +208,12 @@ def main() -> None:
                 rates.append(ok / sum(r.n_tracks + r.extra_failures for r in known))
             nov = [ev.classes[k] for k in NOVEL]
             unk = sum(r.tracks_ok[8] for r in nov) / sum(r.n_tracks + r.extra_failures for r in nov)
+            kept = evaluate_tracks(model, bx_tracks).classes["box"].track_rate(8)
             summary.append(
                 f"| {feat_name} | {rule} | {frames:.1%} | "
                 + " | ".join(f"{x:.1%}" for x in rates)
-                + f" | {unk:.1%} | {clf.info['C']:g}, {clf.info['gamma']:g} | {t_train:.0f} |"
+                + f" | {unk:.1%} | {kept:.1%} | {clf.info['C']:g}, {clf.info['gamma']:g} "
+                f"| {t_train:.0f} |"
             )
             if params.with_dimensions and check:  # the shipped model's configuration
                 main_table = table2(model, ev, novel=NOVEL)

@@ -14,10 +14,11 @@ Construction, all deterministic:
    object lies or how it is turned (the eigenvalues of the full graph depend only on
    the distances; the down-sampling is what would not be invariant).
 2. Down-sampling to at most ``max_points``: one point (the centroid) per occupied
-   voxel of a grid centred on the centroid. The voxel is ``voxel_m``, or coarser when
+   voxel of a grid centred on the centroid (a coarser voxel merges the centroids of
+   the finer ones, weighted by their point counts). The voxel is ``voxel_m``, or coarser when
    the object would have more voxels than the budget (then the voxel grows until it
-   fits, so the cost per object is bounded); beyond that, every j-th voxel in a fixed
-   order.
+   fits, at most three times, so the cost per object is bounded); beyond that, every
+   j-th voxel in a fixed order.
 3. The graph is complete (every pair an edge) with the heat-kernel weights;
    ``sigma = sigma_voxels * voxel``, so neighbours a voxel apart are strongly joined
    and points a few voxels apart hardly at all: a local graph, always connected.
@@ -59,7 +60,7 @@ class SupportsDimensions(Protocol):
 
 
 #: bump when a change to this module changes the features of the same input
-FEATURE_VERSION = 1
+FEATURE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -116,13 +117,15 @@ def downsample(
     _, vecs = np.linalg.eigh(q.T @ q)
     q = np.ascontiguousarray(q @ vecs[:, ::-1])  # largest spread first
     voxel = params.voxel_m
-    cent = _features.voxel_centroids(q, voxel)
-    for _ in range(8):
+    cent, weight = _features.voxel_centroids(q, np.ones(q.shape[0]), voxel)
+    for _ in range(3):
         if cent.shape[0] <= params.max_points:
             break
-        # a surface seen from above: the voxel count goes with 1 / voxel^2
-        voxel *= max(1.05, float(np.sqrt(cent.shape[0] / params.max_points)))
-        cent = _features.voxel_centroids(q, voxel)
+        # a surface seen from above: the voxel count goes with about 1 / voxel^2 (a
+        # little slower: the 10 % keep it to one or two passes); each coarser pass
+        # merges the finer voxels' centroids, weighted by their point counts
+        voxel *= max(1.1, 1.1 * float(np.sqrt(cent.shape[0] / params.max_points)))
+        cent, weight = _features.voxel_centroids(cent, weight, voxel)
     if cent.shape[0] > params.max_points:
         step = int(np.ceil(cent.shape[0] / params.max_points))
         cent = cent[::step]

@@ -10,7 +10,7 @@ import pytest
 
 from hw.errors import ModelError
 from models.classifier import FIRST_TOOL_ID, UNKNOWN_ID, train
-from models.laplacian import FeatureParams, downsample, laplacian_eigenvalues
+from models.laplacian import FEATURE_VERSION, FeatureParams, downsample, laplacian_eigenvalues
 from models.store import ARRAYS, META, load_model, save_model
 
 NDArrayLike = list[float] | tuple[float, ...] | np.ndarray
@@ -51,10 +51,12 @@ def test_eigenvalues_tolerate_a_new_noisy_sampling() -> None:
 
 
 def test_eigenvalues_are_scale_sensitive() -> None:
-    """A scaled copy that keeps the base voxel has a longer graph: smaller low eigenvalues."""
+    """A scaled copy that keeps the base voxel has a longer graph: its lowest eigenvalues
+    (which go with 1 / length^2, the algebraic connectivity first) are smaller."""
     small = laplacian_eigenvalues(l_shape(6000, 1, scale=0.5))
     big = laplacian_eigenvalues(l_shape(6000, 1, scale=0.8))
-    assert np.all(big[:5] < small[:5] * 0.8)
+    assert np.all(big[:2] < small[:2] * 0.8)
+    assert np.max(np.abs(big - small) / small) > 0.2
 
 
 def test_feature_cost_is_bounded_by_the_point_budget() -> None:
@@ -158,7 +160,7 @@ def test_an_incompatible_model_is_refused(saved: tuple[Path, np.ndarray, np.ndar
     (d / META).write_text(json.dumps(meta))
     with pytest.raises(ModelError, match=r"features\.version.*retrain"):
         load_model(d)
-    meta["features"]["version"] = 1
+    meta["features"]["version"] = FEATURE_VERSION
     meta["features"]["params"]["k"] = 10  # the digest no longer matches
     (d / META).write_text(json.dumps(meta))
     with pytest.raises(ModelError, match=r"features\.digest"):
