@@ -198,14 +198,7 @@ def top_face_points(x, y, h, coef, u, v, level, band):
     their ``coef`` and which of them lie on the top face's outline in the image (a
     4-neighbour pixel is not on the top face)."""
     n = h.shape[0]
-    top = np.zeros(n, dtype=np.bool_)
-    k = 0
-    s = 0.0
-    for i in range(n):
-        if abs(h[i] - level) < band:
-            top[i] = True
-            k += 1
-            s += coef[i]
+    top, k, s = top_face_sums(h, coef, level, band)
     tx = np.empty(k)
     ty = np.empty(k)
     tu = np.empty(k, dtype=np.int64)
