@@ -52,10 +52,12 @@ class TrackClassifier:
         kind: str,
         features: Sequence[NDArray[np.float64]],
         dims_m: NDArray[np.float64] | None,
+        box_confidence: float = 1.0,
     ) -> Decision:
         """A trained class if the SVMs (and the dimension check) say so; else box for
-        a box (the cuboid test's kind), else unknown."""
+        a box (the cuboid test's kind; confidence ``box_confidence``, e.g. the
+        measurement's quality), else unknown."""
         d = self.classify(features, dims_m)
         if d.class_id == UNKNOWN_ID and kind == "box":
-            return Decision(BOX_ID, "box", d.confidence if features else 1.0)
+            return Decision(BOX_ID, "box", box_confidence)
         return d

@@ -169,7 +169,12 @@ def fuse(track: Track, speed_m_s: float, classifier: TrackClassifier | None = No
     feats = tuple(m.features for m in with_f if m.features is not None)
     decision = None
     if classifier is not None:
-        decision = classifier.for_track("box" if is_box else "object", feats, np.array([L, W, H]))
+        decision = classifier.for_track(
+            "box" if is_box else "object",
+            feats,
+            np.array([L, W, H]),
+            box_confidence=float(np.median([m.quality for m in use])),
+        )
     return TrackResult(
         track_id=track.track_id,
         t_first_ns=track.t_first_ns,
