@@ -50,7 +50,7 @@ def _min_max(x):
 def top_face_level(h):
     """(level, sigma, half band) of the top face among point heights ``h`` (metres).
 
-    As :func:`app.measure.top_face`: the upper half of the points (above half the
+    For :func:`app.measure.measure_points`: the upper half of the points (above half the
     99th percentile) gives a first level; points within 3 robust sigmas (at least
     3 mm) of it are the top face, whose median is the level. Quantiles come from
     histograms (0.5 mm bins for the first level, 0.05 mm for the noise, 0.02 mm for

@@ -68,21 +68,6 @@ class ObjectMeasurement:
         }
 
 
-def top_face(h: NDArray[np.float64]) -> tuple[float, float, NDArray[np.bool_]]:
-    """Height (m), noise (m) and members of the top face among point heights ``h``.
-
-    The upper half of the points (above half the 99th percentile) gives a first
-    level; points within 3 robust sigmas (at least 3 mm) of it are the top face, and
-    their median the level (quantiles from fine histograms, numba).
-    """
-    if h.size == 0:
-        raise ValueError("top_face needs at least one point")
-    hh = np.ascontiguousarray(h, dtype=np.float64)
-    level, sigma, band = _measure.top_face_level(hh)
-    top, _, _ = _measure.top_face_sums(hh, np.zeros_like(hh), level, band)
-    return float(level), float(sigma), top
-
-
 def yaw_of(angle_rad: float) -> float:
     """Direction angle to (-90, 90] degrees."""
     d = math.degrees(angle_rad)

@@ -23,7 +23,7 @@ Steps (the conveyor paper, with the changes noted):
    ``plateau_min_area_m2`` large and ``plateau_min_height_m`` high) separated by
    steps of more than ``step_m`` is cut between them. Thin walls, low bases and
    curved tops are never plateaus, so a U-channel or a rod on washers stays whole.
-5. Measurements: :func:`app.measure.measure_object` on each object's points.
+5. Measurements: :func:`app.measure.measure_points` on each object's points.
 """
 
 from __future__ import annotations

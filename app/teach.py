@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from app.classify import TrackClassifier
+from app.offline import track_recording
 from app.progress import Progress
 from app.tracking import TrackerConfig, TrackResult
 from calib.calibration import BeltCalibration
@@ -98,8 +100,6 @@ def tracks_of_recording(
     tracker_config: TrackerConfig | None = None,
 ) -> list[TrackFeatures]:
     """Replay a recording with feature computation; its tracks, labelled."""
-    from app.offline import track_recording
-
     results: list[TrackResult] = []
     track_recording(
         rec.path,
@@ -220,8 +220,6 @@ def evaluate_tracks(
     claims is a box); a track without features counts as a failure. For classes in
     ``novel`` (shapes the model never learnt) "unknown" is the right answer (a box
     that no SVM claims too: that is what an unknown cuboid is reported as)."""
-    from app.classify import TrackClassifier
-
     per_window = {w: TrackClassifier(model, w) for w in WINDOWS}
     single = TrackClassifier(model, 1)
     names = sorted({t.class_name for t in tracks})

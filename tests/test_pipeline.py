@@ -226,3 +226,28 @@ def test_replay_end_to_end_matches_ground_truth(tmp_path: Path) -> None:
     again = tmp_path / "again.jsonl"
     assert main(["replay", str(rec), "--calibration", str(cal_path), "--results", str(again)]) == 0
     assert again.read_bytes() == out.read_bytes()  # deterministic
+
+
+def test_measure_object_on_a_synthetic_box_top() -> None:
+    """A 200 x 100 mm top face 50 mm high, sampled on a 2 mm grid turned by 30 deg."""
+    from app.measure import measure_object
+
+    step, cam_h, level = 0.002, 1.0, 0.05
+    a, b = np.meshgrid(
+        np.arange(-0.1, 0.1, step) + step / 2, np.arange(-0.05, 0.05, step) + step / 2
+    )
+    t = np.radians(30.0)
+    x = 0.1 + a * np.cos(t) - b * np.sin(t)
+    y = -0.02 + a * np.sin(t) + b * np.cos(t)
+    pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, level)], axis=1)
+    coef = np.full(x.size, step * step / (cam_h - level) ** 2)  # each sample's footprint
+    uv = np.stack([np.indices(a.shape)[1].ravel(), np.indices(a.shape)[0].ravel()], axis=1)
+    c = 0.005
+    ci = np.unique(np.floor(pts[:, :2] / c).astype(int), axis=0)
+    m = measure_object(pts, coef, cam_h, (ci + 0.5) * c, np.full(len(ci), level), c, False, uv)
+    assert m.is_box and not m.truncated
+    assert abs(m.length_m - 0.2) < 0.001 and abs(m.width_m - 0.1) < 0.001
+    assert abs(m.height_m - level) < 2e-5 and abs(abs(m.yaw_deg) - 30.0) < 0.5  # 0.02 mm bins
+    assert abs(m.centre_m[0] - 0.1) < 0.001 and abs(m.centre_m[1] + 0.02) < 0.001
+    with pytest.raises(ValueError, match="point_area_coef"):
+        measure_object(pts, coef[:-1], cam_h, (ci + 0.5) * c, np.full(len(ci), level), c, False)
