@@ -128,6 +128,11 @@ class Pipeline:
         self.config = c = config or PipelineConfig()
         if c.mode not in ("grid2d", "voxel3d"):
             raise ConfigError(f"pipeline mode {c.mode!r}: use 'grid2d' or 'voxel3d'")
+        if c.mode == "voxel3d" and c.voxel.low_m < c.fg_margin_m:
+            raise ConfigError(
+                f"voxel.low_m {c.voxel.low_m} is below fg_margin_m {c.fg_margin_m}: the points "
+                "between are taken as the belt and never reach the voxels"
+            )
         cam = cal.camera
         H, W = cam.shape
         R = cal.T_belt_from_camera[:3, :3]
