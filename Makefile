@@ -23,7 +23,7 @@ test: $(STAMP)
 	$(BIN)/mypy
 	$(BIN)/pytest -q
 
-## bench: every benchmark (about an hour; numbers go to docs/benchmarks.md by hand)
+## bench: every benchmark (about 1.5 hours; numbers go to docs/benchmarks.md by hand)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/sim_speed.py
 	$(BIN)/python benchmarks/calibration_accuracy.py
@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/area_table.py
 	$(BIN)/python benchmarks/cell_size.py
 	$(BIN)/python benchmarks/speed.py --frames 30 --repeat 3
+	$(BIN)/python benchmarks/classification.py --test-seeds 2
 
 ## model: rebuild models/default, the shipped tool classifier, the way an operator
 ## teaches one: a simulated run per tool class (random stable poses and yaw, seed 1),
