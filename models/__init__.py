@@ -1,4 +1,4 @@
-"""Tool classifier and its stored models (graph-Laplacian eigenvalues + one-vs-rest SVMs).
-
-Empty until the classifier issue; stored model directories will live beside this file.
-"""
+"""Tool classifier: graph-Laplacian eigenvalue features (:mod:`models.laplacian`),
+one-vs-rest RBF SVMs with the paper's decision rule and a dimension check
+(:mod:`models.classifier`), model directories (:mod:`models.store`); ``default/`` is
+the shipped model (``make model`` rebuilds it)."""
