@@ -177,10 +177,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from app.teach import file_sha256, parse_class_args, tracks_of_recording, train_from_tracks
     from calib.calibration import load_calibration
+    from hw.errors import ModelError
     from models.laplacian import FeatureParams
     from models.store import save_model
 
     recs = parse_class_args(args.cls)
+    classes = sorted({r.class_name for r in recs})
+    if len(classes) < 2:  # (before the replays, which take long)
+        raise ModelError(f"training needs at least two classes (one-vs-rest), got {classes}")
     cal = load_calibration(args.calibration)
     params = FeatureParams(with_dimensions=args.with_dimensions)
     tracks = []
@@ -195,7 +199,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         sources.append(
             {"class": rec.class_name, "file": rec.path.name, "sha256": file_sha256(rec.path)}
         )
-    classes = sorted({r.class_name for r in recs})
     clf = train_from_tracks(
         tracks,
         classes,

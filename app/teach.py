@@ -150,6 +150,10 @@ def train_from_tracks(
     """Train on labelled tracks; refuses (ModelError) a class without usable tracks.
     ``dimension_check``: keep the tracks' dimensions as examples (see
     :mod:`models.classifier`); False gives the paper's rule alone."""
+    if len(set(classes)) < 2:
+        raise ModelError(
+            f"training needs at least two classes (one-vs-rest), got {sorted(set(classes))}"
+        )
     for name in classes:
         if not any(t.class_name == name and t.features for t in tracks):
             raise ModelError(

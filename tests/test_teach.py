@@ -159,6 +159,14 @@ def test_train_without_objects_fails_clearly(
     assert not (tmp_path / "m").exists()
 
 
+def test_train_needs_two_classes(
+    taught: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["train", "--class", f"plate={taught['plate']}", "--calibration", str(taught["cal"])]
+    assert main([*args, "--out", str(tmp_path / "m")]) == 2
+    assert "at least two classes" in capsys.readouterr().err
+
+
 def test_bad_class_arguments_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["train", "--class", "box=x.mcap", "--calibration", "c.json", "--out", "m"]) == 2
     assert "not 'unknown' or 'box'" in capsys.readouterr().err
