@@ -47,6 +47,9 @@ from models.laplacian import FeatureParams, feature_vector
 
 log = logging.getLogger("tofcell.pipeline")
 
+#: an object with a pixel this close to the image border is truncated
+EDGE_PX = 3
+
 
 @dataclass(frozen=True)
 class PipelineConfig:
@@ -360,9 +363,10 @@ class Pipeline:
             grown = cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
             at_grid_edge = lo_i == 0 or lo_j == 0 or hi_i == nx or hi_j == ny
             x, y, h, coef, u, v = _measure.gather(sel, fg_pix, fg_pts, coef_all, self._W)
-            at_image_edge = bool(
-                u.min() < 1 or u.max() >= self._W - 1 or v.min() < 1 or v.max() >= self._H - 1
-            )
+            # within EDGE_PX of the image border: the last pixels before it are often
+            # mixed or invalid, so a cut object need not reach the border itself
+            e, W, H = EDGE_PX, self._W, self._H
+            at_image_edge = bool(u.min() < e or u.max() >= W - e or v.min() < e or v.max() >= H - e)
             off_view = bool(np.any(grown & ~self.in_view[i0:i1, j0:j1]))
             truncated = off_view or bool(at_grid_edge) or at_image_edge
             if cells.size < 3:
