@@ -24,9 +24,6 @@ from hw.errors import ConfigError
 from models.classifier import BOX_ID, UNKNOWN_ID, Decision
 from models.store import Model
 
-#: the averaging windows of the paper's Table 2
-AVERAGE_CHOICES = (1, 3, 5, 8)
-
 
 class TrackClassifier:
     """A loaded model and the averaging window."""

@@ -175,16 +175,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from app.teach import file_sha256, parse_class_args, tracks_of_recording, train_from_tracks
+    from app.teach import (
+        file_sha256,
+        parse_class_args,
+        require_two_classes,
+        tracks_of_recording,
+        train_from_tracks,
+    )
     from calib.calibration import load_calibration
-    from hw.errors import ModelError
     from models.laplacian import FeatureParams
     from models.store import save_model
 
     recs = parse_class_args(args.cls)
     classes = sorted({r.class_name for r in recs})
-    if len(classes) < 2:  # (before the replays, which take long)
-        raise ModelError(f"training needs at least two classes (one-vs-rest), got {classes}")
+    require_two_classes(classes)  # before the replays, which take long
     cal = load_calibration(args.calibration)
     params = FeatureParams(with_dimensions=args.with_dimensions)
     tracks = []

@@ -359,6 +359,8 @@ class Pipeline:
             mask = (labels[i0:i1, j0:j1] == k).astype(np.uint8)
             seen = grid.count[i0:i1, j0:j1] > 0
             ci, cj = np.nonzero(mask.astype(bool) & seen)  # not the shadow cells
+            if ci.size < 3:
+                continue
             cells = (ci + i0) * ny + (cj + j0)
             grown = cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
             at_grid_edge = lo_i == 0 or lo_j == 0 or hi_i == nx or hi_j == ny
@@ -369,8 +371,6 @@ class Pipeline:
             at_image_edge = bool(u.min() < e or u.max() >= W - e or v.min() < e or v.max() >= H - e)
             off_view = bool(np.any(grown & ~self.in_view[i0:i1, j0:j1]))
             truncated = off_view or bool(at_grid_edge) or at_image_edge
-            if cells.size < 3:
-                continue
             try:
                 m = measure_points(
                     x,

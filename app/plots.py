@@ -83,9 +83,8 @@ def eigenvalue_png(features: dict[str, list[NDArray[np.float64]]], k: int) -> ND
     W, H, left, bottom, top = 760, 420, 60, 40, 30
     img = np.full((H, W + 170, 3), 255, np.uint8)
     stats = {
-        n: (np.mean(np.stack(f)[:, :k], axis=0), np.std(np.stack(f)[:, :k], axis=0))
-        for n, f in features.items()
-        if f
+        n: (np.mean(a, axis=0), np.std(a, axis=0))
+        for n, a in ((n, np.stack(f)[:, :k]) for n, f in features.items() if f)
     }
     hi = max([float(np.max(m + s)) for m, s in stats.values()] + [1e-6]) * 1.05
 

@@ -138,6 +138,14 @@ def training_rows(
     return x, labels, np.asarray(groups, dtype=np.int64), np.asarray(dims).reshape(-1, 3)
 
 
+def require_two_classes(classes: Sequence[str]) -> None:
+    """One-vs-rest needs a rest: ModelError for fewer than two class names."""
+    if len(set(classes)) < 2:
+        raise ModelError(
+            f"training needs at least two classes (one-vs-rest), got {sorted(set(classes))}"
+        )
+
+
 def train_from_tracks(
     tracks: Sequence[TrackFeatures],
     classes: Sequence[str],
@@ -150,10 +158,7 @@ def train_from_tracks(
     """Train on labelled tracks; refuses (ModelError) a class without usable tracks.
     ``dimension_check``: keep the tracks' dimensions as examples (see
     :mod:`models.classifier`); False gives the paper's rule alone."""
-    if len(set(classes)) < 2:
-        raise ModelError(
-            f"training needs at least two classes (one-vs-rest), got {sorted(set(classes))}"
-        )
+    require_two_classes(classes)
     for name in classes:
         if not any(t.class_name == name and t.features for t in tracks):
             raise ModelError(
