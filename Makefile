@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint bench model clean
+.PHONY: run test typecheck-tree bench model clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,11 +17,17 @@ run: $(STAMP)
 	$(BIN)/tofcell run --camera 'sim://default?realtime=1' --duration $(or $(DURATION),20)
 
 ## test: lint (ruff), types (mypy) and the whole test suite
-test: $(STAMP)
+test: $(STAMP) typecheck-tree
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 	$(BIN)/pytest -q
+
+## typecheck-tree: the tofcell namespace as links to the folders, for mypy (which cannot
+## follow the editable install's import hook)
+typecheck-tree:
+	mkdir -p build/typecheck/tofcell
+	for d in app hw calib models; do ln -sfn ../../../$$d build/typecheck/tofcell/$$d; done
 
 ## bench: every benchmark (about 1.5 hours; numbers go to docs/benchmarks.md by hand)
 bench: $(STAMP)

@@ -16,14 +16,15 @@ from types import FrameType
 
 import numpy as np
 
-from app.classify import TrackClassifier
-from app.pipeline import Pipeline
-from app.sources import grab_range
-from app.tracking import Tracker, TrackResult
-from calib.calibration import BeltCalibration, CalibrationParams, calibrate, check_drift
-from hw.camera import Camera, open_camera
-from hw.errors import CalibrationError, EndOfStream, FrameError, FrameTimeout
-from hw.frame import Frame
+from tofcell.app.classify import TrackClassifier
+from tofcell.app.pipeline import Pipeline
+from tofcell.app.sources import grab_range
+from tofcell.app.tracking import Tracker, TrackResult
+from tofcell.calib.calibration import BeltCalibration, CalibrationParams, calibrate, check_drift
+from tofcell.calib.errors import CalibrationError
+from tofcell.hw.camera import Camera, open_camera
+from tofcell.hw.errors import EndOfStream, FrameError, FrameTimeout
+from tofcell.hw.frame import Frame
 
 log = logging.getLogger("tofcell.cell")
 

@@ -20,9 +20,9 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from hw.errors import ConfigError
-from models.classifier import BOX_ID, UNKNOWN_ID, Decision
-from models.store import Model
+from tofcell.hw.errors import ConfigError
+from tofcell.models.classifier import BOX_ID, UNKNOWN_ID, Decision
+from tofcell.models.store import Model
 
 
 class TrackClassifier:

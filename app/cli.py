@@ -16,10 +16,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from hw.errors import TofcellError
+from tofcell.hw.errors import TofcellError
 
 if TYPE_CHECKING:
-    from app.classify import TrackClassifier
+    from tofcell.app.classify import TrackClassifier
 
 # one BLAS thread (set before numpy loads): the eigen-solves of the shape features are
 # small, and a fixed thread count keeps replays byte-identical
@@ -29,8 +29,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 log = logging.getLogger("tofcell")
 
 DEFAULT_CAMERA = "sim://default?realtime=1"
-#: the model shipped with the source, trained on the simulator's tool shapes
-DEFAULT_MODEL = str(Path(__file__).resolve().parent.parent / "models" / "default")
+#: ``--model`` value of the model shipped in the package (models/default)
+DEFAULT_MODEL = "default"
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -43,8 +43,8 @@ def _setup_logging(verbose: bool) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from app.cell import RunConfig, run
-    from calib.calibration import load_calibration
+    from tofcell.app.cell import RunConfig, run
+    from tofcell.calib.calibration import load_calibration
 
     cal = load_calibration(args.calibration) if args.calibration else None
     stats = run(
@@ -61,26 +61,27 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _classifier(model_dir: str, average_frames: int) -> TrackClassifier | None:
     """The tool classifier of ``model_dir``; "none" runs without classes."""
-    from app.classify import TrackClassifier
-    from models.store import load_model
+    from tofcell.app.classify import TrackClassifier
+    from tofcell.models.store import default_model_dir, load_model
 
     if model_dir == "none":
         return None
-    model = load_model(model_dir)
+    path = default_model_dir() if model_dir == DEFAULT_MODEL else Path(model_dir)
+    model = load_model(path)
     log.info(
         "model %s: classes %s",
-        model_dir,
+        path,
         ", ".join(f"{i} {n}" for n, i in sorted(model.class_ids.items(), key=lambda t: t[1])),
     )
     return TrackClassifier(model, average_frames)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from app.progress import Progress
-    from hw.camera import open_camera
-    from hw.errors import EndOfStream
-    from hw.recording import RecordingWriter
-    from hw.sim.backend import SimCamera
+    from tofcell.app.progress import Progress
+    from tofcell.hw.camera import open_camera
+    from tofcell.hw.errors import EndOfStream
+    from tofcell.hw.recording import RecordingWriter
+    from tofcell.hw.sim.backend import SimCamera
 
     uri = f"sim://{args.scenario}?seed={args.seed}"
     if args.kinds:
@@ -116,10 +117,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from app.sources import grab_frames, parse_range, to_uri
-    from calib.calibration import CalibrationParams, calibrate
-    from calib.region import parse_roi
-    from calib.report import render_report, write_report
+    from tofcell.app.sources import grab_frames, parse_range, to_uri
+    from tofcell.calib.calibration import CalibrationParams, calibrate
+    from tofcell.calib.region import parse_roi
+    from tofcell.calib.report import render_report, write_report
 
     start, stop = parse_range(args.frames)
     roi = parse_roi(args.roi) if args.roi else None
@@ -144,7 +145,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"{q['surface_rms_mm']:.2f} mm\n"
     )
     if args.report:
-        from calib.calibration import average_depth
+        from tofcell.calib.calibration import average_depth
 
         depth = average_depth(frames, params.min_pixel_valid_share)
         write_report(args.report, render_report(cal, depth, frames[-1].amplitude))
@@ -153,8 +154,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from app.offline import replay
-    from calib.calibration import load_calibration
+    from tofcell.app.offline import replay
+    from tofcell.calib.calibration import load_calibration
 
     cal = load_calibration(args.calibration)
     clf = _classifier(args.model, args.average_frames) if args.model else None
@@ -175,16 +176,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from app.teach import (
+    from tofcell.app.teach import (
         file_sha256,
         parse_class_args,
         require_two_classes,
         tracks_of_recording,
         train_from_tracks,
     )
-    from calib.calibration import load_calibration
-    from models.laplacian import FeatureParams
-    from models.store import save_model
+    from tofcell.calib.calibration import load_calibration
+    from tofcell.models.laplacian import FeatureParams
+    from tofcell.models.store import save_model
 
     recs = parse_class_args(args.cls)
     classes = sorted({r.class_name for r in recs})
@@ -236,10 +237,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from app.plots import confusion_png, eigenvalue_png, write_png
-    from app.teach import evaluate_tracks, parse_class_args, table2, tracks_of_recording
-    from calib.calibration import load_calibration
-    from models.store import load_model
+    from tofcell.app.plots import confusion_png, eigenvalue_png, write_png
+    from tofcell.app.teach import evaluate_tracks, parse_class_args, table2, tracks_of_recording
+    from tofcell.calib.calibration import load_calibration
+    from tofcell.models.store import load_model
 
     recs = parse_class_args(args.cls)
     cal = load_calibration(args.calibration)
@@ -262,7 +263,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
-    from hw.sim.scenario import list_scenarios, load_scenario
+    from tofcell.hw.sim.scenario import list_scenarios, load_scenario
 
     for name in list_scenarios():
         s = load_scenario(name)
@@ -274,7 +275,8 @@ def _model_args(p: argparse.ArgumentParser, default: str | None) -> None:
     p.add_argument(
         "--model",
         default=default,
-        help="tool classifier model directory"
+        help="tool classifier model directory, 'default' for the model shipped in the "
+        "package"
         + (f" (default {default}; 'none' for no classes)" if default else " (default: none)"),
     )
     p.add_argument(

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from app import _measure
+from tofcell.app import _measure
 
 #: share of points trimmed at each end when taking extents along an axis
 EXTENT_QUANTILE = 0.002

@@ -9,16 +9,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
-from app.classify import TrackClassifier
-from app.pipeline import Pipeline, PipelineConfig
-from app.progress import Progress
-from app.tracking import Tracker, TrackerConfig, TrackResult
-from calib.calibration import BeltCalibration
-from hw.camera import open_camera
-from hw.errors import CalibrationError, EndOfStream, FrameError
-from hw.frame import Frame
-from hw.recording import Topics
-from models.laplacian import FeatureParams
+from tofcell.app.classify import TrackClassifier
+from tofcell.app.pipeline import Pipeline, PipelineConfig
+from tofcell.app.progress import Progress
+from tofcell.app.tracking import Tracker, TrackerConfig, TrackResult
+from tofcell.calib.calibration import BeltCalibration
+from tofcell.calib.errors import CalibrationError
+from tofcell.hw.camera import open_camera
+from tofcell.hw.errors import EndOfStream, FrameError
+from tofcell.hw.frame import Frame
+from tofcell.hw.recording import Topics
+from tofcell.models.laplacian import FeatureParams
 
 log = logging.getLogger("tofcell.replay")
 

@@ -37,13 +37,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from app import _grid, _measure
-from app.measure import ObjectMeasurement, measure_points
-from app.voxels import VoxelConfig, voxel_objects
-from calib.calibration import BeltCalibration
-from hw.errors import ConfigError
-from hw.frame import Frame
-from models.laplacian import FeatureParams, feature_vector
+from tofcell.app import _grid, _measure
+from tofcell.app.measure import ObjectMeasurement, measure_points
+from tofcell.app.voxels import VoxelConfig, voxel_objects
+from tofcell.calib.calibration import BeltCalibration
+from tofcell.hw.errors import ConfigError
+from tofcell.hw.frame import Frame
+from tofcell.models.laplacian import FeatureParams, feature_vector
 
 log = logging.getLogger("tofcell.pipeline")
 

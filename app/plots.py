@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from hw.errors import ConfigError
+from tofcell.hw.errors import ConfigError
 
 #: BGR colours for the classes of a plot (cycled)
 PALETTE = (

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from hw.camera import Camera, open_camera
-from hw.errors import ConfigError, EndOfStream
-from hw.frame import Frame
+from tofcell.hw.camera import Camera, open_camera
+from tofcell.hw.errors import ConfigError, EndOfStream
+from tofcell.hw.frame import Frame
 
 
 def to_uri(source: str) -> str:

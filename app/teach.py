@@ -20,15 +20,16 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from app.classify import TrackClassifier
-from app.offline import track_recording
-from app.progress import Progress
-from app.tracking import TrackerConfig, TrackResult
-from calib.calibration import BeltCalibration
-from hw.errors import ConfigError, ModelError
-from models.classifier import C_GRID, GAMMA_GRID, ToolClassifier, train
-from models.laplacian import FeatureParams
-from models.store import Model
+from tofcell.app.classify import TrackClassifier
+from tofcell.app.offline import track_recording
+from tofcell.app.progress import Progress
+from tofcell.app.tracking import TrackerConfig, TrackResult
+from tofcell.calib.calibration import BeltCalibration
+from tofcell.hw.errors import ConfigError
+from tofcell.models.classifier import C_GRID, GAMMA_GRID, ToolClassifier, train
+from tofcell.models.errors import ModelError
+from tofcell.models.laplacian import FeatureParams
+from tofcell.models.store import Model
 
 #: averaging windows of the paper's Table 2 (frames)
 WINDOWS = (3, 5, 8)

@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.classify import TrackClassifier
-from app.measure import ObjectMeasurement
+from tofcell.app.classify import TrackClassifier
+from tofcell.app.measure import ObjectMeasurement
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from app import _grid
-from app.measure import ObjectMeasurement
+from tofcell.app import _grid
+from tofcell.app.measure import ObjectMeasurement
 
 
 @dataclass(frozen=True)

@@ -18,12 +18,12 @@ import platform
 
 import numpy as np
 
-from app.pipeline import Pipeline
-from app.tracking import Tracker
-from calib.calibration import calibrate
-from hw.sim.cell import SimCell
-from hw.sim.scenario import Scenario, load_scenario
-from hw.sim.score import Score, score
+from tofcell.app.pipeline import Pipeline
+from tofcell.app.tracking import Tracker
+from tofcell.calib.calibration import calibrate
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import Scenario, load_scenario
+from tofcell.hw.sim.score import Score, score
 
 
 def scaled(s: Scenario, factor: int) -> Scenario:

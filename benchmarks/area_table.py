@@ -16,11 +16,11 @@ import platform
 
 import numpy as np
 
-from app.pipeline import Pipeline
-from calib.calibration import calibrate
-from hw.frame import Frame
-from hw.sim.cell import SimCell
-from hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
+from tofcell.app.pipeline import Pipeline
+from tofcell.calib.calibration import calibrate
+from tofcell.hw.frame import Frame
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
 
 SIZE = (0.30, 0.25, 0.12)
 YAWS = (0.0, 30.0, 60.0)

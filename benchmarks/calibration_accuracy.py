@@ -19,9 +19,9 @@ import time
 
 import numpy as np
 
-from calib.calibration import calibrate
-from hw.sim.cell import SimCell
-from hw.sim.scenario import load_scenario
+from tofcell.calib.calibration import calibrate
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import load_scenario
 
 POSES = {
     "default 1.0 m": ((0.0, 0.01, 1.0), (3.0, -2.0, 2.0)),

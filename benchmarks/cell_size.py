@@ -16,12 +16,12 @@ import time
 
 import numpy as np
 
-from app.pipeline import Pipeline, PipelineConfig
-from app.tracking import Tracker
-from calib.calibration import calibrate
-from hw.sim.cell import SimCell
-from hw.sim.scenario import load_scenario
-from hw.sim.score import score
+from tofcell.app.pipeline import Pipeline, PipelineConfig
+from tofcell.app.tracking import Tracker
+from tofcell.calib.calibration import calibrate
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import load_scenario
+from tofcell.hw.sim.score import score
 
 
 def run(name: str, cell_m: float, duration_s: float) -> tuple[str, int, int, float]:

@@ -34,8 +34,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-from app.offline import track_frames
-from app.teach import (
+from tofcell.app.offline import track_frames
+from tofcell.app.teach import (
     WINDOWS,
     TrackFeatures,
     evaluate_tracks,
@@ -43,14 +43,14 @@ from app.teach import (
     tracks_from_results,
     train_from_tracks,
 )
-from app.tracking import TrackResult
-from calib.calibration import BeltCalibration, calibrate
-from hw.sim.cell import SimCell
-from hw.sim.scenario import RandomStream, Scenario, load_scenario
-from hw.sim.score import score
-from hw.sim.shapes import TOOL_SHAPES, TRAINED_TOOLS
-from models.laplacian import FeatureParams
-from models.store import Model
+from tofcell.app.tracking import TrackResult
+from tofcell.calib.calibration import BeltCalibration, calibrate
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import RandomStream, Scenario, load_scenario
+from tofcell.hw.sim.score import score
+from tofcell.hw.sim.shapes import TOOL_SHAPES, TRAINED_TOOLS
+from tofcell.models.laplacian import FeatureParams
+from tofcell.models.store import Model
 
 NOVEL = tuple(k for k in TOOL_SHAPES if k not in TRAINED_TOOLS)
 
@@ -232,7 +232,7 @@ def main() -> None:
 def feature_cost(cal: BeltCalibration, params: FeatureParams) -> str:
     """Feature cost per object-frame: the same frames of every tool shape through the
     pipeline with and without features, in this process; the difference per object."""
-    from app.pipeline import Pipeline
+    from tofcell.app.pipeline import Pipeline
 
     frames = []
     for kind in TOOL_SHAPES:

@@ -23,10 +23,10 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np
 
-from hw.sim import _render
-from hw.sim.cell import SimCell
-from hw.sim.reference import sense_reference
-from hw.sim.scenario import ObjectSpec, StreamConfig, load_scenario
+from tofcell.hw.sim import _render
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.reference import sense_reference
+from tofcell.hw.sim.scenario import ObjectSpec, StreamConfig, load_scenario
 
 KINDS = [
     "box",

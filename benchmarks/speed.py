@@ -29,16 +29,16 @@ sys.path.insert(0, str(Path(__file__).parent))
 import numpy as np
 from sim_speed import scene
 
-from app.pipeline import (
+from tofcell.app.pipeline import (
     HeightGrid,
     Pipeline,
     label_objects,
     object_mask,
     split_on_steps,
 )
-from calib.calibration import calibrate
-from hw.frame import Frame
-from hw.sim.cell import SimCell
+from tofcell.calib.calibration import calibrate
+from tofcell.hw.frame import Frame
+from tofcell.hw.sim.cell import SimCell
 
 
 def frames_of(cell: SimCell, start: int, n: int) -> list[Frame]:
@@ -177,8 +177,8 @@ def open3d_pipeline(
     """Open3D's usual steps; returns (centre xy, (L, W, H)) per cluster in the belt frame."""
     import open3d as o3d
 
-    from calib.calibration import BeltCalibration
-    from hw.intrinsics import depth_to_points
+    from tofcell.calib.calibration import BeltCalibration
+    from tofcell.hw.intrinsics import depth_to_points
 
     assert isinstance(cal, BeltCalibration)
     p = depth_to_points(frame.depth_m, cal.camera.normalized_rays())

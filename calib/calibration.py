@@ -20,12 +20,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.plane import Plane, ransac_plane
-from calib.region import fit_edges, hull_polygon, largest_component, mbr, polygon_mask
-from calib.surface import SurfaceModel, fit_surface
-from hw.errors import CalibrationError, ConfigError
-from hw.frame import Frame
-from hw.intrinsics import Intrinsics, depth_to_points, undistort_normalized
+from tofcell.calib.errors import CalibrationError
+from tofcell.calib.plane import Plane, ransac_plane
+from tofcell.calib.region import fit_edges, hull_polygon, largest_component, mbr, polygon_mask
+from tofcell.calib.surface import SurfaceModel, fit_surface
+from tofcell.hw.errors import ConfigError
+from tofcell.hw.frame import Frame
+from tofcell.hw.intrinsics import Intrinsics, depth_to_points, undistort_normalized
 
 FORMAT = "tofcell.calibration"
 VERSION = 1

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from hw.errors import ConfigError
+from tofcell.hw.errors import ConfigError
 
 
 def parse_roi(text: str) -> NDArray[np.float64]:

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.calibration import BeltCalibration
-from hw.errors import CalibrationError
+from tofcell.calib.calibration import BeltCalibration
+from tofcell.calib.errors import CalibrationError
 
 RANGE_MM = 2.0
 

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hw.errors import CalibrationError
+from tofcell.calib.errors import CalibrationError
 
 
 def _exponents(degree: int) -> list[tuple[int, int]]:

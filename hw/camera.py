@@ -22,13 +22,13 @@ from urllib.parse import parse_qsl, unquote, urlsplit
 
 import numpy as np
 
-from hw.errors import CameraError, ConfigError, FrameError
-from hw.frame import Frame
+from tofcell.hw.errors import CameraError, ConfigError, FrameError
+from tofcell.hw.frame import Frame
 
 #: URI scheme -> (module, class). Imported only when a URI of that scheme is opened.
 BACKENDS: dict[str, tuple[str, str]] = {
-    "sim": ("hw.sim.backend", "SimCamera"),
-    "replay": ("hw.replay", "ReplayCamera"),
+    "sim": ("tofcell.hw.sim.backend", "SimCamera"),
+    "replay": ("tofcell.hw.replay", "ReplayCamera"),
 }
 
 DEFAULT_TIMEOUT_S = 2.0

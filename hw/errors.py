@@ -1,9 +1,11 @@
-"""The one exception tree of tofcell.
+"""The base of tofcell's one exception tree, and the errors of devices and recordings.
 
 Every error that tofcell raises on purpose derives from :class:`TofcellError`, so
 the CLI and the daemon can tell a reported problem (one clear line for the
-operator) from a bug (a traceback for the developer). ``hw`` is the lowest layer,
-so the tree lives here and the other packages import it.
+operator) from a bug (a traceback for the developer). Each layer names its own
+errors beside its code: devices and recordings here, calibration in
+:mod:`tofcell.calib.errors`, models in :mod:`tofcell.models.errors`. ``hw`` is the
+lowest layer, so the base lives here.
 """
 
 from __future__ import annotations
@@ -14,10 +16,8 @@ class TofcellError(Exception):
 
 
 class ConfigError(TofcellError):
-    """A configuration value, scenario file or command-line argument is wrong.
-
-    The message names the file and the field.
-    """
+    """A configuration value, scenario file, camera URI or command-line argument is
+    wrong. The message names the file and the field (or the option)."""
 
 
 class CameraError(TofcellError):
@@ -41,12 +41,3 @@ class RecordingError(TofcellError):
 
     The message names the file and, where it applies, the topic and message index.
     """
-
-
-class CalibrationError(TofcellError):
-    """Calibration was refused (with the reason) or a calibration file is invalid."""
-
-
-class ModelError(TofcellError):
-    """A classifier model directory is missing, tampered, incompatible or invalid, or
-    training was refused. The message names the file and the field."""

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from hw.intrinsics import Intrinsics
+from tofcell.hw.intrinsics import Intrinsics
 
 
 @dataclass(frozen=True, eq=False)

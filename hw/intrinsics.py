@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hw.errors import ConfigError
+from tofcell.hw.errors import ConfigError
 
 DISTORTION_MODEL = "plumb_bob"
 

@@ -30,9 +30,9 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from numpy.typing import NDArray
 
-from hw.errors import ConfigError
-from hw.frame import Frame
-from hw.intrinsics import DISTORTION_MODEL, Intrinsics
+from tofcell.hw.errors import ConfigError
+from tofcell.hw.frame import Frame
+from tofcell.hw.intrinsics import DISTORTION_MODEL, Intrinsics
 
 DEPTH_ENCODINGS = ("32FC1", "16UC1")
 

@@ -21,11 +21,11 @@ import numpy as np
 from mcap.reader import McapReader, NonSeekingReader, make_reader
 from numpy.typing import NDArray
 
-from hw.camera import Camera, bool_param
-from hw.errors import EndOfStream, FrameError, RecordingError
-from hw.frame import Frame
-from hw.intrinsics import Intrinsics
-from hw.recording import (
+from tofcell.hw.camera import Camera, bool_param
+from tofcell.hw.errors import EndOfStream, FrameError, RecordingError
+from tofcell.hw.frame import Frame
+from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.recording import (
     DecodedImage,
     Topics,
     amplitude_from_image,

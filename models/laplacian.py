@@ -45,7 +45,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from models import _features
+from tofcell.models import _features
 
 
 class SupportsDimensions(Protocol):

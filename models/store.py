@@ -22,13 +22,13 @@ import hashlib
 import io
 import json
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hw.errors import ModelError
-from models.classifier import (
+from tofcell.models.classifier import (
     BOX_ID,
     DIMS_TOLERANCE,
     FIRST_TOOL_ID,
@@ -36,7 +36,8 @@ from models.classifier import (
     BinarySvm,
     ToolClassifier,
 )
-from models.laplacian import FEATURE_VERSION, FeatureParams
+from tofcell.models.errors import ModelError
+from tofcell.models.laplacian import FEATURE_VERSION, FeatureParams
 
 FORMAT = "tofcell-model"
 FORMAT_VERSION = 1
@@ -129,6 +130,16 @@ def save_model(
     }
     (out_dir / META).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return out_dir
+
+
+def default_model_dir() -> Path:
+    """The model shipped in the package (``tofcell.models``, folder ``default``), found
+    through :mod:`importlib.resources`: trained on the simulator's tool shapes."""
+    res = resources.files("tofcell.models") / "default"
+    path = Path(str(res))
+    if not (path / META).is_file():
+        raise ModelError(f"{path}: the shipped default model is not installed")
+    return path
 
 
 def load_model(model_dir: Path | str) -> Model:

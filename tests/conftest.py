@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from app.cli import main
-from hw.frame import Frame
-from hw.sim.cell import SimCell
-from hw.sim.scenario import Scenario, load_scenario
+from tofcell.app.cli import main
+from tofcell.hw.frame import Frame
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import Scenario, load_scenario
 
 
 @pytest.fixture(scope="session")

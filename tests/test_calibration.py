@@ -11,20 +11,21 @@ import cv2
 import numpy as np
 import pytest
 
-from app.cli import main
-from app.sources import grab_frames
-from calib.calibration import (
+from tests.conftest import render_frames
+from tofcell.app.cli import main
+from tofcell.app.sources import grab_frames
+from tofcell.calib.calibration import (
     CalibrationParams,
     calibrate,
     check_drift,
     load_calibration,
 )
-from calib.region import parse_roi
-from calib.report import render_report
-from hw.errors import CalibrationError, ConfigError
-from hw.sim.cell import SimCell
-from hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
-from tests.conftest import render_frames
+from tofcell.calib.errors import CalibrationError
+from tofcell.calib.region import parse_roi
+from tofcell.calib.report import render_report
+from tofcell.hw.errors import ConfigError
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
 
 POSES = {
     "default": ((0.0, 0.01, 1.0), (3.0, -2.0, 2.0)),

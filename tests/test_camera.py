@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hw.camera import Camera, open_camera, parse_uri
-from hw.errors import CameraError, ConfigError, FrameError
-from hw.frame import Frame
-from hw.intrinsics import Intrinsics
+from tofcell.hw.camera import Camera, open_camera, parse_uri
+from tofcell.hw.errors import CameraError, ConfigError, FrameError
+from tofcell.hw.frame import Frame
+from tofcell.hw.intrinsics import Intrinsics
 
 
 class ListCamera(Camera):

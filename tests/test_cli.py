@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.cell import RunConfig, run
-from app.cli import main
-from hw.camera import open_camera
-from hw.errors import EndOfStream, FrameError
-from hw.recording import RecordingWriter, raw_image
-from hw.sim.scenario import load_scenario
 from tests.conftest import render_frames
+from tofcell.app.cell import RunConfig, run
+from tofcell.app.cli import main
+from tofcell.hw.camera import open_camera
+from tofcell.hw.errors import EndOfStream, FrameError
+from tofcell.hw.recording import RecordingWriter, raw_image
+from tofcell.hw.sim.scenario import load_scenario
 
 
 def test_run_calibrates_then_streams(caplog: pytest.LogCaptureFixture) -> None:

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from hw.errors import ConfigError
-from hw.intrinsics import Intrinsics, depth_to_points
+from tofcell.hw.errors import ConfigError
+from tofcell.hw.intrinsics import Intrinsics, depth_to_points
 
 
 def make() -> Intrinsics:

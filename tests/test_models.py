@@ -8,10 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hw.errors import ModelError
-from models.classifier import FIRST_TOOL_ID, UNKNOWN_ID, train
-from models.laplacian import FEATURE_VERSION, FeatureParams, downsample, laplacian_eigenvalues
-from models.store import ARRAYS, META, load_model, save_model
+from tofcell.models.classifier import FIRST_TOOL_ID, UNKNOWN_ID, train
+from tofcell.models.errors import ModelError
+from tofcell.models.laplacian import (
+    FEATURE_VERSION,
+    FeatureParams,
+    downsample,
+    laplacian_eigenvalues,
+)
+from tofcell.models.store import ARRAYS, META, load_model, save_model
 
 NDArrayLike = list[float] | tuple[float, ...] | np.ndarray
 

@@ -11,13 +11,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.cli import main
-from app.pipeline import Pipeline, fill_holes
-from calib.calibration import BeltCalibration, calibrate
-from hw.frame import Frame
-from hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
-from hw.sim.shapes import TOOL_SHAPES
 from tests.conftest import render_frames
+from tofcell.app.cli import main
+from tofcell.app.pipeline import Pipeline, fill_holes
+from tofcell.calib.calibration import BeltCalibration, calibrate
+from tofcell.hw.frame import Frame
+from tofcell.hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
+from tofcell.hw.sim.shapes import TOOL_SHAPES
 
 DEFAULT = load_scenario("default")
 
@@ -210,7 +210,7 @@ def test_replay_end_to_end_matches_ground_truth(tmp_path: Path) -> None:
                 a for a in make_reader(fh).iter_attachments() if a.name == "ground_truth.json"
             ).data
         )
-    from hw.sim.score import score
+    from tofcell.hw.sim.score import score
 
     sc = score(results, truth, 20 / 15, 12.0)
     assert not sc.missed and not sc.phantoms
@@ -230,7 +230,7 @@ def test_replay_end_to_end_matches_ground_truth(tmp_path: Path) -> None:
 
 def test_measure_object_on_a_synthetic_box_top() -> None:
     """A 200 x 100 mm top face 50 mm high, sampled on a 2 mm grid turned by 30 deg."""
-    from app.measure import measure_object
+    from tofcell.app.measure import measure_object
 
     step, cam_h, level = 0.002, 1.0, 0.05
     a, b = np.meshgrid(

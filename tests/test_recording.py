@@ -12,15 +12,15 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.writer import Writer as ProtobufWriter
 
-from app.cli import main
-from hw.camera import open_camera
-from hw.errors import EndOfStream, RecordingError
-from hw.frame import Frame
-from hw.intrinsics import Intrinsics
-from hw.recording import RecordingWriter, camera_calibration, raw_image
-from hw.replay import read_frames
-from hw.sim.scenario import load_scenario
 from tests.conftest import render_frames
+from tofcell.app.cli import main
+from tofcell.hw.camera import open_camera
+from tofcell.hw.errors import EndOfStream, RecordingError
+from tofcell.hw.frame import Frame
+from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.recording import RecordingWriter, camera_calibration, raw_image
+from tofcell.hw.replay import read_frames
+from tofcell.hw.sim.scenario import load_scenario
 
 
 def replay_all(path: Path) -> list[Frame]:

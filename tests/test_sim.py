@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hw.camera import open_camera
-from hw.errors import ConfigError, EndOfStream
-from hw.sim import _render
-from hw.sim.cell import SimCell
-from hw.sim.scenario import (
+from tests.conftest import quiet, render_frames
+from tofcell.hw.camera import open_camera
+from tofcell.hw.errors import ConfigError, EndOfStream
+from tofcell.hw.sim import _render
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import (
     BeltConfig,
     CameraConfig,
     ObjectSpec,
@@ -23,8 +24,7 @@ from hw.sim.scenario import (
     list_scenarios,
     load_scenario,
 )
-from hw.sim.shapes import TRAINED_TOOLS
-from tests.conftest import quiet, render_frames
+from tofcell.hw.sim.shapes import TRAINED_TOOLS
 
 
 def with_objects(s: Scenario, *objects: ObjectSpec) -> Scenario:
@@ -238,7 +238,7 @@ def test_scenario_errors_name_the_file_and_key(tmp_path: Path) -> None:
 
 
 def test_numba_sensor_model_matches_its_numpy_twin() -> None:
-    from hw.sim.reference import sense_reference
+    from tofcell.hw.sim.reference import sense_reference
 
     s = load_scenario("default")
     s = with_objects(

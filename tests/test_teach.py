@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from app.cli import main
-from models.store import load_model
+from tofcell.app.cli import main
+from tofcell.models.store import load_model
 
 SCENARIO = """
 name = "teach-{kind}"

@@ -7,14 +7,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.measure import ObjectMeasurement
-from app.pipeline import Pipeline, PipelineConfig
-from app.tracking import Tracker, TrackerConfig
-from calib.calibration import calibrate
-from hw.errors import ConfigError
-from hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
-from hw.sim.shapes import TOOL_SHAPES
 from tests.conftest import render_frames
+from tofcell.app.measure import ObjectMeasurement
+from tofcell.app.pipeline import Pipeline, PipelineConfig
+from tofcell.app.tracking import Tracker, TrackerConfig
+from tofcell.calib.calibration import calibrate
+from tofcell.hw.errors import ConfigError
+from tofcell.hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
+from tofcell.hw.sim.shapes import TOOL_SHAPES
 
 DEFAULT = load_scenario("default")
 

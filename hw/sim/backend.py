@@ -19,11 +19,11 @@ import dataclasses
 import time
 from typing import Any
 
-from hw.camera import Camera, bool_param, int_param
-from hw.errors import ConfigError, EndOfStream
-from hw.frame import Frame
-from hw.sim.cell import SimCell
-from hw.sim.scenario import Scenario, load_scenario, validate
+from tofcell.hw.camera import Camera, bool_param, int_param
+from tofcell.hw.errors import ConfigError, EndOfStream
+from tofcell.hw.frame import Frame
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import Scenario, load_scenario, validate
 
 
 def _restream(s: Scenario, params: dict[str, str], uri: str) -> Scenario:

@@ -7,11 +7,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hw.frame import Frame
-from hw.intrinsics import Intrinsics
-from hw.sim import _render
-from hw.sim.scenario import PlacedObject, Scenario, generate_objects
-from hw.sim.shapes import BOX
+from tofcell.hw.frame import Frame
+from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.sim import _render
+from tofcell.hw.sim.scenario import PlacedObject, Scenario, generate_objects
+from tofcell.hw.sim.shapes import BOX
 
 #: host clock of simulated frames starts at 2026-01-01T00:00:00Z
 EPOCH_NS = 1_767_225_600_000_000_000

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from hw.sim import _render
+from tofcell.hw.sim import _render
 
 
 def sense_reference(

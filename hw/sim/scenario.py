@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hw.errors import ConfigError
-from hw.intrinsics import Intrinsics
-from hw.sim.shapes import TOOL_SHAPES, Shape, box_shape, extent_along, rot_x, rot_y, rot_z
+from tofcell.hw.errors import ConfigError
+from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.sim.shapes import TOOL_SHAPES, Shape, box_shape, extent_along, rot_x, rot_y, rot_z
 
 
 @dataclass(frozen=True)
@@ -237,7 +237,7 @@ def load_scenario(name_or_path: str) -> Scenario:
             raise ConfigError(f"scenario file {path} does not exist")
         text, source = path.read_text(encoding="utf-8"), str(path)
     else:
-        res = resources.files("hw.sim") / "scenarios" / f"{name_or_path}.toml"
+        res = resources.files("tofcell.hw.sim") / "scenarios" / f"{name_or_path}.toml"
         if not res.is_file():
             raise ConfigError(
                 f"unknown scenario {name_or_path!r} (shipped: {', '.join(list_scenarios())})"
@@ -255,7 +255,7 @@ def load_scenario(name_or_path: str) -> Scenario:
 
 def list_scenarios() -> list[str]:
     """Names of the scenarios shipped with tofcell."""
-    folder = resources.files("hw.sim") / "scenarios"
+    folder = resources.files("tofcell.hw.sim") / "scenarios"
     return sorted(
         p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
     )

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from hw.errors import ConfigError
+from tofcell.hw.errors import ConfigError
 
 BOX, CYLINDER, HEMISHELL = 0, 1, 2
 

@@ -1,0 +1,10 @@
+"""Errors of the belt calibration (under tofcell's one base, :class:`TofcellError`)."""
+
+from __future__ import annotations
+
+from tofcell.hw.errors import TofcellError
+
+
+class CalibrationError(TofcellError):
+    """Calibration was refused (with the reason), a calibration file is invalid, or a
+    calibration does not fit the camera it is used with."""

@@ -1,0 +1,143 @@
+"""The wheel: one top-level package, ``tofcell``, with its data files inside.
+
+Builds the wheel from this tree (no build isolation: the build backend of the test
+environment), installs it without dependencies into a fresh venv, and runs that
+venv's Python from a folder outside the tree with the test environment's
+site-packages on ``PYTHONPATH`` for the dependencies (a ``PYTHONPATH`` entry's
+``.pth`` files are not processed, so the editable install of the tree stays out).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import sysconfig
+import venv
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "--wheel-dir",
+            str(out),
+            str(ROOT),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    # no deprecation of the license table, no data folder "absent from packages"
+    log = proc.stdout + proc.stderr
+    assert "deprecated" not in log.lower(), log
+    assert "absent from the `packages`" not in log, log
+    (whl,) = out.glob("tofcell-*.whl")
+    return whl
+
+
+@pytest.fixture(scope="module")
+def installed(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    env_dir = tmp_path_factory.mktemp("venv") / "v"
+    venv.EnvBuilder(with_pip=False).create(env_dir)
+    py = env_dir / "bin" / "python"
+    site = subprocess.run(
+        [str(py), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    # install = unpack the wheel into site-packages (what pip does for a pure wheel)
+    with zipfile.ZipFile(wheel) as z:
+        z.extractall(site)
+    scripts = env_dir / "bin" / "tofcell"
+    scripts.write_text(
+        f"#!{py}\nimport sys\nfrom tofcell.app.cli import main\nsys.exit(main())\n"
+    )
+    scripts.chmod(0o755)
+    return env_dir
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["PYTHONPATH"] = sysconfig.get_path("purelib")
+    return env
+
+
+def test_wheel_holds_one_top_level_package(wheel: Path) -> None:
+    with zipfile.ZipFile(wheel) as z:
+        names = z.namelist()
+    tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
+    assert tops == {"tofcell"}
+    assert "tofcell/models/default/model.npz" in names
+    assert "tofcell/models/default/model.json" in names
+    assert "tofcell/hw/sim/scenarios/default.toml" in names
+    top_level = [n for n in names if n.endswith("top_level.txt")]
+    if top_level:  # older setuptools write it
+        with zipfile.ZipFile(wheel) as z:
+            assert z.read(top_level[0]).decode().split() == ["tofcell"]
+
+
+def test_installed_wheel_imports_tofcell_only(installed: Path, tmp_path: Path) -> None:
+    py = installed / "bin" / "python"
+    code = (
+        "import importlib, tofcell, tofcell.app.cli, tofcell.hw.camera\n"
+        "import tofcell.calib.calibration, tofcell.models.store\n"
+        "print(tofcell.app.cli.__file__)\n"
+        "for name in ('app', 'hw', 'calib', 'models'):\n"
+        "    try:\n"
+        "        importlib.import_module(name)\n"
+        "    except ModuleNotFoundError:\n"
+        "        pass\n"
+        "    else:\n"
+        "        raise SystemExit(f'{name} importable')\n"
+        "from tofcell.hw.sim.scenario import list_scenarios\n"
+        "from tofcell.models.store import default_model_dir, load_model\n"
+        "print(default_model_dir())\n"
+        "print(sorted(load_model(default_model_dir()).class_ids))\n"
+        "print(list_scenarios())\n"
+    )
+    proc = subprocess.run(
+        [str(py), "-c", code], capture_output=True, text=True, cwd=tmp_path, env=_env()
+    )
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0].startswith(str(installed)), lines[0]
+    assert lines[1].startswith(str(installed)), lines[1]
+    assert "helmet" in lines[2] and "default" in lines[3]
+
+
+def test_installed_run_finds_its_default_model(installed: Path, tmp_path: Path) -> None:
+    """``tofcell run`` of the installed wheel loads the shipped model by default."""
+    proc = subprocess.run(
+        [
+            str(installed / "bin" / "tofcell"),
+            "run",
+            "--camera",
+            "sim://empty?seed=1&frames=22",
+            "--calibration-frames",
+            "20",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=_env(),
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert f"model {installed}" in proc.stderr, proc.stderr
+    assert "helmet" in proc.stderr
