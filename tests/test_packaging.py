@@ -65,9 +65,7 @@ def installed(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     with zipfile.ZipFile(wheel) as z:
         z.extractall(site)
     scripts = env_dir / "bin" / "tofcell"
-    scripts.write_text(
-        f"#!{py}\nimport sys\nfrom tofcell.app.cli import main\nsys.exit(main())\n"
-    )
+    scripts.write_text(f"#!{py}\nimport sys\nfrom tofcell.app.cli import main\nsys.exit(main())\n")
     scripts.chmod(0o755)
     return env_dir
 
