@@ -262,6 +262,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_config(args: argparse.Namespace) -> int:
+    from tofcell.app.config import load_config, reference_markdown, reference_toml
+
+    if args.check:
+        load_config(args.check)
+        sys.stdout.write(f"{args.check}: valid\n")
+        return 0
+    sys.stdout.write(reference_markdown() if args.format == "md" else reference_toml())
+    return 0
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from tofcell.hw.sim.scenario import list_scenarios, load_scenario
 
@@ -439,6 +450,20 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--model", required=True, help="model directory")
     ev.add_argument("--out-dir", default=".", help="where to write the PNGs (default .)")
     ev.set_defaults(func=cmd_evaluate)
+
+    cf = sub.add_parser(
+        "config",
+        help="the configuration tree: defaults, reference, check a file",
+        description="Print every configuration key with its default and meaning (TOML, "
+        "or Markdown for the docs), or check a configuration file.",
+    )
+    what = cf.add_mutually_exclusive_group()
+    what.add_argument(
+        "--defaults", action="store_true", help="print the whole tree with its defaults (default)"
+    )
+    what.add_argument("--check", metavar="FILE", help="validate a TOML configuration file")
+    cf.add_argument("--format", choices=("toml", "md"), default="toml", help="output of --defaults")
+    cf.set_defaults(func=cmd_config)
 
     sc = sub.add_parser("scenarios", help="list the shipped simulator scenarios")
     sc.set_defaults(func=cmd_scenarios)

@@ -25,14 +25,22 @@ from tofcell.app.measure import ObjectMeasurement
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    #: belt speed (m/s) if known (configuration or PLC); None = estimate from the tracks
+    """Tracks, belt speed and when a result is finalised."""
+
+    #: belt speed source: the speed if known (configuration or PLC); not set = the median
+    #: of the speeds measured by the tracks
     speed_m_s: float | None = None
-    #: speed assumed before any track gave an estimate
+    #: belt speed assumed before any track gave an estimate
     initial_speed_m_s: float = 0.25
+    #: a detection joins the nearest predicted track within this distance (plus half the
+    #: belt's travel between frames)
     gate_m: float = 0.08
+    #: a track not seen for more frames than this is lost (and finalised)
     max_missed: int = 3
-    #: finalise when the centre passes this x (m, belt frame); None = when the track is lost
+    #: trigger line: finalise when the centre passes this x (belt frame); not set = when the
+    #: track is lost
     trigger_x_m: float | None = None
+    #: tracks seen in fewer frames give no result
     min_frames: int = 3
 
 

@@ -1,0 +1,329 @@
+"""The one configuration tree of the cell: typed, validated, loaded from one TOML file.
+
+Every tunable of every stage is a field of a frozen dataclass that the stage owns
+(:class:`~tofcell.app.pipeline.PipelineConfig`, :class:`~tofcell.app.tracking.TrackerConfig`,
+:class:`~tofcell.calib.calibration.CalibrationParams`, ...), with its default defined
+there, once, its unit in its name (``_m``, ``_mm``, ``_s``, ``_deg``, ``_px``) and a
+``#:`` comment above it. :class:`CellConfig` composes them into one tree whose TOML
+tables are the sections; :func:`load_config` reads a file into it and refuses an
+unknown key, a value of the wrong type or a missing file with one line naming the
+file and the dotted key. :func:`reference_toml` and :func:`reference_markdown` write
+the tree with its defaults and comments, read from the code, so the documentation
+(``docs/configuration.md``, checked by a test) cannot go stale.
+
+The loader is the one for every dataclass section: there is no per-section parsing.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import math
+import textwrap
+import tomllib
+import types
+import typing
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Any, TypeVar
+
+from tofcell.app.pipeline import PipelineConfig
+from tofcell.app.tracking import TrackerConfig
+from tofcell.calib.calibration import CalibrationParams
+from tofcell.hw.errors import ConfigError
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class CameraSection:
+    """Where frames come from."""
+
+    #: camera URI: sim://SCENARIO?seed=N (simulated cell), replay://PATH.mcap (a recording)
+    uri: str = "sim://default?realtime=1"
+    #: seconds to wait for one frame before counting a timeout
+    timeout_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class CalibrationSection:
+    """The belt calibration: a file, or calibrated from the first frames at start."""
+
+    #: calibration JSON written by `tofcell calibrate`; empty: calibrate at start from the
+    #: first `frames` frames of an empty belt
+    file: str = ""
+    #: frames of empty belt to calibrate from at start (when `file` is empty)
+    frames: int = 20
+    #: how the belt is fitted (`tofcell calibrate` and the calibration at start)
+    fit: CalibrationParams = field(default_factory=CalibrationParams)
+
+
+@dataclass(frozen=True)
+class ClassifySection:
+    """The tool classifier: decided once per finalised track."""
+
+    #: model directory; "default" the model shipped in the package, "none" no classes
+    model: str = "default"
+    #: frames whose shape features are averaged for a track's class (the paper: 3, 5, 8)
+    average_frames: int = 8
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """The whole cell. Each TOML table is one section; every key has a default."""
+
+    camera: CameraSection = field(default_factory=CameraSection)
+    calibration: CalibrationSection = field(default_factory=CalibrationSection)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    classify: ClassifySection = field(default_factory=ClassifySection)
+
+
+# -- loading ---------------------------------------------------------------------------
+
+
+def load_config(path: str | Path) -> CellConfig:
+    """Read a TOML file into the tree; keys left out keep their defaults."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read the configuration ({e.strerror or e})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML ({e})") from None
+    return from_mapping(CellConfig, data, str(p))
+
+
+def from_mapping(cls: type[T], data: Mapping[str, Any], where: str, prefix: str = "") -> T:
+    """A dataclass ``cls`` from a mapping (a TOML table): every key must be a field of
+    ``cls``; nested dataclasses from nested tables; the values type-checked against the
+    annotations. ``where`` (a file name) and the dotted key start every error message."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: {prefix.rstrip('.') or 'the file'} must be a table")
+    hints = _hints(typing.cast(type, cls))
+    names = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in hints:
+            raise ConfigError(
+                f"{where}: unknown key {prefix + key!r} (known in this table: {', '.join(names)})"
+            )
+        kwargs[key] = _value(hints[key], value, where, prefix + key)
+    try:
+        return cls(**kwargs)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {prefix.rstrip('.') or 'configuration'}: {e}") from None
+
+
+def _value(tp: Any, value: Any, where: str, key: str) -> Any:
+    """``value`` checked (and converted: int to float, list to tuple) against ``tp``."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return _value(args[0], value, where, key)
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        return from_mapping(tp, value, where, key + ".")
+    if origin is typing.Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise ConfigError(
+                f"{where}: {key} = {value!r}: use one of {', '.join(map(repr, choices))}"
+            )
+        return value
+    if origin is tuple:
+        args = list(typing.get_args(tp))
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: {key} must be an array")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_value(args[0], v, where, f"{key}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{where}: {key} must hold {len(args)} values, got {len(value)}")
+        return tuple(
+            _value(a, v, where, f"{key}[{i}]")
+            for i, (a, v) in enumerate(zip(args, value, strict=True))
+        )
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: {key} = {value!r}: need true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: {key} = {value!r}: need a whole number")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: {key} = {value!r}: need a number")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: {key} = {value!r}: need a finite number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: {key} = {value!r}: need a string")
+        return value
+    raise ConfigError(f"{where}: {key}: a value of type {tp} cannot be set from a file")
+
+
+@cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+# -- reference (docs) ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FieldDoc:
+    """One key of the tree: dotted name, TOML default, type, unit and comment."""
+
+    key: str
+    default: str
+    type: str
+    unit: str
+    doc: str
+
+
+_UNITS = {
+    "_mm": "mm",
+    "_m2": "m²",
+    "_m3": "m³",
+    "_m_s": "m/s",
+    "_m": "m",
+    "_ns": "ns",
+    "_s": "s",
+    "_deg": "degree",
+    "_px": "pixel",
+}
+
+
+def unit_of(name: str) -> str:
+    """The unit a field's name ends in (``""`` when dimensionless or none)."""
+    for suffix, unit in _UNITS.items():
+        if name.endswith(suffix):
+            return unit
+    return ""
+
+
+@cache
+def field_comments(cls: type) -> dict[str, str]:
+    """The ``#:`` comment lines directly above each field of a dataclass, joined."""
+    src = textwrap.dedent(inspect.getsource(cls))
+    lines = src.splitlines()
+    out: dict[str, str] = {}
+    tree = ast.parse(src)
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    for node in body:
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            doc: list[str] = []
+            i = node.lineno - 2
+            while i >= 0 and lines[i].strip().startswith("#:"):
+                doc.insert(0, lines[i].strip()[2:].strip())
+                i -= 1
+            out[node.target.id] = " ".join(doc)
+    return out
+
+
+def _class_doc(cls: type) -> str:
+    """The first line of a class's own docstring ("" for a dataclass without one)."""
+    doc = (cls.__doc__ or "").strip()
+    if not doc or doc.startswith(cls.__name__ + "("):
+        return ""
+    return doc.splitlines()[0]
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, tuple | list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return str(value)
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _type_name(args[0]) + " (optional)" if len(args) == 1 else str(tp)
+    if origin is typing.Literal:
+        return " | ".join(repr(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        return "array"
+    return getattr(tp, "__name__", str(tp))
+
+
+def walk(cls: type = CellConfig, prefix: str = "") -> Iterator[tuple[str, type] | FieldDoc]:
+    """The tree in file order: ``(table name, dataclass)`` for each table, then its keys."""
+    default = cls()
+    hints = _hints(cls)
+    comments = field_comments(cls)
+    tables = []
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            tables.append(f.name)
+            continue
+        value = getattr(default, f.name)
+        yield FieldDoc(
+            prefix + f.name,
+            "(not set)" if value is None else _toml(value),
+            _type_name(tp),
+            unit_of(f.name),
+            comments.get(f.name, ""),
+        )
+    for name in tables:
+        sub = hints[name]
+        yield (prefix + name, sub)
+        yield from walk(sub, prefix + name + ".")
+
+
+def reference_toml() -> str:
+    """Every key of the tree with its default and comment, as a TOML file."""
+    out = [
+        "# tofcell configuration: every key with its default (generated from the code by",
+        "# `tofcell config --defaults`). Keep only the keys you change.",
+    ]
+    for item in walk():
+        if isinstance(item, tuple):
+            out += ["", f"[{item[0]}]"]
+            if _class_doc(item[1]):
+                out.append(f"# {_class_doc(item[1])}")
+            continue
+        name = item.key.rsplit(".", 1)[-1]
+        for line in textwrap.wrap(item.doc + (f" ({item.unit})" if item.unit else ""), 86):
+            out.append(f"# {line}")
+        out.append(f"{name} = {item.default}" if item.default != "(not set)" else f"# {name} =")
+    return "\n".join(out) + "\n"
+
+
+def reference_markdown() -> str:
+    """The tree as a Markdown reference (``docs/configuration.md``)."""
+    out = [
+        "# Configuration",
+        "",
+        "Generated from the code by `tofcell config --defaults --format md`; a test fails",
+        "when this file differs from what the code generates. `tofcell run --config FILE`",
+        "reads one TOML file; every key is optional (the defaults below), an unknown key or a",
+        "value of the wrong type is refused with the file and the dotted key named.",
+        "Command-line options of `tofcell run` override the file. `tofcell config --defaults`",
+        "prints the whole tree as TOML, `tofcell config --check FILE` validates a file.",
+    ]
+    for item in walk():
+        if isinstance(item, tuple):
+            out += ["", f"## `[{item[0]}]`", ""]
+            if _class_doc(item[1]):
+                out += [_class_doc(item[1]), ""]
+            out += ["| key | default | type | unit | meaning |", "|---|---|---|---|---|"]
+            continue
+        name = item.key.rsplit(".", 1)[-1]
+        doc = item.doc.replace("|", "\\|")
+        out.append(f"| `{name}` | `{item.default}` | {item.type} | {item.unit} | {doc} |")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,83 @@
+"""The one configuration tree: defaults from the code, one loader, refusals by key."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from tofcell.app.cli import main
+from tofcell.app.config import CellConfig, load_config, reference_markdown, reference_toml, walk
+from tofcell.hw.errors import ConfigError
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"
+
+
+def test_reference_file_loads_back_to_the_defaults(tmp_path: Path) -> None:
+    path = tmp_path / "all.toml"
+    path.write_text(reference_toml())
+    assert load_config(path) == CellConfig()
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    assert load_config(empty) == CellConfig()
+
+
+def test_values_are_set_and_converted(tmp_path: Path) -> None:
+    path = tmp_path / "cell.toml"
+    path.write_text(
+        '[camera]\nuri = "replay://x.mcap"\n'
+        "[pipeline]\ncell_m = 0.004\n"
+        "[pipeline.voxel]\nvoxel_m = 1\n"
+        "[tracker]\nspeed_m_s = 0.3\n"
+    )
+    c = load_config(path)
+    assert c.camera.uri == "replay://x.mcap"
+    assert c.pipeline.cell_m == 0.004 and c.pipeline.voxel.voxel_m == 1.0
+    assert isinstance(c.pipeline.voxel.voxel_m, float)
+    assert c.tracker.speed_m_s == 0.3
+    assert dataclasses.replace(c.pipeline, cell_m=0.005) == dataclasses.replace(
+        CellConfig().pipeline, voxel=c.pipeline.voxel
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[pipeline]\ncel_m = 0.004\n", "unknown key 'pipeline.cel_m'"),
+        ("[pipeline.voxel]\nvoxel = 1\n", "unknown key 'pipeline.voxel.voxel'"),
+        ("[camrea]\nuri = 'x'\n", "unknown key 'camrea'"),
+        ("[calibration]\nframes = 'x'\n", "calibration.frames = 'x': need a whole number"),
+        ("[calibration]\nframes = 2.5\n", "calibration.frames = 2.5: need a whole number"),
+        ("[pipeline]\nmajority = 1\n", "pipeline.majority = 1: need true or false"),
+        ("[pipeline]\ncell_m = nan\n", "pipeline.cell_m = nan: need a finite number"),
+        ("pipeline = 3\n", "pipeline must be a table"),
+        ("[pipeline\n", "not valid TOML"),
+    ],
+)
+def test_bad_files_are_refused_by_key(tmp_path: Path, text: str, needle: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(path)
+    assert str(path) in str(e.value) and needle in str(e.value)
+
+
+def test_missing_file_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["config", "--check", str(tmp_path / "nope.toml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope.toml: cannot read the configuration" in err[0]
+
+
+def test_every_key_is_documented_with_a_comment() -> None:
+    missing = [item.key for item in walk() if not isinstance(item, tuple) and not item.doc]
+    assert missing == []
+
+
+def test_docs_quote_the_defaults_of_the_code(capsys: pytest.CaptureFixture[str]) -> None:
+    """docs/configuration.md is generated: regenerate with
+    ``tofcell config --defaults --format md > docs/configuration.md``."""
+    assert main(["config", "--defaults", "--format", "md"]) == 0
+    out = capsys.readouterr().out
+    assert out == reference_markdown()
+    assert DOCS.read_text() == out
