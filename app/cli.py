@@ -1,7 +1,10 @@
 """``tofcell`` command line.
 
 Every reported problem is one line ``tofcell: error: ...`` on stderr and exit
-status 2; a traceback means a bug.
+status 2; a traceback means a bug. Arguments are checked before a command does
+any work (:mod:`tofcell.app.cli_checks`): each command's ``check`` runs in
+:func:`main` before the command itself, and fills in the defaults that depend on
+other options or on the environment.
 """
 
 from __future__ import annotations
@@ -13,10 +16,21 @@ import logging
 import os
 import sys
 from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
-from tofcell.hw.errors import TofcellError
+from tofcell.app.cli_checks import (
+    check_image_name,
+    check_int_range,
+    check_min_float,
+    check_not_empty,
+    check_not_input,
+    check_output_dir,
+    check_output_file,
+    env_default,
+)
+from tofcell.hw.errors import ConfigError, TofcellError
 
 if TYPE_CHECKING:
     from tofcell.app.classify import TrackClassifier
@@ -31,6 +45,31 @@ log = logging.getLogger("tofcell")
 DEFAULT_CAMERA = "sim://default?realtime=1"
 #: ``--model`` value of the model shipped in the package (models/default)
 DEFAULT_MODEL = "default"
+DEFAULT_CALIBRATION_FRAMES = 20
+DEFAULT_AVERAGE_FRAMES = 8
+#: ``calibrate --surface-degree``: 0 is a flat belt; 6 (28 coefficients) is far more
+#: than a belt's sag and multipath bias need
+MAX_SURFACE_DEGREE = 6
+#: environment variables read by ``tofcell run`` as the defaults of its options (the
+#: systemd unit's environment file sets them); unset or empty: the built-in default
+ENV_CAMERA = "TOFCELL_CAMERA"
+ENV_CALIBRATION = "TOFCELL_CALIBRATION"
+ENV_MODEL = "TOFCELL_MODEL"
+
+
+def _version() -> str:
+    try:
+        return version("tofcell")
+    except PackageNotFoundError:  # run from a tree that is not installed
+        return "unknown"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's errors as one line ``tofcell: error: ...`` (exit status 2), as every
+    other reported problem."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"tofcell: error: {message} (see: {self.prog} --help)\n")
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -93,6 +132,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     n = round(
         (args.duration if args.duration is not None else cam.scenario.duration_s) * cam.scenario.fps
     )
+    if n < 1:
+        raise ConfigError(
+            f"--duration {args.duration:g}: shorter than one frame of scenario "
+            f"{args.scenario} ({cam.scenario.fps:g} fps)"
+        )
     cam.n_frames = n
     progress = Progress(n, f"sim {args.scenario}")
     with cam, RecordingWriter(args.out, depth_encoding=args.depth_encoding) as writer:
@@ -271,19 +315,99 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
-def _model_args(p: argparse.ArgumentParser, default: str | None) -> None:
+# -- checks before work: one per command, run by main() --------------------------------
+
+
+def _check_model_args(args: argparse.Namespace) -> None:
+    if args.model is not None:
+        check_not_empty("--model", args.model)
+    if args.average_frames is None:
+        args.average_frames = DEFAULT_AVERAGE_FRAMES
+    elif args.model is None or args.model == "none":
+        raise ConfigError(
+            f"--average-frames {args.average_frames}: no model whose classes it would "
+            "average (give --model)"
+        )
+    check_int_range("--average-frames", args.average_frames, 1)
+
+
+def _check_run(args: argparse.Namespace) -> None:
+    if args.camera is None:
+        args.camera = env_default(ENV_CAMERA, DEFAULT_CAMERA)
+    check_not_empty("--camera", args.camera)
+    if args.calibration is not None:
+        check_not_empty("--calibration", args.calibration)
+        if args.calibration_frames is not None:
+            raise ConfigError(
+                f"--calibration {args.calibration} and --calibration-frames "
+                f"{args.calibration_frames} exclude each other: load a calibration or "
+                "calibrate from the first frames"
+            )
+    elif args.calibration_frames is None:
+        args.calibration = env_default(ENV_CALIBRATION, None)
+    elif env_default(ENV_CALIBRATION, None) is not None:
+        log.info("--calibration-frames given: calibrating, %s not used", ENV_CALIBRATION)
+    if args.calibration_frames is None:
+        args.calibration_frames = DEFAULT_CALIBRATION_FRAMES
+    check_int_range("--calibration-frames", args.calibration_frames, 1)
+    check_min_float("--duration", args.duration, 0.0)
+    if args.model is None:
+        args.model = env_default(ENV_MODEL, DEFAULT_MODEL)
+    _check_model_args(args)
+
+
+def _check_sim(args: argparse.Namespace) -> None:
+    check_output_file("--out", args.out)
+    check_int_range("--seed", args.seed, 0)
+    if args.duration is not None:
+        check_min_float("--duration", args.duration, 0.0, inclusive=False)
+    if args.count is not None:
+        check_int_range("--count", args.count, 0)
+
+
+def _check_calibrate(args: argparse.Namespace) -> None:
+    check_int_range("--surface-degree", args.surface_degree, 0, MAX_SURFACE_DEGREE)
+    inputs = {"--input": args.input}
+    check_output_file("--out", args.out)
+    check_not_input("--out", args.out, inputs)
+    if args.report is not None:
+        check_output_file("--report", args.report)
+        check_image_name("--report", args.report)
+        check_not_input("--report", args.report, {**inputs, "--out": args.out})
+
+
+def _check_replay(args: argparse.Namespace) -> None:
+    check_output_file("--results", args.results)
+    check_not_input(
+        "--results", args.results, {"recording": args.recording, "--calibration": args.calibration}
+    )
+    _check_model_args(args)
+
+
+def _check_train(args: argparse.Namespace) -> None:
+    check_output_dir("--out", args.out)
+    check_int_range("--seed", args.seed, 0)
+    check_int_range("--frame-step", args.frame_step, 1)
+
+
+def _check_evaluate(args: argparse.Namespace) -> None:
+    check_output_dir("--out-dir", args.out_dir)
+
+
+# -- the parser ------------------------------------------------------------------------
+
+
+def _model_args(p: argparse.ArgumentParser, model_help: str) -> None:
     p.add_argument(
         "--model",
-        default=default,
         help="tool classifier model directory, 'default' for the model shipped in the "
-        "package"
-        + (f" (default {default}; 'none' for no classes)" if default else " (default: none)"),
+        "package" + model_help,
     )
     p.add_argument(
         "--average-frames",
         type=int,
-        default=8,
-        help="frames whose features are averaged for a track's class (default 8)",
+        help="frames whose features are averaged for a track's class, at least 1 "
+        f"(default {DEFAULT_AVERAGE_FRAMES}; only with a model)",
     )
 
 
@@ -300,42 +424,61 @@ def _class_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="tofcell",
         description="Conveyor cell with a ToF camera: calibrate the belt, measure and "
         "classify the objects on it, record and replay.",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    # -v after the command too: SUPPRESS leaves the main parser's value alone unless given
+    verbose = _Parser(add_help=False)
+    verbose.add_argument(
+        "-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging"
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser(
         "run",
+        parents=[verbose],
         help="the main job: calibrate (or load a calibration) and stream",
         description="Open the camera, calibrate from the first frames of an empty "
         "belt (or load --calibration), then stream frames with a status line "
         "every second. Stops on SIGTERM/SIGINT, at --duration or at the end "
-        "of a finite source.",
+        f"of a finite source. The environment variables {ENV_CAMERA}, {ENV_CALIBRATION} "
+        f"and {ENV_MODEL} give the defaults of --camera, --calibration and --model (the "
+        "systemd unit sets them in its environment file); unset or empty, the built-in "
+        "default applies. An option given on the command line wins.",
     )
     r.add_argument(
         "--camera",
-        default=DEFAULT_CAMERA,
-        help=f"camera URI: sim://SCENARIO?seed=N, replay://PATH.mcap (default {DEFAULT_CAMERA})",
+        help="camera URI: sim://SCENARIO?seed=N, replay://PATH.mcap (default "
+        f"${ENV_CAMERA}, else {DEFAULT_CAMERA})",
     )
-    r.add_argument("--calibration", help="calibration JSON to use instead of calibrating")
+    r.add_argument(
+        "--calibration",
+        help=f"calibration JSON to use instead of calibrating (default ${ENV_CALIBRATION}, "
+        "else calibrate); excludes --calibration-frames",
+    )
     r.add_argument(
         "--calibration-frames",
         type=int,
-        default=20,
-        help="frames of empty belt to calibrate from (default 20)",
+        help="frames of empty belt to calibrate from, at least 1 (default "
+        f"{DEFAULT_CALIBRATION_FRAMES}); excludes --calibration, and a calibration "
+        f"in ${ENV_CALIBRATION} is then not used",
     )
     r.add_argument(
-        "--duration", type=float, default=0.0, help="seconds to run, 0 = until stopped (default 0)"
+        "--duration",
+        type=float,
+        default=0.0,
+        help="seconds to run, >= 0; 0 = until stopped (default 0)",
     )
-    _model_args(r, DEFAULT_MODEL)
-    r.set_defaults(func=cmd_run)
+    _model_args(r, f" (default ${ENV_MODEL}, else {DEFAULT_MODEL}; 'none' for no classes)")
+    r.set_defaults(func=cmd_run, check=_check_run)
 
     s = sub.add_parser(
         "sim",
+        parents=[verbose],
         help="write an MCAP recording of a simulated scenario",
         description="Render a scenario and write it as an MCAP recording in "
         "Foxglove conventions, with the ground truth as the attachment "
@@ -346,23 +489,28 @@ def build_parser() -> argparse.ArgumentParser:
         default="default",
         help="shipped scenario name or TOML path (see 'tofcell scenarios')",
     )
-    s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    s.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    s.add_argument("--seed", type=int, default=0, help="random seed, >= 0 (default 0)")
+    s.add_argument(
+        "--duration", type=float, help="seconds, > 0, at least one frame (default: the scenario's)"
+    )
     s.add_argument(
         "--kinds", help="replace the kinds of the random stream: comma-separated shape names"
     )
-    s.add_argument("--count", type=int, help="replace the number of objects of the random stream")
-    s.add_argument("--out", required=True, help="output .mcap")
+    s.add_argument(
+        "--count", type=int, help="replace the number of objects of the random stream (>= 0)"
+    )
+    s.add_argument("--out", required=True, help="output .mcap (its folder must exist)")
     s.add_argument(
         "--depth-encoding",
         choices=("32FC1", "16UC1"),
         default="32FC1",
         help="32FC1 metres, bit-exact (default), or 16UC1 millimetres (smaller)",
     )
-    s.set_defaults(func=cmd_sim)
+    s.set_defaults(func=cmd_sim, check=_check_sim)
 
     c = sub.add_parser(
         "calibrate",
+        parents=[verbose],
         help="calibrate the belt from frames of the empty belt",
         description="Fit the belt plane, region, frame and surface model; "
         "write the calibration JSON (and a report PNG).",
@@ -380,25 +528,29 @@ def build_parser() -> argparse.ArgumentParser:
         "--surface-degree",
         type=int,
         default=3,
-        help="degree of the belt surface polynomial (default 3)",
+        help=f"degree of the belt surface polynomial, 0 (flat) to {MAX_SURFACE_DEGREE} (default 3)",
     )
-    c.add_argument("--out", required=True, help="calibration JSON to write")
-    c.add_argument("--report", help="calibration report PNG to write")
-    c.set_defaults(func=cmd_calibrate)
+    c.add_argument("--out", required=True, help="calibration JSON to write (its folder must exist)")
+    c.add_argument("--report", help="calibration report PNG to write (its folder must exist)")
+    c.set_defaults(func=cmd_calibrate, check=_check_calibrate)
 
     rp = sub.add_parser(
         "replay",
+        parents=[verbose],
         help="measure the objects of a recording, one JSON line each",
         description="Run the per-frame pipeline and the tracker over a "
         "recording and write one JSON line per finalised object.",
     )
     rp.add_argument("recording", help="recording .mcap")
     rp.add_argument("--calibration", required=True, help="calibration JSON")
-    rp.add_argument("--results", required=True, help="JSON-lines file to write")
-    _model_args(rp, None)
-    rp.set_defaults(func=cmd_replay)
+    rp.add_argument(
+        "--results", required=True, help="JSON-lines file to write (its folder must exist)"
+    )
+    _model_args(rp, " (default: none, results without classes)")
+    rp.set_defaults(func=cmd_replay, check=_check_replay)
     tr = sub.add_parser(
         "train",
+        parents=[verbose],
         help="teach the tool classifier from recordings, one class each",
         description="Replay each recording (every object tracked in it belongs to its "
         "class), compute the shape features of every whole frame, train the one-vs-rest "
@@ -406,13 +558,18 @@ def build_parser() -> argparse.ArgumentParser:
         "Class ids: 0 unknown, 1 box, then the classes in sorted name order from 2.",
     )
     _class_args(tr)
-    tr.add_argument("--out", required=True, help="model directory to write")
-    tr.add_argument("--seed", type=int, default=0, help="cross-validation seed (default 0)")
+    tr.add_argument(
+        "--out",
+        required=True,
+        help="model directory to write, created with missing parents; the model files "
+        "of an existing directory are replaced (an existing file is refused)",
+    )
+    tr.add_argument("--seed", type=int, default=0, help="cross-validation seed, >= 0 (default 0)")
     tr.add_argument(
         "--frame-step",
         type=int,
         default=3,
-        help="use every N-th whole frame of a track for training (default 3)",
+        help="use every N-th whole frame of a track for training, N >= 1 (default 3)",
     )
     tr.add_argument(
         "--with-dimensions",
@@ -425,9 +582,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="the paper's decision rule alone: no check of an object's dimensions "
         "against the taught examples (untaught shapes are then often given a class)",
     )
-    tr.set_defaults(func=cmd_train)
+    tr.set_defaults(func=cmd_train, check=_check_train)
     ev = sub.add_parser(
         "evaluate",
+        parents=[verbose],
         help="success rates of a model on labelled recordings (the paper's Table 2)",
         description="Replay each recording, classify every whole frame and every track "
         "(features averaged over its last 3, 5 and 8 frames), print the success rates "
@@ -437,10 +595,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _class_args(ev)
     ev.add_argument("--model", required=True, help="model directory")
-    ev.add_argument("--out-dir", default=".", help="where to write the PNGs (default .)")
-    ev.set_defaults(func=cmd_evaluate)
+    ev.add_argument(
+        "--out-dir",
+        default=".",
+        help="where to write the PNGs, created with missing parents (default .)",
+    )
+    ev.set_defaults(func=cmd_evaluate, check=_check_evaluate)
 
-    sc = sub.add_parser("scenarios", help="list the shipped simulator scenarios")
+    sc = sub.add_parser("scenarios", parents=[verbose], help="list the shipped simulator scenarios")
     sc.set_defaults(func=cmd_scenarios)
     return p
 
@@ -450,6 +612,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     _setup_logging(args.verbose)
     try:
+        check = getattr(args, "check", None)
+        if check is not None:
+            check(args)  # before any work: a wrong argument costs nothing
         code: int = args.func(args)
         return code
     except TofcellError as e:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import importlib
 from abc import ABC, abstractmethod
+from collections.abc import Iterable
 from types import TracebackType
 from typing import Self
 from urllib.parse import parse_qsl, unquote, urlsplit
@@ -149,6 +150,22 @@ def open_camera(uri: str) -> Camera:
     return camera
 
 
+def check_params(params: dict[str, str], known: Iterable[str], uri: str) -> None:
+    """Refuse URI parameters a backend does not know (a typo such as ``sed=3`` would
+    otherwise be ignored silently).
+
+    Raises:
+        ConfigError: naming the unknown parameters and listing the known ones.
+    """
+    known = sorted(known)
+    unknown = sorted(set(params) - set(known))
+    if unknown:
+        raise ConfigError(
+            f"camera URI {uri!r}: unknown parameter{'s' if len(unknown) > 1 else ''} "
+            f"{', '.join(unknown)} (known: {', '.join(known)})"
+        )
+
+
 def bool_param(params: dict[str, str], name: str, default: bool, uri: str) -> bool:
     """Read a 0/1/true/false URI parameter."""
     value = params.get(name)
@@ -161,14 +178,19 @@ def bool_param(params: dict[str, str], name: str, default: bool, uri: str) -> bo
     raise ConfigError(f"camera URI {uri!r}: parameter {name}={value!r} is not 0/1")
 
 
-def int_param(params: dict[str, str], name: str, default: int, uri: str) -> int:
-    """Read an integer URI parameter."""
+def int_param(
+    params: dict[str, str], name: str, default: int, uri: str, minimum: int | None = None
+) -> int:
+    """Read an integer URI parameter, at least ``minimum`` if given."""
     value = params.get(name)
     if value is None:
         return default
     try:
-        return int(value)
+        number = int(value)
     except ValueError:
         raise ConfigError(
             f"camera URI {uri!r}: parameter {name}={value!r} is not an integer"
         ) from None
+    if minimum is not None and number < minimum:
+        raise ConfigError(f"camera URI {uri!r}: parameter {name}={value!r}: need >= {minimum}")
+    return number

@@ -21,7 +21,7 @@ import numpy as np
 from mcap.reader import McapReader, NonSeekingReader, make_reader
 from numpy.typing import NDArray
 
-from tofcell.hw.camera import Camera, bool_param
+from tofcell.hw.camera import Camera, bool_param, check_params
 from tofcell.hw.errors import EndOfStream, FrameError, RecordingError
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
@@ -206,6 +206,10 @@ def _describe(e: Exception) -> str:
     return text
 
 
+#: the URI parameters of ``replay://``
+PARAMS = ("realtime", "depth_topic", "amplitude_topic", "info_topic")
+
+
 class ReplayCamera(Camera):
     """Frames from an MCAP recording, through the same interface as a live camera."""
 
@@ -220,6 +224,7 @@ class ReplayCamera(Camera):
 
     @classmethod
     def from_uri(cls, uri: str, target: str, params: dict[str, str]) -> ReplayCamera:
+        check_params(params, PARAMS, uri)
         d = Topics()
         topics = Topics(
             params.get("depth_topic", d.depth),

@@ -19,11 +19,14 @@ import dataclasses
 import time
 from typing import Any
 
-from tofcell.hw.camera import Camera, bool_param, int_param
+from tofcell.hw.camera import Camera, bool_param, check_params, int_param
 from tofcell.hw.errors import ConfigError, EndOfStream
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import Scenario, load_scenario, validate
+
+#: the URI parameters of ``sim://``
+PARAMS = ("seed", "realtime", "frames", "kinds", "count")
 
 
 def _restream(s: Scenario, params: dict[str, str], uri: str) -> Scenario:
@@ -34,7 +37,9 @@ def _restream(s: Scenario, params: dict[str, str], uri: str) -> Scenario:
             f"({s.name} has none)"
         )
     kinds = tuple(k for k in params.get("kinds", ",".join(r.kinds)).split(",") if k)
-    r = dataclasses.replace(r, kinds=kinds, count=int_param(params, "count", r.count, uri))
+    r = dataclasses.replace(
+        r, kinds=kinds, count=int_param(params, "count", r.count, uri, minimum=0)
+    )
     out = dataclasses.replace(s, stream=dataclasses.replace(s.stream, random=r))
     try:
         validate(out)
@@ -65,6 +70,7 @@ class SimCamera(Camera):
 
     @classmethod
     def from_uri(cls, uri: str, target: str, params: dict[str, str]) -> SimCamera:
+        check_params(params, PARAMS, uri)
         scenario = load_scenario(target or "default")
         if "kinds" in params or "count" in params:
             scenario = _restream(scenario, params, uri)
@@ -72,9 +78,9 @@ class SimCamera(Camera):
         return cls(
             uri,
             scenario,
-            seed=int_param(params, "seed", 0, uri),
+            seed=int_param(params, "seed", 0, uri, minimum=0),
             realtime=bool_param(params, "realtime", False, uri),
-            frames=None if frames is None else int_param(params, "frames", 0, uri),
+            frames=None if frames is None else int_param(params, "frames", 0, uri, minimum=0),
         )
 
     def _open_internal(self) -> None:
