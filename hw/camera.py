@@ -10,6 +10,9 @@ URIs::
 
     sim://SCENARIO?seed=N&realtime=0|1      simulated cell (hw.sim)
     replay://PATH.mcap?realtime=0|1&depth_topic=...&amplitude_topic=...&info_topic=...
+
+A backend refuses parameters it does not know (:func:`check_params`), so a typo
+such as ``sim://default?sed=3`` is an error, not a silently ignored seed.
 """
 
 from __future__ import annotations
