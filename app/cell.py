@@ -17,9 +17,9 @@ from types import FrameType
 import numpy as np
 
 from tofcell.app.classify import TrackClassifier
-from tofcell.app.pipeline import Pipeline
 from tofcell.app.sources import grab_range
 from tofcell.app.tracking import Tracker, TrackResult
+from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import BeltCalibration, CalibrationParams, calibrate, check_drift
 from tofcell.calib.errors import CalibrationError
 from tofcell.hw.camera import Camera, open_camera

@@ -10,9 +10,10 @@ from pathlib import Path
 from typing import IO
 
 from tofcell.app.classify import TrackClassifier
-from tofcell.app.pipeline import Pipeline, PipelineConfig
 from tofcell.app.progress import Progress
 from tofcell.app.tracking import Tracker, TrackerConfig, TrackResult
+from tofcell.app.vision.config import PipelineConfig
+from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import BeltCalibration
 from tofcell.calib.errors import CalibrationError
 from tofcell.hw.camera import open_camera

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tofcell.app.classify import TrackClassifier
-from tofcell.app.measure import ObjectMeasurement
+from tofcell.app.vision.measure import ObjectMeasurement
 
 
 @dataclass(frozen=True)

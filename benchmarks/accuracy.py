@@ -18,8 +18,8 @@ import platform
 
 import numpy as np
 
-from tofcell.app.pipeline import Pipeline
 from tofcell.app.tracking import Tracker
+from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import Scenario, load_scenario

@@ -16,7 +16,7 @@ import platform
 
 import numpy as np
 
-from tofcell.app.pipeline import Pipeline
+from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell

@@ -16,8 +16,9 @@ import time
 
 import numpy as np
 
-from tofcell.app.pipeline import Pipeline, PipelineConfig
 from tofcell.app.tracking import Tracker
+from tofcell.app.vision.config import PipelineConfig
+from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import load_scenario

@@ -232,7 +232,7 @@ def main() -> None:
 def feature_cost(cal: BeltCalibration, params: FeatureParams) -> str:
     """Feature cost per object-frame: the same frames of every tool shape through the
     pipeline with and without features, in this process; the difference per object."""
-    from tofcell.app.pipeline import Pipeline
+    from tofcell.app.vision.pipeline import Pipeline
 
     frames = []
     for kind in TOOL_SHAPES:

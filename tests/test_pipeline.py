@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from tests.conftest import render_frames
 from tofcell.app.cli import main
-from tofcell.app.pipeline import Pipeline, fill_holes
+from tofcell.app.vision.pipeline import Pipeline
+from tofcell.app.vision.segment import fill_holes
 from tofcell.calib.calibration import BeltCalibration, calibrate
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
@@ -230,7 +231,7 @@ def test_replay_end_to_end_matches_ground_truth(tmp_path: Path) -> None:
 
 def test_measure_object_on_a_synthetic_box_top() -> None:
     """A 200 x 100 mm top face 50 mm high, sampled on a 2 mm grid turned by 30 deg."""
-    from tofcell.app.measure import measure_object
+    from tofcell.app.vision.measure import measure_object
 
     step, cam_h, level = 0.002, 1.0, 0.05
     a, b = np.meshgrid(

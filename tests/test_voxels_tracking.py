@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from tests.conftest import render_frames
-from tofcell.app.measure import ObjectMeasurement
-from tofcell.app.pipeline import Pipeline, PipelineConfig
 from tofcell.app.tracking import Tracker, TrackerConfig
+from tofcell.app.vision.config import PipelineConfig
+from tofcell.app.vision.measure import ObjectMeasurement
+from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario

@@ -1,9 +1,14 @@
-"""Numba kernels of the measurement (private: use :mod:`app.measure`)."""
+"""Numba kernels of the measurement (private: use :mod:`tofcell.app.vision.measure`).
+
+The stage calls them through the typed wrappers at the end."""
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
+
+from tofcell.app.vision.config import TopFaceConfig
 
 
 @njit(cache=True)
@@ -47,14 +52,14 @@ def _min_max(x):
 
 
 @njit(cache=True)
-def top_face_level(h):
+def _top_face_level(h, band_sigmas, min_band, fallback_sigma):
     """(level, sigma, half band) of the top face among point heights ``h`` (metres).
 
-    For :func:`app.measure.measure_points`: the upper half of the points (above half the
-    99th percentile) gives a first level; points within 3 robust sigmas (at least
-    3 mm) of it are the top face, whose median is the level. Quantiles come from
-    histograms (0.5 mm bins for the first level, 0.05 mm for the noise, 0.02 mm for
-    the final level): O(n), no sort.
+    For :func:`tofcell.app.vision.measure.measure_points`: the upper half of the
+    points (above half the 99th percentile) gives a first level; points within
+    ``band_sigmas`` robust sigmas (at least ``min_band``) of it are the top face,
+    whose median is the level. Quantiles come from histograms (0.5 mm bins for the
+    first level, 0.05 mm for the noise, 0.02 mm for the final level): O(n), no sort.
     """
     lo, hi = _min_max(h)
     hi += 1e-9
@@ -64,8 +69,8 @@ def top_face_level(h):
         level = h99
     dev = np.abs(h - level)
     mad = _hist_quantile(dev, 0.5, 0.0, 0.010, 0.00005)
-    sigma = 1.4826 * mad if np.isfinite(mad) else 0.003
-    band = max(3.0 * sigma, 0.003)
+    sigma = 1.4826 * mad if np.isfinite(mad) else fallback_sigma
+    band = max(band_sigmas * sigma, min_band)
     fine = _hist_quantile(h, 0.5, level - band, level + band, 0.00002)
     if np.isfinite(fine):
         level = fine
@@ -73,7 +78,7 @@ def top_face_level(h):
 
 
 @njit(cache=True)
-def outline(u, v):
+def _outline(u, v):
     """Which pixels (u, v) of a set lie on its outline (a 4-neighbour is missing)."""
     n = u.shape[0]
     out = np.zeros(n, dtype=np.bool_)
@@ -95,7 +100,7 @@ def outline(u, v):
 
 
 @njit(cache=True)
-def extents(x, y, c, s, q, bin_m):
+def _extents(x, y, c, s, q, bin_m):
     """(a0, a1, b0, b1): the q and 1-q quantiles of the points (x, y) along the axes
     a = (c, s) and b = (-s, c), from histograms of ``bin_m`` bins (linear within a bin)."""
     n = x.shape[0]
@@ -135,14 +140,14 @@ def _hist_quantile_pair(x, q, width):
 
 
 @njit(cache=True)
-def quantile(x, q, bin_m):
+def _quantile(x, q, bin_m):
     """The q-quantile of ``x`` from a histogram of ``bin_m`` bins (linear within a bin)."""
     lo, hi = _min_max(x)
     return _hist_quantile(x, q, lo, hi + 1e-9, bin_m)
 
 
 @njit(cache=True)
-def top_face_sums(h, coef, level, band):
+def _top_face_sums(h, coef, level, band):
     """(members, number, sum of ``coef``) of the points within ``band`` of ``level``."""
     n = h.shape[0]
     top = np.zeros(n, dtype=np.bool_)
@@ -157,7 +162,7 @@ def top_face_sums(h, coef, level, band):
 
 
 @njit(cache=True)
-def height_moments(h):
+def _height_moments(h):
     """(sum of max(h, 0), sum of max(h, 0)^2) of cell heights (NaN counts as 0)."""
     s1 = 0.0
     s2 = 0.0
@@ -170,35 +175,12 @@ def height_moments(h):
 
 
 @njit(cache=True)
-def gather(sel, fg_pix, fg_pts, coef_all, W):
-    """An object's points from the foreground list: rows ``sel`` of it as contiguous
-    x, y, h, area coefficient, u, v."""
-    n = sel.shape[0]
-    x = np.empty(n)
-    y = np.empty(n)
-    h = np.empty(n)
-    coef = np.empty(n)
-    u = np.empty(n, dtype=np.int64)
-    v = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        k = sel[i]
-        p = fg_pix[k]
-        x[i] = fg_pts[k, 0]
-        y[i] = fg_pts[k, 1]
-        h[i] = fg_pts[k, 2]
-        coef[i] = coef_all[p]
-        v[i] = p // W
-        u[i] = p - v[i] * W
-    return x, y, h, coef, u, v
-
-
-@njit(cache=True)
-def top_face_points(x, y, h, coef, u, v, level, band):
+def _top_face_points(x, y, h, coef, u, v, level, band):
     """The top face's points (within ``band`` of ``level``): their x, y, the sum of
     their ``coef`` and which of them lie on the top face's outline in the image (a
     4-neighbour pixel is not on the top face)."""
     n = h.shape[0]
-    top, k, s = top_face_sums(h, coef, level, band)
+    top, k, s = _top_face_sums(h, coef, level, band)
     tx = np.empty(k)
     ty = np.empty(k)
     tu = np.empty(k, dtype=np.int64)
@@ -211,5 +193,55 @@ def top_face_points(x, y, h, coef, u, v, level, band):
             tu[j] = u[i]
             tv[j] = v[i]
             j += 1
-    edge = outline(tu, tv)
+    edge = _outline(tu, tv)
     return tx, ty, s, edge
+
+
+# -- typed wrappers ------------------------------------------------------------------------
+
+_F = NDArray[np.float64]
+_I = NDArray[np.int64]
+
+
+def top_face_level(h: _F, config: TopFaceConfig) -> tuple[float, float, float]:
+    """(level, sigma, half band) of the top face among point heights ``h`` (see
+    :func:`_top_face_level`)."""
+    level, sigma, band = _top_face_level(
+        h, config.band_sigmas, config.min_band_m, config.fallback_sigma_m
+    )
+    return level, sigma, band
+
+
+def top_face_sums(
+    h: _F, coef: _F, level: float, band: float
+) -> tuple[NDArray[np.bool_], int, float]:
+    """(members, number, sum of ``coef``) of the points within ``band`` of ``level``."""
+    top, k, s = _top_face_sums(h, coef, level, band)
+    return top, k, s
+
+
+def top_face_points(
+    x: _F, y: _F, h: _F, coef: _F, u: _I, v: _I, level: float, band: float
+) -> tuple[_F, _F, float, NDArray[np.bool_]]:
+    """The top face's x, y, the sum of its ``coef`` and its outline in the image."""
+    tx, ty, s, edge = _top_face_points(x, y, h, coef, u, v, level, band)
+    return tx, ty, s, edge
+
+
+def extents(
+    x: _F, y: _F, c: float, s: float, q: float, bin_m: float
+) -> tuple[float, float, float, float]:
+    """(a0, a1, b0, b1): the q and 1-q quantiles of the points along (c, s) and (-s, c)."""
+    a0, a1, b0, b1 = _extents(x, y, c, s, q, bin_m)
+    return a0, a1, b0, b1
+
+
+def quantile(x: _F, q: float, bin_m: float) -> float:
+    """The q-quantile of ``x`` from a histogram of ``bin_m`` bins."""
+    return float(_quantile(x, q, bin_m))
+
+
+def height_moments(h: _F) -> tuple[float, float]:
+    """(sum of max(h, 0), sum of max(h, 0)^2) of cell heights (NaN counts as 0)."""
+    s1, s2 = _height_moments(h)
+    return s1, s2

@@ -1,4 +1,4 @@
-"""Measurements of one object from its belt-frame points (pure numpy).
+"""Measurements of one object from its belt-frame points (numpy and numba kernels).
 
 Height is the top face above the belt surface model, never a bounding box of the
 points. A box's footprint comes from its top face: orientation from the minimum
@@ -19,15 +19,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from tofcell.app import _measure
+from tofcell.app.vision import _measure
+from tofcell.app.vision.config import CuboidConfig, MeasureConfig
 
-#: share of points trimmed at each end when taking extents along an axis
-EXTENT_QUANTILE = 0.002
-#: histogram bin of the quantiles (m): the error it leaves is far below the noise
-EXTENT_BIN_M = 0.00005
-#: the narrowest box the cuboid test accepts (a dimensioner's minimum object size): a
-#: thin rod or the upright leg of an angle has a flat, rectangular top too
-MIN_BOX_WIDTH_M = 0.04
+_MEASURE = MeasureConfig()
+_CUBOID = CuboidConfig()
 
 
 @dataclass(frozen=True)
@@ -79,15 +75,21 @@ def yaw_of(angle_rad: float) -> float:
 
 
 def rectangle(
-    xy: NDArray[np.float64], area_m2: float | None, outline: NDArray[np.float64] | None = None
+    xy: NDArray[np.float64],
+    area_m2: float | None,
+    outline: NDArray[np.float64] | None = None,
+    config: MeasureConfig = _MEASURE,
 ) -> tuple[float, float, float, tuple[float, float]]:
     """Length, width, yaw (deg) and centre of the rectangle that the points sample.
 
     ``outline`` (a subset of the points holding their convex hull, e.g. the boundary
     pixels) makes the orientation search cheaper; it does not change the result.
+    Extents are taken between the ``extent_quantile`` and 1 - ``extent_quantile``
+    quantiles of ``config``.
     """
     x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
-    return _rectangle(x, y, area_m2, xy if outline is None or len(outline) < 3 else outline)
+    hull_src = xy if outline is None or len(outline) < 3 else outline
+    return _rectangle(x, y, area_m2, hull_src, config)
 
 
 def _rectangle(
@@ -95,12 +97,13 @@ def _rectangle(
     y: NDArray[np.float64],
     area_m2: float | None,
     hull_src: NDArray[np.float64],
+    config: MeasureConfig,
 ) -> tuple[float, float, float, tuple[float, float]]:
     (_, _), (_, _), ang = cv2.minAreaRect(hull_src.astype(np.float32))
     theta = math.radians(ang)
     c, s = math.cos(theta), math.sin(theta)
-    q = EXTENT_QUANTILE
-    a0, a1, b0, b1 = _measure.extents(x, y, c, s, q, EXTENT_BIN_M)
+    q = config.extent_quantile
+    a0, a1, b0, b1 = _measure.extents(x, y, c, s, q, config.extent_bin_m)
     la, lb = (a1 - a0) / (1 - 2 * q), (b1 - b0) / (1 - 2 * q)
     ca, cb = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
     if area_m2 is not None and area_m2 > 0:
@@ -115,6 +118,34 @@ def _rectangle(
     return lb, la, yaw_of(theta + math.pi / 2), centre
 
 
+@dataclass(frozen=True, eq=False)
+class ObjectPoints:
+    """One object's foreground points as contiguous columns (belt frame, metres)."""
+
+    x_m: NDArray[np.float64]
+    y_m: NDArray[np.float64]
+    #: height above the belt surface model
+    h_m: NDArray[np.float64]
+    #: footprint of each pixel on a plane parallel to the belt at unit distance from
+    #: the camera (m^2 per m^2 of distance)
+    area_coef: NDArray[np.float64]
+    #: image column and row of each point, or None (then the top face's orientation
+    #: is searched over all its points: same result, slower)
+    u: NDArray[np.int64] | None = None
+    v: NDArray[np.int64] | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectCells:
+    """One object's height-grid cells that got points."""
+
+    #: (M, 2) belt-frame centres
+    xy_m: NDArray[np.float64]
+    #: (M,) mean heights above the belt surface
+    h_m: NDArray[np.float64]
+    cell_m: float
+
+
 def measure_object(
     points: NDArray[np.float64],
     point_area_coef: NDArray[np.float64],
@@ -124,6 +155,8 @@ def measure_object(
     cell_m: float,
     truncated: bool,
     pixel_uv: NDArray[np.int64] | None = None,
+    config: MeasureConfig = _MEASURE,
+    cuboid: CuboidConfig = _CUBOID,
 ) -> ObjectMeasurement:
     """Measure one object.
 
@@ -137,6 +170,7 @@ def measure_object(
         truncated: the object reaches beyond what the camera sees of the belt.
         pixel_uv: (N, 2) image column and row of each point; without it the top
             face's orientation is searched over all its points (same result, slower).
+        config, cuboid: the measurement's settings and the cuboid test's.
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
@@ -147,36 +181,46 @@ def measure_object(
     col = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
     u, v = (None, None) if pixel_uv is None else (col(pixel_uv[:, 0]), col(pixel_uv[:, 1]))
     return measure_points(
-        np.ascontiguousarray(pts[:, 0]),
-        np.ascontiguousarray(pts[:, 1]),
-        np.ascontiguousarray(pts[:, 2]),
-        coef,
-        u,
-        v,
+        ObjectPoints(
+            np.ascontiguousarray(pts[:, 0]),
+            np.ascontiguousarray(pts[:, 1]),
+            np.ascontiguousarray(pts[:, 2]),
+            coef,
+            u,
+            v,
+        ),
+        ObjectCells(cell_xy, cell_h, cell_m),
         camera_height_m,
-        cell_xy,
-        cell_h,
-        cell_m,
         truncated,
+        config,
+        cuboid,
     )
 
 
 def measure_points(
-    x: NDArray[np.float64],
-    y: NDArray[np.float64],
-    h: NDArray[np.float64],
-    coef: NDArray[np.float64],
-    u: NDArray[np.int64] | None,
-    v: NDArray[np.int64] | None,
+    points: ObjectPoints,
+    cells: ObjectCells,
     camera_height_m: float,
-    cell_xy: NDArray[np.float64],
-    cell_h: NDArray[np.float64],
-    cell_m: float,
     truncated: bool,
+    config: MeasureConfig = _MEASURE,
+    cuboid: CuboidConfig = _CUBOID,
 ) -> ObjectMeasurement:
-    """:func:`measure_object` on the points as contiguous columns (x, y, height, area
-    coefficient, pixel column u and row v or None), as the pipeline holds them."""
-    level, sigma, band = _measure.top_face_level(h)
+    """:func:`measure_object` on the points as contiguous columns, as the pipeline
+    holds them.
+
+    Steps: (1) the top face's level, noise and band (:func:`_measure.top_face_level`);
+    (2) its points, their footprint area on the top plane and their outline in the
+    image; (3) the cuboid test, its cheap parts first: enough top-face points, a large
+    share of all points, a flat top above the belt, then the rectangle of the top face
+    (orientation from the outline, extents from quantiles, edge bias corrected with
+    the area), which must be filled by the top face, cover the object's cells less a
+    ring of part-covered edge cells, and be wide enough; (4) a box is measured on its
+    top face; any other object on its cells, with a robust maximum of the heights;
+    (5) grid volume, centre of gravity and footprint hull from the cells.
+    """
+    x, y, h, coef, u, v = points.x_m, points.y_m, points.h_m, points.area_coef, points.u, points.v
+    cell_xy, cell_h, cell_m = cells.xy_m, cells.h_m, cells.cell_m
+    level, sigma, band = _measure.top_face_level(h, config.top_face)
     if u is None or v is None:
         top, n_top, coef_sum = _measure.top_face_sums(h, coef, level, band)
         top_x, top_y = np.ascontiguousarray(x[top]), np.ascontiguousarray(y[top])
@@ -188,26 +232,36 @@ def measure_points(
     cells_area = cell_xy.shape[0] * cell_m * cell_m
     is_box = False
     top_share = n_top / h.size
+    k = cuboid
     # the cheap parts of the cuboid test first: the rectangle only for candidates
-    if n_top >= 20 and top_share > 0.6 and sigma < 0.006 and level > 0.008:
+    if (
+        n_top >= k.min_top_points
+        and top_share > k.min_top_share
+        and sigma < k.max_top_sigma_m
+        and level > k.min_level_m
+    ):
         outline = np.stack([top_x[edge], top_y[edge]], axis=1)
         if outline.shape[0] < 3:
             outline = np.stack([top_x, top_y], axis=1)
-        L, W, yaw, centre = _rectangle(top_x, top_y, area, outline)
+        L, W, yaw, centre = _rectangle(top_x, top_y, area, outline, config)
         fill = area / max(L * W, 1e-12)
         # the top face is the whole footprint: the object's cells hold it and a ring
         # of part-covered edge cells (mixed pixels, the majority filter) about one
         # cell wide, whatever the cell size
-        ring = 2.0 * (L + W) * cell_m
+        ring = 2.0 * (L + W) * cell_m * k.ring_cells
         cover = area / max(cells_area - ring, 1e-12)
-        is_box = bool(fill > 0.92 and cover > 0.8 and W >= MIN_BOX_WIDTH_M)
+        is_box = bool(fill > k.min_fill and cover > k.min_cover and k.min_width_m <= W)
     if is_box:
         height = level
-        quality = _clip01(fill) * _clip01(1.0 - sigma / 0.01) * _clip01(n_top / 500.0)
+        quality = (
+            _clip01(fill)
+            * _clip01(1.0 - sigma / config.quality_sigma_m)
+            * _clip01(n_top / config.quality_points)
+        )
     else:
-        L, W, yaw, centre = rectangle(cell_xy, cells_area)
-        height = float(_measure.quantile(h, 0.995, EXTENT_BIN_M))
-        quality = _clip01(cells_area / max(L * W, 1e-12)) * _clip01(h.size / 500.0)
+        L, W, yaw, centre = rectangle(cell_xy, cells_area, config=config)
+        height = _measure.quantile(h, config.height_quantile, config.extent_bin_m)
+        quality = _clip01(cells_area / max(L * W, 1e-12)) * _clip01(h.size / config.quality_points)
     ch = np.ascontiguousarray(cell_h, dtype=np.float64)
     wsum, w2sum = _measure.height_moments(ch)
     vol = wsum * cell_m * cell_m

@@ -12,28 +12,13 @@ For irregular objects and obstacles that are not boxes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from tofcell.app import _grid
-from tofcell.app.measure import ObjectMeasurement
-
-
-@dataclass(frozen=True)
-class VoxelConfig:
-    voxel_m: float = 0.01
-    #: fill criterion: points a voxel needs to be full
-    min_points: int = 3
-    #: frame subtraction: only points this far above the belt surface count
-    low_m: float = 0.006
-    max_height_m: float = 0.6
-    min_voxels: int = 20
-    #: the space below a full voxel is taken as occupied (hidden from a camera above,
-    #: and objects rest on the belt): walls stay joined to the base they stand on
-    fill_below: bool = True
+from tofcell.app.vision import _voxels
+from tofcell.app.vision.config import VoxelConfig
+from tofcell.app.vision.measure import ObjectMeasurement
 
 
 def voxel_objects(
@@ -56,13 +41,11 @@ def voxel_objects(
     nx = max(1, int(np.ceil(extent_m[0] / v)))
     ny = max(1, int(np.ceil(extent_m[1] / v)))
     nz = max(1, int(np.ceil(config.max_height_m / v)))
-    counts = np.zeros((nx, ny, nz), dtype=np.int32)
-    _grid.bin_voxels(points, used, x0_m, y0_m, 1.0 / v, config.low_m, nz, counts)
+    counts = _voxels.bin_voxels(points, used, x0_m, y0_m, v, config.low_m, (nx, ny, nz))
     full = counts >= config.min_points
     if config.fill_below:
         full = np.flip(np.logical_or.accumulate(np.flip(full, axis=2), axis=2), axis=2)
-    labels = np.zeros(counts.shape, dtype=np.int32)
-    n = _grid.label6(full, labels)
+    labels, n = _voxels.label6(full)
     out: list[ObjectMeasurement] = []
     if n == 0:
         return out

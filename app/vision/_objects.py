@@ -1,0 +1,81 @@
+"""Numba kernels of the measurement orchestration (private: use
+:mod:`tofcell.app.vision.objects`). Each kernel is called through its typed wrapper."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from tofcell.app.vision.measure import ObjectPoints
+
+if TYPE_CHECKING:
+    from tofcell.app.vision.grid import Foreground
+
+
+@njit(cache=True)
+def _bucket_foreground(cell_of_pixel, fg_pix, n_fg, labels_flat, n):
+    """Indices into the foreground list grouped by the label (1..n) of their cell,
+    and the bounds: label k's are ``order[bounds[k - 1]:bounds[k]]`` (counting sort)."""
+    counts = np.zeros(n + 1, dtype=np.int64)
+    for k in range(n_fg):
+        counts[labels_flat[cell_of_pixel[fg_pix[k]]]] += 1
+    bounds = np.zeros(n + 1, dtype=np.int64)
+    for k in range(1, n + 1):
+        bounds[k] = bounds[k - 1] + counts[k]
+    order = np.empty(bounds[n], dtype=np.int64)
+    fill = bounds.copy()
+    for k in range(n_fg):
+        lab = labels_flat[cell_of_pixel[fg_pix[k]]]
+        if lab > 0:
+            order[fill[lab - 1]] = k
+            fill[lab - 1] += 1
+    return order, bounds
+
+
+@njit(cache=True)
+def _gather(sel, fg_pix, fg_pts, coef_all, W):
+    """An object's points from the foreground list: rows ``sel`` of it as contiguous
+    x, y, h, area coefficient, u, v."""
+    n = sel.shape[0]
+    x = np.empty(n)
+    y = np.empty(n)
+    h = np.empty(n)
+    coef = np.empty(n)
+    u = np.empty(n, dtype=np.int64)
+    v = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        k = sel[i]
+        p = fg_pix[k]
+        x[i] = fg_pts[k, 0]
+        y[i] = fg_pts[k, 1]
+        h[i] = fg_pts[k, 2]
+        coef[i] = coef_all[p]
+        v[i] = p // W
+        u[i] = p - v[i] * W
+    return x, y, h, coef, u, v
+
+
+# -- typed wrappers ------------------------------------------------------------------------
+
+
+def bucket_foreground(
+    fg: Foreground, labels: NDArray[np.int32], n: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Rows of the foreground grouped by the label (1..n) of their cell: label k's are
+    ``order[bounds[k - 1]:bounds[k]]``."""
+    order, bounds = _bucket_foreground(
+        fg.cell_of_pixel, fg.pixel, fg.pixel.shape[0], labels.ravel(), n
+    )
+    return order, bounds
+
+
+def gather(
+    fg: Foreground, rows: NDArray[np.int64], area_coef: NDArray[np.float64], width: int
+) -> ObjectPoints:
+    """The foreground's rows ``rows`` as an object's points (``area_coef`` (H*W,) per
+    pixel, ``width`` the image's)."""
+    x, y, h, coef, u, v = _gather(rows, fg.pixel, fg.points, area_coef, width)
+    return ObjectPoints(x, y, h, coef, u, v)

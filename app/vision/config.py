@@ -1,0 +1,182 @@
+"""Settings of the per-frame vision stages: one frozen section per stage.
+
+Every tunable is a field with its unit in its name (or, when dimensionless, in its
+comment); the ``#:`` line above each field is its documentation. The defaults are
+the values the stages were tuned with and are defined here only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """What is computed once per calibration (see :mod:`tofcell.app.vision.scene`)."""
+
+    #: the belt polygon is shrunk by this much (mixed pixels at the rails)
+    belt_margin_m: float = 0.005
+    #: a pixel within this height of the belt surface (along its ray) is the belt,
+    #: height 0, not projected: symmetric, so the belt's noise averages out
+    fg_margin_m: float = 0.003
+    #: a cell is in view when its belt-level centre projects this far inside the image
+    view_inset_px: int = 2
+
+
+@dataclass(frozen=True)
+class MaskConfig:
+    """Object mask of the height grid (see :func:`tofcell.app.vision.segment.object_mask`)."""
+
+    #: hysteresis: a component of cells above ``low_m`` is kept when it holds a cell
+    #: above this height
+    high_m: float = 0.005
+    #: hysteresis: cells above this height can belong to an object
+    low_m: float = 0.003
+    #: smooth the mask with a 3x3 majority filter (a cell is set when 5 of 9 are)
+    majority: bool = True
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """Labelling of the mask (see :func:`tofcell.app.vision.segment.label_objects`)."""
+
+    #: objects smaller than this (cells that got points) are dropped
+    min_area_m2: float = 0.0008
+    #: parts whose pixels touch in the image with a depth step below this are one object
+    #: (a wall and the base it stands on, across the wall's occlusion shadow) ...
+    join_step_m: float = 0.08
+    #: ... where they touch along at least this many pixel pairs
+    join_min_pairs: int = 3
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """Cutting touching objects at height steps (see
+    :func:`tofcell.app.vision.split.split_on_steps`)."""
+
+    #: split at height steps larger than this between plateaus ...
+    step_m: float = 0.008
+    #: ... of at least this width ...
+    plateau_min_width_m: float = 0.04
+    #: ... this area ...
+    plateau_min_area_m2: float = 0.004
+    #: ... this height above the belt ...
+    plateau_min_height_m: float = 0.02
+    #: ... and flat within this standard deviation of the height
+    plateau_flat_m: float = 0.004
+    #: a cell goes to the plateau nearest its height among those within this many
+    #: cells (else to the nearest plateau)
+    assign_cells: float = 3.0
+
+
+@dataclass(frozen=True)
+class SeamConfig:
+    """Equal-height touching boxes told apart by the amplitude (see
+    :func:`tofcell.app.vision.split.split_on_seam`)."""
+
+    #: two reflectance classes whose medians differ by this ratio are two boxes
+    contrast: float = 1.3
+    #: a plateau needs this many cells with a reflectance to be looked at
+    min_cells: int = 20
+    #: each class's largest connected piece holds at least this share of its cells
+    min_piece_share: float = 0.9
+    #: each piece fills at least this share of its minimum bounding rectangle
+    min_fill: float = 0.85
+    #: the contrast holds between the cells within this many cells of the boundary
+    band_cells: int = 3
+
+
+@dataclass(frozen=True)
+class TopFaceConfig:
+    """The top face among an object's points (see :mod:`tofcell.app.vision.measure`)."""
+
+    #: points within this many robust standard deviations of the level are the top face
+    band_sigmas: float = 3.0
+    #: ... but at least within this height of it
+    min_band_m: float = 0.003
+    #: the noise taken when it cannot be estimated (no point near the level)
+    fallback_sigma_m: float = 0.003
+
+
+@dataclass(frozen=True)
+class CuboidConfig:
+    """The test "is this object a box?" on its top face."""
+
+    #: the top face holds at least this many points ...
+    min_top_points: int = 20
+    #: ... and this share of the object's points (dimensionless)
+    min_top_share: float = 0.6
+    #: its noise (robust standard deviation) is below this
+    max_top_sigma_m: float = 0.006
+    #: it lies at least this high above the belt
+    min_level_m: float = 0.008
+    #: it fills at least this share of its rectangle (dimensionless)
+    min_fill: float = 0.92
+    #: it covers at least this share of the object's cells, less a ring of edge cells
+    min_cover: float = 0.8
+    #: width of that ring of part-covered edge cells, in cells
+    ring_cells: float = 1.0
+    #: the narrowest box accepted (a dimensioner's minimum object size): a thin rod or
+    #: the upright leg of an angle has a flat, rectangular top too
+    min_width_m: float = 0.04
+
+
+@dataclass(frozen=True)
+class MeasureConfig:
+    """Measurement of one object (see :mod:`tofcell.app.vision.measure`)."""
+
+    #: share of points trimmed at each end when taking extents along an axis
+    extent_quantile: float = 0.002
+    #: histogram bin of the quantiles: the error it leaves is far below the noise
+    extent_bin_m: float = 0.00005
+    #: height of an object that is not a box: this quantile of its point heights
+    height_quantile: float = 0.995
+    #: quality falls linearly to 0 as the top face's noise reaches this
+    quality_sigma_m: float = 0.01
+    #: quality is full from this many points (top-face points for a box) on
+    quality_points: int = 500
+    #: objects with fewer foreground points are not measured
+    min_points: int = 10
+    #: objects with fewer cells that got points are not measured
+    min_cells: int = 3
+    #: an object with a pixel this close to the image border is truncated
+    edge_px: int = 3
+    top_face: TopFaceConfig = field(default_factory=TopFaceConfig)
+
+
+@dataclass(frozen=True)
+class VoxelConfig:
+    """Teizer's 3-D occupancy grid mode (see :mod:`tofcell.app.vision.voxels`)."""
+
+    #: edge of a voxel
+    voxel_m: float = 0.01
+    #: fill criterion: points a voxel needs to be full
+    min_points: int = 3
+    #: frame subtraction: only points this far above the belt surface count
+    low_m: float = 0.006
+    #: voxels reach this high above the belt
+    max_height_m: float = 0.6
+    #: objects of fewer voxels are dropped
+    min_voxels: int = 20
+    #: the space below a full voxel is taken as occupied (hidden from a camera above,
+    #: and objects rest on the belt): walls stay joined to the base they stand on
+    fill_below: bool = True
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Settings of the per-frame pipeline, one section per stage."""
+
+    #: edge of a height-grid cell
+    cell_m: float = 0.005
+    #: "grid2d": the conveyor paper's height grid (boxes, tools); "voxel3d": Teizer's
+    #: 3-D occupancy grid (irregular objects, obstacles), see app.vision.voxels
+    mode: str = "grid2d"
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    mask: MaskConfig = field(default_factory=MaskConfig)
+    label: LabelConfig = field(default_factory=LabelConfig)
+    split: SplitConfig = field(default_factory=SplitConfig)
+    seam: SeamConfig = field(default_factory=SeamConfig)
+    measure: MeasureConfig = field(default_factory=MeasureConfig)
+    cuboid: CuboidConfig = field(default_factory=CuboidConfig)
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)

@@ -1,0 +1,239 @@
+"""What the per-frame stages need of one calibration, computed once: the :class:`Scene`.
+
+The camera's rays in the belt frame, the height grid's geometry over the belt
+polygon, the belt surface model per cell, the belt cells and the cells the camera
+sees, each pixel's footprint coefficient, and the known scene per pixel for frame
+subtraction (the cell where its ray meets the belt and the depth interval that is
+the belt, :func:`belt_depth_bounds`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from tofcell.app.vision.config import PipelineConfig
+from tofcell.calib.calibration import BeltCalibration
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """The known scene of one calibration (belt frame, metres). Arrays are read-only.
+
+    Grid cells are indexed (i, j) along belt x and y from the corner (``x0_m``,
+    ``y0_m``); flat cell index ``i * ny + j``. Flat pixel index ``v * W + u``.
+    """
+
+    #: image (H, W)
+    shape: tuple[int, int]
+    cell_m: float
+    x0_m: float
+    y0_m: float
+    nx: int
+    ny: int
+    #: (H, W, 3) each pixel's ray in the belt frame (a point is ``depth * ray + t_belt``)
+    ray_belt: NDArray[np.float64]
+    #: (H*W, 3) the same, flat, float32 (what the grid kernel reads)
+    ray_flat: NDArray[np.float32]
+    #: (3,) the camera centre in the belt frame
+    t_belt: NDArray[np.float64]
+    #: (nx, ny) the belt surface model at the cell centres
+    surface_m: NDArray[np.float64]
+    #: (nx, ny) cells inside the belt polygon shrunk by the belt margin
+    belt_cells: NDArray[np.bool_]
+    #: (nx, ny) belt cells whose belt-level centre the camera sees
+    in_view: NDArray[np.bool_]
+    #: (H, W) footprint of each pixel on a plane parallel to the belt: depth^2 * coef (m^2)
+    area_coef: NDArray[np.float64]
+    #: camera centre above the belt plane
+    camera_height_m: float
+    #: (H*W,) the flat cell where each pixel's ray meets the belt surface, -1 off the belt
+    static_cell: NDArray[np.int32]
+    #: (nx*ny,) pixels per cell when the frame is all belt
+    static_count: NDArray[np.int32]
+    #: (H*W,) a depth within [d_lo, d_hi] is the belt (see :func:`belt_depth_bounds`)
+    d_lo: NDArray[np.float32]
+    d_hi: NDArray[np.float32]
+
+    @property
+    def n_cells(self) -> int:
+        return self.nx * self.ny
+
+
+def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
+    """The :class:`Scene` of ``cal`` for the grid of ``config``."""
+    c = config.cell_m
+    cam = cal.camera
+    H, W = cam.shape
+    R = cal.T_belt_from_camera[:3, :3]
+    rays = cam.normalized_rays()
+    ray3 = np.concatenate([rays, np.ones((H, W, 1))], axis=2)
+    ray_belt = np.ascontiguousarray(ray3 @ R.T)
+    t_belt = np.ascontiguousarray(cal.T_belt_from_camera[:3, 3])
+    poly = cal.belt_polygon_m
+    x0, y0 = poly.min(axis=0)
+    x1, y1 = poly.max(axis=0)
+    x0, y0 = float(x0), float(y0)
+    nx = int(np.ceil((x1 - x0) / c))
+    ny = int(np.ceil((y1 - y0) / c))
+    xc = x0 + (np.arange(nx) + 0.5) * c
+    yc = y0 + (np.arange(ny) + 0.5) * c
+    XC, YC = np.meshgrid(xc, yc, indexing="ij")
+    surface = np.ascontiguousarray(cal.surface(XC, YC))
+    belt_cells = _inside_polygon(poly, XC, YC, config.scene.belt_margin_m)
+    in_view = belt_cells & _cells_in_view(cal, XC, YC, config.scene.view_inset_px)
+    # footprint area of each pixel on a plane parallel to the belt: D^2 * coef
+    area_coef = _pixel_jacobian(rays) / np.abs(ray3 @ cal.plane.normal) ** 3
+    ray_flat = np.ascontiguousarray(ray_belt.reshape(-1, 3), dtype=np.float32)
+    static_cell, d_lo, d_hi = belt_depth_bounds(
+        ray_flat, t_belt, poly, belt_cells, surface, x0, y0, config
+    )
+    on = static_cell[static_cell >= 0]
+    static_count = np.bincount(on, minlength=nx * ny).astype(np.int32)
+    arrays = (
+        ray_belt,
+        ray_flat,
+        t_belt,
+        surface,
+        belt_cells,
+        in_view,
+        area_coef,
+        static_cell,
+        static_count,
+        d_lo,
+        d_hi,
+    )
+    for a in arrays:
+        a.flags.writeable = False
+    return Scene(
+        shape=(H, W),
+        cell_m=c,
+        x0_m=x0,
+        y0_m=y0,
+        nx=nx,
+        ny=ny,
+        ray_belt=ray_belt,
+        ray_flat=ray_flat,
+        t_belt=t_belt,
+        surface_m=surface,
+        belt_cells=belt_cells,
+        in_view=in_view,
+        area_coef=area_coef,
+        camera_height_m=float(cal.plane.offset),
+        static_cell=static_cell,
+        static_count=static_count,
+        d_lo=d_lo,
+        d_hi=d_hi,
+    )
+
+
+def _cells_in_view(
+    cal: BeltCalibration, XC: NDArray[np.float64], YC: NDArray[np.float64], inset_px: int
+) -> NDArray[np.bool_]:
+    """Cells whose belt-level centre the camera sees (inside the image, ``inset_px`` in)."""
+    T_cb = np.linalg.inv(cal.T_belt_from_camera)
+    pts = np.stack([XC.ravel(), YC.ravel(), np.zeros(XC.size)], axis=1)
+    cam = pts @ T_cb[:3, :3].T + T_cb[:3, 3]
+    uv = cal.camera.project(cam)
+    H, W = cal.camera.shape
+    u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    e = inset_px
+    ok = (cam[:, 2] > 0) & (u >= e) & (u < W - e) & (v >= e) & (v < H - e)
+    return ok.reshape(XC.shape)
+
+
+def belt_depth_bounds(
+    ray: NDArray[np.float32],
+    t_belt: NDArray[np.float64],
+    poly: NDArray[np.float64],
+    belt_cells: NDArray[np.bool_],
+    surface: NDArray[np.float64],
+    x0: float,
+    y0: float,
+    config: PipelineConfig,
+) -> tuple[NDArray[np.int32], NDArray[np.float32], NDArray[np.float32]]:
+    """The known scene per pixel, for frame subtraction: (static_cell, d_lo, d_hi).
+
+    ``static_cell``: the flat grid cell where the pixel's ray meets the belt surface
+    model, -1 where that is not a belt cell. A depth in ``[d_lo, d_hi]`` is within
+    ``fg_margin_m`` (in height) of the surface there: the belt, not projected. For a
+    pixel off the belt cells ``d_hi`` is infinite and ``d_lo`` the depth where its ray
+    leaves the column above the belt polygon (widened by what a cell holds beyond its
+    centre), 0 when it never enters it: a point beyond cannot fall in a belt cell.
+    ``ray`` is (H*W, 3) in the belt frame, ``t_belt`` the camera centre there.
+    """
+    c = config.cell_m
+    nx, ny = belt_cells.shape
+    r = ray.astype(np.float64)
+    tx, ty, tz = (float(v) for v in t_belt)
+    rz = r[:, 2]
+    down = rz < -1e-9
+    safe_rz = np.where(down, rz, -1.0)
+
+    def cell_at(level: NDArray[np.float64]) -> NDArray[np.int64]:
+        d = (level - tz) / safe_rz
+        i = np.floor((d * r[:, 0] + tx - x0) / c)
+        j = np.floor((d * r[:, 1] + ty - y0) / c)
+        ok = down & (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        flat = np.where(ok, i * ny + j, 0).astype(np.int64)
+        ok &= belt_cells.ravel()[flat]
+        return np.where(ok, flat, -1)
+
+    cell = cell_at(np.zeros(rz.shape))
+    s = np.where(cell >= 0, surface.ravel()[np.maximum(cell, 0)], 0.0)
+    cell = cell_at(s)  # once more at the surface model's level there
+    on_belt = cell >= 0
+    s = np.where(on_belt, surface.ravel()[np.maximum(cell, 0)], 0.0)
+    m = config.scene.fg_margin_m
+    d_lo_belt = (s + m - tz) / safe_rz
+    d_hi_belt = (s - m - tz) / safe_rz
+    # off the belt cells: the depth interval inside the widened polygon's column
+    lo = np.zeros(rz.shape)
+    hi = np.full(rz.shape, np.inf)
+    pts = np.asarray(poly, dtype=np.float64)
+    if _signed_area(pts) < 0:
+        pts = pts[::-1]
+    widen = c / np.sqrt(2.0) - config.scene.belt_margin_m + 1e-4
+    for k in range(len(pts)):
+        p, q = pts[k], pts[(k + 1) % len(pts)]
+        e = q - p
+        nrm = np.array([e[1], -e[0]]) / np.hypot(*e)  # outward for counter-clockwise
+        rhs = widen + nrm @ (p - np.array([tx, ty]))  # nrm . (t + d r) - nrm . p <= widen
+        slope = r[:, 0] * nrm[0] + r[:, 1] * nrm[1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = rhs / slope
+        hi = np.where(slope > 1e-12, np.minimum(hi, bound), hi)
+        lo = np.where(slope < -1e-12, np.maximum(lo, bound), lo)
+        never = (np.abs(slope) <= 1e-12) & (rhs < 0)
+        hi = np.where(never, -1.0, hi)
+    d_lo_off = np.where(lo <= hi, np.maximum(hi, 0.0), 0.0)
+    d_lo = np.where(on_belt, d_lo_belt, d_lo_off).astype(np.float32)
+    d_hi = np.where(on_belt, d_hi_belt, np.inf).astype(np.float32)
+    return cell.astype(np.int32), d_lo, d_hi
+
+
+def _signed_area(pts: NDArray[np.float64]) -> float:
+    x, y = pts[:, 0], pts[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def _inside_polygon(
+    poly: NDArray[np.float64], X: NDArray[np.float64], Y: NDArray[np.float64], margin_m: float
+) -> NDArray[np.bool_]:
+    """Points (X, Y) inside a convex polygon by more than ``margin_m``."""
+    contour = poly.astype(np.float32).reshape(-1, 1, 2)
+    pts = np.stack([X.ravel(), Y.ravel()], axis=1)
+    d = np.array([cv2.pointPolygonTest(contour, (float(x), float(y)), True) for x, y in pts])
+    return (d > margin_m).reshape(X.shape)
+
+
+def _pixel_jacobian(rays: NDArray[np.float64]) -> NDArray[np.float64]:
+    """|det d(x/z, y/z) / d(u, v)| per pixel, from the ray grid (central differences)."""
+    dx_du = np.gradient(rays[..., 0], axis=1)
+    dx_dv = np.gradient(rays[..., 0], axis=0)
+    dy_du = np.gradient(rays[..., 1], axis=1)
+    dy_dv = np.gradient(rays[..., 1], axis=0)
+    return np.abs(dx_du * dy_dv - dx_dv * dy_du)

@@ -1,0 +1,165 @@
+"""Stages 3-4: the object mask of the height grid, and its labelling into objects.
+
+3. Object mask: hysteresis on the height (cells above ``high_m``, grown through
+   cells above ``low_m``: thin and low parts stay attached), a 3x3 majority filter,
+   holes filled (empty cells inside an object, its occlusion shadows, are bridged).
+4. Labels: connected components (OpenCV, 8-connected); parts that touch in the
+   image across a small depth step are joined (:func:`join_touching_in_image`, the
+   3-D connection the grid does not show); the area filter (the paper's
+   ``bwareaopen``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from tofcell.app.vision import _segment
+from tofcell.app.vision.config import LabelConfig, MaskConfig
+from tofcell.app.vision.grid import Foreground, HeightGrid
+from tofcell.app.vision.scene import Scene
+
+#: ``touch(parts, n)``: the (n+1, n+1) touch counts of grid parts 1..n (see
+#: :func:`touch_counts`)
+TouchCounts = Callable[[NDArray[np.int32], int], NDArray[np.int32]]
+
+
+def object_mask(height_m: NDArray[np.float64], config: MaskConfig) -> NDArray[np.uint8]:
+    """Stage 3: cells that belong to objects (uint8 0/1, same shape as the grid).
+
+    Hysteresis: components of cells above ``low_m`` that hold a cell above
+    ``high_m``; then a 3x3 majority filter (a cell is set when 5 of the 9 are) and
+    hole filling.
+    """
+    h = np.ascontiguousarray(height_m, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        weak = (h > config.low_m).astype(np.uint8)  # NaN (no points) is not
+    n, lab = cv2.connectedComponents(weak, connectivity=8)
+    mask = _segment.keep_strong(np.asarray(lab, dtype=np.int32), n, h, config.high_m)
+    if config.majority:
+        votes = cv2.boxFilter(
+            mask, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
+        )
+        mask = (votes >= 5).astype(np.uint8)
+    return fill_holes(mask)
+
+
+def fill_holes(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """Set the cells of a 0/1 mask that no path of unset cells connects to the border."""
+    padded = np.pad(mask, 1)
+    flood = padded.copy()
+    ff = np.zeros((padded.shape[0] + 2, padded.shape[1] + 2), np.uint8)
+    cv2.floodFill(flood, ff, (0, 0), 1)
+    holes = flood[1:-1, 1:-1] == 0
+    out = mask.copy()
+    out[holes] = 1
+    return out
+
+
+def touch_counts(
+    parts: NDArray[np.int32], n: int, fg: Foreground, scene: Scene, join_step_m: float
+) -> NDArray[np.int32]:
+    """(n+1, n+1) upper-triangular counts of 4-neighbour pixel pairs of the frame of
+    ``fg`` between grid parts ``parts`` (labels 1..n per cell) across a depth step
+    below ``join_step_m`` (see :func:`join_touching_in_image`).
+
+    Each pair is counted once, at least one of its pixels foreground (pairs of two
+    belt pixels are next to each other on the grid already). Only pixels in a part's
+    cells within 2 cells of no part are visited: deeper inside, a pixel has
+    neighbours of its own part only.
+    """
+    inside = (parts > 0).astype(np.uint8)
+    border = (inside > 0) & (cv2.erode(inside, np.ones((5, 5), np.uint8)) == 0)
+    return _segment.touch_counts(parts, border, n, fg, scene, join_step_m)
+
+
+def label_objects(
+    mask: NDArray[np.uint8],
+    min_area_m2: float,
+    cell_m: float,
+    seen: NDArray[np.bool_] | None = None,
+    touch: TouchCounts | None = None,
+    min_pairs: int = 3,
+) -> tuple[NDArray[np.int32], int]:
+    """Stage 4: 8-connected components of at least ``min_area_m2``; labels 1..n.
+
+    ``touch(parts, n)`` (e.g. :func:`touch_counts` of the frame) first joins parts
+    that touch in the image along at least ``min_pairs`` pixel pairs
+    (:func:`join_touching_in_image`). With ``seen`` (cells that got points), only
+    those count toward the area.
+    """
+    n, lab = cv2.connectedComponents(mask, connectivity=8)
+    if touch is not None and n > 2:
+        parts = np.asarray(lab, dtype=np.int32)
+        lab, m = join_touching_in_image(parts, n - 1, touch(parts, n - 1), min_pairs)
+        n = m + 1
+    weights = None if seen is None else seen.ravel().astype(np.float64)
+    area = np.bincount(lab.ravel(), weights=weights, minlength=n)
+    min_cells = int(np.ceil(min_area_m2 / (cell_m * cell_m)))
+    keep = np.zeros(n, dtype=np.int32)
+    big = np.flatnonzero(area[1:] >= min_cells) + 1
+    keep[big] = np.arange(1, big.size + 1, dtype=np.int32)
+    return keep[lab], int(big.size)
+
+
+def join_touching_in_image(
+    parts: NDArray[np.int32], n: int, counts: NDArray[np.int32], min_pairs: int
+) -> tuple[NDArray[np.int32], int]:
+    """Join grid parts whose pixels are 4-neighbours in the image across a small depth step.
+
+    A tall part (a U-channel's wall, an angle's upright leg) hides the belt behind it,
+    so on the grid it is cut off from the low part it stands on by the empty cells of
+    its shadow; in the image the two touch, pixel next to pixel, with a depth step of
+    their height difference: the 3-D connection the grid does not show. ``counts[a, b]``
+    (a < b) holds the pixel pairs of parts a and b with a step below the join step
+    (:func:`touch_counts`); parts touching along at least ``min_pairs`` become one.
+    Returns labels 1..n' (0 = no object).
+    """
+    if n < 2 or not counts.any():
+        return parts, n
+    parent = list(range(n + 1))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a_, b_ in np.argwhere(counts >= min_pairs).tolist():
+        ra, rb = root(a_), root(b_)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([root(i) for i in range(n + 1)])
+    _, new = np.unique(roots, return_inverse=True)  # root 0 (no object) stays 0
+    return new[parts].astype(np.int32), int(new.max())
+
+
+def segment(
+    grid: HeightGrid,
+    fg: Foreground,
+    scene: Scene,
+    mask_config: MaskConfig,
+    label_config: LabelConfig,
+) -> tuple[NDArray[np.int32], int]:
+    """Stages 3-4 on one frame's grid and foreground: object labels 1..n and n."""
+    c = label_config
+
+    def touch(parts: NDArray[np.int32], n: int) -> NDArray[np.int32]:
+        return touch_counts(parts, n, fg, scene, c.join_step_m)
+
+    return label_objects(
+        object_mask(grid.height_m, mask_config),
+        c.min_area_m2,
+        grid.cell_m,
+        grid.count > 0,
+        touch,
+        c.join_min_pairs,
+    )
+
+
+def label_bounds(labels: NDArray[np.int32], n: int) -> NDArray[np.int64]:
+    """(n + 1, 4) bounding windows i0, i1, j0, j1 (exclusive ends) of labels 1..n."""
+    return _segment.label_bounds(labels, n)
