@@ -29,13 +29,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 import numpy as np
 from sim_speed import scene
 
-from tofcell.app.pipeline import (
-    HeightGrid,
-    Pipeline,
-    label_objects,
-    object_mask,
-    split_on_steps,
-)
+from tofcell.app.vision.grid import Foreground, GridWorkspace, HeightGrid, project, reflectance_grid
+from tofcell.app.vision.objects import measure_objects
+from tofcell.app.vision.pipeline import Pipeline
+from tofcell.app.vision.segment import label_objects, object_mask, touch_counts
+from tofcell.app.vision.split import split_on_steps
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
@@ -47,24 +45,23 @@ def frames_of(cell: SimCell, start: int, n: int) -> list[Frame]:
 
 def numpy_height_grid(pipe: Pipeline, frame: Frame) -> HeightGrid:
     """Stages 1-2 without numba: whole-image numpy, np.bincount for the grid."""
+    sc = pipe.scene
     d = frame.depth_m.astype(np.float64)
     ok = d > 0
-    p = d[ok][:, None] * pipe.ray_belt[ok] + pipe.t_belt
-    i = np.floor((p[:, 0] - pipe.x0) / pipe.config.cell_m).astype(np.int64)  # (no reflectance)
-    j = np.floor((p[:, 1] - pipe.y0) / pipe.config.cell_m).astype(np.int64)
-    inside = (i >= 0) & (i < pipe.nx) & (j >= 0) & (j < pipe.ny)
+    p = d[ok][:, None] * sc.ray_belt[ok] + sc.t_belt
+    i = np.floor((p[:, 0] - sc.x0_m) / sc.cell_m).astype(np.int64)  # (no reflectance)
+    j = np.floor((p[:, 1] - sc.y0_m) / sc.cell_m).astype(np.int64)
+    inside = (i >= 0) & (i < sc.nx) & (j >= 0) & (j < sc.ny)
     i, j, p = i[inside], j[inside], p[inside]
-    on_belt = pipe.belt_cells[i, j]
+    on_belt = sc.belt_cells[i, j]
     i, j, p = i[on_belt], j[on_belt], p[on_belt]
-    flat = i * pipe.ny + j
-    h = p[:, 2] - pipe.surface.ravel()[flat]
-    s = np.bincount(flat, weights=h, minlength=pipe.nx * pipe.ny)
-    c = np.bincount(flat, minlength=pipe.nx * pipe.ny)
+    flat = i * sc.ny + j
+    h = p[:, 2] - sc.surface_m.ravel()[flat]
+    s = np.bincount(flat, weights=h, minlength=sc.n_cells)
+    c = np.bincount(flat, minlength=sc.n_cells)
     with np.errstate(invalid="ignore", divide="ignore"):
-        grid = np.where(c > 0, s / c, np.nan).reshape(pipe.nx, pipe.ny)
-    return HeightGrid(
-        grid, c.reshape(pipe.nx, pipe.ny).astype(np.int32), pipe.x0, pipe.y0, pipe.config.cell_m
-    )
+        grid = np.where(c > 0, s / c, np.nan).reshape(sc.nx, sc.ny)
+    return HeightGrid(grid, c.reshape(sc.nx, sc.ny).astype(np.int32), sc.x0_m, sc.y0_m, sc.cell_m)
 
 
 def timed(fn: Callable[[Frame], object], frames: list[Frame], repeat: int) -> np.ndarray:
@@ -78,21 +75,29 @@ def timed(fn: Callable[[Frame], object], frames: list[Frame], repeat: int) -> np
 
 
 def stages(pipe: Pipeline, frames: list[Frame], repeat: int) -> dict[str, np.ndarray]:
-    cfg = pipe.config
+    """The stages one by one, as :meth:`Pipeline.process` runs them (its workspace too)."""
+    cfg, sc, ws = pipe.config, pipe.scene, GridWorkspace(pipe.scene)
+    lc = cfg.label
     res: dict[str, list[float]] = {k: [] for k in ("grid", "mask", "label", "measure", "total")}
     for _ in range(repeat):
         for f in frames:
             t0 = time.perf_counter()
-            g = pipe.height_grid(f)
+            g, fg = project(f, sc, ws)
             t1 = time.perf_counter()
-            m = object_mask(g.height_m, cfg)
+            m = object_mask(g.height_m, cfg.mask)
             t2 = time.perf_counter()
+
+            def touch(parts: np.ndarray, n: int, fg: Foreground = fg) -> np.ndarray:
+                return touch_counts(parts, n, fg, sc, lc.join_step_m)
+
             lab, n = label_objects(
-                m, cfg.min_area_m2, cfg.cell_m, g.count > 0, pipe.touch_counts, cfg.join_min_pairs
+                m, lc.min_area_m2, cfg.cell_m, g.count > 0, touch, lc.join_min_pairs
             )
-            lab, n = split_on_steps(lab, n, g.height_m, cfg, pipe.reflectance_grid(f))
+            lab, n = split_on_steps(
+                lab, n, g.height_m, cfg.cell_m, cfg.split, cfg.seam, reflectance_grid(fg)
+            )
             t3 = time.perf_counter()
-            pipe.measure(g, lab, n)
+            measure_objects(g, lab, n, fg, sc, cfg, pipe.features)
             t4 = time.perf_counter()
             for k, a, b in (
                 ("grid", t0, t1),

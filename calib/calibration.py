@@ -22,7 +22,14 @@ from numpy.typing import NDArray
 
 from tofcell.calib.errors import CalibrationError
 from tofcell.calib.plane import Plane, ransac_plane
-from tofcell.calib.region import fit_edges, hull_polygon, largest_component, mbr, polygon_mask
+from tofcell.calib.region import (
+    BeltEdges,
+    fit_edges,
+    hull_polygon,
+    largest_component,
+    mbr,
+    polygon_mask,
+)
 from tofcell.calib.surface import SurfaceModel, fit_surface
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.frame import Frame
@@ -36,24 +43,40 @@ _DOWNSTREAM = {"+u": (1.0, 0.0), "-u": (-1.0, 0.0), "+v": (0.0, 1.0), "-v": (0.0
 
 @dataclass(frozen=True)
 class CalibrationParams:
-    """Settings of :func:`calibrate` (lengths in metres)."""
+    """Settings of :func:`calibrate` (lengths in metres), its refusal limits included."""
 
+    #: RANSAC: a point within this distance of a plane hypothesis supports it
     ransac_threshold_m: float = 0.005
+    #: RANSAC: plane hypotheses tried
     ransac_iterations: int = 300
+    #: seed of the random choices (the same frames give the same calibration)
     seed: int = 0
+    #: refused when less than this share of the pixels is valid in the mean depth
     min_valid_share: float = 0.30
     #: a pixel enters the temporal average if valid in at least this share of frames
     min_pixel_valid_share: float = 0.5
+    #: refused when the plane is tilted more than this from the optical axis
     max_tilt_deg: float = 45.0
+    #: refused when less than this share of the belt region's valid pixels fits the plane
     min_inlier_share: float = 0.95
-    #: a frame with this many belt pixels this far above the plane, in patches of at
-    #: least 3x3, has objects on it
+    #: a frame with ``object_min_pixels`` belt pixels this far above the plane, in
+    #: patches of at least ``object_patch_px`` square, has objects on it (refused)
     object_height_m: float = 0.004
+    #: see ``object_height_m``
     object_min_pixels: int = 40
+    #: objects are patches of high pixels at least this wide (an opening of this size
+    #: removes scattered noise)
+    object_patch_px: int = 3
+    #: degree of the polynomial surface model of the belt's residual height (0: flat)
     surface_degree: int = 3
+    #: the image direction that points downstream: "+u", "-u", "+v" or "-v"
     downstream: str = "+u"
     #: belt region shrunk by this many pixels for the object check (mixed pixels at rails)
     edge_margin_px: int = 6
+    #: refused when a region of interest holds fewer valid pixels
+    min_roi_pixels: int = 1000
+    #: refused when the belt region holds fewer pixels
+    min_region_pixels: int = 1000
 
 
 @dataclass(frozen=True)
@@ -224,6 +247,49 @@ def average_depth(frames: list[Frame], min_pixel_valid_share: float) -> NDArray[
     return mean.astype(np.float32)
 
 
+@dataclass(frozen=True, eq=False)
+class _DepthAverage:
+    """Step 1: the temporal mean depth of the frames and its validity."""
+
+    depth_m: NDArray[np.float32]
+    valid: NDArray[np.bool_]
+    valid_share: float
+
+
+@dataclass(frozen=True, eq=False)
+class _PlaneFit:
+    """Step 2: the belt plane and the points it was fitted to."""
+
+    #: (H, W, 3) camera-frame points of the mean depth
+    points: NDArray[np.float64]
+    #: (H, W) the pixels the plane was fitted to (valid, inside the region of interest)
+    candidates: NDArray[np.bool_]
+    plane: Plane
+    #: over the candidates: within the RANSAC threshold of the plane
+    inliers: NDArray[np.bool_]
+    tilt_deg: float
+
+
+@dataclass(frozen=True, eq=False)
+class _BeltRegion:
+    """Step 3: the belt in the image."""
+
+    #: (H, W) the largest connected set of plane inliers
+    region: NDArray[np.bool_]
+    #: (K, 2) its convex hull, u, v
+    polygon: NDArray[np.float64]
+    #: (H, W) pixels inside the hull (and the region of interest)
+    hull_mask: NDArray[np.bool_]
+
+
+@dataclass(frozen=True, eq=False)
+class _BeltFrame:
+    """Step 5: the belt frame."""
+
+    T_belt_from_camera: NDArray[np.float64]
+    edges: BeltEdges
+
+
 def calibrate(
     frames: list[Frame],
     roi_uv: NDArray[np.float64] | None = None,
@@ -232,13 +298,14 @@ def calibrate(
 ) -> BeltCalibration:
     """Calibrate the belt from frames of the empty belt.
 
-    Steps: (1) temporal mean depth per pixel; (2) RANSAC + PCA plane on the points
-    (inside ``roi_uv`` if given: the paper's manual selection); (3) belt region =
-    largest connected set of plane inliers, its convex hull in the image; (4)
-    refuse frames with objects on the belt, too few valid pixels or a tilt beyond
-    limits; (5) belt axis from straight-line fits to both belt edges, origin on
-    the centreline; (6) polynomial surface model of the residual heights; (7)
-    quality figures.
+    Steps: (1) temporal mean depth per pixel (:func:`_average`); (2) RANSAC + PCA
+    plane on the points (inside ``roi_uv`` if given: the paper's manual selection,
+    :func:`_fit_plane`); (3) belt region = largest connected set of plane inliers,
+    its convex hull in the image (:func:`_belt_region`); (4) refuse frames with
+    objects on the belt, too few valid pixels or a tilt beyond limits
+    (:func:`_check_empty`); (5) belt axis from straight-line fits to both belt edges,
+    origin on the centreline (:func:`_belt_frame`); (6) polynomial surface model of
+    the residual heights and (7) quality figures (:func:`_surface_and_quality`).
 
     Raises:
         CalibrationError: with the reason, when the frames are not an empty belt.
@@ -246,6 +313,18 @@ def calibrate(
     p = params or CalibrationParams()
     if p.downstream not in _DOWNSTREAM:
         raise ConfigError(f"downstream {p.downstream!r}: use one of {sorted(_DOWNSTREAM)}")
+    cam = _one_camera(frames)
+    avg = _average(frames, p)
+    rays = cam.normalized_rays()
+    fit = _fit_plane(avg, cam, rays, roi_uv, p)
+    belt = _belt_region(fit, cam, roi_uv, p)
+    inlier_share = _check_empty(frames, avg, fit, belt, rays, p)
+    frame = _belt_frame(fit, belt, cam, p)
+    return _surface_and_quality(frames, cam, avg, fit, belt, frame, inlier_share, roi_uv, source, p)
+
+
+def _one_camera(frames: list[Frame]) -> Intrinsics:
+    """The intrinsics of the frames, refused when they differ or there are no frames."""
     if not frames:
         raise CalibrationError("no frames to calibrate from")
     cam = frames[0].intrinsics
@@ -255,6 +334,11 @@ def calibrate(
                 f"frame {f.counter}: intrinsics differ from frame "
                 f"{frames[0].counter}; calibrate one camera setting at a time"
             )
+    return cam
+
+
+def _average(frames: list[Frame], p: CalibrationParams) -> _DepthAverage:
+    """Step 1; refused with too few valid pixels."""
     depth = average_depth(frames, p.min_pixel_valid_share)
     valid = np.isfinite(depth)
     valid_share = float(valid.mean())
@@ -263,15 +347,26 @@ def calibrate(
             f"too few valid pixels: {valid_share:.0%} < {p.min_valid_share:.0%} "
             "(lens covered, camera too far, or the belt too dark)"
         )
-    rays = cam.normalized_rays()
-    points = depth_to_points(depth, rays)
-    cand = valid.copy()
+    return _DepthAverage(depth, valid, valid_share)
+
+
+def _fit_plane(
+    avg: _DepthAverage,
+    cam: Intrinsics,
+    rays: NDArray[np.float64],
+    roi_uv: NDArray[np.float64] | None,
+    p: CalibrationParams,
+) -> _PlaneFit:
+    """Step 2; refused when the region of interest holds too few pixels, no plane is
+    found or it is tilted beyond ``max_tilt_deg`` from the optical axis."""
+    points = depth_to_points(avg.depth_m, rays)
+    cand = avg.valid.copy()
     if roi_uv is not None:
         cand &= polygon_mask(roi_uv, cam.shape)
-        if np.count_nonzero(cand) < 1000:
+        if np.count_nonzero(cand) < p.min_roi_pixels:
             raise CalibrationError(
                 f"the region of interest holds only {np.count_nonzero(cand)} "
-                "valid pixels (need 1000)"
+                f"valid pixels (need {p.min_roi_pixels})"
             )
     rng = np.random.default_rng(p.seed)
     try:
@@ -284,27 +379,46 @@ def calibrate(
             f"the plane found is tilted {tilt:.1f} deg from the optical axis "
             f"(limit {p.max_tilt_deg:.0f}): is the camera looking at the belt?"
         )
+    return _PlaneFit(points, cand, plane, inl, tilt)
+
+
+def _belt_region(
+    fit: _PlaneFit, cam: Intrinsics, roi_uv: NDArray[np.float64] | None, p: CalibrationParams
+) -> _BeltRegion:
+    """Step 3; refused when the region is smaller than ``min_region_pixels``."""
     inlier_img = np.zeros(cam.shape, dtype=bool)
-    inlier_img[cand] = inl
+    inlier_img[fit.candidates] = fit.inliers
     region = largest_component(inlier_img)
-    if np.count_nonzero(region) < 1000:
-        raise CalibrationError("the belt region is smaller than 1000 pixels")
+    if np.count_nonzero(region) < p.min_region_pixels:
+        raise CalibrationError(f"the belt region is smaller than {p.min_region_pixels} pixels")
     polygon = hull_polygon(region)
     hull_mask = polygon_mask(polygon, cam.shape)
     if roi_uv is not None:
         hull_mask &= polygon_mask(roi_uv, cam.shape)
+    return _BeltRegion(region, polygon, hull_mask)
 
-    # objects on the belt, frame by frame
-    check = hull_mask.copy()
+
+def _check_empty(
+    frames: list[Frame],
+    avg: _DepthAverage,
+    fit: _PlaneFit,
+    belt: _BeltRegion,
+    rays: NDArray[np.float64],
+    p: CalibrationParams,
+) -> float:
+    """Step 4: refuse frames with objects on the belt (frame by frame: patches of
+    pixels more than ``object_height_m`` above the plane) or a belt region that does
+    not fit the plane; returns the share of the region's valid pixels that fit it."""
+    check = belt.hull_mask.copy()
     if p.edge_margin_px > 0:
         k = 2 * p.edge_margin_px + 1
         check = cv2.erode(check.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
     busy = []
-    kernel = np.ones((3, 3), np.uint8)
+    kernel = np.ones((p.object_patch_px, p.object_patch_px), np.uint8)
     for f in frames:
         with np.errstate(invalid="ignore"):
-            high = plane.signed_distance(depth_to_points(f.depth_m, rays)) > p.object_height_m
-        # an object is a patch of high pixels; noise is scattered: a 3x3 opening keeps patches
+            high = fit.plane.signed_distance(depth_to_points(f.depth_m, rays)) > p.object_height_m
+        # an object is a patch of high pixels; noise is scattered: an opening keeps patches
         patch = cv2.morphologyEx((high & check).astype(np.uint8), cv2.MORPH_OPEN, kernel)
         n_high = int(np.count_nonzero(patch))
         if n_high >= p.object_min_pixels:
@@ -317,15 +431,22 @@ def calibrate(
             f"{p.object_height_m * 1000:.0f} mm above the belt plane (frame: pixels {listed}"
             f"{more}); calibrate on an empty belt"
         )
-    in_hull = hull_mask & valid
-    inlier_share = np.count_nonzero(region & in_hull) / max(1, int(np.count_nonzero(in_hull)))
+    in_hull = belt.hull_mask & avg.valid
+    inlier_share = np.count_nonzero(belt.region & in_hull) / max(1, int(np.count_nonzero(in_hull)))
     if inlier_share < p.min_inlier_share:
         raise CalibrationError(
             f"only {inlier_share:.1%} of the belt region fits the plane "
             f"(need {p.min_inlier_share:.0%}): belt not flat, or objects on it"
         )
+    return inlier_share
 
-    # belt frame
+
+def _belt_frame(
+    fit: _PlaneFit, belt: _BeltRegion, cam: Intrinsics, p: CalibrationParams
+) -> _BeltFrame:
+    """Step 5: x along the belt edges toward ``downstream``, z the plane's normal,
+    origin on the centreline closest to the camera's foot point."""
+    plane = fit.plane
     n = plane.normal
     foot = -plane.offset * n
     du, dv = _DOWNSTREAM[p.downstream]
@@ -340,7 +461,7 @@ def calibrate(
     e1 -= (e1 @ n) * n
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
-    q = points[region] - foot
+    q = fit.points[belt.region] - foot
     a, b = q @ e1, q @ e2
     try:
         edges = fit_edges(a, b)
@@ -357,8 +478,26 @@ def calibrate(
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = -R @ origin
+    return _BeltFrame(T, edges)
 
-    belt_pts = points[region] @ R.T + T[:3, 3]
+
+def _surface_and_quality(
+    frames: list[Frame],
+    cam: Intrinsics,
+    avg: _DepthAverage,
+    fit: _PlaneFit,
+    belt: _BeltRegion,
+    frame: _BeltFrame,
+    inlier_share: float,
+    roi_uv: NDArray[np.float64] | None,
+    source: dict[str, Any] | None,
+    p: CalibrationParams,
+) -> BeltCalibration:
+    """Steps 6-7: the belt polygon and rectangle in the belt frame, the surface model
+    of the residual heights, the quality figures; the calibration."""
+    T, edges = frame.T_belt_from_camera, frame.edges
+    R = T[:3, :3]
+    belt_pts = fit.points[belt.region] @ R.T + T[:3, 3]
     hull_xy = cv2.convexHull(belt_pts[:, :2].astype(np.float32)).reshape(-1, 2).astype(np.float64)
     rect = mbr(belt_pts[:, :2])
     sx = max(0.5 * max(rect["size_m"]), 1e-3)
@@ -370,9 +509,9 @@ def calibrate(
         "plane_rms_mm": plane_rms * 1000,
         "surface_rms_mm": float(np.sqrt(np.mean(resid**2))) * 1000,
         "inlier_share": float(inlier_share),
-        "tilt_deg": tilt,
+        "tilt_deg": fit.tilt_deg,
         "belt_width_m": edges.width_m,
-        "valid_share": valid_share,
+        "valid_share": avg.valid_share,
         "n_frames": float(len(frames)),
         "n_points": float(belt_pts.shape[0]),
     }
@@ -381,8 +520,27 @@ def calibrate(
     if roi_uv is not None:
         src["roi"] = np.asarray(roi_uv).tolist()
     return BeltCalibration(
-        cam, plane, T, polygon, hull_xy, rect, edges.width_m, surface, quality, src
+        cam, fit.plane, T, belt.polygon, hull_xy, rect, edges.width_m, surface, quality, src
     )
+
+
+@dataclass(frozen=True)
+class DriftParams:
+    """Settings of :func:`check_drift`: when has the camera moved?"""
+
+    #: the camera has moved when the free belt lies further than this from the model
+    offset_limit_mm: float = 3.0
+    #: ... or is tilted more than this against it
+    tilt_limit_deg: float = 0.3
+    #: belt pixels are those within this height of the modelled surface (objects are higher)
+    search_m: float = 0.03
+    #: the belt region shrunk by this many pixels (mixed pixels at the rails)
+    margin_px: int = 6
+    #: fewer belt pixels than this give no figures (NaN)
+    min_pixels: int = 100
+
+
+_DRIFT = DriftParams()
 
 
 @dataclass(frozen=True)
@@ -393,25 +551,33 @@ class DriftReport:
     tilt_deg: float  # tilt of the plane fitted to them in the belt frame
     belt_share: float  # share of belt-region pixels that look like belt
 
-    def moved(self, offset_limit_mm: float = 3.0, tilt_limit_deg: float = 0.3) -> bool:
+    def moved(
+        self,
+        offset_limit_mm: float = _DRIFT.offset_limit_mm,
+        tilt_limit_deg: float = _DRIFT.tilt_limit_deg,
+    ) -> bool:
         return abs(self.offset_mm) > offset_limit_mm or self.tilt_deg > tilt_limit_deg
 
 
 def check_drift(
-    frame: Frame, cal: BeltCalibration, search_m: float = 0.03, margin_px: int = 6
+    frame: Frame,
+    cal: BeltCalibration,
+    search_m: float = _DRIFT.search_m,
+    margin_px: int = _DRIFT.margin_px,
+    min_pixels: int = _DRIFT.min_pixels,
 ) -> DriftReport:
     """Compare the free belt in ``frame`` with the calibration (has the camera moved?).
 
     Belt pixels are those of the shrunk belt region within ``search_m`` of the
     modelled surface (objects are higher); a plane ``z = a x + b y + c`` is fitted
-    to their heights.
+    to their heights. Defaults: :class:`DriftParams`.
     """
     region = cal.region_mask(margin_px)
     p = cal.to_belt(depth_to_points(frame.depth_m, cal.camera.normalized_rays()))[region]
     h = p[:, 2] - cal.surface(p[:, 0], p[:, 1])
     ok = np.abs(h) < search_m
     share = float(np.count_nonzero(ok)) / max(1, region.sum())
-    if np.count_nonzero(ok) < 100:
+    if np.count_nonzero(ok) < min_pixels:
         return DriftReport(float("nan"), float("nan"), share)
     A = np.stack([p[ok, 0], p[ok, 1], np.ones(np.count_nonzero(ok))], axis=1)
     coef, *_ = np.linalg.lstsq(A, h[ok], rcond=None)
