@@ -141,6 +141,7 @@ class MeasureConfig:
     min_cells: int = 3
     #: an object with a pixel this close to the image border is truncated
     edge_px: int = 3
+    #: the top face among the object's points
     top_face: TopFaceConfig = field(default_factory=TopFaceConfig)
 
 
@@ -172,11 +173,19 @@ class PipelineConfig:
     #: "grid2d": the conveyor paper's height grid (boxes, tools); "voxel3d": Teizer's
     #: 3-D occupancy grid (irregular objects, obstacles), see app.vision.voxels
     mode: str = "grid2d"
+    #: what is computed once per calibration
     scene: SceneConfig = field(default_factory=SceneConfig)
+    #: the object mask of the height grid
     mask: MaskConfig = field(default_factory=MaskConfig)
+    #: labelling, joining and the area filter
     label: LabelConfig = field(default_factory=LabelConfig)
+    #: touching objects cut at height steps
     split: SplitConfig = field(default_factory=SplitConfig)
+    #: equal-height touching boxes cut at a reflectance seam
     seam: SeamConfig = field(default_factory=SeamConfig)
+    #: the measurement of one object
     measure: MeasureConfig = field(default_factory=MeasureConfig)
+    #: the cuboid test ("is it a box?")
     cuboid: CuboidConfig = field(default_factory=CuboidConfig)
+    #: the 3-D occupancy grid mode
     voxel: VoxelConfig = field(default_factory=VoxelConfig)
