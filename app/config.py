@@ -30,8 +30,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar
 
-from tofcell.app.pipeline import PipelineConfig
 from tofcell.app.tracking import TrackerConfig
+from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import CalibrationParams
 from tofcell.hw.errors import ConfigError
 

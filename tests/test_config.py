@@ -49,7 +49,7 @@ def test_values_are_set_and_converted(tmp_path: Path) -> None:
         ("[camrea]\nuri = 'x'\n", "unknown key 'camrea'"),
         ("[calibration]\nframes = 'x'\n", "calibration.frames = 'x': need a whole number"),
         ("[calibration]\nframes = 2.5\n", "calibration.frames = 2.5: need a whole number"),
-        ("[pipeline]\nmajority = 1\n", "pipeline.majority = 1: need true or false"),
+        ("[pipeline.mask]\nmajority = 1\n", "pipeline.mask.majority = 1: need true or false"),
         ("[pipeline]\ncell_m = nan\n", "pipeline.cell_m = nan: need a finite number"),
         ("pipeline = 3\n", "pipeline must be a table"),
         ("[pipeline\n", "not valid TOML"),
