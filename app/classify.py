@@ -20,8 +20,11 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.app.records import Result
+from tofcell.app.tracking import TrackResult
 from tofcell.hw.errors import ConfigError
 from tofcell.models.classifier import BOX_ID, UNKNOWN_ID, Decision
+from tofcell.models.laplacian import FeatureParams
 from tofcell.models.store import Model
 
 
@@ -58,3 +61,36 @@ class TrackClassifier:
         if d.class_id == UNKNOWN_ID and kind == "box":
             return Decision(BOX_ID, "box", box_confidence)
         return d
+
+
+class ClassifyStage:
+    """The runner's stage after fusion: a class for each finalised track, decided once.
+
+    ``features`` is what the pipeline must compute for it: the classifier's, or those
+    given (teaching and benchmarks collect them without a model); None computes none.
+    """
+
+    def __init__(
+        self, classifier: TrackClassifier | None = None, features: FeatureParams | None = None
+    ) -> None:
+        self.classifier = classifier
+        if features is None and classifier is not None:
+            features = classifier.model.features
+        self.features = features
+
+    def __call__(self, track: TrackResult) -> Result:
+        if self.classifier is None:
+            return Result(track)
+        d = self.classifier.for_track(
+            track.kind,
+            track.frame_features,
+            np.array([track.length_m, track.width_m, track.height_m]),
+            box_confidence=track.quality,
+        )
+        return Result(track, d.class_id, d.class_name, d.confidence)
+
+    def class_names(self) -> dict[int, str] | None:
+        """Class names by id, or None without a model."""
+        if self.classifier is None:
+            return None
+        return {i: n for n, i in self.classifier.model.class_ids.items()}

@@ -54,6 +54,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             calibration_frames=args.calibration_frames,
             duration_s=args.duration,
             classifier=_classifier(args.model, args.average_frames),
+            results_path=Path(args.results) if args.results else None,
         )
     )
     return 0 if stats.frames > 0 else 1
@@ -160,18 +161,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     cal = load_calibration(args.calibration)
     clf = _classifier(args.model, args.average_frames) if args.model else None
     out_path = Path(args.results)
-    with out_path.open("w", encoding="utf-8") as out:
-        s = replay(Path(args.recording), cal, out, classifier=clf)
-    sys.stdout.write(
-        f"{s.frames} frames ({s.bad_frames} bad), {s.results} objects finalised "
-        f"({s.boxes} boxes, {s.truncated} truncated) -> {out_path}\n"
-    )
+    s = replay(Path(args.recording), cal, out_path, classifier=clf)
+    sys.stdout.write(f"{s.summary()} -> {out_path}\n")
     if s.reasons:
-        sys.stdout.write(
-            "frames without objects by reason: "
-            + ", ".join(f"{k} {v}" for k, v in sorted(s.reasons.items()))
-            + "\n"
-        )
+        sys.stdout.write(f"lost or unusable frames by reason: {s.reasons_line()}\n")
     return 0
 
 
@@ -330,6 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--duration", type=float, default=0.0, help="seconds to run, 0 = until stopped (default 0)"
+    )
+    r.add_argument(
+        "--results", help="JSON-lines file to write, one line per object (as replay writes)"
     )
     _model_args(r, DEFAULT_MODEL)
     r.set_defaults(func=cmd_run)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from tofcell.hw.camera import Camera, open_camera
 from tofcell.hw.errors import ConfigError, EndOfStream
 from tofcell.hw.frame import Frame
+from tofcell.hw.recording import Topics
 
 
 def to_uri(source: str) -> str:
@@ -48,3 +51,18 @@ def grab_range(camera: Camera, start: int, stop: int, timeout_s: float = 5.0) ->
 def grab_frames(source: str, start: int, stop: int) -> list[Frame]:
     with open_camera(to_uri(source)) as cam:
         return grab_range(cam, start, stop)
+
+
+def count_frames(path: Path, topics: Topics) -> int:
+    """Depth messages in a recording (from its summary; 0 if it has none)."""
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - only for the progress bar
+        return 0
+    if summary is None or summary.statistics is None:
+        return 0
+    ids = [c.id for c in summary.channels.values() if c.topic == topics.depth]
+    return sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from tofcell.app.classify import TrackClassifier
+from tofcell.app.classify import ClassifyStage, TrackClassifier
 from tofcell.app.offline import track_recording
 from tofcell.app.progress import Progress
 from tofcell.app.tracking import TrackerConfig, TrackResult
@@ -101,16 +101,14 @@ def tracks_of_recording(
     tracker_config: TrackerConfig | None = None,
 ) -> list[TrackFeatures]:
     """Replay a recording with feature computation; its tracks, labelled."""
-    results: list[TrackResult] = []
-    track_recording(
+    results = track_recording(
         rec.path,
         cal,
-        results.append,
+        ClassifyStage(features=params),
         tracker_config=tracker_config,
-        features=params,
         label=f"features {rec.class_name}",
     )
-    return tracks_from_results(rec.class_name, str(rec.path), results)
+    return tracks_from_results(rec.class_name, str(rec.path), [r.track for r in results])
 
 
 def file_sha256(path: Path) -> str:

@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tofcell.app.classify import TrackClassifier
 from tofcell.app.measure import ObjectMeasurement
 
 
@@ -81,7 +80,8 @@ class Track:
 
 @dataclass(frozen=True)
 class TrackResult:
-    """The one result of a track, what the PLC gets."""
+    """The one fused result of a track (its class, if any, is decided after fusion by
+    the runner's classify stage, see :class:`tofcell.app.records.Result`)."""
 
     track_id: int
     t_first_ns: int
@@ -101,10 +101,6 @@ class TrackResult:
     heading_deg: float
     quality: float
     truncated: bool
-    #: the classifier's decision (with a model; else None)
-    class_id: int | None = None
-    class_name: str | None = None
-    confidence: float | None = None
     #: shape features of the frames in which the object was whole (oldest first), and
     #: those frames' length, width, height (m)
     frame_features: tuple[NDArray[np.float64], ...] = field(default=(), repr=False, compare=False)
@@ -113,14 +109,6 @@ class TrackResult:
     )
 
     def to_dict(self) -> dict[str, Any]:
-        d = self._fields()
-        if self.class_id is not None:
-            d["class_id"] = self.class_id
-            d["class_name"] = self.class_name
-            d["confidence"] = round(float(self.confidence or 0.0), 3)
-        return d
-
-    def _fields(self) -> dict[str, Any]:
         return {
             "track_id": self.track_id,
             "t_first_ns": self.t_first_ns,
@@ -149,7 +137,7 @@ def mean_yaw_deg(yaws: list[float]) -> float:
     return y + 180.0 if y <= -90.0 else y
 
 
-def fuse(track: Track, speed_m_s: float, classifier: TrackClassifier | None = None) -> TrackResult:
+def fuse(track: Track, speed_m_s: float) -> TrackResult:
     ms = track.whole or track.all
     boxes = [m for m in ms if m.is_box]
     is_box = len(boxes) * 2 > len(ms)
@@ -167,14 +155,6 @@ def fuse(track: Track, speed_m_s: float, classifier: TrackClassifier | None = No
     heading = 0.0 if vel is None else float(np.degrees(np.arctan2(vel[1], vel[0])))
     with_f = [m for m in track.whole if m.features is not None]
     feats = tuple(m.features for m in with_f if m.features is not None)
-    decision = None
-    if classifier is not None:
-        decision = classifier.for_track(
-            "box" if is_box else "object",
-            feats,
-            np.array([L, W, H]),
-            box_confidence=float(np.median([m.quality for m in use])),
-        )
     return TrackResult(
         track_id=track.track_id,
         t_first_ns=track.t_first_ns,
@@ -193,9 +173,6 @@ def fuse(track: Track, speed_m_s: float, classifier: TrackClassifier | None = No
         heading_deg=heading,
         quality=float(np.median([m.quality for m in use])),
         truncated=not track.whole,
-        class_id=None if decision is None else decision.class_id,
-        class_name=None if decision is None else decision.class_name,
-        confidence=None if decision is None else decision.confidence,
         frame_features=feats,
         frame_dims=tuple((m.length_m, m.width_m, m.height_m) for m in with_f),
     )
@@ -204,13 +181,8 @@ def fuse(track: Track, speed_m_s: float, classifier: TrackClassifier | None = No
 class Tracker:
     """Feeds per-frame measurements; returns the results finalised by each frame."""
 
-    def __init__(
-        self, config: TrackerConfig | None = None, classifier: TrackClassifier | None = None
-    ) -> None:
-        """``classifier``: give each result a class (tracks of non-boxes need the
-        pipeline to compute shape features)."""
+    def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config or TrackerConfig()
-        self.classifier = classifier
         self.tracks: list[Track] = []
         self._next_id = 1
         self._speeds: list[float] = []
@@ -283,6 +255,6 @@ class Tracker:
                 # to report (it would be a phantom at the PLC)
                 self.dropped += 1
                 continue
-            out.append(fuse(tr, s if s is not None else self.speed_m_s, self.classifier))
+            out.append(fuse(tr, s if s is not None else self.speed_m_s))
         self.tracks = [t for t in self.tracks if not t.finalised]
         return out

@@ -18,8 +18,8 @@ import platform
 
 import numpy as np
 
-from tofcell.app.pipeline import Pipeline
-from tofcell.app.tracking import Tracker
+from tofcell.app.runner import Runner
+from tofcell.app.sinks.memory import ListSink
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import Scenario, load_scenario
@@ -47,12 +47,9 @@ def run(s: Scenario, seed: int, duration_s: float) -> tuple[Score, tuple[int, in
     frame = cell.frame
 
     cal = calibrate([frame(i) for i in range(20)])
-    pipe, tracker = Pipeline(cal), Tracker()
-    results = []
-    for i in range(20, n):
-        f = frame(i)
-        results += [r.to_dict() for r in tracker.update(f.device_ns, pipe.process(f).objects)]
-    results += [r.to_dict() for r in tracker.flush()]
+    out = ListSink()
+    Runner(cal, sinks=[out]).run(frame(i) for i in range(20, n))
+    results = [r.to_dict() for r in out.results]
     truth, t0, t1 = cell.ground_truth(), 20 / s.fps, n / s.fps
     sc = score(results, truth, t0, t1)
     return sc, (

@@ -34,7 +34,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-from tofcell.app.offline import track_frames
+from tofcell.app.classify import ClassifyStage
+from tofcell.app.runner import Runner
+from tofcell.app.sinks.memory import ListSink
 from tofcell.app.teach import (
     WINDOWS,
     TrackFeatures,
@@ -114,8 +116,10 @@ def _run_tracks(
 ) -> tuple[list[TrackFeatures], int]:
     cell = SimCell(s, seed)
     n = round(s.duration_s * s.fps)
-    results: list[TrackResult] = []
-    track_frames((cell.frame(i) for i in range(20, n)), cal, results.append, features=params)
+    out = ListSink()
+    runner = Runner(cal, classify=ClassifyStage(features=params), sinks=[out])
+    runner.run(cell.frame(i) for i in range(20, n))
+    results: list[TrackResult] = [r.track for r in out.results]
     sc = score([r.to_dict() for r in results], cell.ground_truth(), 20 / s.fps, n / s.fps)
     return tracks_from_results(label, f"{s.name}-{label}-seed{seed}", results), len(
         sc.missed

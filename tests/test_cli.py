@@ -11,6 +11,8 @@ import pytest
 from tests.conftest import render_frames
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.cli import main
+from tofcell.app.runner import RunnerConfig
+from tofcell.app.sinks.memory import ListSink
 from tofcell.hw.camera import open_camera
 from tofcell.hw.errors import EndOfStream, FrameError
 from tofcell.hw.recording import RecordingWriter, raw_image
@@ -21,7 +23,9 @@ def test_run_calibrates_then_streams(caplog: pytest.LogCaptureFixture) -> None:
     caplog.set_level(logging.INFO)
     stats = run(
         RunConfig(
-            camera_uri="sim://empty?seed=1&frames=45", calibration_frames=20, status_every_s=0.0
+            camera_uri="sim://empty?seed=1&frames=45",
+            calibration_frames=20,
+            runner=RunnerConfig(status_every_s=0.0),
         )
     )
     assert stats.frames == 25 and stats.bad_frames == 0
@@ -85,8 +89,9 @@ def test_unknown_camera_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
 def test_run_reports_finalised_objects_live(caplog: pytest.LogCaptureFixture) -> None:
     caplog.set_level(logging.INFO)
     scenario = Path(__file__).parent / "data" / "e2e.toml"
-    stats = run(RunConfig(camera_uri=f"sim://{scenario}?seed=4", calibration_frames=20))
-    kinds = sorted(r.kind for r in stats.results)
-    assert kinds == ["box", "box", "object"]
-    for r in stats.results:
-        assert f"object {r.track_id}: {r.kind} " in caplog.text
+    out = ListSink()
+    stats = run(RunConfig(camera_uri=f"sim://{scenario}?seed=4", calibration_frames=20), [out])
+    kinds = sorted(r.track.kind for r in out.results)
+    assert kinds == ["box", "box", "object"] and stats.results == 3
+    for r in out.results:
+        assert f"object {r.track.track_id}: {r.track.kind} " in caplog.text

@@ -1,0 +1,168 @@
+"""The records the frame loop hands to its sinks: results, frame reports, status, stats.
+
+One reason enum (:class:`Reason`) names every way a frame can be lost or unusable;
+the PLC status bits will be built from it. One stats record (:class:`Stats`) counts
+them, with the results, the measurement faults, the drift checks and what each sink
+dropped.
+"""
+
+from __future__ import annotations
+
+import copy
+import enum
+from dataclasses import dataclass, field
+from typing import Any
+
+from tofcell.app.pipeline import FrameObjects
+from tofcell.app.tracking import TrackResult
+from tofcell.calib.calibration import DriftReport
+from tofcell.hw.frame import Frame
+
+
+class Reason(enum.StrEnum):
+    """Why a frame was lost or gave no objects."""
+
+    #: no frame arrived within the grab timeout
+    TIMEOUT = "timeout"
+    #: the camera or recording gave a malformed frame (an undecodable message, a wrong
+    #: dtype, a counter or clock going back): the frame is lost
+    BAD_FRAME = "bad_frame"
+    #: the frame's image size is not the calibration's
+    WRONG_SHAPE = "wrong_shape"
+    #: no pixel of the belt region had a valid depth
+    NO_VALID_PIXELS = "no_valid_pixels"
+    #: a stage of the pipeline failed on the frame (logged with its traceback)
+    PIPELINE_ERROR = "pipeline_error"
+    #: frames the camera never delivered (gaps in the frame counter)
+    DROPPED = "dropped"
+
+    @classmethod
+    def of_pipeline(cls, reason: str) -> Reason:
+        """The member for one of the pipeline's string reasons."""
+        return cls(reason)
+
+
+@dataclass(frozen=True)
+class Result:
+    """One finalised track as the cell reports it: the fused measurements and, with a
+    model, the class decided once for the whole track."""
+
+    track: TrackResult
+    #: the classifier's decision (None without a model)
+    class_id: int | None = None
+    class_name: str | None = None
+    #: 0..1 (dimensionless)
+    confidence: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON record of ``tofcell replay --results`` (keys, order and rounding
+        are a contract with the consumers of the file)."""
+        d = self.track.to_dict()
+        if self.class_id is not None:
+            d["class_id"] = self.class_id
+            d["class_name"] = self.class_name
+            d["confidence"] = round(float(self.confidence or 0.0), 3)
+        return d
+
+
+@dataclass(frozen=True)
+class FrameReport:
+    """One processed frame: the frame itself and what the pipeline found in it."""
+
+    frame: Frame
+    found: FrameObjects
+    #: why it gave no objects (None: the frame was usable)
+    reason: Reason | None
+
+
+@dataclass
+class Stats:
+    """Counters of one run of the loop (a sink gets a copy, see :meth:`snapshot`)."""
+
+    #: frames processed by the pipeline
+    frames: int = 0
+    #: results reported (finalised tracks), and how many were boxes or truncated
+    results: int = 0
+    boxes: int = 0
+    truncated: int = 0
+    #: lost or unusable frames by reason
+    reasons: dict[Reason, int] = field(default_factory=dict)
+    #: objects the pipeline found but could not measure (degenerate shapes)
+    measurement_faults: int = 0
+    #: drift checks made, and how many found the belt away from where the
+    #: calibration says (has the camera moved?)
+    drift_checks: int = 0
+    camera_moved: int = 0
+    #: events each sink dropped (full queue), and its errors, by sink name
+    sink_drops: dict[str, int] = field(default_factory=dict)
+    sink_errors: dict[str, int] = field(default_factory=dict)
+
+    def count(self, reason: Reason, n: int = 1) -> None:
+        self.reasons[reason] = self.reasons.get(reason, 0) + n
+
+    @property
+    def bad_frames(self) -> int:
+        """Frames lost because the camera or recording gave them malformed."""
+        return self.reasons.get(Reason.BAD_FRAME, 0)
+
+    @property
+    def timeouts(self) -> int:
+        return self.reasons.get(Reason.TIMEOUT, 0)
+
+    @property
+    def dropped_frames(self) -> int:
+        """Frames the camera never delivered (gaps in the frame counter)."""
+        return self.reasons.get(Reason.DROPPED, 0)
+
+    def snapshot(self) -> Stats:
+        return copy.deepcopy(self)
+
+    def summary(self) -> str:
+        """One line: frames, losses, faults, drift and sink drops."""
+        text = (
+            f"{self.frames} frames ({self.bad_frames} bad, {self.timeouts} timeouts, "
+            f"{self.dropped_frames} dropped), {self.results} objects finalised "
+            f"({self.boxes} boxes, {self.truncated} truncated), "
+            f"{self.measurement_faults} measurement faults, camera moved in "
+            f"{self.camera_moved} of {self.drift_checks} drift checks"
+        )
+        drops = {k: v for k, v in self.sink_drops.items() if v}
+        errors = {k: v for k, v in self.sink_errors.items() if v}
+        if drops:
+            text += ", sink drops " + ", ".join(f"{k} {v}" for k, v in sorted(drops.items()))
+        if errors:
+            text += ", sink errors " + ", ".join(f"{k} {v}" for k, v in sorted(errors.items()))
+        return text
+
+    def reasons_line(self) -> str:
+        """``"no_valid_pixels 3, timeout 1"`` (sorted by name; "" when none)."""
+        return ", ".join(f"{k.value} {v}" for k, v in sorted(self.reasons.items()))
+
+
+@dataclass(frozen=True)
+class Status:
+    """What the status line shows, once per status interval of a live run."""
+
+    counter: int
+    #: frames per second processed since the previous status
+    fps: float
+    #: share of valid pixels in the last frame, and of belt-region pixels higher than
+    #: the occupied height (0..1)
+    valid_share: float
+    occupied_share: float
+    #: objects the pipeline found in the last frame
+    in_view: int
+    drift: DriftReport
+    #: the drift check found the belt away from where the calibration says
+    moved: bool
+    stats: Stats
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """What a sink learns when it is opened."""
+
+    #: the source's URI or name
+    source: str
+    #: class names by id of the model, if results carry classes
+    classes: dict[int, str] | None = None

@@ -1,0 +1,379 @@
+"""The one frame loop: source -> pipeline -> tracker -> classify stage -> sinks.
+
+Used by ``tofcell run`` (a live camera, or any camera URI), ``tofcell replay``,
+``tofcell train``/``evaluate``, the benchmarks and the tests. A source is an open
+:class:`~tofcell.hw.camera.Camera` (its timeouts and bad frames are counted, the loop
+goes on) or any iterable of frames. Per frame: the calibration is checked against
+the frame's intrinsics (:func:`check_calibration`), the pipeline finds the objects,
+the tracker finalises tracks, the classify stage gives each finalised track its
+class once (:class:`~tofcell.app.classify.ClassifyStage`; the pipeline computes shape
+features only because that stage asks for them), and every sink gets the result.
+
+The runner owns the stats (:class:`~tofcell.app.records.Stats`) and the reason enum
+(:class:`~tofcell.app.records.Reason`). It checks whether the belt still lies where
+the calibration says (:func:`~tofcell.calib.calibration.check_drift`): in a live run
+at every status line, offline every ``drift_every_frames`` frames; a belt away from
+it logs a WARNING (when that starts and when it ends) and is counted in each check.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tofcell.app.classify import ClassifyStage
+from tofcell.app.pipeline import Pipeline, PipelineConfig
+from tofcell.app.records import (
+    FrameReport,
+    Reason,
+    Result,
+    RunContext,
+    Stats,
+    Status,
+)
+from tofcell.app.sinks.base import Sink, SinkError
+from tofcell.app.tracking import Tracker, TrackerConfig, TrackResult
+from tofcell.calib.calibration import BeltCalibration, DriftReport, check_drift
+from tofcell.calib.errors import CalibrationError
+from tofcell.hw.camera import DEFAULT_TIMEOUT_S, Camera
+from tofcell.hw.errors import ConfigError, EndOfStream, FrameError, FrameTimeout
+from tofcell.hw.frame import Frame
+from tofcell.hw.intrinsics import Intrinsics
+
+__all__ = [
+    "Reason",
+    "Result",
+    "Runner",
+    "RunnerConfig",
+    "Stats",
+    "Status",
+    "check_calibration",
+]
+
+log = logging.getLogger("tofcell.runner")
+_T = TypeVar("_T")
+
+#: bad frames logged one by one before only every 100th is
+LOG_FIRST_BAD_FRAMES = 10
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    """Settings of the frame loop."""
+
+    #: seconds between status lines (INFO) and drift checks in a live run (0: every frame)
+    status_every_s: float = 1.0
+    #: frames between drift checks when the run is not live (a replay): counted in
+    #: frames, so a replay checks the same frames every time (0: no checks)
+    drift_every_frames: int = 150
+    #: the camera moved if the median height of the free belt above the calibrated
+    #: surface exceeds this
+    drift_offset_limit_mm: float = 3.0
+    #: the camera moved if the free belt is tilted against the calibration by more
+    #: than this
+    drift_tilt_limit_deg: float = 0.3
+    #: the camera moved if less than this share of the belt region lies near the
+    #: calibrated surface (dimensionless, 0..1; a belt seen far away from where the
+    #: calibration puts it gives no belt pixels at all)
+    drift_min_belt_share: float = 0.2
+    #: pixels inside the belt region's edge left out of the drift check and the
+    #: occupied share
+    region_margin_px: int = 6
+    #: a belt-region pixel this high above the belt counts as occupied (status line)
+    occupied_height_m: float = 0.010
+    #: timeout of one grab from a camera source
+    grab_timeout_s: float = DEFAULT_TIMEOUT_S
+    #: queue capacity of the JSON-lines sink (results)
+    jsonl_queue_size: int = 1024
+
+    def __post_init__(self) -> None:
+        if self.status_every_s < 0:
+            raise ConfigError(f"status_every_s {self.status_every_s}: need >= 0")
+        if self.drift_every_frames < 0:
+            raise ConfigError(f"drift_every_frames {self.drift_every_frames}: need >= 0")
+        if not 0.0 <= self.drift_min_belt_share <= 1.0:
+            raise ConfigError(f"drift_min_belt_share {self.drift_min_belt_share}: need 0..1")
+        if self.jsonl_queue_size < 1:
+            raise ConfigError(f"jsonl_queue_size {self.jsonl_queue_size}: need >= 1")
+
+
+def check_calibration(
+    cal: BeltCalibration, intrinsics: Intrinsics, source: str, counter: int | None = None
+) -> None:
+    """CalibrationError unless ``cal`` was made for a camera with ``intrinsics``: the
+    one check of a calibration against a camera, by run and replay alike."""
+    c = cal.camera
+    at = "" if counter is None else f" (frame {counter})"
+    if (c.width, c.height) != (intrinsics.width, intrinsics.height):
+        raise CalibrationError(
+            f"{source}: the calibration is for {c.width}x{c.height}, the camera gives "
+            f"{intrinsics.width}x{intrinsics.height}{at}: calibrate this camera"
+        )
+    if intrinsics != c:
+        raise CalibrationError(
+            f"{source}: the camera's intrinsics (fx {intrinsics.fx:g}, fy {intrinsics.fy:g}, "
+            f"cx {intrinsics.cx:g}, cy {intrinsics.cy:g}, distortion {intrinsics.distortion}) "
+            f"differ from the calibration's (fx {c.fx:g}, fy {c.fy:g}, cx {c.cx:g}, "
+            f"cy {c.cy:g}, distortion {c.distortion}){at}: recalibrate"
+        )
+
+
+class _End:
+    """The source has no more frames."""
+
+
+_END = _End()
+
+
+class Runner:
+    """The frame loop for one calibration (one run: create a new runner for the next).
+
+    ``live``: status lines (to the sinks) and drift checks every ``status_every_s``
+    seconds; otherwise (replay, benchmarks) no status and drift checks every
+    ``drift_every_frames`` frames.
+    """
+
+    def __init__(
+        self,
+        cal: BeltCalibration,
+        *,
+        classify: ClassifyStage | None = None,
+        sinks: Sequence[Sink] = (),
+        config: RunnerConfig | None = None,
+        pipeline_config: PipelineConfig | None = None,
+        tracker_config: TrackerConfig | None = None,
+        live: bool = False,
+    ) -> None:
+        names = [s.name for s in sinks]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"sinks need distinct names, got {names}")
+        self.cal = cal
+        self.config = config or RunnerConfig()
+        self.classify = classify or ClassifyStage()
+        self.sinks = list(sinks)
+        self.live = live
+        self.pipeline = Pipeline(cal, pipeline_config, self.classify.features)
+        self.tracker = Tracker(tracker_config)
+        self.stats = Stats()
+        self._stop = threading.Event()
+        self._frame_sinks = [s for s in self.sinks if s.wants_frames]
+        self._errors = {s.name: 0 for s in self.sinks}
+        self._region: NDArray[np.bool_] | None = None
+        self._fits: Intrinsics | None = None
+        self._last_counter: int | None = None
+        self._bad_since_last = 0
+        self._moved = False
+        self._faults_base = 0
+
+    def stop(self) -> None:
+        """Ask the loop to stop after the frame in hand (safe from a signal handler or
+        another thread)."""
+        self._stop.set()
+
+    # -- the loop ----------------------------------------------------------------
+    def run(self, source: Camera | Iterable[Frame], duration_s: float = 0.0) -> Stats:
+        """Run until the source ends, ``duration_s`` has passed (0: no limit) or
+        :meth:`stop`; the stats. Sinks are opened first and closed last; they see
+        :meth:`Sink.end` only if the loop ended without error."""
+        name = source.uri if isinstance(source, Camera) else type(source).__name__
+        context = RunContext(name, self.classify.class_names())
+        opened: list[Sink] = []
+        ok = False
+        try:
+            for s in self.sinks:
+                s.open(context)
+                opened.append(s)
+            self._warm_up()
+            self._loop(source, name, duration_s)
+            self._emit(self.tracker.flush())
+            self._update_sink_counters()
+            for s in self.sinks:
+                self._call(s, s.end, self.stats.snapshot())
+            ok = True
+        finally:
+            self._close(opened, ok)
+        return self.stats
+
+    def _warm_up(self) -> None:
+        log.info(
+            "preparing the pipeline's kernels (numba compiles them on the first run after "
+            "an install: that may take about 20 s)"
+        )
+        t0 = time.monotonic()
+        self.pipeline.warm_up()
+        self._faults_base = self.pipeline.measure_errors
+        log.info("kernels ready in %.1f s", time.monotonic() - t0)
+
+    def _loop(self, source: Camera | Iterable[Frame], name: str, duration_s: float) -> None:
+        cfg = self.config
+        cam = source if isinstance(source, Camera) else None
+        frames = None if isinstance(source, Camera) else iter(source)
+        t_start = time.monotonic()
+        t_status, n_status = t_start, 0
+        while not self._stop.is_set():
+            if duration_s and time.monotonic() - t_start >= duration_s:
+                break
+            got = next(frames, _END) if frames is not None else self._next(cam)
+            if got is _END:
+                break
+            if not isinstance(got, Frame):
+                continue  # a timeout or a bad frame: counted, the loop goes on
+            frame = got
+            if frame.intrinsics is not self._fits:
+                check_calibration(self.cal, frame.intrinsics, name, frame.counter)
+                self._fits = frame.intrinsics
+            self._count_gap(frame.counter)
+            found = self.pipeline.process(frame)
+            reason = Reason.of_pipeline(found.reason) if found.reason else None
+            if reason is not None:
+                self.stats.count(reason)
+            self.stats.frames += 1
+            n_status += 1
+            self.stats.measurement_faults = self.pipeline.measure_errors - self._faults_base
+            if self._frame_sinks:
+                report = FrameReport(frame, found, reason)
+                for s in self._frame_sinks:
+                    self._call(s, s.frame, report)
+            self._emit(self.tracker.update(frame.device_ns, found.objects))
+            if self.live:
+                now = time.monotonic()
+                if now - t_status >= cfg.status_every_s:
+                    fps = n_status / max(now - t_status, 1e-9)
+                    self._status(frame, fps, len(found.objects))
+                    t_status, n_status = now, 0
+            elif cfg.drift_every_frames and (self.stats.frames - 1) % cfg.drift_every_frames == 0:
+                self._drift(frame)
+
+    def _next(self, cam: Camera | None) -> Frame | _End | None:
+        """The next frame of a camera; None after a timeout or a bad frame (counted)."""
+        assert cam is not None
+        try:
+            return cam.grab(self.config.grab_timeout_s)
+        except EndOfStream:
+            log.info("end of stream")
+            return _END
+        except FrameTimeout as e:
+            self.stats.count(Reason.TIMEOUT)
+            log.warning("%s", e)
+            return None
+        except FrameError as e:
+            self.stats.count(Reason.BAD_FRAME)
+            self._bad_since_last += 1
+            n = self.stats.bad_frames
+            if n <= LOG_FIRST_BAD_FRAMES or n % 100 == 0:  # no log flood
+                log.warning("bad frame skipped (%d so far): %s", n, e)
+            return None
+
+    def _count_gap(self, counter: int) -> None:
+        """Frames the camera never delivered: gaps in the counter not explained by the
+        bad frames in between."""
+        if self._last_counter is not None:
+            gap = counter - self._last_counter - 1 - self._bad_since_last
+            if gap > 0:
+                self.stats.count(Reason.DROPPED, gap)
+        self._last_counter = counter
+        self._bad_since_last = 0
+
+    def _emit(self, tracks: list[TrackResult]) -> None:
+        for t in tracks:
+            r = self.classify(t)
+            self.stats.results += 1
+            self.stats.boxes += t.kind == "box"
+            self.stats.truncated += t.truncated
+            for s in self.sinks:
+                self._call(s, s.result, r)
+
+    # -- status and drift ----------------------------------------------------------
+    def _region_mask(self) -> NDArray[np.bool_]:
+        if self._region is None:
+            self._region = self.cal.region_mask(margin_px=self.config.region_margin_px)
+        return self._region
+
+    def _drift(self, frame: Frame) -> tuple[DriftReport, bool]:
+        cfg = self.config
+        d = check_drift(frame, self.cal, margin_px=cfg.region_margin_px)
+        moved = d.belt_share < cfg.drift_min_belt_share or d.moved(
+            cfg.drift_offset_limit_mm, cfg.drift_tilt_limit_deg
+        )
+        self.stats.drift_checks += 1
+        if moved:
+            self.stats.camera_moved += 1
+            if not self._moved:
+                log.warning(
+                    "frame %d: the belt is not where the calibration says (camera moved?): "
+                    "offset %+.1f mm, tilt %.2f deg, %.0f%% of the belt region near the "
+                    "calibrated surface (limits %.1f mm, %.2f deg, %.0f%%): recalibrate",
+                    frame.counter,
+                    d.offset_mm,
+                    d.tilt_deg,
+                    100 * d.belt_share,
+                    cfg.drift_offset_limit_mm,
+                    cfg.drift_tilt_limit_deg,
+                    100 * cfg.drift_min_belt_share,
+                )
+        elif self._moved:
+            log.info(
+                "frame %d: the belt is back where the calibration says (offset %+.1f mm, "
+                "tilt %.2f deg)",
+                frame.counter,
+                d.offset_mm,
+                d.tilt_deg,
+            )
+        self._moved = moved
+        return d, moved
+
+    def _status(self, frame: Frame, fps: float, in_view: int) -> None:
+        h = self.cal.height_above_belt(frame.depth_m)[self._region_mask()]
+        occupied = float(np.count_nonzero(h > self.config.occupied_height_m)) / max(1, h.size)
+        drift, moved = self._drift(frame)
+        self._update_sink_counters()
+        status = Status(
+            counter=frame.counter,
+            fps=fps,
+            valid_share=frame.valid_share,
+            occupied_share=occupied,
+            in_view=in_view,
+            drift=drift,
+            moved=moved,
+            stats=self.stats.snapshot(),
+        )
+        for s in self.sinks:
+            self._call(s, s.status, status)
+
+    # -- sinks ---------------------------------------------------------------------
+    def _call(self, sink: Sink, method: Callable[[_T], None], arg: _T) -> None:
+        try:
+            method(arg)
+        except Exception as e:  # noqa: BLE001 - a sink's fault must not stop the loop
+            n = self._errors[sink.name] = self._errors[sink.name] + 1
+            if n <= LOG_FIRST_BAD_FRAMES or n % 100 == 0:
+                log.warning("sink %s failed (%d errors so far): %s", sink.name, n, e)
+
+    def _update_sink_counters(self) -> None:
+        for s in self.sinks:
+            self.stats.sink_drops[s.name] = s.dropped
+            self.stats.sink_errors[s.name] = s.errors + self._errors[s.name]
+
+    def _close(self, opened: list[Sink], ok: bool) -> None:
+        """Close every opened sink; re-raise the first SinkError of a run that
+        otherwise succeeded (its output is not complete)."""
+        first: SinkError | None = None
+        for s in opened:
+            try:
+                s.close()
+            except SinkError as e:
+                log.error("sink %s: %s", s.name, e)
+                first = first or e
+            except Exception:
+                self._errors[s.name] += 1
+                log.exception("sink %s: close failed", s.name)
+        self._update_sink_counters()
+        if first is not None and ok:
+            raise first

@@ -1,0 +1,63 @@
+"""Log lines: one per finalised object, the status line of a live run, the summary.
+
+Through :mod:`logging` (INFO), like the rest of the cell; the handler decides where
+they go (stderr, the journal).
+"""
+
+from __future__ import annotations
+
+import logging
+
+from tofcell.app.records import Result, Stats, Status
+from tofcell.app.sinks.base import Sink
+
+log = logging.getLogger("tofcell.cell")
+
+
+class ConsoleSink(Sink):
+    """``object N: box ...`` per result, the status line, ``stopped after ...``."""
+
+    name = "console"
+
+    def result(self, result: Result) -> None:
+        r = result.track
+        log.info(
+            "object %d: %s %.1f x %.1f x %.1f mm, yaw %+.1f deg, at x=%.0f y=%.0f mm, "
+            "%.0f mm/s, %d frames%s%s",
+            r.track_id,
+            r.kind,
+            r.length_m * 1000,
+            r.width_m * 1000,
+            r.height_m * 1000,
+            r.yaw_deg,
+            r.x_m * 1000,
+            r.y_m * 1000,
+            r.speed_m_s * 1000,
+            r.n_frames,
+            " (truncated)" if r.truncated else "",
+            ""
+            if result.class_id is None
+            else f", class {result.class_id} {result.class_name} ({result.confidence or 0.0:.2f})",
+        )
+
+    def status(self, status: Status) -> None:
+        s = status.stats
+        log.info(
+            "frame %6d  %5.1f fps  valid %5.1f%%  occupied %5.1f%%  objects %d  "
+            "dropped %d  faults %d  belt offset %+5.2f mm  tilt %.3f deg%s",
+            status.counter,
+            status.fps,
+            100 * status.valid_share,
+            100 * status.occupied_share,
+            status.in_view,
+            s.dropped_frames,
+            s.measurement_faults,
+            status.drift.offset_mm,
+            status.drift.tilt_deg,
+            "  CAMERA MOVED?" if status.moved else "",
+        )
+
+    def end(self, stats: Stats) -> None:
+        log.info("stopped after %s", stats.summary())
+        if stats.reasons:
+            log.info("lost or unusable frames by reason: %s", stats.reasons_line())
