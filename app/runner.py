@@ -19,6 +19,7 @@ it logs a WARNING (when that starts and when it ends) and is counted in each che
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -306,13 +307,16 @@ class Runner:
         if moved:
             self.stats.camera_moved += 1
             if not self._moved:
+                if math.isnan(d.offset_mm):
+                    where = "no free belt within the drift check's reach of the calibrated surface"
+                else:
+                    where = f"offset {d.offset_mm:+.1f} mm, tilt {d.tilt_deg:.2f} deg"
                 log.warning(
                     "frame %d: the belt is not where the calibration says (camera moved?): "
-                    "offset %+.1f mm, tilt %.2f deg, %.0f%% of the belt region near the "
-                    "calibrated surface (limits %.1f mm, %.2f deg, %.0f%%): recalibrate",
+                    "%s, %.0f%% of the belt region near the calibrated surface (limits "
+                    "%.1f mm, %.2f deg, %.0f%%): recalibrate",
                     frame.counter,
-                    d.offset_mm,
-                    d.tilt_deg,
+                    where,
                     100 * d.belt_share,
                     cfg.drift_offset_limit_mm,
                     cfg.drift_tilt_limit_deg,
