@@ -42,11 +42,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 log = logging.getLogger("tofcell")
 
-DEFAULT_CAMERA = "sim://default?realtime=1"
 #: ``--model`` value of the model shipped in the package (models/default)
 DEFAULT_MODEL = "default"
-DEFAULT_CALIBRATION_FRAMES = 20
-DEFAULT_AVERAGE_FRAMES = 8
 #: ``calibrate --surface-degree``: 0 is a flat belt; 6 (28 coefficients) is far more
 #: than a belt's sag and multipath bias need
 MAX_SURFACE_DEGREE = 6
@@ -93,6 +90,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             calibration_frames=args.calibration_frames,
             duration_s=args.duration,
             classifier=_classifier(args.model, args.average_frames),
+            results_path=Path(args.results) if args.results else None,
+            runner=args.tree.runner,
+            calibration_params=args.tree.calibration.fit,
+            pipeline=args.tree.pipeline,
+            tracker=args.tree.tracker,
         )
     )
     return 0 if stats.frames > 0 else 1
@@ -204,18 +206,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
     cal = load_calibration(args.calibration)
     clf = _classifier(args.model, args.average_frames) if args.model else None
     out_path = Path(args.results)
-    with out_path.open("w", encoding="utf-8") as out:
-        s = replay(Path(args.recording), cal, out, classifier=clf)
-    sys.stdout.write(
-        f"{s.frames} frames ({s.bad_frames} bad), {s.results} objects finalised "
-        f"({s.boxes} boxes, {s.truncated} truncated) -> {out_path}\n"
+    tree = args.tree
+    s = replay(
+        Path(args.recording),
+        cal,
+        out_path,
+        classifier=clf,
+        config=tree.runner,
+        pipeline_config=tree.pipeline,
+        tracker_config=tree.tracker,
     )
+    sys.stdout.write(f"{s.summary()} -> {out_path}\n")
     if s.reasons:
-        sys.stdout.write(
-            "frames without objects by reason: "
-            + ", ".join(f"{k} {v}" for k, v in sorted(s.reasons.items()))
-            + "\n"
-        )
+        sys.stdout.write(f"lost or unusable frames by reason: {s.reasons_line()}\n")
     return 0
 
 
@@ -329,11 +332,11 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 # -- checks before work: one per command, run by main() --------------------------------
 
 
-def _check_model_args(args: argparse.Namespace) -> None:
+def _check_model_args(args: argparse.Namespace, average_default: int) -> None:
     if args.model is not None:
         check_not_empty("--model", args.model)
     if args.average_frames is None:
-        args.average_frames = DEFAULT_AVERAGE_FRAMES
+        args.average_frames = average_default
     elif args.model is None or args.model == "none":
         raise ConfigError(
             f"--average-frames {args.average_frames}: no model whose classes it would "
@@ -343,8 +346,14 @@ def _check_model_args(args: argparse.Namespace) -> None:
 
 
 def _check_run(args: argparse.Namespace) -> None:
+    """Each of run's settings from its option, else its environment variable, else the
+    configuration file (--config), else the configuration's default."""
+    from tofcell.app.config import CellConfig, load_config
+
+    tree = load_config(args.config) if args.config else CellConfig()
+    args.tree = tree
     if args.camera is None:
-        args.camera = env_default(ENV_CAMERA, DEFAULT_CAMERA)
+        args.camera = env_default(ENV_CAMERA, tree.camera.uri)
     check_not_empty("--camera", args.camera)
     if args.calibration is not None:
         check_not_empty("--calibration", args.calibration)
@@ -355,16 +364,18 @@ def _check_run(args: argparse.Namespace) -> None:
                 "calibrate from the first frames"
             )
     elif args.calibration_frames is None:
-        args.calibration = env_default(ENV_CALIBRATION, None)
+        args.calibration = env_default(ENV_CALIBRATION, tree.calibration.file or None)
     elif env_default(ENV_CALIBRATION, None) is not None:
         log.info("--calibration-frames given: calibrating, %s not used", ENV_CALIBRATION)
     if args.calibration_frames is None:
-        args.calibration_frames = DEFAULT_CALIBRATION_FRAMES
+        args.calibration_frames = tree.calibration.frames
     check_int_range("--calibration-frames", args.calibration_frames, 1)
     check_min_float("--duration", args.duration, 0.0)
+    if args.results is not None:
+        check_output_file("--results", args.results)
     if args.model is None:
-        args.model = env_default(ENV_MODEL, DEFAULT_MODEL)
-    _check_model_args(args)
+        args.model = env_default(ENV_MODEL, tree.classify.model)
+    _check_model_args(args, tree.classify.average_frames)
 
 
 def _check_sim(args: argparse.Namespace) -> None:
@@ -392,7 +403,10 @@ def _check_replay(args: argparse.Namespace) -> None:
     check_not_input(
         "--results", args.results, {"recording": args.recording, "--calibration": args.calibration}
     )
-    _check_model_args(args)
+    from tofcell.app.config import CellConfig, load_config
+
+    args.tree = load_config(args.config) if args.config else CellConfig()
+    _check_model_args(args, args.tree.classify.average_frames)
 
 
 def _check_train(args: argparse.Namespace) -> None:
@@ -408,7 +422,7 @@ def _check_evaluate(args: argparse.Namespace) -> None:
 # -- the parser ------------------------------------------------------------------------
 
 
-def _model_args(p: argparse.ArgumentParser, model_help: str) -> None:
+def _model_args(p: argparse.ArgumentParser, model_help: str, average_default: int) -> None:
     p.add_argument(
         "--model",
         help="tool classifier model directory, 'default' for the model shipped in the "
@@ -418,7 +432,7 @@ def _model_args(p: argparse.ArgumentParser, model_help: str) -> None:
         "--average-frames",
         type=int,
         help="frames whose features are averaged for a track's class, at least 1 "
-        f"(default {DEFAULT_AVERAGE_FRAMES}; only with a model)",
+        f"(default {average_default}; only with a model)",
     )
 
 
@@ -435,6 +449,9 @@ def _class_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from tofcell.app.config import CellConfig
+
+    defaults = CellConfig()  # the defaults quoted in the help, defined once in the tree
     p = _Parser(
         prog="tofcell",
         description="Conveyor cell with a ToF camera: calibrate the belt, measure and "
@@ -464,19 +481,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--camera",
         help="camera URI: sim://SCENARIO?seed=N, replay://PATH.mcap (default "
-        f"${ENV_CAMERA}, else {DEFAULT_CAMERA})",
+        f"${ENV_CAMERA}, else the configuration's camera.uri, {defaults.camera.uri})",
     )
     r.add_argument(
         "--calibration",
         help=f"calibration JSON to use instead of calibrating (default ${ENV_CALIBRATION}, "
-        "else calibrate); excludes --calibration-frames",
+        "else the configuration's calibration.file, else calibrate); excludes "
+        "--calibration-frames",
     )
     r.add_argument(
         "--calibration-frames",
         type=int,
-        help="frames of empty belt to calibrate from, at least 1 (default "
-        f"{DEFAULT_CALIBRATION_FRAMES}); excludes --calibration, and a calibration "
-        f"in ${ENV_CALIBRATION} is then not used",
+        help="frames of empty belt to calibrate from, at least 1 (default the "
+        f"configuration's calibration.frames, {defaults.calibration.frames}); excludes "
+        f"--calibration, and a calibration in ${ENV_CALIBRATION} is then not used",
     )
     r.add_argument(
         "--duration",
@@ -484,7 +502,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="seconds to run, >= 0; 0 = until stopped (default 0)",
     )
-    _model_args(r, f" (default ${ENV_MODEL}, else {DEFAULT_MODEL}; 'none' for no classes)")
+    r.add_argument(
+        "--results", help="JSON-lines file to write, one line per object (as replay writes)"
+    )
+    r.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the cell's TOML configuration (see 'tofcell config'); the options above "
+        "and the environment variables override its values",
+    )
+    _model_args(
+        r,
+        f" (default ${ENV_MODEL}, else the configuration's classify.model, "
+        f"{defaults.classify.model!r}; 'none' for no classes)",
+        defaults.classify.average_frames,
+    )
     r.set_defaults(func=cmd_run, check=_check_run)
 
     s = sub.add_parser(
@@ -557,7 +589,13 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument(
         "--results", required=True, help="JSON-lines file to write (its folder must exist)"
     )
-    _model_args(rp, " (default: none, results without classes)")
+    rp.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the TOML configuration the recording's run used (its pipeline, tracker and "
+        "runner sections; default: the defaults)",
+    )
+    _model_args(rp, " (default: none, results without classes)", defaults.classify.average_frames)
     rp.set_defaults(func=cmd_replay, check=_check_replay)
     tr = sub.add_parser(
         "train",

@@ -1,7 +1,8 @@
 """The one configuration tree of the cell: typed, validated, loaded from one TOML file.
 
 Every tunable of every stage is a field of a frozen dataclass that the stage owns
-(:class:`~tofcell.app.pipeline.PipelineConfig`, :class:`~tofcell.app.tracking.TrackerConfig`,
+(:class:`~tofcell.app.vision.config.PipelineConfig`,
+:class:`~tofcell.app.tracking.TrackerConfig`, :class:`~tofcell.app.runner.RunnerConfig`,
 :class:`~tofcell.calib.calibration.CalibrationParams`, ...), with its default defined
 there, once, its unit in its name (``_m``, ``_mm``, ``_s``, ``_deg``, ``_px``) and a
 ``#:`` comment above it. :class:`CellConfig` composes them into one tree whose TOML
@@ -30,6 +31,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar
 
+from tofcell.app.runner import RunnerConfig
 from tofcell.app.tracking import TrackerConfig
 from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import CalibrationParams
@@ -44,8 +46,6 @@ class CameraSection:
 
     #: camera URI: sim://SCENARIO?seed=N (simulated cell), replay://PATH.mcap (a recording)
     uri: str = "sim://default?realtime=1"
-    #: seconds to wait for one frame before counting a timeout
-    timeout_s: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -80,6 +80,7 @@ class CellConfig:
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     classify: ClassifySection = field(default_factory=ClassifySection)
+    runner: RunnerConfig = field(default_factory=RunnerConfig)
 
 
 # -- loading ---------------------------------------------------------------------------

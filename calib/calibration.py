@@ -538,6 +538,14 @@ class DriftParams:
     margin_px: int = 6
     #: fewer belt pixels than this give no figures (NaN)
     min_pixels: int = 100
+    #: ... and the camera has moved when less than this share of the belt region lies
+    #: near the calibrated surface (dimensionless, 0..1: a belt seen far away from where
+    #: the calibration puts it gives no belt pixels at all)
+    min_belt_share: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_belt_share <= 1.0:
+            raise ConfigError(f"min_belt_share {self.min_belt_share}: need 0..1")
 
 
 _DRIFT = DriftParams()
@@ -551,33 +559,29 @@ class DriftReport:
     tilt_deg: float  # tilt of the plane fitted to them in the belt frame
     belt_share: float  # share of belt-region pixels that look like belt
 
-    def moved(
-        self,
-        offset_limit_mm: float = _DRIFT.offset_limit_mm,
-        tilt_limit_deg: float = _DRIFT.tilt_limit_deg,
-    ) -> bool:
-        return abs(self.offset_mm) > offset_limit_mm or self.tilt_deg > tilt_limit_deg
+    def moved(self, params: DriftParams = _DRIFT) -> bool:
+        """Has the camera moved, by ``params``' limits? (Too little belt where the
+        calibration puts it counts as moved: the offset is then unknown.)"""
+        return (
+            self.belt_share < params.min_belt_share
+            or abs(self.offset_mm) > params.offset_limit_mm
+            or self.tilt_deg > params.tilt_limit_deg
+        )
 
 
-def check_drift(
-    frame: Frame,
-    cal: BeltCalibration,
-    search_m: float = _DRIFT.search_m,
-    margin_px: int = _DRIFT.margin_px,
-    min_pixels: int = _DRIFT.min_pixels,
-) -> DriftReport:
+def check_drift(frame: Frame, cal: BeltCalibration, params: DriftParams = _DRIFT) -> DriftReport:
     """Compare the free belt in ``frame`` with the calibration (has the camera moved?).
 
-    Belt pixels are those of the shrunk belt region within ``search_m`` of the
-    modelled surface (objects are higher); a plane ``z = a x + b y + c`` is fitted
-    to their heights. Defaults: :class:`DriftParams`.
+    Belt pixels are those of the belt region shrunk by ``params.margin_px`` within
+    ``params.search_m`` of the modelled surface (objects are higher); a plane
+    ``z = a x + b y + c`` is fitted to their heights.
     """
-    region = cal.region_mask(margin_px)
+    region = cal.region_mask(params.margin_px)
     p = cal.to_belt(depth_to_points(frame.depth_m, cal.camera.normalized_rays()))[region]
     h = p[:, 2] - cal.surface(p[:, 0], p[:, 1])
-    ok = np.abs(h) < search_m
+    ok = np.abs(h) < params.search_m
     share = float(np.count_nonzero(ok)) / max(1, region.sum())
-    if np.count_nonzero(ok) < min_pixels:
+    if np.count_nonzero(ok) < params.min_pixels:
         return DriftReport(float("nan"), float("nan"), share)
     A = np.stack([p[ok, 0], p[ok, 1], np.ones(np.count_nonzero(ok))], axis=1)
     coef, *_ = np.linalg.lstsq(A, h[ok], rcond=None)
