@@ -55,5 +55,8 @@ model: $(STAMP)
 	$(BIN)/tofcell train $(foreach k,$(MODEL_CLASSES),--class $(k)=$(TEACH)/$(k).mcap) \
 	  --calibration $(TEACH)/calibration.json --with-dimensions --out models/default
 
+## clean: the venv, tool caches and numba's kernel caches (an index written under an
+## old module name fails to load after a move: 'No module named ...')
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build/typecheck
+	find app hw calib models -name '*.nbi' -delete -o -name '*.nbc' -delete

@@ -81,3 +81,33 @@ def test_docs_quote_the_defaults_of_the_code(capsys: pytest.CaptureFixture[str])
     out = capsys.readouterr().out
     assert out == reference_markdown()
     assert DOCS.read_text() == out
+
+
+def test_run_takes_its_settings_from_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """camera.uri and the tracker's section come from --config: the same run gives its
+    three objects by default and none when the file asks for tracks of 10,000 frames."""
+    monkeypatch.delenv("TOFCELL_CAMERA", raising=False)
+    monkeypatch.delenv("TOFCELL_CALIBRATION", raising=False)
+    scenario = Path(__file__).parent / "data" / "e2e.toml"
+    uri = f"sim://{scenario}?seed=4"
+    plain, strict = tmp_path / "plain.toml", tmp_path / "strict.toml"
+    plain.write_text(f'[camera]\nuri = "{uri}"\n')
+    strict.write_text(f'[camera]\nuri = "{uri}"\n[tracker]\nmin_frames = 10000\n')
+    lines = {}
+    for cfg in (plain, strict):
+        out = tmp_path / f"{cfg.stem}.jsonl"
+        assert main(["run", "--config", str(cfg), "--model", "none", "--results", str(out)]) == 0
+        lines[cfg.stem] = out.read_text().splitlines()
+    assert len(lines["plain"]) == 3 and lines["strict"] == []
+
+
+def test_run_refuses_a_bad_file_before_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text("[tracker]\ngate_mm = 80\n")
+    assert main(["run", "--config", str(cfg), "--camera", "sim://empty?seed=1&frames=22"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cell.toml: unknown key 'tracker.gate_mm'" in err[0]
