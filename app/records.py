@@ -1,45 +1,24 @@
 """The records the frame loop hands to its sinks: results, frame reports, status, stats.
 
-One reason enum (:class:`Reason`) names every way a frame can be lost or unusable;
-the PLC status bits will be built from it. One stats record (:class:`Stats`) counts
-them, with the results, the measurement faults, the drift checks and what each sink
-dropped.
+One reason enum (:class:`~tofcell.app.reasons.Reason`) names every way a frame can
+be lost or unusable; the PLC status bits will be built from it. One stats record
+(:class:`Stats`) counts them, with the results, the measurement faults, the drift
+checks and what each sink dropped.
 """
 
 from __future__ import annotations
 
 import copy
-import enum
 from dataclasses import dataclass, field
 from typing import Any
 
+from tofcell.app.reasons import Reason
 from tofcell.app.tracking import TrackResult
 from tofcell.app.vision.pipeline import FrameObjects
 from tofcell.calib.calibration import DriftReport
 from tofcell.hw.frame import Frame
 
-
-class Reason(enum.StrEnum):
-    """Why a frame was lost or gave no objects."""
-
-    #: no frame arrived within the grab timeout
-    TIMEOUT = "timeout"
-    #: the camera or recording gave a malformed frame (an undecodable message, a wrong
-    #: dtype, a counter or clock going back): the frame is lost
-    BAD_FRAME = "bad_frame"
-    #: the frame's image size is not the calibration's
-    WRONG_SHAPE = "wrong_shape"
-    #: no pixel of the belt region had a valid depth
-    NO_VALID_PIXELS = "no_valid_pixels"
-    #: a stage of the pipeline failed on the frame (logged with its traceback)
-    PIPELINE_ERROR = "pipeline_error"
-    #: frames the camera never delivered (gaps in the frame counter)
-    DROPPED = "dropped"
-
-    @classmethod
-    def of_pipeline(cls, reason: str) -> Reason:
-        """The member for one of the pipeline's string reasons."""
-        return cls(reason)
+__all__ = ["FrameReport", "Reason", "Result", "RunContext", "Stats", "Status"]
 
 
 @dataclass(frozen=True)

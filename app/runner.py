@@ -10,7 +10,7 @@ class once (:class:`~tofcell.app.classify.ClassifyStage`; the pipeline computes 
 features only because that stage asks for them), and every sink gets the result.
 
 The runner owns the stats (:class:`~tofcell.app.records.Stats`) and the reason enum
-(:class:`~tofcell.app.records.Reason`). It checks whether the belt still lies where
+(:class:`~tofcell.app.reasons.Reason`). It checks whether the belt still lies where
 the calibration says (:func:`~tofcell.calib.calibration.check_drift`): in a live run
 at every status line, offline every ``drift_every_frames`` frames; a belt away from
 it logs a WARNING (when that starts and when it ends) and is counted in each check.
@@ -221,7 +221,7 @@ class Runner:
                 self._fits = frame.intrinsics
             self._count_gap(frame.counter)
             found = self.pipeline.process(frame)
-            reason = Reason.of_pipeline(found.reason) if found.reason else None
+            reason = found.reason
             if reason is not None:
                 self.stats.count(reason)
             self.stats.frames += 1

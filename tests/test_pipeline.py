@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from tests.conftest import render_frames
 from tofcell.app.cli import main
+from tofcell.app.reasons import Reason
 from tofcell.app.vision.pipeline import Pipeline
 from tofcell.app.vision.segment import fill_holes
 from tofcell.calib.calibration import BeltCalibration, calibrate
@@ -49,7 +50,7 @@ def test_warm_up_runs_every_stage_on_a_synthetic_box(pipe: Pipeline) -> None:
 def test_empty_belt_has_no_objects(pipe: Pipeline) -> None:
     for f in render_frames(load_scenario("empty"), 7, 3, start=20):
         found = pipe.process(f)
-        assert found.objects == [] and found.reason == ""
+        assert found.objects == [] and found.reason is None
 
 
 def test_one_box_at_45_degrees(pipe: Pipeline) -> None:
@@ -150,9 +151,9 @@ def test_bad_frames_give_no_objects_and_a_reason(pipe: Pipeline) -> None:
     nan = dataclasses.replace(good, depth_m=np.full_like(good.depth_m, np.nan))
     zero = dataclasses.replace(good, depth_m=np.zeros_like(good.depth_m))
     small = dataclasses.replace(good, depth_m=np.ones((10, 10), np.float32))
-    assert pipe.process(nan).reason == "no_valid_pixels"
-    assert pipe.process(zero).reason == "no_valid_pixels"
-    assert pipe.process(small).reason == "wrong_shape"
+    assert pipe.process(nan).reason is Reason.NO_VALID_PIXELS
+    assert pipe.process(zero).reason is Reason.NO_VALID_PIXELS
+    assert pipe.process(small).reason is Reason.WRONG_SHAPE
     for f in (nan, zero, small):
         assert pipe.process(f).objects == []
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tofcell.app.reasons import Reason
 from tofcell.app.vision.config import PipelineConfig
 from tofcell.app.vision.grid import GridWorkspace, project, reflectance_grid
 from tofcell.app.vision.measure import ObjectMeasurement
@@ -48,8 +49,8 @@ class FrameObjects:
     counter: int
     device_ns: int
     objects: list[ObjectMeasurement] = field(default_factory=list)
-    #: why the frame gave no objects, if it was unusable ("" when fine)
-    reason: str = ""
+    #: why the frame gave no objects, if it was unusable (None when fine)
+    reason: Reason | None = None
 
 
 class Pipeline:
@@ -102,20 +103,20 @@ class Pipeline:
         exception (a fault inside a stage is logged and counted as ``pipeline_error``)."""
         out = FrameObjects(frame.counter, frame.device_ns)
         if frame.depth_m.shape != self.cal.camera.shape:
-            out.reason = "wrong_shape"
+            out.reason = Reason.WRONG_SHAPE
             return out
         try:
             self._stages(frame, out)
         except Exception:
             log.exception("frame %d could not be processed", frame.counter)
-            out.objects, out.reason = [], "pipeline_error"
+            out.objects, out.reason = [], Reason.PIPELINE_ERROR
         return out
 
     def _stages(self, frame: Frame, out: FrameObjects) -> None:
         cfg, scene = self.config, self.scene
         grid, fg = project(frame, scene, self._workspace)
         if not np.any(grid.count):
-            out.reason = "no_valid_pixels"
+            out.reason = Reason.NO_VALID_PIXELS
             return
         if cfg.mode == "voxel3d":
             c = cfg.cell_m
