@@ -371,7 +371,7 @@ def _fit_plane(
     rng = np.random.default_rng(p.seed)
     try:
         plane, inl = ransac_plane(points[cand], p.ransac_threshold_m, p.ransac_iterations, rng)
-    except ValueError as e:
+    except CalibrationError as e:
         raise CalibrationError(f"no belt plane found: {e}") from None
     tilt = math.degrees(math.acos(min(1.0, max(-1.0, -float(plane.normal[2])))))
     if tilt > p.max_tilt_deg:
@@ -465,7 +465,7 @@ def _belt_frame(
     a, b = q @ e1, q @ e2
     try:
         edges = fit_edges(a, b)
-    except ValueError as e:
+    except CalibrationError as e:
         raise CalibrationError(f"belt edges not found: {e}") from None
     theta = math.atan(edges.slope)
     x_axis = math.cos(theta) * e1 + math.sin(theta) * e2

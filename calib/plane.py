@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.calib.errors import CalibrationError
+
 
 @dataclass(frozen=True)
 class Plane:
@@ -71,7 +73,7 @@ def ransac_plane(
     """
     n = points.shape[0]
     if n < 3:
-        raise ValueError("RANSAC needs at least 3 points")
+        raise CalibrationError("RANSAC needs at least 3 points")
     sub = points if n <= max_samples else points[rng.choice(n, max_samples, replace=False)]
     idx = rng.integers(0, sub.shape[0], size=(iterations, 3))
     a, b, c = sub[idx[:, 0]], sub[idx[:, 1]], sub[idx[:, 2]]
@@ -88,7 +90,7 @@ def ransac_plane(
         if counts[j] > best_count:
             best, best_count = k + j, int(counts[j])
     if best_count < 3:
-        raise ValueError("no plane found")
+        raise CalibrationError("no plane found")
     plane = Plane(normals[best], float(offsets[best]))
     thr = threshold_m
     inliers = np.abs(plane.signed_distance(points)) < thr

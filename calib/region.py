@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.calib.errors import CalibrationError
 from tofcell.hw.errors import ConfigError
 
 
@@ -81,7 +82,7 @@ def fit_edges(a: NDArray[np.float64], b: NDArray[np.float64], bins: int = 24) ->
         low.append(bl)
         high.append(bh)
     if len(centres) < 4:
-        raise ValueError("too few points along the belt to find its edges")
+        raise CalibrationError("too few points along the belt to find its edges")
     ac = np.asarray(centres)
 
     def line(y: NDArray[np.float64]) -> tuple[float, float]:

@@ -26,6 +26,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.models.errors import ModelError
+
 #: class id of "none of the trained classes"
 UNKNOWN_ID = 0
 #: class id of what the cuboid test calls a box (not a trained class)
@@ -85,11 +87,11 @@ class ToolClassifier:
 
     def __post_init__(self) -> None:
         if len(self.svms) != len(self.class_names):
-            raise ValueError(f"{len(self.class_names)} class names but {len(self.svms)} SVMs")
+            raise ModelError(f"{len(self.class_names)} class names but {len(self.svms)} SVMs")
         if sorted(self.class_names) != self.class_names or len(set(self.class_names)) != len(
             self.class_names
         ):
-            raise ValueError(f"class names must be sorted and unique: {self.class_names}")
+            raise ModelError(f"class names must be sorted and unique: {self.class_names}")
 
     @property
     def n_features(self) -> int:

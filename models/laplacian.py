@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tofcell.models import _features
+from tofcell.models.errors import FeatureError, ModelError
 
 
 class SupportsDimensions(Protocol):
@@ -86,11 +87,11 @@ class FeatureParams:
         known = set(cls.__dataclass_fields__)
         unknown = set(d) - known
         if unknown:
-            raise ValueError(f"{where}: unknown feature parameters {sorted(unknown)}")
+            raise ModelError(f"{where}: unknown feature parameters {sorted(unknown)}")
         try:
             return cls(**d)  # type: ignore[arg-type]
         except TypeError as e:
-            raise ValueError(f"{where}: {e}") from None
+            raise ModelError(f"{where}: {e}") from None
 
     def digest(self) -> str:
         """Short digest of the parameters and the feature version (for metadata)."""
@@ -112,7 +113,7 @@ def downsample(
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"points: need (N, 3), got {p.shape}")
     if p.shape[0] < params.k + 2:
-        raise ValueError(f"points: need at least {params.k + 2}, got {p.shape[0]}")
+        raise FeatureError(f"points: need at least {params.k + 2}, got {p.shape[0]}")
     q = p - p.mean(axis=0)
     _, vecs = np.linalg.eigh(q.T @ q)
     q = np.ascontiguousarray(q @ vecs[:, ::-1])  # largest spread first
@@ -141,7 +142,7 @@ def laplacian_eigenvalues(
     u, voxel = downsample(points_m, prm)
     n = u.shape[0]
     if n < prm.k + 1:
-        raise ValueError(
+        raise FeatureError(
             f"points: {n} voxels after down-sampling, need at least {prm.k + 1} "
             f"(object too small for voxel {prm.voxel_m * 1000:.0f} mm)"
         )

@@ -167,10 +167,9 @@ def load_model(model_dir: Path | str) -> Model:
             f"{meta_path}: field 'features.version' is {feat.get('version')!r}, this software "
             f"computes features version {FEATURE_VERSION}: retrain the model"
         )
-    try:
-        params = FeatureParams.from_dict(_field(feat, "params", dict, meta_path), str(meta_path))
-    except ValueError as e:
-        raise ModelError(f"{meta_path}: field 'features.params': {e}") from None
+    params = FeatureParams.from_dict(
+        _field(feat, "params", dict, meta_path), f"{meta_path}: field 'features.params'"
+    )
     if feat.get("digest") != params.digest():
         raise ModelError(f"{meta_path}: field 'features.digest' does not match 'features.params'")
     blob = arr_path.read_bytes()
@@ -234,7 +233,7 @@ def load_model(model_dir: Path | str) -> Model:
             examples_dims=examples,
             dims_tolerance=tolerance,
         )
-    except ValueError as e:
+    except ModelError as e:
         raise ModelError(f"{meta_path}: field 'classes': {e}") from None
     return Model(clf, params, meta, d)
 

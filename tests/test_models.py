@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tofcell.models.classifier import FIRST_TOOL_ID, UNKNOWN_ID, train
-from tofcell.models.errors import ModelError
+from tofcell.models.errors import FeatureError, ModelError
 from tofcell.models.laplacian import (
     FEATURE_VERSION,
     FeatureParams,
@@ -70,9 +70,14 @@ def test_feature_cost_is_bounded_by_the_point_budget() -> None:
     assert 15 < u.shape[0] <= 100 and voxel > prm.voxel_m
 
 
-def test_too_few_points_is_a_clear_error() -> None:
-    with pytest.raises(ValueError, match="at least"):
+def test_too_few_points_is_a_feature_error_not_any_value_error() -> None:
+    """The pipeline keeps an object without features on FeatureError only: a bug's
+    ValueError (a wrong shape) is not mistaken for a small object."""
+    with pytest.raises(FeatureError, match="at least"):
         laplacian_eigenvalues(np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="need \\(N, 3\\)") as e:
+        laplacian_eigenvalues(np.zeros((50, 2)))
+    assert not isinstance(e.value, FeatureError)
 
 
 def blobs(seed: int, n: int = 40) -> tuple[np.ndarray, list[str], np.ndarray]:

@@ -26,6 +26,7 @@ from tofcell.app.vision.grid import Foreground, HeightGrid
 from tofcell.app.vision.measure import ObjectCells, ObjectMeasurement, ObjectPoints, measure_points
 from tofcell.app.vision.scene import Scene
 from tofcell.app.vision.segment import label_bounds
+from tofcell.models.errors import FeatureError
 from tofcell.models.laplacian import FeatureParams, feature_vector
 
 log = logging.getLogger("tofcell.pipeline")
@@ -106,7 +107,7 @@ def _with_features(
 ) -> ObjectMeasurement:
     try:
         f = feature_vector(np.stack([pts.x_m, pts.y_m, pts.h_m], axis=1), m, features)
-    except ValueError:  # too few points for the graph: no features, still an object
+    except FeatureError:  # too few points for the graph: no features, still an object
         out.feature_errors += 1
         return m
     return dataclasses.replace(m, features=f)
