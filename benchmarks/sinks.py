@@ -6,9 +6,10 @@ and with a sink that sleeps 1 s per result behind its own queue (drop policy).
 
 Renders the frames of a scenario once (after 20 frames of empty belt to calibrate
 on; ``--scale 2`` halves the resolution to keep them in memory), then runs them
-through the same runner the cell uses, alternately with no sink and with the
-sleeping sink, ``--repeat`` times each. The rate is the loop's: from the first
-frame pulled to the last frame processed (the sink's queue drains afterwards, at
+through the same runner the cell uses, alternately with no sink, with the sleeping
+sink behind its :class:`ThreadedSink` and (the baseline of what the wrapper prevents)
+with the sleeping sink called directly by the loop, ``--repeat`` times each. The
+rate is the loop's: from the first frame pulled to the last frame processed (the sink's queue drains afterwards, at
 close). Prints the median rates, the results and what the sleeping sink received
 and dropped.
 """
@@ -98,7 +99,7 @@ def main() -> None:
         f"{s.camera.width}x{s.camera.height}, {len(frames)} frames, "
         f"sleeping sink {args.sleep:g} s per result, queue {args.queue}, drop policy"
     )
-    plain, slow = [], []
+    plain, slow, direct = [], [], []
     last: tuple[Stats, SleepingSink] | None = None
     for _ in range(args.repeat):
         stats, fps = timed_run(Runner(cal), frames)
@@ -110,6 +111,8 @@ def main() -> None:
         slow.append(fps)
         assert stats.results == n_results
         last = (stats, inner)
+        _, fps = timed_run(Runner(cal, sinks=[SleepingSink(args.sleep)]), frames)
+        direct.append(fps)
     assert last is not None
     stats, inner = last
     print(
@@ -122,7 +125,11 @@ def main() -> None:
         f"{statistics.median(slow):.1f} | {stats.results} | {inner.received} | "
         f"{stats.sink_drops['sleeping']} |"
     )
-    print(f"all rates: none {plain}, sleeping {slow}")
+    print(
+        f"| sleeping {args.sleep:g} s per result, called by the loop (no thread) | "
+        f"{statistics.median(direct):.1f} | {stats.results} | {stats.results} | 0 |"
+    )
+    print(f"all rates: none {plain}, sleeping {slow}, direct {direct}")
 
 
 if __name__ == "__main__":
