@@ -9,9 +9,9 @@ on; ``--scale 2`` halves the resolution to keep them in memory), then runs them
 through the same runner the cell uses, alternately with no sink, with the sleeping
 sink behind its :class:`ThreadedSink` and (the baseline of what the wrapper prevents)
 with the sleeping sink called directly by the loop, ``--repeat`` times each. The
-rate is the loop's: from the first frame pulled to the last frame processed (the sink's queue drains afterwards, at
-close). Prints the median rates, the results and what the sleeping sink received
-and dropped.
+rate is the loop's: from the first frame pulled to the last frame processed (the
+sink's queue drains afterwards, at close). Prints the median rates, the results and
+what the sleeping sink received and dropped.
 """
 
 from __future__ import annotations
