@@ -16,15 +16,14 @@ from pathlib import Path
 from types import FrameType
 
 from tofcell.app.classify import ClassifyStage, TrackClassifier
+from tofcell.app.config import CalibrationSection, CellConfig
 from tofcell.app.records import Stats
-from tofcell.app.runner import Runner, RunnerConfig
+from tofcell.app.runner import Runner
 from tofcell.app.sinks.base import Overflow, Sink
 from tofcell.app.sinks.console import ConsoleSink
 from tofcell.app.sinks.jsonl import jsonl_sink
 from tofcell.app.sources import grab_range
-from tofcell.app.tracking import TrackerConfig
-from tofcell.app.vision.config import PipelineConfig
-from tofcell.calib.calibration import BeltCalibration, CalibrationParams, calibrate
+from tofcell.calib.calibration import BeltCalibration, calibrate
 from tofcell.hw.camera import Camera, open_camera
 
 log = logging.getLogger("tofcell.cell")
@@ -32,33 +31,26 @@ log = logging.getLogger("tofcell.cell")
 
 @dataclass(frozen=True)
 class RunConfig:
-    #: camera URI (sim://, replay://, ...)
-    camera_uri: str = "sim://default?realtime=1"
-    #: the calibration to use; None: calibrate from the first frames (empty belt)
+    """One run of the main job: the cell's configuration tree and what is not in it."""
+
+    #: every setting (camera, calibration, pipeline, tracker, classifier, loop); the
+    #: CLI applies its options and environment variables to it first
+    cell: CellConfig = field(default_factory=CellConfig)
+    #: the calibration to use; None: calibrate from the first ``cell.calibration.frames``
+    #: frames (empty belt)
     calibration: BeltCalibration | None = None
-    #: frames of the empty belt to calibrate from (without a calibration)
-    calibration_frames: int = 20
     #: seconds to run (0: until stopped or the stream ends)
     duration_s: float = 0.0
     #: tool classifier (None: results without class)
     classifier: TrackClassifier | None = None
     #: JSON-lines results file (None: results only logged)
     results_path: Path | None = None
-    #: the loop's settings
-    runner: RunnerConfig = field(default_factory=RunnerConfig)
-    #: the calibration's settings (when calibrating from the first frames)
-    calibration_params: CalibrationParams = field(default_factory=CalibrationParams)
-    #: the per-frame pipeline's settings
-    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
-    #: the tracker's settings
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
 
-def calibrate_from_camera(
-    cam: Camera, n_frames: int, params: CalibrationParams | None = None
-) -> BeltCalibration:
-    frames = grab_range(cam, 0, n_frames)
-    return calibrate(frames, params=params or CalibrationParams(), source={"camera": cam.uri})
+def calibrate_from_camera(cam: Camera, section: CalibrationSection) -> BeltCalibration:
+    """Calibrate from the camera's first ``section.frames`` frames (an empty belt)."""
+    frames = grab_range(cam, 0, section.frames, section.grab_timeout_s)
+    return calibrate(frames, params=section.fit, source={"camera": cam.uri})
 
 
 def log_calibration(cal: BeltCalibration) -> None:
@@ -81,39 +73,54 @@ def log_calibration(cal: BeltCalibration) -> None:
 
 def run(config: RunConfig, sinks: Sequence[Sink] = ()) -> Stats:
     """Run the cell until the duration ends, the stream ends or a signal stops it.
-    Results go to the log, to ``config.results_path`` and to ``sinks``."""
+    Results go to the log, to ``config.results_path`` and to ``sinks``. The first
+    SIGTERM/SIGINT stops the loop after the frame in hand and lets the sinks finish; a
+    second one acts as if tofcell had no handler (SIGINT: KeyboardInterrupt)."""
+    cell = config.cell
     all_sinks: list[Sink] = [ConsoleSink()]
     if config.results_path is not None:
         all_sinks.append(
-            jsonl_sink(config.results_path, config.runner.jsonl_queue_size, Overflow.DROP)
+            jsonl_sink(
+                config.results_path,
+                cell.runner.jsonl_queue_size,
+                Overflow.DROP,
+                atomic=False,  # a live run: every line on disk as it is reported
+                close_timeout_s=cell.runner.sink_close_timeout_s,
+            )
         )
     all_sinks += sinks
-    with open_camera(config.camera_uri) as cam:
+    with open_camera(cell.camera.uri) as cam:
         log.info("camera %s open", cam.uri)
         cal = config.calibration
         if cal is None:
             log.info(
                 "calibrating from the first %d frames (keep the belt empty)",
-                config.calibration_frames,
+                cell.calibration.frames,
             )
-            cal = calibrate_from_camera(cam, config.calibration_frames, config.calibration_params)
+            cal = calibrate_from_camera(cam, cell.calibration)
         log_calibration(cal)
         runner = Runner(
             cal,
             classify=ClassifyStage(config.classifier),
             sinks=all_sinks,
-            config=config.runner,
-            pipeline_config=config.pipeline,
-            tracker_config=config.tracker,
+            config=cell.runner,
+            pipeline_config=cell.pipeline,
+            tracker_config=cell.tracker,
             live=True,
         )
+        signals = (signal.SIGTERM, signal.SIGINT)
+        old = {s: signal.getsignal(s) for s in signals}
 
         def stop(signum: int, frame: FrameType | None) -> None:
             runner.stop()
+            for s, h in old.items():  # a second signal is not caught again
+                signal.signal(s, h)
 
-        old = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
+        for s in signals:
+            signal.signal(s, stop)
         try:
-            return runner.run(cam, config.duration_s)
+            stats = runner.run(cam, config.duration_s)
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
+    return stats

@@ -31,7 +31,7 @@ from tofcell.models.store import Model
 class TrackClassifier:
     """A loaded model and the averaging window."""
 
-    def __init__(self, model: Model, average_frames: int = 8) -> None:
+    def __init__(self, model: Model, average_frames: int) -> None:
         if average_frames < 1:
             raise ConfigError(f"average_frames: need >= 1, got {average_frames}")
         self.model = model

@@ -10,6 +10,7 @@ other options or on the environment.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import logging
@@ -42,11 +43,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 log = logging.getLogger("tofcell")
 
-#: ``--model`` value of the model shipped in the package (models/default)
-DEFAULT_MODEL = "default"
-#: ``calibrate --surface-degree``: 0 is a flat belt; 6 (28 coefficients) is far more
-#: than a belt's sag and multipath bias need
-MAX_SURFACE_DEGREE = 6
 #: environment variables read by ``tofcell run`` as the defaults of its options (the
 #: systemd unit's environment file sets them); unset or empty: the built-in default
 ENV_CAMERA = "TOFCELL_CAMERA"
@@ -83,18 +79,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     from tofcell.calib.calibration import load_calibration
 
     cal = load_calibration(args.calibration) if args.calibration else None
+    tree = args.tree
+    cell = dataclasses.replace(
+        tree,
+        camera=dataclasses.replace(tree.camera, uri=args.camera),
+        calibration=dataclasses.replace(tree.calibration, frames=args.calibration_frames),
+    )
     stats = run(
         RunConfig(
-            camera_uri=args.camera,
+            cell=cell,
             calibration=cal,
-            calibration_frames=args.calibration_frames,
             duration_s=args.duration,
             classifier=_classifier(args.model, args.average_frames),
             results_path=Path(args.results) if args.results else None,
-            runner=args.tree.runner,
-            calibration_params=args.tree.calibration.fit,
-            pipeline=args.tree.pipeline,
-            tracker=args.tree.tracker,
         )
     )
     return 0 if stats.frames > 0 else 1
@@ -103,11 +100,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _classifier(model_dir: str, average_frames: int) -> TrackClassifier | None:
     """The tool classifier of ``model_dir``; "none" runs without classes."""
     from tofcell.app.classify import TrackClassifier
-    from tofcell.models.store import default_model_dir, load_model
+    from tofcell.models.store import load_model, model_dir_of
 
     if model_dir == "none":
         return None
-    path = default_model_dir() if model_dir == DEFAULT_MODEL else Path(model_dir)
+    path = model_dir_of(model_dir)
     model = load_model(path)
     log.info(
         "model %s: classes %s",
@@ -164,14 +161,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from tofcell.app.sources import grab_frames, parse_range, to_uri
-    from tofcell.calib.calibration import CalibrationParams, calibrate
+    from tofcell.calib.calibration import calibrate
     from tofcell.calib.region import parse_roi
     from tofcell.calib.report import render_report, write_report
 
     start, stop = parse_range(args.frames)
     roi = parse_roi(args.roi) if args.roi else None
-    frames = grab_frames(args.input, start, stop)
-    params = CalibrationParams(downstream=args.downstream, surface_degree=args.surface_degree)
+    section = args.tree.calibration
+    frames = grab_frames(args.input, start, stop, section.grab_timeout_s)
+    params = dataclasses.replace(
+        section.fit, downstream=args.downstream, surface_degree=args.surface_degree
+    )
     cal = calibrate(
         frames,
         roi_uv=roi,
@@ -388,6 +388,17 @@ def _check_sim(args: argparse.Namespace) -> None:
 
 
 def _check_calibrate(args: argparse.Namespace) -> None:
+    from tofcell.app.config import CellConfig, load_config
+    from tofcell.calib.calibration import MAX_SURFACE_DEGREE
+
+    args.tree = tree = load_config(args.config) if args.config else CellConfig()
+    fit = tree.calibration.fit
+    if args.frames is None:
+        args.frames = f"0:{tree.calibration.frames}"
+    if args.downstream is None:
+        args.downstream = fit.downstream
+    if args.surface_degree is None:
+        args.surface_degree = fit.surface_degree
     check_int_range("--surface-degree", args.surface_degree, 0, MAX_SURFACE_DEGREE)
     inputs = {"--input": args.input}
     check_output_file("--out", args.out)
@@ -406,6 +417,8 @@ def _check_replay(args: argparse.Namespace) -> None:
     from tofcell.app.config import CellConfig, load_config
 
     args.tree = load_config(args.config) if args.config else CellConfig()
+    if args.model is None and args.config:
+        args.model = args.tree.classify.model  # as the run with that configuration did
     _check_model_args(args, args.tree.classify.average_frames)
 
 
@@ -450,6 +463,7 @@ def _class_args(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from tofcell.app.config import CellConfig
+    from tofcell.calib.calibration import MAX_SURFACE_DEGREE
 
     defaults = CellConfig()  # the defaults quoted in the help, defined once in the tree
     p = _Parser(
@@ -559,19 +573,30 @@ def build_parser() -> argparse.ArgumentParser:
         "write the calibration JSON (and a report PNG).",
     )
     c.add_argument("--input", required=True, help="recording .mcap or camera URI")
-    c.add_argument("--frames", default="0:20", help="frame range START:STOP (default 0:20)")
+    fit = defaults.calibration.fit
+    c.add_argument(
+        "--frames",
+        help="frame range START:STOP (default 0:N, N the configuration's calibration.frames, "
+        f"{defaults.calibration.frames})",
+    )
     c.add_argument("--roi", help='belt region as a pixel polygon "u,v u,v u,v ..."')
     c.add_argument(
         "--downstream",
-        default="+u",
         choices=("+u", "-u", "+v", "-v"),
-        help="image direction in which the belt runs (default +u, to the right)",
+        help="image direction in which the belt runs (default the configuration's "
+        f"calibration.fit.downstream, {fit.downstream}: +u is to the right)",
     )
     c.add_argument(
         "--surface-degree",
         type=int,
-        default=3,
-        help=f"degree of the belt surface polynomial, 0 (flat) to {MAX_SURFACE_DEGREE} (default 3)",
+        help=f"degree of the belt surface polynomial, 0 (flat) to {MAX_SURFACE_DEGREE} "
+        f"(default the configuration's calibration.fit.surface_degree, {fit.surface_degree})",
+    )
+    c.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the cell's TOML configuration: its [calibration.fit] section (RANSAC, "
+        "refusal limits) and frame count; the options above override it",
     )
     c.add_argument("--out", required=True, help="calibration JSON to write (its folder must exist)")
     c.add_argument("--report", help="calibration report PNG to write (its folder must exist)")

@@ -29,13 +29,15 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 from tofcell.app.runner import RunnerConfig
 from tofcell.app.tracking import TrackerConfig
 from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import CalibrationParams
+from tofcell.hw.checked import Checked, Ge, Gt, field_ranges
 from tofcell.hw.errors import ConfigError
+from tofcell.models.store import DEFAULT_MODEL
 
 T = TypeVar("T")
 
@@ -49,26 +51,29 @@ class CameraSection:
 
 
 @dataclass(frozen=True)
-class CalibrationSection:
+class CalibrationSection(Checked):
     """The belt calibration: a file, or calibrated from the first frames at start."""
 
     #: calibration JSON written by `tofcell calibrate`; empty: calibrate at start from the
     #: first `frames` frames of an empty belt
     file: str = ""
-    #: frames of empty belt to calibrate from at start (when `file` is empty)
-    frames: int = 20
+    #: frames of empty belt to calibrate from at start (when `file` is empty), and the
+    #: default range of `tofcell calibrate --frames`
+    frames: Annotated[int, Ge(1)] = 20
+    #: seconds to wait for each of those frames (a camera may take a while to start)
+    grab_timeout_s: Annotated[float, Gt(0.0)] = 5.0
     #: how the belt is fitted (`tofcell calibrate` and the calibration at start)
     fit: CalibrationParams = field(default_factory=CalibrationParams)
 
 
 @dataclass(frozen=True)
-class ClassifySection:
+class ClassifySection(Checked):
     """The tool classifier: decided once per finalised track."""
 
     #: model directory; "default" the model shipped in the package, "none" no classes
-    model: str = "default"
+    model: str = DEFAULT_MODEL
     #: frames whose shape features are averaged for a track's class (the paper: 3, 5, 8)
-    average_frames: int = 8
+    average_frames: Annotated[int, Ge(1)] = 8
 
 
 @dataclass(frozen=True)
@@ -255,7 +260,7 @@ def _type_name(tp: Any) -> str:
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         return _type_name(args[0]) + " (optional)" if len(args) == 1 else str(tp)
     if origin is typing.Literal:
-        return " | ".join(repr(a) for a in typing.get_args(tp))
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
     if origin is tuple:
         return "array"
     return getattr(tp, "__name__", str(tp))
@@ -266,6 +271,7 @@ def walk(cls: type = CellConfig, prefix: str = "") -> Iterator[tuple[str, type] 
     default = cls()
     hints = _hints(cls)
     comments = field_comments(cls)
+    ranges = field_ranges(typing.cast(type, cls)) if issubclass(cls, Checked) else {}
     tables = []
     for f in dataclasses.fields(cls):
         tp = hints[f.name]
@@ -276,7 +282,7 @@ def walk(cls: type = CellConfig, prefix: str = "") -> Iterator[tuple[str, type] 
         yield FieldDoc(
             prefix + f.name,
             "(not set)" if value is None else _toml(value),
-            _type_name(tp),
+            _type_name(tp) + (f" {ranges[f.name]}" if f.name in ranges else ""),
             unit_of(f.name),
             comments.get(f.name, ""),
         )

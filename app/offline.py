@@ -33,7 +33,7 @@ def replay(
     which is replaced only if the replay ended without error."""
     config = config or RunnerConfig()
     sinks = [
-        jsonl_sink(results_path, config.jsonl_queue_size, Overflow.BLOCK),
+        jsonl_sink(results_path, config.jsonl_queue_size, Overflow.BLOCK, atomic=True),
         ProgressSink(count_frames(path, Topics()), "replay"),
     ]
     return run_recording(

@@ -68,6 +68,11 @@ class Stats:
     reasons: dict[Reason, int] = field(default_factory=dict)
     #: objects the pipeline found but could not measure (degenerate shapes)
     measurement_faults: int = 0
+    #: whole objects too small for shape features (they stay objects, without class)
+    feature_faults: int = 0
+    #: tracks that ended without a result: never seen whole, or in too few frames
+    #: (a fragment of an object, or an object the stream ended on)
+    tracks_dropped: int = 0
     #: drift checks made, and how many found the belt away from where the
     #: calibration says (has the camera moved?)
     drift_checks: int = 0
@@ -102,7 +107,8 @@ class Stats:
             f"{self.frames} frames ({self.bad_frames} bad, {self.timeouts} timeouts, "
             f"{self.dropped_frames} dropped), {self.results} objects finalised "
             f"({self.boxes} boxes, {self.truncated} truncated), "
-            f"{self.measurement_faults} measurement faults, camera moved in "
+            f"{self.measurement_faults} measurement faults, {self.tracks_dropped} tracks "
+            f"without a result, camera moved in "
             f"{self.camera_moved} of {self.drift_checks} drift checks"
         )
         drops = {k: v for k, v in self.sink_drops.items() if v}

@@ -24,7 +24,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import Annotated, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,6 +45,7 @@ from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import BeltCalibration, DriftParams, DriftReport, check_drift
 from tofcell.calib.errors import CalibrationError
 from tofcell.hw.camera import DEFAULT_TIMEOUT_S, Camera
+from tofcell.hw.checked import Checked, Ge, Gt
 from tofcell.hw.errors import ConfigError, EndOfStream, FrameError, FrameTimeout
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
@@ -67,31 +68,26 @@ LOG_FIRST_BAD_FRAMES = 10
 
 
 @dataclass(frozen=True)
-class RunnerConfig:
+class RunnerConfig(Checked):
     """Settings of the frame loop."""
 
     #: seconds between status lines (INFO) and drift checks in a live run (0: every frame)
-    status_every_s: float = 1.0
+    status_every_s: Annotated[float, Ge(0.0)] = 1.0
     #: frames between drift checks when the run is not live (a replay): counted in
     #: frames, so a replay checks the same frames every time (0: no checks)
-    drift_every_frames: int = 150
+    drift_every_frames: Annotated[int, Ge(0)] = 150
     #: when has the camera moved (checked at the status interval, or every
     #: drift_every_frames frames)
     drift: DriftParams = field(default_factory=DriftParams)
     #: a belt-region pixel this high above the belt counts as occupied (status line)
-    occupied_height_m: float = 0.010
+    occupied_height_m: Annotated[float, Gt(0.0)] = 0.010
     #: timeout of one grab from a camera source
-    grab_timeout_s: float = DEFAULT_TIMEOUT_S
+    grab_timeout_s: Annotated[float, Gt(0.0)] = DEFAULT_TIMEOUT_S
     #: queue capacity of the JSON-lines sink (results)
-    jsonl_queue_size: int = 1024
-
-    def __post_init__(self) -> None:
-        if self.status_every_s < 0:
-            raise ConfigError(f"status_every_s {self.status_every_s}: need >= 0")
-        if self.drift_every_frames < 0:
-            raise ConfigError(f"drift_every_frames {self.drift_every_frames}: need >= 0")
-        if self.jsonl_queue_size < 1:
-            raise ConfigError(f"jsonl_queue_size {self.jsonl_queue_size}: need >= 1")
+    jsonl_queue_size: Annotated[int, Ge(1)] = 1024
+    #: at the end of a live run a sink may take this long to write out its queue; then
+    #: what is left is dropped (counted) and a sink stuck in a call is abandoned
+    sink_close_timeout_s: Annotated[float, Ge(0.0)] = 5.0
 
 
 def check_calibration(
@@ -161,6 +157,7 @@ class Runner:
         self._bad_since_last = 0
         self._moved = False
         self._faults_base = 0
+        self._feature_faults_base = 0
 
     def stop(self) -> None:
         """Ask the loop to stop after the frame in hand (safe from a signal handler or
@@ -189,6 +186,10 @@ class Runner:
             ok = True
         finally:
             self._close(opened, ok)
+        # after the sinks closed: the summary counts what they dropped while draining
+        log.info("stopped after %s", self.stats.summary())
+        if self.stats.reasons:
+            log.info("lost or unusable frames by reason: %s", self.stats.reasons_line())
         return self.stats
 
     def _warm_up(self) -> None:
@@ -199,6 +200,7 @@ class Runner:
         t0 = time.monotonic()
         self.pipeline.warm_up()
         self._faults_base = self.pipeline.measure_errors
+        self._feature_faults_base = self.pipeline.feature_errors
         log.info("kernels ready in %.1f s", time.monotonic() - t0)
 
     def _loop(self, source: Camera | Iterable[Frame], name: str, duration_s: float) -> None:
@@ -227,6 +229,7 @@ class Runner:
             self.stats.frames += 1
             n_status += 1
             self.stats.measurement_faults = self.pipeline.measure_errors - self._faults_base
+            self.stats.feature_faults = self.pipeline.feature_errors - self._feature_faults_base
             if self._frame_sinks:
                 report = FrameReport(frame, found, reason)
                 for s in self._frame_sinks:
@@ -272,6 +275,7 @@ class Runner:
         self._bad_since_last = 0
 
     def _emit(self, tracks: list[TrackResult]) -> None:
+        self.stats.tracks_dropped = self.tracker.dropped
         for t in tracks:
             r = self.classify(t)
             self.stats.results += 1

@@ -30,7 +30,7 @@ def parse_range(text: str) -> tuple[int, int]:
     return start, stop
 
 
-def grab_range(camera: Camera, start: int, stop: int, timeout_s: float = 5.0) -> list[Frame]:
+def grab_range(camera: Camera, start: int, stop: int, timeout_s: float) -> list[Frame]:
     """Frames at positions ``start`` .. ``stop - 1`` of an open camera's stream."""
     frames = []
     for i in range(stop):
@@ -48,9 +48,10 @@ def grab_range(camera: Camera, start: int, stop: int, timeout_s: float = 5.0) ->
     return frames
 
 
-def grab_frames(source: str, start: int, stop: int) -> list[Frame]:
+def grab_frames(source: str, start: int, stop: int, timeout_s: float) -> list[Frame]:
+    """Frames ``start`` .. ``stop - 1`` of a recording path or camera URI."""
     with open_camera(to_uri(source)) as cam:
-        return grab_range(cam, start, stop)
+        return grab_range(cam, start, stop, timeout_s)
 
 
 def count_frames(path: Path, topics: Topics) -> int:

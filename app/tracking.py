@@ -14,33 +14,40 @@ ended on) gives no result.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from tofcell.app.vision.measure import ObjectMeasurement
+from tofcell.hw.checked import Checked, Ge, Gt
 
 
 @dataclass(frozen=True)
-class TrackerConfig:
+class TrackerConfig(Checked):
     """Tracks, belt speed and when a result is finalised."""
 
     #: belt speed source: the speed if known (configuration or PLC); not set = the median
     #: of the speeds measured by the tracks
-    speed_m_s: float | None = None
+    speed_m_s: Annotated[float, Ge(0.0)] | None = None
     #: belt speed assumed before any track gave an estimate
-    initial_speed_m_s: float = 0.25
-    #: a detection joins the nearest predicted track within this distance (plus half the
-    #: belt's travel between frames)
-    gate_m: float = 0.08
+    initial_speed_m_s: Annotated[float, Ge(0.0)] = 0.25
+    #: a detection joins the nearest predicted track within this distance ...
+    gate_m: Annotated[float, Gt(0.0)] = 0.08
+    #: ... widened by this share of the belt's travel since the previous frame
+    #: (dimensionless: a late frame's prediction is less certain)
+    gate_travel_share: Annotated[float, Ge(0.0)] = 0.5
     #: a track not seen for more frames than this is lost (and finalised)
-    max_missed: int = 3
+    max_missed: Annotated[int, Ge(0)] = 3
     #: trigger line: finalise when the centre passes this x (belt frame); not set = when the
     #: track is lost
     trigger_x_m: float | None = None
     #: tracks seen in fewer frames give no result
-    min_frames: int = 3
+    min_frames: Annotated[int, Ge(1)] = 3
+    #: a finalised track seen in at least this many frames gives a speed estimate
+    speed_min_frames: Annotated[int, Ge(3)] = 5
+    #: the belt speed is the median of the speed estimates of this many latest tracks
+    speed_window: Annotated[int, Ge(1)] = 50
 
 
 @dataclass
@@ -217,7 +224,7 @@ class Tracker:
             px = tr.x_m + v * (t_ns - tr.t_last_ns) * 1e-9
             for oi, m in enumerate(objects):
                 d = float(np.hypot(m.centre_m[0] - px, m.centre_m[1] - tr.y_m))
-                if d <= cfg.gate_m + abs(v) * dt * 0.5:
+                if d <= cfg.gate_m + abs(v) * dt * cfg.gate_travel_share:
                     pairs.append((d, ti, oi))
         pairs.sort()
         used_t, used_o = set(), set()
@@ -254,9 +261,9 @@ class Tracker:
                 continue
             tr.finalised = True
             s = tr.speed_m_s()
-            if s is not None and tr.n_frames >= 5:
+            if s is not None and tr.n_frames >= self.config.speed_min_frames:
                 self._speeds.append(s)
-                del self._speeds[:-50]
+                del self._speeds[: -self.config.speed_window]
             if tr.n_frames < self.config.min_frames or not tr.whole:
                 # never seen whole: a piece of an object at the edge of the view that
                 # another track took over, or an object the stream ended on: not an object

@@ -4,7 +4,7 @@
 
 For each cell size: the boxes and tools scenarios at 640x480 (seed 1), fused
 |error| p95 of box length / width / height, missed and phantom objects, and the
-median time of the per-frame pipeline.
+median time per frame of the loop (the same runner the cell uses: pipeline, tracker).
 """
 
 from __future__ import annotations
@@ -13,13 +13,15 @@ import argparse
 import os
 import platform
 import time
+from collections.abc import Iterator
 
 import numpy as np
 
-from tofcell.app.tracking import Tracker
+from tofcell.app.runner import Runner
+from tofcell.app.sinks.memory import ListSink
 from tofcell.app.vision.config import PipelineConfig
-from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import calibrate
+from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import load_scenario
 from tofcell.hw.sim.score import score
@@ -30,15 +32,19 @@ def run(name: str, cell_m: float, duration_s: float) -> tuple[str, int, int, flo
     cell = SimCell(s, 1)
     n = round(duration_s * s.fps)
     cal = calibrate([cell.frame(i) for i in range(20)])
-    pipe = Pipeline(cal, PipelineConfig(cell_m=cell_m))
-    tracker, results, ms = Tracker(), [], []
-    for i in range(20, n):
-        f = cell.frame(i)
-        t = time.perf_counter()
-        objs = pipe.process(f).objects
-        ms.append((time.perf_counter() - t) * 1000)
-        results += [r.to_dict() for r in tracker.update(f.device_ns, objs)]
-    results += [r.to_dict() for r in tracker.flush()]
+    frames = [cell.frame(i) for i in range(20, n)]
+    ms: list[float] = []
+
+    def timed() -> Iterator[Frame]:
+        """The frames, timing the loop from one request for a frame to the next."""
+        for f in frames:
+            t = time.perf_counter()
+            yield f
+            ms.append((time.perf_counter() - t) * 1000)
+
+    out = ListSink()
+    Runner(cal, sinks=[out], pipeline_config=PipelineConfig(cell_m=cell_m)).run(timed())
+    results = [r.to_dict() for r in out.results]
     sc = score(results, cell.ground_truth(), 20 / s.fps, n / s.fps)
     e = sc.box_errors_mm()
     p95 = " / ".join(

@@ -14,7 +14,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import cv2
 import numpy as np
@@ -31,6 +31,7 @@ from tofcell.calib.region import (
     polygon_mask,
 )
 from tofcell.calib.surface import SurfaceModel, fit_surface
+from tofcell.hw.checked import SHARE, Between, Checked, Ge, Gt, Range
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics, depth_to_points, undistort_normalized
@@ -38,45 +39,48 @@ from tofcell.hw.intrinsics import Intrinsics, depth_to_points, undistort_normali
 FORMAT = "tofcell.calibration"
 VERSION = 1
 SOFTWARE_VERSION = "0.1.0"
+#: the highest degree of the belt surface polynomial: 6 (28 coefficients) is far more
+#: than a belt's sag and the multipath bias need
+MAX_SURFACE_DEGREE = 6
 _DOWNSTREAM = {"+u": (1.0, 0.0), "-u": (-1.0, 0.0), "+v": (0.0, 1.0), "-v": (0.0, -1.0)}
 
 
 @dataclass(frozen=True)
-class CalibrationParams:
+class CalibrationParams(Checked):
     """Settings of :func:`calibrate` (lengths in metres), its refusal limits included."""
 
     #: RANSAC: a point within this distance of a plane hypothesis supports it
-    ransac_threshold_m: float = 0.005
+    ransac_threshold_m: Annotated[float, Gt(0.0)] = 0.005
     #: RANSAC: plane hypotheses tried
-    ransac_iterations: int = 300
+    ransac_iterations: Annotated[int, Ge(1)] = 300
     #: seed of the random choices (the same frames give the same calibration)
-    seed: int = 0
+    seed: Annotated[int, Ge(0)] = 0
     #: refused when less than this share of the pixels is valid in the mean depth
-    min_valid_share: float = 0.30
+    min_valid_share: Annotated[float, SHARE] = 0.30
     #: a pixel enters the temporal average if valid in at least this share of frames
-    min_pixel_valid_share: float = 0.5
+    min_pixel_valid_share: Annotated[float, SHARE] = 0.5
     #: refused when the plane is tilted more than this from the optical axis
-    max_tilt_deg: float = 45.0
+    max_tilt_deg: Annotated[float, Range(0.0, 90.0, lo_open=True, hi_open=True)] = 45.0
     #: refused when less than this share of the belt region's valid pixels fits the plane
-    min_inlier_share: float = 0.95
+    min_inlier_share: Annotated[float, SHARE] = 0.95
     #: a frame with ``object_min_pixels`` belt pixels this far above the plane, in
     #: patches of at least ``object_patch_px`` square, has objects on it (refused)
-    object_height_m: float = 0.004
+    object_height_m: Annotated[float, Gt(0.0)] = 0.004
     #: see ``object_height_m``
-    object_min_pixels: int = 40
+    object_min_pixels: Annotated[int, Ge(1)] = 40
     #: objects are patches of high pixels at least this wide (an opening of this size
     #: removes scattered noise)
-    object_patch_px: int = 3
+    object_patch_px: Annotated[int, Ge(1)] = 3
     #: degree of the polynomial surface model of the belt's residual height (0: flat)
-    surface_degree: int = 3
+    surface_degree: Annotated[int, Between(0, MAX_SURFACE_DEGREE)] = 3
     #: the image direction that points downstream: "+u", "-u", "+v" or "-v"
-    downstream: str = "+u"
+    downstream: Literal["+u", "-u", "+v", "-v"] = "+u"
     #: belt region shrunk by this many pixels for the object check (mixed pixels at rails)
-    edge_margin_px: int = 6
+    edge_margin_px: Annotated[int, Ge(0)] = 6
     #: refused when a region of interest holds fewer valid pixels
-    min_roi_pixels: int = 1000
+    min_roi_pixels: Annotated[int, Ge(3)] = 1000
     #: refused when the belt region holds fewer pixels
-    min_region_pixels: int = 1000
+    min_region_pixels: Annotated[int, Ge(3)] = 1000
 
 
 @dataclass(frozen=True)
@@ -525,27 +529,23 @@ def _surface_and_quality(
 
 
 @dataclass(frozen=True)
-class DriftParams:
+class DriftParams(Checked):
     """Settings of :func:`check_drift`: when has the camera moved?"""
 
     #: the camera has moved when the free belt lies further than this from the model
-    offset_limit_mm: float = 3.0
+    offset_limit_mm: Annotated[float, Gt(0.0)] = 3.0
     #: ... or is tilted more than this against it
-    tilt_limit_deg: float = 0.3
+    tilt_limit_deg: Annotated[float, Gt(0.0)] = 0.3
     #: belt pixels are those within this height of the modelled surface (objects are higher)
-    search_m: float = 0.03
+    search_m: Annotated[float, Gt(0.0)] = 0.03
     #: the belt region shrunk by this many pixels (mixed pixels at the rails)
-    margin_px: int = 6
+    margin_px: Annotated[int, Ge(0)] = 6
     #: fewer belt pixels than this give no figures (NaN)
-    min_pixels: int = 100
+    min_pixels: Annotated[int, Ge(3)] = 100
     #: ... and the camera has moved when less than this share of the belt region lies
     #: near the calibrated surface (dimensionless, 0..1: a belt seen far away from where
     #: the calibration puts it gives no belt pixels at all)
-    min_belt_share: float = 0.2
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.min_belt_share <= 1.0:
-            raise ConfigError(f"min_belt_share {self.min_belt_share}: need 0..1")
+    min_belt_share: Annotated[float, SHARE] = 0.2
 
 
 _DRIFT = DriftParams()

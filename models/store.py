@@ -132,6 +132,16 @@ def save_model(
     return out_dir
 
 
+#: the name that stands for the model shipped in the package (``--model default``)
+DEFAULT_MODEL = "default"
+
+
+def model_dir_of(name: str) -> Path:
+    """The folder of a model given by name: :data:`DEFAULT_MODEL` is the shipped one,
+    anything else a path."""
+    return default_model_dir() if name == DEFAULT_MODEL else Path(name)
+
+
 def default_model_dir() -> Path:
     """The model shipped in the package (``tofcell.models``, folder ``default``), found
     through :mod:`importlib.resources`: trained on the simulator's tool shapes."""

@@ -68,7 +68,7 @@ def test_calibration_recovers_the_true_belt_plane(pose: str, seed: int) -> None:
 
 
 def test_calibration_from_a_replayed_recording(empty_recording: Path) -> None:
-    frames = grab_frames(str(empty_recording), 0, 20)
+    frames = grab_frames(str(empty_recording), 0, 20, 5.0)
     cal = calibrate(frames)
     check_against_truth(cal, SimCell(load_scenario("empty"), 1).plane_truth())
 

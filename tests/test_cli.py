@@ -11,6 +11,7 @@ import pytest
 from tests.conftest import render_frames
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.cli import main
+from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
 from tofcell.app.runner import RunnerConfig
 from tofcell.app.sinks.memory import ListSink
 from tofcell.hw.camera import open_camera
@@ -23,9 +24,11 @@ def test_run_calibrates_then_streams(caplog: pytest.LogCaptureFixture) -> None:
     caplog.set_level(logging.INFO)
     stats = run(
         RunConfig(
-            camera_uri="sim://empty?seed=1&frames=45",
-            calibration_frames=20,
-            runner=RunnerConfig(status_every_s=0.0),
+            CellConfig(
+                camera=CameraSection("sim://empty?seed=1&frames=45"),
+                calibration=CalibrationSection(frames=20),
+                runner=RunnerConfig(status_every_s=0.0),
+            )
         )
     )
     assert stats.frames == 25 and stats.bad_frames == 0
@@ -66,7 +69,7 @@ def test_replay_skips_one_bad_message_and_goes_on(tmp_path: Path) -> None:
                 break
     assert len(got) == 25 and got == sorted(got)
     assert len(errors) == 1 and "topic /tof/depth message 22" in errors[0]
-    stats = run(RunConfig(camera_uri=f"replay://{path}", calibration_frames=20))
+    stats = run(RunConfig(CellConfig(camera=CameraSection(f"replay://{path}"))))
     assert stats.frames == 5 and stats.bad_frames == 1
 
 
@@ -90,7 +93,7 @@ def test_run_reports_finalised_objects_live(caplog: pytest.LogCaptureFixture) ->
     caplog.set_level(logging.INFO)
     scenario = Path(__file__).parent / "data" / "e2e.toml"
     out = ListSink()
-    stats = run(RunConfig(camera_uri=f"sim://{scenario}?seed=4", calibration_frames=20), [out])
+    stats = run(RunConfig(CellConfig(camera=CameraSection(f"sim://{scenario}?seed=4"))), [out])
     kinds = sorted(r.track.kind for r in out.results)
     assert kinds == ["box", "box", "object"] and stats.results == 3
     for r in out.results:

@@ -52,6 +52,16 @@ def test_values_are_set_and_converted(tmp_path: Path) -> None:
         ("[pipeline.mask]\nmajority = 1\n", "pipeline.mask.majority = 1: need true or false"),
         ("[pipeline]\ncell_m = nan\n", "pipeline.cell_m = nan: need a finite number"),
         ("pipeline = 3\n", "pipeline must be a table"),
+        ("[pipeline]\ncell_m = 0\n", "pipeline: cell_m = 0.0: need in [0.001, 0.05]"),
+        ("[pipeline]\nmode = 'bogus'\n", "pipeline.mode = 'bogus': use one of 'grid2d', 'voxel3d'"),
+        ("[tracker]\ngate_m = -1\n", "tracker: gate_m = -1.0: need > 0"),
+        ("[tracker]\nspeed_m_s = -0.2\n", "tracker: speed_m_s = -0.2: need >= 0"),
+        ("[calibration.fit]\nsurface_degree = -1\n", "surface_degree = -1: need in [0, 6]"),
+        ("[calibration.fit]\ndownstream = 'up'\n", "calibration.fit.downstream = 'up'"),
+        ("[pipeline.seam]\nmin_fill = 1.5\n", "pipeline.seam: min_fill = 1.5: need in [0, 1]"),
+        ("[runner.drift]\nmin_belt_share = 2\n", "min_belt_share = 2.0: need in [0, 1]"),
+        ("[classify]\naverage_frames = 0\n", "classify: average_frames = 0: need >= 1"),
+        ("[pipeline.mask]\nlow_m = 0.01\n", "low_m 0.01 is above high_m 0.005"),
         ("[pipeline\n", "not valid TOML"),
     ],
 )
@@ -61,6 +71,24 @@ def test_bad_files_are_refused_by_key(tmp_path: Path, text: str, needle: str) ->
     with pytest.raises(ConfigError) as e:
         load_config(path)
     assert str(path) in str(e.value) and needle in str(e.value)
+
+
+def test_ranges_hold_for_sections_built_in_code_too() -> None:
+    from tofcell.app.vision.config import PipelineConfig
+
+    with pytest.raises(ConfigError, match=r"cell_m = 0.0: need in \[0.001, 0.05\]"):
+        PipelineConfig(cell_m=0.0)
+    assert PipelineConfig(cell_m=0.004).cell_m == 0.004
+
+
+def test_config_check_refuses_a_value_out_of_range(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "cell.toml"
+    path.write_text("[pipeline]\ncell_m = 0\n")
+    assert main(["config", "--check", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cell.toml: pipeline: cell_m = 0.0" in err[0]
 
 
 def test_missing_file_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,8 +1,10 @@
 """The wheel: one top-level package, ``tofcell``, with its data files inside.
 
-Builds the wheel from this tree (no build isolation: the build backend of the test
-environment), installs it without dependencies into a fresh venv, and runs that
-venv's Python from a folder outside the tree with the test environment's
+Builds the wheel from a copy of the files git knows in this tree (tracked and not
+ignored: a stale ``build/`` folder cannot leak into it), without build isolation
+(the build backend of the test environment), installs it with pip, without
+dependencies, into a fresh venv, and runs that venv's Python and its ``tofcell``
+entry point from a folder outside the tree with the test environment's
 site-packages on ``PYTHONPATH`` for the dependencies (a ``PYTHONPATH`` entry's
 ``.pth`` files are not processed, so the editable install of the tree stays out).
 """
@@ -10,6 +12,7 @@ site-packages on ``PYTHONPATH`` for the dependencies (a ``PYTHONPATH`` entry's
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -22,8 +25,29 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _source_files() -> list[str]:
+    """The tree's files as git sees them: tracked, or new and not ignored."""
+    proc = subprocess.run(
+        ["git", "ls-files", "--cached", "--others", "--exclude-standard", "-z"],
+        cwd=ROOT,
+        capture_output=True,
+        check=True,
+    )
+    return [p for p in proc.stdout.decode().split("\0") if p and (ROOT / p).is_file()]
+
+
 @pytest.fixture(scope="module")
-def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def source(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A clean copy of the source tree."""
+    dst = tmp_path_factory.mktemp("src") / "tofcell"
+    for rel in _source_files():
+        (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / rel, dst / rel)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def wheel(source: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
     proc = subprocess.run(
         [
@@ -35,7 +59,7 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
             "--no-build-isolation",
             "--wheel-dir",
             str(out),
-            str(ROOT),
+            str(source),
         ],
         capture_output=True,
         text=True,
@@ -54,19 +78,26 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def installed(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     env_dir = tmp_path_factory.mktemp("venv") / "v"
     venv.EnvBuilder(with_pip=False).create(env_dir)
-    py = env_dir / "bin" / "python"
-    site = subprocess.run(
-        [str(py), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+    # pip of the test environment installs into the new venv (its entry point included)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(env_dir / "bin" / "python"),
+            "install",
+            "--no-deps",
+            "--no-index",
+            "--quiet",
+            str(wheel),
+        ],
         capture_output=True,
         text=True,
-        check=True,
-    ).stdout.strip()
-    # install = unpack the wheel into site-packages (what pip does for a pure wheel)
-    with zipfile.ZipFile(wheel) as z:
-        z.extractall(site)
-    scripts = env_dir / "bin" / "tofcell"
-    scripts.write_text(f"#!{py}\nimport sys\nfrom tofcell.app.cli import main\nsys.exit(main())\n")
-    scripts.chmod(0o755)
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert (env_dir / "bin" / "tofcell").is_file()  # the wheel's console script
     return env_dir
 
 
@@ -81,6 +112,14 @@ def test_wheel_holds_one_top_level_package(wheel: Path) -> None:
         names = z.namelist()
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert tops == {"tofcell"}
+    # exactly the tracked modules of the four folders, nothing stale, nothing missing
+    modules = {n for n in names if n.endswith(".py")}
+    tracked = {
+        f"tofcell/{p}"
+        for p in _source_files()
+        if p.endswith(".py") and p.split("/")[0] in ("app", "hw", "calib", "models")
+    }
+    assert modules == tracked
     assert "tofcell/models/default/model.npz" in names
     assert "tofcell/models/default/model.json" in names
     assert "tofcell/hw/sim/scenarios/default.toml" in names

@@ -18,6 +18,7 @@ import pytest
 from tests.conftest import render_frames
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.cli import main
+from tofcell.app.config import CameraSection, CellConfig
 from tofcell.app.records import FrameReport, Reason, Result, Stats
 from tofcell.app.runner import Runner, RunnerConfig
 from tofcell.app.sinks.base import Overflow, Sink, ThreadedSink
@@ -202,9 +203,11 @@ def test_a_moved_camera_is_reported_in_replay_and_run(
     caplog.clear()
     stats = run(
         RunConfig(
-            camera_uri=f"replay://{e2e['rec']}",
+            CellConfig(
+                camera=CameraSection(f"replay://{e2e['rec']}"),
+                runner=RunnerConfig(status_every_s=0.0),
+            ),
             calibration=load_calibration(moved),
-            runner=RunnerConfig(status_every_s=0.0),
         )
     )
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
@@ -219,9 +222,11 @@ def test_the_calibration_that_fits_gives_no_drift_warning(
     caplog.set_level(logging.INFO)
     stats = run(
         RunConfig(
-            camera_uri=f"replay://{e2e['rec']}",
+            CellConfig(
+                camera=CameraSection(f"replay://{e2e['rec']}"),
+                runner=RunnerConfig(status_every_s=0.0),
+            ),
             calibration=load_calibration(e2e["cal"]),
-            runner=RunnerConfig(status_every_s=0.0),
         )
     )
     assert stats.drift_checks == stats.frames > 0 and stats.camera_moved == 0

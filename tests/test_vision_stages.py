@@ -170,7 +170,8 @@ def test_stages_composed_by_hand_equal_the_pipeline(
 
 def _config_classes() -> list[type]:
     classes = [c for _, c in inspect.getmembers(vision_config, inspect.isclass)]
-    return [c for c in classes if dataclasses.is_dataclass(c)] + [CalibrationParams, DriftParams]
+    own = [c for c in classes if c.__module__ == vision_config.__name__]
+    return [c for c in own if dataclasses.is_dataclass(c)] + [CalibrationParams, DriftParams]
 
 
 @pytest.mark.parametrize("cls", _config_classes(), ids=lambda c: c.__name__)

@@ -16,6 +16,7 @@ import enum
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -88,14 +89,24 @@ class ThreadedSink(Sink):
     stops the run before it starts); every other call of the inner sink runs in the
     sink's thread, in order. ``end`` and ``close`` are never dropped; ``close`` waits
     for the queue to drain and re-raises a :class:`SinkError` of the inner ``close``
-    (e.g. a results file that could not be completed).
+    (e.g. a results file that could not be completed). A ``DROP`` sink waits at most
+    ``close_timeout_s`` for that: then the events still queued are dropped (counted)
+    and, if the inner sink hangs in a call, its thread is abandoned (logged), so that
+    a stuck peer cannot hold up the end of the process. A ``BLOCK`` sink (a file
+    that must be complete) waits for all of it.
     """
 
     def __init__(
-        self, inner: Sink, queue_size: int, overflow: Overflow | str = Overflow.DROP
+        self,
+        inner: Sink,
+        queue_size: int,
+        overflow: Overflow | str = Overflow.DROP,
+        close_timeout_s: float = 5.0,
     ) -> None:
         if queue_size < 1:
             raise ConfigError(f"sink {inner.name}: queue size {queue_size}: need >= 1")
+        if close_timeout_s < 0:
+            raise ConfigError(f"sink {inner.name}: close timeout {close_timeout_s}: need >= 0")
         self.inner = inner
         self.name = inner.name
         self.wants_frames = inner.wants_frames
@@ -106,6 +117,9 @@ class ThreadedSink(Sink):
         self._errors = 0
         self._close_error: SinkError | None = None
         self._thread: threading.Thread | None = None
+        self.close_timeout_s = close_timeout_s
+        #: set by close(): from then on queued frame/result/status events are dropped
+        self._discard = threading.Event()
 
     @property
     def dropped(self) -> int:
@@ -130,16 +144,51 @@ class ThreadedSink(Sink):
         self._put("status", status)
 
     def end(self, stats: Stats) -> None:
-        if self._thread is not None:
+        if self._thread is None:
+            return
+        if self.overflow is Overflow.BLOCK:
             self._q.put(("end", stats))
+            return
+        try:
+            self._q.put(("end", stats), timeout=self.close_timeout_s)
+        except queue.Full:
+            log.error(
+                "sink %s: no room for the end of the run within %.1f s",
+                self.name,
+                self.close_timeout_s,
+            )
 
     def close(self) -> None:
-        if self._thread is None:
+        thread = self._thread
+        if thread is None:
             self.inner.close()
             return
-        self._q.put((_CLOSE, None))
-        self._thread.join()
         self._thread = None
+        if self.overflow is Overflow.BLOCK:
+            self._q.put((_CLOSE, None))
+            thread.join()
+        else:
+            deadline = time.monotonic() + self.close_timeout_s
+            # what is queued may still go out until the deadline, then it is dropped
+            timer = threading.Timer(self.close_timeout_s, self._discard.set)
+            timer.daemon = True
+            timer.start()
+            try:
+                self._q.put((_CLOSE, None), timeout=self.close_timeout_s)
+                thread.join(max(0.0, deadline - time.monotonic()) + self.close_timeout_s)
+            except queue.Full:
+                pass
+            finally:
+                timer.cancel()
+            if thread.is_alive():
+                log.error(
+                    "sink %s: still busy %.1f s after the end of the run: abandoned "
+                    "(%d events dropped)",
+                    self.name,
+                    self.close_timeout_s,
+                    self._dropped,
+                )
+                return
         if self._close_error is not None:
             raise self._close_error
 
@@ -167,6 +216,9 @@ class ThreadedSink(Sink):
         }
         while True:
             kind, item = self._q.get()
+            if self._discard.is_set() and kind in ("frame", "result", "status"):
+                self._dropped += 1  # closing and out of time
+                continue
             if kind == _CLOSE:
                 try:
                     self.inner.close()

@@ -1,4 +1,4 @@
-"""Log lines: one per finalised object, the status line of a live run, the summary.
+"""Log lines: one per finalised object and the status line of a live run.
 
 Through :mod:`logging` (INFO), like the rest of the cell; the handler decides where
 they go (stderr, the journal).
@@ -8,14 +8,15 @@ from __future__ import annotations
 
 import logging
 
-from tofcell.app.records import Result, Stats, Status
+from tofcell.app.records import Result, Status
 from tofcell.app.sinks.base import Sink
 
 log = logging.getLogger("tofcell.cell")
 
 
 class ConsoleSink(Sink):
-    """``object N: box ...`` per result, the status line, ``stopped after ...``."""
+    """``object N: box ...`` per result and the status line (the runner logs the
+    summary once every sink is closed, so that it counts what they dropped)."""
 
     name = "console"
 
@@ -56,8 +57,3 @@ class ConsoleSink(Sink):
             status.drift.tilt_deg,
             "  CAMERA MOVED?" if status.moved else "",
         )
-
-    def end(self, stats: Stats) -> None:
-        log.info("stopped after %s", stats.summary())
-        if stats.reasons:
-            log.info("lost or unusable frames by reason: %s", stats.reasons_line())

@@ -8,171 +8,183 @@ the values the stages were tuned with and are defined here only.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Annotated, Literal
+
+from tofcell.hw.checked import SHARE, Between, Checked, Ge, Gt, Range
+from tofcell.hw.errors import ConfigError
 
 
 @dataclass(frozen=True)
-class SceneConfig:
+class SceneConfig(Checked):
     """What is computed once per calibration (see :mod:`tofcell.app.vision.scene`)."""
 
     #: the belt polygon is shrunk by this much (mixed pixels at the rails)
-    belt_margin_m: float = 0.005
+    belt_margin_m: Annotated[float, Ge(0.0)] = 0.005
     #: a pixel within this height of the belt surface (along its ray) is the belt,
     #: height 0, not projected: symmetric, so the belt's noise averages out
-    fg_margin_m: float = 0.003
+    fg_margin_m: Annotated[float, Gt(0.0)] = 0.003
     #: a cell is in view when its belt-level centre projects this far inside the image
-    view_inset_px: int = 2
+    view_inset_px: Annotated[int, Ge(0)] = 2
 
 
 @dataclass(frozen=True)
-class MaskConfig:
+class MaskConfig(Checked):
     """Object mask of the height grid (see :func:`tofcell.app.vision.segment.object_mask`)."""
 
     #: hysteresis: a component of cells above ``low_m`` is kept when it holds a cell
     #: above this height
-    high_m: float = 0.005
+    high_m: Annotated[float, Gt(0.0)] = 0.005
     #: hysteresis: cells above this height can belong to an object
-    low_m: float = 0.003
+    low_m: Annotated[float, Gt(0.0)] = 0.003
     #: smooth the mask with a 3x3 majority filter (a cell is set when 5 of 9 are)
     majority: bool = True
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.low_m > self.high_m:
+            raise ConfigError(
+                f"low_m {self.low_m} is above high_m {self.high_m}: hysteresis "
+                "grows objects from cells above high_m through cells above low_m"
+            )
+
 
 @dataclass(frozen=True)
-class LabelConfig:
+class LabelConfig(Checked):
     """Labelling of the mask (see :func:`tofcell.app.vision.segment.label_objects`)."""
 
     #: objects smaller than this (cells that got points) are dropped
-    min_area_m2: float = 0.0008
+    min_area_m2: Annotated[float, Ge(0.0)] = 0.0008
     #: parts whose pixels touch in the image with a depth step below this are one object
     #: (a wall and the base it stands on, across the wall's occlusion shadow) ...
-    join_step_m: float = 0.08
+    join_step_m: Annotated[float, Ge(0.0)] = 0.08
     #: ... where they touch along at least this many pixel pairs
-    join_min_pairs: int = 3
+    join_min_pairs: Annotated[int, Ge(1)] = 3
 
 
 @dataclass(frozen=True)
-class SplitConfig:
+class SplitConfig(Checked):
     """Cutting touching objects at height steps (see
     :func:`tofcell.app.vision.split.split_on_steps`)."""
 
     #: split at height steps larger than this between plateaus ...
-    step_m: float = 0.008
+    step_m: Annotated[float, Gt(0.0)] = 0.008
     #: ... of at least this width ...
-    plateau_min_width_m: float = 0.04
+    plateau_min_width_m: Annotated[float, Ge(0.0)] = 0.04
     #: ... this area ...
-    plateau_min_area_m2: float = 0.004
+    plateau_min_area_m2: Annotated[float, Ge(0.0)] = 0.004
     #: ... this height above the belt ...
-    plateau_min_height_m: float = 0.02
+    plateau_min_height_m: Annotated[float, Ge(0.0)] = 0.02
     #: ... and flat within this standard deviation of the height
-    plateau_flat_m: float = 0.004
+    plateau_flat_m: Annotated[float, Gt(0.0)] = 0.004
     #: a cell goes to the plateau nearest its height among those within this many
     #: cells (else to the nearest plateau)
-    assign_cells: float = 3.0
+    assign_cells: Annotated[float, Ge(0.0)] = 3.0
 
 
 @dataclass(frozen=True)
-class SeamConfig:
+class SeamConfig(Checked):
     """Equal-height touching boxes told apart by the amplitude (see
     :func:`tofcell.app.vision.split.split_on_seam`)."""
 
     #: two reflectance classes whose medians differ by this ratio are two boxes
-    contrast: float = 1.3
+    contrast: Annotated[float, Ge(1.0)] = 1.3
     #: a plateau needs this many cells with a reflectance to be looked at
-    min_cells: int = 20
+    min_cells: Annotated[int, Ge(1)] = 20
     #: each class's largest connected piece holds at least this share of its cells
-    min_piece_share: float = 0.9
+    min_piece_share: Annotated[float, SHARE] = 0.9
     #: each piece fills at least this share of its minimum bounding rectangle
-    min_fill: float = 0.85
+    min_fill: Annotated[float, SHARE] = 0.85
     #: the contrast holds between the cells within this many cells of the boundary
-    band_cells: int = 3
+    band_cells: Annotated[int, Ge(0)] = 3
 
 
 @dataclass(frozen=True)
-class TopFaceConfig:
+class TopFaceConfig(Checked):
     """The top face among an object's points (see :mod:`tofcell.app.vision.measure`)."""
 
     #: points within this many robust standard deviations of the level are the top face
-    band_sigmas: float = 3.0
+    band_sigmas: Annotated[float, Gt(0.0)] = 3.0
     #: ... but at least within this height of it
-    min_band_m: float = 0.003
+    min_band_m: Annotated[float, Ge(0.0)] = 0.003
     #: the noise taken when it cannot be estimated (no point near the level)
-    fallback_sigma_m: float = 0.003
+    fallback_sigma_m: Annotated[float, Gt(0.0)] = 0.003
 
 
 @dataclass(frozen=True)
-class CuboidConfig:
+class CuboidConfig(Checked):
     """The test "is this object a box?" on its top face."""
 
     #: the top face holds at least this many points ...
-    min_top_points: int = 20
+    min_top_points: Annotated[int, Ge(1)] = 20
     #: ... and this share of the object's points (dimensionless)
-    min_top_share: float = 0.6
+    min_top_share: Annotated[float, SHARE] = 0.6
     #: its noise (robust standard deviation) is below this
-    max_top_sigma_m: float = 0.006
+    max_top_sigma_m: Annotated[float, Gt(0.0)] = 0.006
     #: it lies at least this high above the belt
-    min_level_m: float = 0.008
+    min_level_m: Annotated[float, Ge(0.0)] = 0.008
     #: it fills at least this share of its rectangle (dimensionless)
-    min_fill: float = 0.92
+    min_fill: Annotated[float, SHARE] = 0.92
     #: it covers at least this share of the object's cells, less a ring of edge cells
-    min_cover: float = 0.8
+    min_cover: Annotated[float, SHARE] = 0.8
     #: width of that ring of part-covered edge cells, in cells
-    ring_cells: float = 1.0
+    ring_cells: Annotated[float, Ge(0.0)] = 1.0
     #: the narrowest box accepted (a dimensioner's minimum object size): a thin rod or
     #: the upright leg of an angle has a flat, rectangular top too
-    min_width_m: float = 0.04
+    min_width_m: Annotated[float, Ge(0.0)] = 0.04
 
 
 @dataclass(frozen=True)
-class MeasureConfig:
+class MeasureConfig(Checked):
     """Measurement of one object (see :mod:`tofcell.app.vision.measure`)."""
 
     #: share of points trimmed at each end when taking extents along an axis
-    extent_quantile: float = 0.002
+    extent_quantile: Annotated[float, Range(0.0, 0.5, hi_open=True)] = 0.002
     #: histogram bin of the quantiles: the error it leaves is far below the noise
-    extent_bin_m: float = 0.00005
+    extent_bin_m: Annotated[float, Gt(0.0)] = 0.00005
     #: height of an object that is not a box: this quantile of its point heights
-    height_quantile: float = 0.995
+    height_quantile: Annotated[float, Range(0.0, 1.0, lo_open=True)] = 0.995
     #: quality falls linearly to 0 as the top face's noise reaches this
-    quality_sigma_m: float = 0.01
+    quality_sigma_m: Annotated[float, Gt(0.0)] = 0.01
     #: quality is full from this many points (top-face points for a box) on
-    quality_points: int = 500
+    quality_points: Annotated[int, Ge(1)] = 500
     #: objects with fewer foreground points are not measured
-    min_points: int = 10
+    min_points: Annotated[int, Ge(1)] = 10
     #: objects with fewer cells that got points are not measured
-    min_cells: int = 3
+    min_cells: Annotated[int, Ge(1)] = 3
     #: an object with a pixel this close to the image border is truncated
-    edge_px: int = 3
+    edge_px: Annotated[int, Ge(0)] = 3
     #: the top face among the object's points
     top_face: TopFaceConfig = field(default_factory=TopFaceConfig)
 
 
 @dataclass(frozen=True)
-class VoxelConfig:
+class VoxelConfig(Checked):
     """Teizer's 3-D occupancy grid mode (see :mod:`tofcell.app.vision.voxels`)."""
 
     #: edge of a voxel
-    voxel_m: float = 0.01
+    voxel_m: Annotated[float, Gt(0.0)] = 0.01
     #: fill criterion: points a voxel needs to be full
-    min_points: int = 3
+    min_points: Annotated[int, Ge(1)] = 3
     #: frame subtraction: only points this far above the belt surface count
-    low_m: float = 0.006
+    low_m: Annotated[float, Ge(0.0)] = 0.006
     #: voxels reach this high above the belt
-    max_height_m: float = 0.6
+    max_height_m: Annotated[float, Gt(0.0)] = 0.6
     #: objects of fewer voxels are dropped
-    min_voxels: int = 20
+    min_voxels: Annotated[int, Ge(1)] = 20
     #: the space below a full voxel is taken as occupied (hidden from a camera above,
     #: and objects rest on the belt): walls stay joined to the base they stand on
     fill_below: bool = True
 
 
 @dataclass(frozen=True)
-class PipelineConfig:
+class PipelineConfig(Checked):
     """Settings of the per-frame pipeline, one section per stage."""
 
     #: edge of a height-grid cell
-    cell_m: float = 0.005
+    cell_m: Annotated[float, Between(0.001, 0.05)] = 0.005
     #: "grid2d": the conveyor paper's height grid (boxes, tools); "voxel3d": Teizer's
     #: 3-D occupancy grid (irregular objects, obstacles), see app.vision.voxels
-    mode: str = "grid2d"
+    mode: Literal["grid2d", "voxel3d"] = "grid2d"
     #: what is computed once per calibration
     scene: SceneConfig = field(default_factory=SceneConfig)
     #: the object mask of the height grid
