@@ -48,6 +48,7 @@ log = logging.getLogger("tofcell")
 ENV_CAMERA = "TOFCELL_CAMERA"
 ENV_CALIBRATION = "TOFCELL_CALIBRATION"
 ENV_MODEL = "TOFCELL_MODEL"
+ENV_CONFIG = "TOFCELL_CONFIG"
 
 
 def _version() -> str:
@@ -350,6 +351,8 @@ def _check_run(args: argparse.Namespace) -> None:
     configuration file (--config), else the configuration's default."""
     from tofcell.app.config import CellConfig, load_config
 
+    if args.config is None:
+        args.config = env_default(ENV_CONFIG, None)
     tree = load_config(args.config) if args.config else CellConfig()
     args.tree = tree
     if args.camera is None:
@@ -522,8 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--config",
         metavar="FILE",
-        help="the cell's TOML configuration (see 'tofcell config'); the options above "
-        "and the environment variables override its values",
+        help=f"the cell's TOML configuration (see 'tofcell config'; default ${ENV_CONFIG}, "
+        "else none: the defaults); the options above and their environment variables "
+        "override its values",
     )
     _model_args(
         r,

@@ -131,6 +131,18 @@ def test_run_takes_its_settings_from_the_file(
     assert len(lines["plain"]) == 3 and lines["strict"] == []
 
 
+def test_run_reads_the_file_named_by_the_environment(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The service's environment file can name the configuration (TOFCELL_CONFIG)."""
+    cfg = tmp_path / "env.toml"
+    cfg.write_text("[runner]\nstatus_every_s = -1\n")
+    monkeypatch.setenv("TOFCELL_CONFIG", str(cfg))
+    assert main(["run", "--camera", "sim://empty?seed=1&frames=22"]) == 2
+    err = capsys.readouterr().err
+    assert "env.toml: runner: status_every_s = -1.0: need >= 0" in err
+
+
 def test_run_refuses_a_bad_file_before_work(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
