@@ -12,7 +12,8 @@ file and the dotted key. :func:`reference_toml` and :func:`reference_markdown` w
 the tree with its defaults and comments, read from the code, so the documentation
 (``docs/configuration.md``, checked by a test) cannot go stale.
 
-The loader is the one for every dataclass section: there is no per-section parsing.
+The loader is :func:`tofcell.hw.settings.from_mapping`, the one for every dataclass
+section (and for the simulator's scenario files): there is no per-section parsing.
 """
 
 from __future__ import annotations
@@ -20,26 +21,23 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
-import math
 import textwrap
 import tomllib
 import types
 import typing
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any
 
 from tofcell.app.runner import RunnerConfig
 from tofcell.app.tracking import TrackerConfig
 from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import CalibrationParams
-from tofcell.hw.checked import Checked, Ge, Gt, field_ranges
 from tofcell.hw.errors import ConfigError
+from tofcell.hw.settings import Checked, Ge, Gt, field_ranges, from_mapping, type_hints
 from tofcell.models.store import DEFAULT_MODEL
-
-T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -103,81 +101,6 @@ def load_config(path: str | Path) -> CellConfig:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML ({e})") from None
     return from_mapping(CellConfig, data, str(p))
-
-
-def from_mapping(cls: type[T], data: Mapping[str, Any], where: str, prefix: str = "") -> T:
-    """A dataclass ``cls`` from a mapping (a TOML table): every key must be a field of
-    ``cls``; nested dataclasses from nested tables; the values type-checked against the
-    annotations. ``where`` (a file name) and the dotted key start every error message."""
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{where}: {prefix.rstrip('.') or 'the file'} must be a table")
-    hints = _hints(typing.cast(type, cls))
-    names = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        if key not in hints:
-            raise ConfigError(
-                f"{where}: unknown key {prefix + key!r} (known in this table: {', '.join(names)})"
-            )
-        kwargs[key] = _value(hints[key], value, where, prefix + key)
-    try:
-        return cls(**kwargs)
-    except ConfigError as e:
-        raise ConfigError(f"{where}: {prefix.rstrip('.') or 'configuration'}: {e}") from None
-
-
-def _value(tp: Any, value: Any, where: str, key: str) -> Any:
-    """``value`` checked (and converted: int to float, list to tuple) against ``tp``."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) == 1:
-            return _value(args[0], value, where, key)
-    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
-        return from_mapping(tp, value, where, key + ".")
-    if origin is typing.Literal:
-        choices = typing.get_args(tp)
-        if value not in choices:
-            raise ConfigError(
-                f"{where}: {key} = {value!r}: use one of {', '.join(map(repr, choices))}"
-            )
-        return value
-    if origin is tuple:
-        args = list(typing.get_args(tp))
-        if not isinstance(value, list):
-            raise ConfigError(f"{where}: {key} must be an array")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_value(args[0], v, where, f"{key}[{i}]") for i, v in enumerate(value))
-        if len(args) != len(value):
-            raise ConfigError(f"{where}: {key} must hold {len(args)} values, got {len(value)}")
-        return tuple(
-            _value(a, v, where, f"{key}[{i}]")
-            for i, (a, v) in enumerate(zip(args, value, strict=True))
-        )
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: {key} = {value!r}: need true or false")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: {key} = {value!r}: need a whole number")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: {key} = {value!r}: need a number")
-        if not math.isfinite(value):
-            raise ConfigError(f"{where}: {key} = {value!r}: need a finite number")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: {key} = {value!r}: need a string")
-        return value
-    raise ConfigError(f"{where}: {key}: a value of type {tp} cannot be set from a file")
-
-
-@cache
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
 
 
 # -- reference (docs) ------------------------------------------------------------------
@@ -269,7 +192,7 @@ def _type_name(tp: Any) -> str:
 def walk(cls: type = CellConfig, prefix: str = "") -> Iterator[tuple[str, type] | FieldDoc]:
     """The tree in file order: ``(table name, dataclass)`` for each table, then its keys."""
     default = cls()
-    hints = _hints(cls)
+    hints = type_hints(cls)
     comments = field_comments(cls)
     ranges = field_ranges(typing.cast(type, cls)) if issubclass(cls, Checked) else {}
     tables = []

@@ -45,10 +45,10 @@ from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import BeltCalibration, DriftParams, DriftReport, check_drift
 from tofcell.calib.errors import CalibrationError
 from tofcell.hw.camera import DEFAULT_TIMEOUT_S, Camera
-from tofcell.hw.checked import Checked, Ge, Gt
 from tofcell.hw.errors import ConfigError, EndOfStream, FrameError, FrameTimeout
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.settings import Checked, Ge, Gt
 
 __all__ = [
     "Reason",

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tofcell.app.vision.measure import ObjectMeasurement
-from tofcell.hw.checked import Checked, Ge, Gt
+from tofcell.hw.settings import Checked, Ge, Gt
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,6 @@ phantom objects, and the share of touching pairs reported as two objects.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import platform
 
@@ -22,22 +21,8 @@ from tofcell.app.runner import Runner
 from tofcell.app.sinks.memory import ListSink
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.sim.cell import SimCell
-from tofcell.hw.sim.scenario import Scenario, load_scenario
+from tofcell.hw.sim.scenario import Scenario, load_scenario, scaled
 from tofcell.hw.sim.score import Score, score
-
-
-def scaled(s: Scenario, factor: int) -> Scenario:
-    c = s.camera
-    cam = dataclasses.replace(
-        c,
-        width=c.width // factor,
-        height=c.height // factor,
-        fx=c.fx / factor,
-        fy=c.fy / factor,
-        cx=(c.cx + 0.5) / factor - 0.5,
-        cy=(c.cy + 0.5) / factor - 0.5,
-    )
-    return dataclasses.replace(s, camera=cam)
 
 
 def run(s: Scenario, seed: int, duration_s: float) -> tuple[Score, tuple[int, int, int, int]]:

@@ -17,7 +17,6 @@ what the sleeping sink received and dropped.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import platform
 import statistics
@@ -33,7 +32,7 @@ from tofcell.app.sinks.base import Overflow, Sink, ThreadedSink
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
-from tofcell.hw.sim.scenario import Scenario, load_scenario
+from tofcell.hw.sim.scenario import load_scenario, scaled
 
 
 class SleepingSink(Sink):
@@ -48,20 +47,6 @@ class SleepingSink(Sink):
     def result(self, result: Result) -> None:
         time.sleep(self.sleep_s)
         self.received += 1
-
-
-def scaled(s: Scenario, factor: int) -> Scenario:
-    c = s.camera
-    cam = dataclasses.replace(
-        c,
-        width=c.width // factor,
-        height=c.height // factor,
-        fx=c.fx / factor,
-        fy=c.fy / factor,
-        cx=(c.cx + 0.5) / factor - 0.5,
-        cy=(c.cy + 0.5) / factor - 0.5,
-    )
-    return dataclasses.replace(s, camera=cam)
 
 
 def timed_run(runner: Runner, frames: list[Frame]) -> tuple[Stats, float]:

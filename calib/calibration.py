@@ -31,10 +31,10 @@ from tofcell.calib.region import (
     polygon_mask,
 )
 from tofcell.calib.surface import SurfaceModel, fit_surface
-from tofcell.hw.checked import SHARE, Between, Checked, Ge, Gt, Range
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics, depth_to_points, undistort_normalized
+from tofcell.hw.settings import SHARE, Between, Checked, Ge, Gt, Range
 
 FORMAT = "tofcell.calibration"
 VERSION = 1

@@ -225,10 +225,10 @@ def test_every_shipped_scenario_loads() -> None:
 def test_scenario_errors_name_the_file_and_key(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[belt]\nwidht_m = 0.5\n")
-    with pytest.raises(ConfigError, match=r"bad\.toml\.belt: unknown key 'widht_m'"):
+    with pytest.raises(ConfigError, match=r"bad\.toml: unknown key 'belt\.widht_m'"):
         load_scenario(str(bad))
     bad.write_text("[belt]\nwidth_m = 'wide'\n")
-    with pytest.raises(ConfigError, match=r"belt\.width_m: expected float"):
+    with pytest.raises(ConfigError, match=r"bad\.toml: belt\.width_m = 'wide': need a number"):
         load_scenario(str(bad))
     bad.write_text("[[stream.objects]]\nkind = 'anvil'\n")
     with pytest.raises(ConfigError, match=r"objects\[0\]\.kind 'anvil' unknown"):

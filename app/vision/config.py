@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
-from tofcell.hw.checked import SHARE, Between, Checked, Ge, Gt, Range
 from tofcell.hw.errors import ConfigError
+from tofcell.hw.settings import SHARE, Between, Checked, Ge, Gt, Range
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.settings import from_mapping
 from tofcell.hw.sim.shapes import TOOL_SHAPES, Shape, box_shape, extent_along, rot_x, rot_y, rot_z
 
 
@@ -185,48 +186,7 @@ class Scenario:
 
 
 # ----------------------------------------------------------------------------------------
-# TOML loading
-
-
-def _build(cls: type[Any], data: dict[str, Any], where: str) -> Any:
-    """Build dataclass ``cls`` from a TOML table, refusing unknown keys and bad types."""
-    known = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        if key not in known:
-            raise ConfigError(f"{where}: unknown key {key!r} (known: {sorted(known)})")
-        default = known[key].default
-        if isinstance(value, list):
-            if key == "objects":
-                value = tuple(
-                    _build(ObjectSpec, item, f"{where}.objects[{i}]")
-                    for i, item in enumerate(value)
-                )
-            else:
-                if not all(isinstance(v, (int, float, str)) for v in value):
-                    raise ConfigError(f"{where}.{key}: expected a list of numbers or names")
-                value = tuple(float(v) if isinstance(v, int) else v for v in value)
-        elif isinstance(value, dict):
-            sub = {
-                "camera": CameraConfig,
-                "belt": BeltConfig,
-                "tof": TofConfig,
-                "stream": StreamConfig,
-                "random": RandomStream,
-            }.get(key)
-            if sub is None:
-                raise ConfigError(f"{where}.{key}: expected a value, got a table")
-            value = _build(sub, value, f"{where}.{key}")
-        elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        scalar = isinstance(default, (int, float, str)) and not isinstance(default, bool)
-        if scalar and type(value) is not type(default):
-            raise ConfigError(f"{where}.{key}: expected {type(default).__name__}, got {value!r}")
-        kwargs[key] = value
-    try:
-        return cls(**kwargs)
-    except TypeError as e:
-        raise ConfigError(f"{where}: {e}") from None
+# TOML loading (the one loader of settings: tofcell.hw.settings.from_mapping)
 
 
 def load_scenario(name_or_path: str) -> Scenario:
@@ -247,10 +207,28 @@ def load_scenario(name_or_path: str) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{source}: {e}") from None
-    scenario: Scenario = _build(Scenario, data, source)
+    if "source" in data:
+        raise ConfigError(f"{source}: unknown key 'source' (set by the loader)")
+    scenario = from_mapping(Scenario, data, source)
     scenario = dataclasses.replace(scenario, source=source)
     validate(scenario)
     return scenario
+
+
+def scaled(s: Scenario, factor: int) -> Scenario:
+    """The same cell seen by the camera at 1/``factor`` of the resolution (same field
+    of view: focal lengths divided, the principal point moved with the pixel grid)."""
+    c = s.camera
+    cam = dataclasses.replace(
+        c,
+        width=c.width // factor,
+        height=c.height // factor,
+        fx=c.fx / factor,
+        fy=c.fy / factor,
+        cx=(c.cx + 0.5) / factor - 0.5,
+        cy=(c.cy + 0.5) / factor - 0.5,
+    )
+    return dataclasses.replace(s, camera=cam)
 
 
 def list_scenarios() -> list[str]:
