@@ -10,6 +10,7 @@ closest to the foot of the camera (the camera centre projected onto the plane).
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 from dataclasses import dataclass, field
@@ -42,6 +43,7 @@ SOFTWARE_VERSION = "0.1.0"
 #: the highest degree of the belt surface polynomial: 6 (28 coefficients) is far more
 #: than a belt's sag and the multipath bias need
 MAX_SURFACE_DEGREE = 6
+_log = logging.getLogger(__name__)
 _DOWNSTREAM = {"+u": (1.0, 0.0), "-u": (-1.0, 0.0), "+v": (0.0, 1.0), "-v": (0.0, -1.0)}
 
 
@@ -63,9 +65,25 @@ class CalibrationParams(Checked):
     max_tilt_deg: Annotated[float, Range(0.0, 90.0, lo_open=True, hi_open=True)] = 45.0
     #: refused when less than this share of the belt region's valid pixels fits the plane
     min_inlier_share: Annotated[float, SHARE] = 0.95
-    #: a frame with ``object_min_pixels`` belt pixels this far above the plane, in
-    #: patches of at least ``object_patch_px`` square, has objects on it (refused)
+    #: a frame with ``object_min_pixels`` belt pixels whose window mean (see
+    #: ``object_window_px``) lies this far above the plane, and more than
+    #: ``object_height_sigmas`` of the noise measured there, in patches of at least
+    #: ``object_patch_px`` square, has objects on it (refused); the floor of the test,
+    #: for a camera with little noise (sag, multipath and wiggling stay below it)
     object_height_m: Annotated[float, Gt(0.0)] = 0.004
+    #: the objects-on-belt test scales with the camera's noise: a window mean is high
+    #: when more than this many standard deviations (dimensionless) of the window means'
+    #: noise above the plane (measured from the frames themselves, see ``noise_block_px``)
+    object_height_sigmas: Annotated[float, Gt(0.0)] = 5.0
+    #: heights are averaged over windows of this many pixels square before the test (the
+    #: noise of the mean of n x n pixels is about 1/n of a pixel's, a flat object's
+    #: height stays): an object is at least this wide to be seen
+    object_window_px: Annotated[int, Ge(1)] = 7
+    #: the noise is measured in blocks of this many pixels square (it grows with the
+    #: range and toward the image corners): the robust spread of the window means'
+    #: frame-to-frame differences there (a still object cancels, one moving along
+    #: raises it little)
+    noise_block_px: Annotated[int, Ge(2)] = 32
     #: see ``object_height_m``
     object_min_pixels: Annotated[int, Ge(1)] = 40
     #: objects are patches of high pixels at least this wide (an opening of this size
@@ -402,6 +420,60 @@ def _belt_region(
     return _BeltRegion(region, polygon, hull_mask)
 
 
+def window_means(
+    heights_m: NDArray[np.float64], mask: NDArray[np.bool_], window_px: int
+) -> NDArray[np.float32]:
+    """Mean height (m) over the ``window_px`` square around each pixel of ``mask``.
+
+    Only valid (finite) pixels of ``mask`` enter a mean; a pixel whose window holds
+    fewer than half its pixels valid, or that is outside ``mask``, is NaN.
+    ``heights_m``: (H, W); returns (H, W) float32.
+    """
+    ok = mask & np.isfinite(heights_m)
+    k = (window_px, window_px)
+    num = cv2.boxFilter(
+        np.where(ok, heights_m, 0.0), cv2.CV_64F, k, normalize=False, borderType=cv2.BORDER_CONSTANT
+    )
+    den = cv2.boxFilter(
+        ok.astype(np.float64), cv2.CV_64F, k, normalize=False, borderType=cv2.BORDER_CONSTANT
+    )
+    enough = mask & (den >= 0.5 * window_px * window_px)
+    return np.where(enough, num / np.maximum(den, 1.0), np.nan).astype(np.float32)
+
+
+def block_noise(stack_m: NDArray[np.float32], block_px: int) -> NDArray[np.float64]:
+    """Noise (1 sigma, m) of each pixel of a stack of frames, measured per block.
+
+    ``stack_m``: (N, H, W), NaN where not measured, N >= 2. In each ``block_px``
+    square block: 1.4826 * median |s[i+1] - s[i]| / sqrt(2) over the block's pixels and
+    all consecutive frame pairs (the frame-to-frame difference of independent noise
+    has sqrt(2) times its sigma; a still object cancels, and the median is little moved
+    by the strips where a moving object's edges change the height between two frames:
+    where they are a fifth of a block's differences, it reads about a fifth high). A
+    block with fewer than ``block_px`` differences gets the median over all blocks.
+    Returns (H, W); NaN when there is no difference at all.
+    """
+    n, h, w = stack_m.shape
+    diff = np.abs(np.diff(stack_m, axis=0))
+    hb, wb = -(-h // block_px), -(-w // block_px)
+    padded = np.full((n - 1, hb * block_px, wb * block_px), np.nan, np.float32)
+    padded[:, :h, :w] = diff
+    blocks = (
+        padded.reshape(n - 1, hb, block_px, wb, block_px)
+        .transpose(1, 3, 0, 2, 4)
+        .reshape(hb, wb, -1)
+    )
+    count = np.isfinite(blocks).sum(axis=2)
+    enough = count >= block_px
+    if not np.any(enough):
+        return np.full((h, w), np.nan)
+    med = np.full((hb, wb), np.nan)
+    med[enough] = np.nanmedian(blocks[enough], axis=1)
+    med[~enough] = np.median(med[enough])
+    sigma = 1.4826 * med / math.sqrt(2.0)
+    return np.asarray(np.repeat(np.repeat(sigma, block_px, 0), block_px, 1)[:h, :w], np.float64)
+
+
 def _check_empty(
     frames: list[Frame],
     avg: _DepthAverage,
@@ -410,30 +482,66 @@ def _check_empty(
     rays: NDArray[np.float64],
     p: CalibrationParams,
 ) -> float:
-    """Step 4: refuse frames with objects on the belt (frame by frame: patches of
-    pixels more than ``object_height_m`` above the plane) or a belt region that does
-    not fit the plane; returns the share of the region's valid pixels that fit it."""
+    """Step 4: refuse frames with objects on the belt or a belt region that does not
+    fit the plane; returns the share of the region's valid pixels that fit it.
+
+    Objects, frame by frame: the height above the plane, averaged over windows of
+    ``object_window_px`` (:func:`window_means`), is compared with the larger of
+    ``object_height_m`` and ``object_height_sigmas`` times the noise of those means,
+    measured per block from the frames themselves (:func:`block_noise`); patches of
+    high pixels that survive an opening of ``object_patch_px`` are objects.
+    """
     check = belt.hull_mask.copy()
     if p.edge_margin_px > 0:
         k = 2 * p.edge_margin_px + 1
         check = cv2.erode(check.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    means = np.empty((len(frames), *check.shape), np.float32)
+    for i, f in enumerate(frames):
+        with np.errstate(invalid="ignore"):
+            heights = fit.plane.signed_distance(depth_to_points(f.depth_m, rays))
+        means[i] = window_means(heights, check, p.object_window_px)
+    if len(frames) >= 2:
+        noise = block_noise(means, p.noise_block_px)
+    else:
+        noise = np.full(check.shape, np.nan)
+        _log.warning("one frame: the noise is not measured, objects are tested against the floor")
+    limit = np.maximum(p.object_height_m, p.object_height_sigmas * np.nan_to_num(noise, nan=0.0))
+    lim = limit[check] if np.any(check) else np.array([p.object_height_m])
+    lim_lo, lim_hi = float(lim.min()) * 1000, float(lim.max()) * 1000
+    sig = noise[check]
+    sig_lo, sig_hi = (
+        (float(np.nanmin(sig)) * 1000, float(np.nanmax(sig)) * 1000)
+        if np.any(np.isfinite(sig))
+        else (math.nan, math.nan)
+    )
+    _log.info(
+        "belt noise in %d px means %.2f-%.2f mm (1 sigma); objects are higher than %.1f-%.1f mm",
+        p.object_window_px,
+        sig_lo,
+        sig_hi,
+        lim_lo,
+        lim_hi,
+    )
     busy = []
     kernel = np.ones((p.object_patch_px, p.object_patch_px), np.uint8)
-    for f in frames:
+    for i, f in enumerate(frames):
         with np.errstate(invalid="ignore"):
-            high = fit.plane.signed_distance(depth_to_points(f.depth_m, rays)) > p.object_height_m
+            high = means[i] > limit
         # an object is a patch of high pixels; noise is scattered: an opening keeps patches
-        patch = cv2.morphologyEx((high & check).astype(np.uint8), cv2.MORPH_OPEN, kernel)
+        patch = cv2.morphologyEx(high.astype(np.uint8), cv2.MORPH_OPEN, kernel)
         n_high = int(np.count_nonzero(patch))
         if n_high >= p.object_min_pixels:
             busy.append((f.counter, n_high))
     if busy:
         listed = ", ".join(f"{c} ({n} px)" for c, n in busy[:5])
         more = f" and {len(busy) - 5} more" if len(busy) > 5 else ""
+        above = f"{lim_hi:.0f} mm" if lim_hi - lim_lo < 0.5 else f"{lim_lo:.0f}-{lim_hi:.0f} mm"
         raise CalibrationError(
             f"objects on the belt: {len(busy)} of {len(frames)} frames have pixels more than "
-            f"{p.object_height_m * 1000:.0f} mm above the belt plane (frame: pixels {listed}"
-            f"{more}); calibrate on an empty belt"
+            f"{above} above the belt plane (the larger of {p.object_height_m * 1000:.0f} mm and "
+            f"{p.object_height_sigmas:g} sigma of the noise measured, {sig_lo:.1f}-{sig_hi:.1f} "
+            f"mm, in means of {p.object_window_px} px square) (frame: pixels {listed}{more}); "
+            "calibrate on an empty belt"
         )
     in_hull = belt.hull_mask & avg.valid
     inlier_share = np.count_nonzero(belt.region & in_hull) / max(1, int(np.count_nonzero(in_hull)))

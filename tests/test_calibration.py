@@ -16,6 +16,7 @@ from tofcell.app.cli import main
 from tofcell.app.sources import grab_frames
 from tofcell.calib.calibration import (
     CalibrationParams,
+    block_noise,
     calibrate,
     check_drift,
     load_calibration,
@@ -24,6 +25,7 @@ from tofcell.calib.errors import CalibrationError
 from tofcell.calib.region import parse_roi
 from tofcell.calib.report import render_report
 from tofcell.hw.errors import ConfigError
+from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
 
@@ -113,6 +115,89 @@ def test_low_objects_on_the_belt_are_refused_too() -> None:
     )
     with pytest.raises(CalibrationError, match="objects on the belt"):
         calibrate(render_frames(s, 1, 3))
+
+
+#: name -> (camera height m, tof.sigma_1m_mm, per-pixel noise at the belt centre mm)
+NOISY_CELLS = {
+    "low, quiet": (0.9, 0.7, 1.0),
+    "high, noisy": (1.35, 2.3, 5.0),
+    # the old fixed 4 mm test refused this empty belt in 15 of 20 frames
+    "high, noisier": (1.35, 3.5, 7.7),
+}
+
+
+def noisy_cell(name: str, obj: ObjectSpec | None = None) -> Scenario:
+    """The empty default cell, straight above the belt at the height and noise of
+    ``NOISY_CELLS[name]``, with ``obj`` at x = 0 at the first frame (moving on)."""
+    height_m, sigma_1m_mm, _ = NOISY_CELLS[name]
+    s = posed((0.0, 0.01, height_m), load_scenario("empty").camera.tilt_deg)
+    s = dataclasses.replace(s, tof=dataclasses.replace(s.tof, sigma_1m_mm=sigma_1m_mm))
+    if obj is not None:
+        t_enter = -(0.0 - s.stream.spawn_x_m) / s.belt.speed_m_s
+        s = dataclasses.replace(
+            s, stream=StreamConfig(objects=(dataclasses.replace(obj, t_enter_s=t_enter),))
+        )
+    return s
+
+
+def centre_noise_mm(frames: list[Frame]) -> float:
+    """Median per-pixel temporal standard deviation over the central 40 x 40 pixels."""
+    stack = np.stack([f.depth_m for f in frames])
+    h, w = stack.shape[1:]
+    c = stack[:, h // 2 - 20 : h // 2 + 20, w // 2 - 20 : w // 2 + 20]
+    return float(np.nanmedian(np.nanstd(c, axis=0))) * 1000
+
+
+@pytest.mark.parametrize("name", ["high, noisy", "high, noisier"])
+def test_a_high_noisy_camera_calibrates_its_empty_belt(name: str) -> None:
+    s = noisy_cell(name)
+    frames = render_frames(s, 1, 20)
+    assert centre_noise_mm(frames) == pytest.approx(NOISY_CELLS[name][2], rel=0.1)
+    cal = calibrate(frames)
+    truth = SimCell(s, 1).plane_truth()
+    assert angle_deg(cal.plane.normal, np.asarray(truth["normal_cam"])) < 0.1
+    assert abs(cal.plane.offset - truth["distance_m"]) < 2e-3
+    T_true = np.asarray(truth["T_belt_from_camera"])
+    R_err = cal.T_belt_from_camera[:3, :3] @ T_true[:3, :3].T
+    assert math.degrees(math.acos(min(1.0, (np.trace(R_err) - 1) / 2))) < 0.3
+    assert np.abs(cal.T_belt_from_camera[:3, 3] - T_true[:3, 3]).max() < 5e-3
+    assert abs(cal.belt_width_m - 0.60) < 0.01
+
+
+@pytest.mark.parametrize(
+    "obj",
+    [
+        ObjectSpec("box", size_m=(0.30, 0.20, 0.010), yaw_deg=10.0),  # a 10 mm flat plate
+        ObjectSpec("box", size_m=(0.06, 0.04, 0.04), y_m=0.1),  # a small 40 mm box
+    ],
+    ids=["plate-10mm", "box-40mm"],
+)
+@pytest.mark.parametrize("name", sorted(NOISY_CELLS))
+def test_a_small_object_is_refused_at_low_and_high_noise(name: str, obj: ObjectSpec) -> None:
+    frames = render_frames(noisy_cell(name, obj), 2, 8)
+    with pytest.raises(
+        CalibrationError, match=r"objects on the belt: 8 of 8 frames .* sigma of the noise measured"
+    ):
+        calibrate(frames)
+
+
+def test_the_noise_is_measured_past_moving_and_still_objects() -> None:
+    rng = np.random.default_rng(3)
+    sigma_m = np.linspace(0.001, 0.004, 128)[None, None, :]  # grows to the right
+    stack = (rng.standard_normal((12, 96, 128)) * sigma_m).astype(np.float32)
+    stack[:, 10:30, 10:60] += 0.03  # a still object: cancels between frames
+    for i in range(12):  # a 40 mm bar, 10 px wide, moving 4 px a frame
+        stack[i, 40:90, 4 * i : 4 * i + 10] += 0.04
+    stack[:, 90:, :] = np.nan  # no measurement: the blocks there get the median
+    noise = block_noise(stack, 32)
+    assert noise.shape == (96, 128)
+    for col in range(0, 128, 32):
+        expected = float(sigma_m[0, 0, col : col + 32].mean())
+        assert noise[:32, col : col + 32] == pytest.approx(expected, rel=0.1)  # still object
+        # the bar's moving edges are a fifth of the differences in its blocks: the median
+        # moves little (its threshold rises by at most a quarter there)
+        assert noise[32:90, col : col + 32] == pytest.approx(expected, rel=0.25)
+    assert np.all(np.isfinite(noise))
 
 
 def test_too_few_valid_pixels_and_tilt_are_refused() -> None:
