@@ -200,6 +200,12 @@ def test_the_noise_is_measured_past_moving_and_still_objects() -> None:
     assert np.all(np.isfinite(noise))
 
 
+def test_one_frame_is_tested_against_the_floor_alone(caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level("WARNING"):
+        calibrate(render_frames(load_scenario("empty"), 1, 1))
+    assert "one frame: the noise is not measured" in caplog.text
+
+
 def test_too_few_valid_pixels_and_tilt_are_refused() -> None:
     s = load_scenario("empty")
     dark = dataclasses.replace(s, tof=dataclasses.replace(s.tof, amplitude_min=5000.0))
