@@ -225,8 +225,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from tofcell.app.teach import (
+        describe_recording,
         file_sha256,
+        judge_recordings,
         parse_class_args,
+        refuse_garbage,
+        require_examples,
         require_two_classes,
         tracks_of_recording,
         train_from_tracks,
@@ -240,18 +244,22 @@ def cmd_train(args: argparse.Namespace) -> int:
     require_two_classes(classes)  # before the replays, which take long
     cal = load_calibration(args.calibration)
     params = FeatureParams(with_dimensions=args.with_dimensions)
-    tracks = []
-    sources = []
-    for rec in recs:
-        found = tracks_of_recording(rec, cal, params)
-        n_obj = sum(t.kind == "object" for t in found)
-        sys.stdout.write(
-            f"{rec.path}: {len(found)} tracks ({n_obj} objects) for {rec.class_name}\n"
-        )
-        tracks += found
-        sources.append(
-            {"class": rec.class_name, "file": rec.path.name, "sha256": file_sha256(rec.path)}
-        )
+    tree = args.tree
+    found = [tracks_of_recording(rec, cal, params, tree.tracker, tree.pipeline) for rec in recs]
+    why = judge_recordings(found, tree.teach)
+    for rt in found:
+        sys.stdout.write("\n".join(describe_recording(rt, why[str(rt.rec.path)])) + "\n")
+    all_tracks = [t for rt in found for t in rt.tracks]
+    tracks = [
+        t for rt in found for t, w in zip(rt.tracks, why[str(rt.rec.path)], strict=True) if not w
+    ]
+    # a class without any usable object first (the plainer reason), then the fragments
+    require_examples(all_tracks, classes)
+    refuse_garbage(found, why, tree.teach)
+    sources = [
+        {"class": rec.class_name, "file": rec.path.name, "sha256": file_sha256(rec.path)}
+        for rec in recs
+    ]
     clf = train_from_tracks(
         tracks,
         classes,
@@ -271,6 +279,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             "recordings": sources,
             "calibration": Path(args.calibration).name,
             "tracks": len(tracks),
+            "fragments_not_taught": len(all_tracks) - len(tracks),
         },
     )
     info = clf.info
@@ -286,7 +295,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from tofcell.app.plots import confusion_png, eigenvalue_png, write_png
-    from tofcell.app.teach import evaluate_tracks, parse_class_args, table2, tracks_of_recording
+    from tofcell.app.teach import (
+        evaluate_tracks,
+        judge_recordings,
+        parse_class_args,
+        recording_scores,
+        table2,
+        tracks_of_recording,
+    )
     from tofcell.calib.calibration import load_calibration
     from tofcell.models.store import load_model
 
@@ -294,13 +310,21 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     cal = load_calibration(args.calibration)
     model = load_model(args.model)
     novel = [r.class_name for r in recs if r.class_name not in model.class_ids]
-    tracks = []
-    for rec in recs:
-        tracks += tracks_of_recording(rec, cal, model.features)
+    tree = args.tree
+    found = [
+        tracks_of_recording(rec, cal, model.features, tree.tracker, tree.pipeline) for rec in recs
+    ]
+    tracks = [t for rt in found for t in rt.tracks]
     ev = evaluate_tracks(model, tracks, novel=novel)
     sys.stdout.write(table2(model, ev, novel=novel) + "\n")
     if novel:
         sys.stdout.write(f"classes the model never learnt (unknown is right): {', '.join(novel)}\n")
+    sys.stdout.write(
+        "\ntracks per recording; fragments by the teaching rule ([teach]); phantoms and "
+        "missed objects against the simulator's ground truth where it is attached:\n"
+        + recording_scores(found, judge_recordings(found, tree.teach))
+        + "\n"
+    )
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cols = ["unknown", "box", *model.classifier.class_names]
@@ -429,10 +453,18 @@ def _check_train(args: argparse.Namespace) -> None:
     check_output_dir("--out", args.out)
     check_int_range("--seed", args.seed, 0)
     check_int_range("--frame-step", args.frame_step, 1)
+    _load_tree(args)
 
 
 def _check_evaluate(args: argparse.Namespace) -> None:
     check_output_dir("--out-dir", args.out_dir)
+    _load_tree(args)
+
+
+def _load_tree(args: argparse.Namespace) -> None:
+    from tofcell.app.config import CellConfig, load_config
+
+    args.tree = load_config(args.config) if args.config else CellConfig()
 
 
 # -- the parser ------------------------------------------------------------------------
@@ -462,6 +494,12 @@ def _class_args(p: argparse.ArgumentParser) -> None:
         help="a recording whose objects are all of class NAME (repeat for more)",
     )
     p.add_argument("--calibration", required=True, help="calibration JSON of the cell")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML configuration: its teach section (which tracks are fragments), and the "
+        "pipeline and tracker sections the replays use (default: the defaults)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

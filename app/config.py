@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from tofcell.app.runner import RunnerConfig
+from tofcell.app.teach import TeachConfig
 from tofcell.app.tracking import TrackerConfig
 from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import CalibrationParams
@@ -84,6 +85,7 @@ class CellConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     classify: ClassifySection = field(default_factory=ClassifySection)
     runner: RunnerConfig = field(default_factory=RunnerConfig)
+    teach: TeachConfig = field(default_factory=TeachConfig)
 
 
 # -- loading ---------------------------------------------------------------------------

@@ -69,14 +69,16 @@ def track_recording(
     classify: ClassifyStage,
     tracker_config: TrackerConfig | None = None,
     label: str = "replay",
-) -> list[Result]:
-    """The results of a recording (with a progress bar labelled ``label``)."""
+    pipeline_config: PipelineConfig | None = None,
+) -> tuple[list[Result], Stats]:
+    """The results and stats of a recording (with a progress bar labelled ``label``)."""
     out = ListSink()
-    run_recording(
+    stats = run_recording(
         path,
         cal,
         classify,
         [out, ProgressSink(count_frames(path, Topics()), label)],
+        pipeline_config=pipeline_config,
         tracker_config=tracker_config,
     )
-    return out.results
+    return out.results, stats

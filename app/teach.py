@@ -7,15 +7,26 @@ and records it. A track's features are those of the frames in which it was whole
 Training uses every ``frame_step``-th of them (neighbouring frames are nearly the
 same sample) and groups them by track for the cross-validation; evaluation uses
 all of them.
+
+Not every track of a class recording is an example of the class: a piece of an
+object split off for a few frames, or an object the recording ended on, is tracked
+too. :func:`judge_tracks` names the fragments (see :class:`TeachConfig`): a track seen
+far shorter than the belt transit (the time an object needs to cross the view: the
+calibrated belt region's length along the belt over the belt speed the tracks
+measured) or than its class's other tracks, or far smaller in top area than they
+are. Fragments are listed and not taught; a recording where they dominate is
+refused before training (:func:`refuse_garbage`).
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,8 +35,12 @@ from tofcell.app.classify import ClassifyStage, TrackClassifier
 from tofcell.app.offline import track_recording
 from tofcell.app.progress import Progress
 from tofcell.app.tracking import TrackerConfig, TrackResult
+from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import BeltCalibration
 from tofcell.hw.errors import ConfigError
+from tofcell.hw.recording import ground_truth
+from tofcell.hw.settings import SHARE, Checked, Ge
+from tofcell.hw.sim.score import score
 from tofcell.models.classifier import C_GRID, GAMMA_GRID, ToolClassifier, train
 from tofcell.models.errors import ModelError
 from tofcell.models.laplacian import FeatureParams
@@ -63,6 +78,26 @@ def parse_class_args(items: Sequence[str]) -> list[LabelledRecording]:
     return out
 
 
+@dataclass(frozen=True)
+class TeachConfig(Checked):
+    """Teaching (`tofcell train`, `evaluate`): fragments, and refused class recordings."""
+
+    #: a track seen for less than this share of the belt transit (the calibrated belt
+    #: region's length along the belt over the measured belt speed) is a fragment
+    min_transit_share: Annotated[float, SHARE] = 0.5
+    #: ... or seen for less than this share of the median time its class's other tracks
+    #: were seen (those not short by the rule above)
+    min_class_seen_share: Annotated[float, SHARE] = 0.5
+    #: ... or with a top area (fused length x width) below this share of the median of
+    #: its class's other tracks
+    min_class_area_share: Annotated[float, SHARE] = 0.25
+    #: a class recording with more fragments than this many per whole track is refused
+    max_fragments_per_track: Annotated[float, Ge(0.0)] = 1.0
+    #: ... as is one with fewer whole tracks than this (one-vs-rest cross-validation
+    #: holds tracks out: a class needs more than one)
+    min_whole_tracks: Annotated[int, Ge(1)] = 2
+
+
 @dataclass
 class TrackFeatures:
     """One tracked object of a labelled source, with its per-frame features."""
@@ -75,10 +110,15 @@ class TrackFeatures:
     #: length, width, height (m) of the frames with features, and fused over the track
     dims: list[tuple[float, float, float]]
     track_dims: tuple[float, float, float]
+    #: frames the track was seen in, and from its first to its last frame (s)
+    n_frames: int = 0
+    seen_s: float = math.nan
+    #: the belt transit of its recording (s; NaN: unknown, see :func:`belt_transit_s`)
+    transit_s: float = math.nan
 
 
 def tracks_from_results(
-    class_name: str, source: str, results: Sequence[TrackResult]
+    class_name: str, source: str, results: Sequence[TrackResult], transit_s: float = math.nan
 ) -> list[TrackFeatures]:
     return [
         TrackFeatures(
@@ -89,9 +129,53 @@ def tracks_from_results(
             list(r.frame_features),
             list(r.frame_dims),
             (r.length_m, r.width_m, r.height_m),
+            r.n_frames,
+            (r.t_last_ns - r.t_first_ns) * 1e-9,
+            transit_s,
         )
         for r in results
     ]
+
+
+def belt_speed_m_s(results: Sequence[TrackResult], config: TrackerConfig) -> float:
+    """The belt speed of a recording: the configured one, else the median of the
+    speeds its tracks measured (those seen whole in enough frames for an estimate,
+    else all), else the tracker's initial assumption."""
+    if config.speed_m_s is not None:
+        return config.speed_m_s
+    good = [r.speed_m_s for r in results if r.n_whole >= config.speed_min_frames]
+    speeds = good or [r.speed_m_s for r in results]
+    return float(np.median(speeds)) if speeds else config.initial_speed_m_s
+
+
+def view_length_m(cal: BeltCalibration) -> float:
+    """Length of the calibrated belt region along the belt (x, m)."""
+    x = cal.belt_polygon_m[:, 0]
+    return float(x.max() - x.min())
+
+
+def belt_transit_s(cal: BeltCalibration, speed_m_s: float) -> float:
+    """Time (s) a point on the belt needs to cross the calibrated view (NaN when the
+    belt does not move)."""
+    return view_length_m(cal) / speed_m_s if speed_m_s > 0 else math.nan
+
+
+@dataclass
+class RecordingTracks:
+    """What one replay of a labelled recording gave."""
+
+    rec: LabelledRecording
+    tracks: list[TrackFeatures]
+    speed_m_s: float
+    view_length_m: float
+    transit_s: float
+    fps: float
+    #: tracks the tracker ended without a result (never seen whole, or too few frames)
+    tracker_dropped: int
+    #: the simulator's ground truth attached to the recording (None: not a sim recording)
+    truth: dict[str, Any] | None = None
+    #: the results of the replay as JSON-ready dicts (for scoring against ``truth``)
+    result_dicts: list[dict[str, Any]] = field(default_factory=list)
 
 
 def tracks_of_recording(
@@ -99,16 +183,185 @@ def tracks_of_recording(
     cal: BeltCalibration,
     params: FeatureParams,
     tracker_config: TrackerConfig | None = None,
-) -> list[TrackFeatures]:
-    """Replay a recording with feature computation; its tracks, labelled."""
-    results = track_recording(
+    pipeline_config: PipelineConfig | None = None,
+) -> RecordingTracks:
+    """Replay a recording with feature computation; its tracks, labelled, with the belt
+    speed and transit they show."""
+    tc = tracker_config or TrackerConfig()
+    results, stats = track_recording(
         rec.path,
         cal,
         ClassifyStage(features=params),
-        tracker_config=tracker_config,
+        tracker_config=tc,
+        pipeline_config=pipeline_config,
         label=f"features {rec.class_name}",
     )
-    return tracks_from_results(rec.class_name, str(rec.path), [r.track for r in results])
+    tr = [r.track for r in results]
+    speed = belt_speed_m_s(tr, tc)
+    transit = belt_transit_s(cal, speed)
+    truth = ground_truth(rec.path)
+    fps = _fps(tr, truth)
+    return RecordingTracks(
+        rec,
+        tracks_from_results(rec.class_name, str(rec.path), tr, transit),
+        speed,
+        view_length_m(cal),
+        transit,
+        fps,
+        stats.tracks_dropped,
+        truth,
+        [r.to_dict() for r in results],
+    )
+
+
+def _fps(results: Sequence[TrackResult], truth: Mapping[str, Any] | None) -> float:
+    """Frame rate: the ground truth's, else the tracks' (frames over time seen)."""
+    if truth is not None and "fps" in truth:
+        return float(truth["fps"])
+    rates = [(r.n_frames - 1) / ((r.t_last_ns - r.t_first_ns) * 1e-9) for r in results]
+    rates = [f for f in rates if f > 0 and math.isfinite(f)]
+    return float(np.median(rates)) if rates else math.nan
+
+
+def judge_tracks(tracks: Sequence[TrackFeatures], config: TeachConfig) -> list[str]:
+    """Why each track is a fragment (``""``: a whole track), in the order given.
+
+    Per class: (1) seen for less than ``min_transit_share`` of its recording's belt
+    transit; then, against the median of the class's tracks that rule (1) kept (so
+    that fragments cannot drag the medians down), (2) seen for less than
+    ``min_class_seen_share`` of their median time, or (3) a top area (fused L x W)
+    below ``min_class_area_share`` of their median."""
+    why = [""] * len(tracks)
+    for name in sorted({t.class_name for t in tracks}):
+        idx = [i for i, t in enumerate(tracks) if t.class_name == name]
+        for i in idx:
+            t = tracks[i]
+            if t.seen_s < config.min_transit_share * t.transit_s:
+                why[i] = (
+                    f"seen {t.seen_s:.2f} s < {config.min_transit_share:g} of the belt "
+                    f"transit {t.transit_s:.2f} s"
+                )
+        kept = [tracks[i] for i in idx if not why[i]]
+        if not kept:
+            continue
+        med_seen_s = float(np.median([t.seen_s for t in kept]))
+        med_area_m2 = float(np.median([_area_m2(t) for t in kept]))
+        for i in idx:
+            t = tracks[i]
+            if why[i]:
+                continue
+            if t.seen_s < config.min_class_seen_share * med_seen_s:
+                why[i] = (
+                    f"seen {t.seen_s:.2f} s < {config.min_class_seen_share:g} of the "
+                    f"class's median {med_seen_s:.2f} s"
+                )
+            elif _area_m2(t) < config.min_class_area_share * med_area_m2:
+                why[i] = (
+                    f"top {1e6 * _area_m2(t):.0f} mm2 < {config.min_class_area_share:g} of "
+                    f"the class's median {1e6 * med_area_m2:.0f} mm2"
+                )
+    return why
+
+
+def _area_m2(t: TrackFeatures) -> float:
+    return t.track_dims[0] * t.track_dims[1]
+
+
+def describe_recording(rt: RecordingTracks, why: Sequence[str]) -> list[str]:
+    """Lines for the operator: the tracks found and how long each was seen, against
+    the belt transit; one line per fragment (id, frames, seconds, dimensions, why)."""
+    n = len(rt.tracks)
+    n_frag = sum(bool(w) for w in why)
+    n_obj = sum(t.kind == "object" for t in rt.tracks)
+    frames = [t.n_frames for t in rt.tracks]
+    seen = [t.seen_s for t in rt.tracks]
+    transit_frames = rt.transit_s * rt.fps
+    lines = [
+        f"{rt.rec.path}: {n} tracks ({n_obj} objects) for {rt.rec.class_name}: "
+        f"{n - n_frag} whole, {n_frag} fragments (not taught); "
+        f"{rt.tracker_dropped} more ended without a result; belt transit "
+        f"{rt.transit_s:.2f} s ({transit_frames:.0f} frames: {rt.view_length_m:.3f} m "
+        f"at {rt.speed_m_s:.3f} m/s)"
+    ]
+    if n:
+        lines.append(
+            f"  seen: median {np.median(frames):.0f} frames ({np.median(seen):.2f} s), "
+            f"min {min(frames)} ({min(seen):.2f} s), max {max(frames)} ({max(seen):.2f} s); "
+            "per track (frames): " + " ".join(str(f) for f in frames)
+        )
+    for t, w in zip(rt.tracks, why, strict=True):
+        if w:
+            L, W, H = (1000 * d for d in t.track_dims)
+            lines.append(
+                f"  fragment: track {t.track_id}, {t.n_frames} frames, {t.seen_s:.2f} s, "
+                f"{L:.0f} x {W:.0f} x {H:.0f} mm: {w}"
+            )
+    return lines
+
+
+def refuse_garbage(
+    recordings: Sequence[RecordingTracks], why: Mapping[str, Sequence[str]], config: TeachConfig
+) -> None:
+    """ModelError (one line) naming every recording whose fragments dominate: more
+    than ``max_fragments_per_track`` per whole track, or fewer than
+    ``min_whole_tracks`` whole tracks. ``why``: :func:`judge_tracks` per source."""
+    bad = []
+    for rt in recordings:
+        w = why[str(rt.rec.path)]
+        n_frag = sum(bool(x) for x in w)
+        n_whole = len(w) - n_frag
+        if n_frag > config.max_fragments_per_track * n_whole:
+            reason = f"more than {config.max_fragments_per_track:g} per whole track"
+        elif n_whole < config.min_whole_tracks:
+            reason = f"fewer than {config.min_whole_tracks} whole tracks"
+        else:
+            continue
+        bad.append(
+            f"{rt.rec.path} ({rt.rec.class_name}): {n_frag} fragments and {n_whole} whole "
+            f"tracks of {len(w)} ({reason})"
+        )
+    if bad:
+        raise ModelError("class recordings where fragments dominate, not taught: " + "; ".join(bad))
+
+
+def judge_recordings(
+    recordings: Sequence[RecordingTracks], config: TeachConfig
+) -> dict[str, list[str]]:
+    """:func:`judge_tracks` over all tracks (classes judged across their recordings),
+    split by source."""
+    tracks = [t for rt in recordings for t in rt.tracks]
+    why = judge_tracks(tracks, config)
+    out: dict[str, list[str]] = {str(rt.rec.path): [] for rt in recordings}
+    for t, w in zip(tracks, why, strict=True):
+        out[t.source].append(w)
+    return out
+
+
+def recording_scores(
+    recordings: Sequence[RecordingTracks], why: Mapping[str, Sequence[str]]
+) -> str:
+    """Per recording: tracks found, fragments and, where the simulator's ground truth
+    is attached, phantoms (results matching no object, or a second result for one)
+    and missed objects (whose centre crossed the view during the recording)."""
+    lines = [
+        "| Recording | class | tracks | fragments | objects matched | phantoms | missed |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for rt in recordings:
+        w = why[str(rt.rec.path)]
+        found = ph = mi = "-"
+        if rt.truth is not None:
+            if "frames" in rt.truth:
+                t1_s = (int(rt.truth["frames"]) - 1) / float(rt.truth["fps"])
+            else:
+                t1_s = max((r["t_last_ns"] * 1e-9 for r in rt.result_dicts), default=0.0)
+            sc = score(rt.result_dicts, rt.truth, 0.0, t1_s)
+            found, ph, mi = (str(len(x)) for x in (sc.matched, sc.phantoms, sc.missed))
+        lines.append(
+            f"| {rt.rec.path.name} | {rt.rec.class_name} | {len(w)} | {sum(bool(x) for x in w)} "
+            f"| {found} | {ph} | {mi} |"
+        )
+    return "\n".join(lines)
 
 
 def file_sha256(path: Path) -> str:
@@ -145,6 +398,16 @@ def require_two_classes(classes: Sequence[str]) -> None:
         )
 
 
+def require_examples(tracks: Sequence[TrackFeatures], classes: Sequence[str]) -> None:
+    """ModelError for the first class without a track with shape features."""
+    for name in classes:
+        if not any(t.class_name == name and t.features for t in tracks):
+            raise ModelError(
+                f"class {name!r}: no object with shape features tracked in its "
+                "recordings: nothing to learn from"
+            )
+
+
 def train_from_tracks(
     tracks: Sequence[TrackFeatures],
     classes: Sequence[str],
@@ -158,12 +421,7 @@ def train_from_tracks(
     ``dimension_check``: keep the tracks' dimensions as examples (see
     :mod:`models.classifier`); False gives the paper's rule alone."""
     require_two_classes(classes)
-    for name in classes:
-        if not any(t.class_name == name and t.features for t in tracks):
-            raise ModelError(
-                f"class {name!r}: no object with shape features tracked in its "
-                "recordings: nothing to learn from"
-            )
+    require_examples(tracks, classes)
     x, labels, groups, dims = training_rows(tracks, frame_step)
     c_grid, gamma_grid = (C_GRID, GAMMA_GRID) if grids is None else grids
     bar = Progress(len(c_grid) * len(gamma_grid), "cross-validation")

@@ -30,7 +30,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from numpy.typing import NDArray
 
-from tofcell.hw.errors import ConfigError
+from tofcell.hw.errors import ConfigError, RecordingError
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import DISTORTION_MODEL, Intrinsics
 
@@ -275,3 +275,37 @@ def depth_from_image(img: DecodedImage) -> NDArray[np.float32]:
 
 def amplitude_from_image(img: DecodedImage) -> NDArray[np.float32]:
     return image_array(img, ("32FC1", "16UC1", "mono16", "mono8")).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------
+# attachments
+
+#: the attachment ``tofcell sim`` writes with the run's ground truth
+GROUND_TRUTH = "ground_truth.json"
+
+
+def ground_truth(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The simulator's ground truth attached to a recording (None: there is none, or
+    the file has no readable summary to find attachments by)."""
+    from mcap.reader import make_reader
+
+    data = None
+    try:
+        with open(path, "rb") as f:
+            for att in make_reader(f).iter_attachments():
+                if att.name == GROUND_TRUTH:
+                    data = bytes(att.data)
+                    break
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot read ({e.strerror or e})") from None
+    except Exception:  # noqa: BLE001 - no attachment index (a cut file): no ground truth
+        return None
+    if data is None:
+        return None
+    try:
+        truth = json.loads(data)
+    except ValueError as e:
+        raise RecordingError(f"{path}: {GROUND_TRUTH} is not valid JSON ({e})") from None
+    if not isinstance(truth, dict):
+        raise RecordingError(f"{path}: {GROUND_TRUTH} is not a JSON object")
+    return truth
