@@ -39,6 +39,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/speed.py --frames 30 --repeat 3
 	$(BIN)/python benchmarks/classification.py --test-seeds 2
 	$(BIN)/python benchmarks/sinks.py
+	$(BIN)/python benchmarks/teach_fragments.py
 
 ## model: rebuild models/default, the shipped tool classifier, the way an operator
 ## teaches one: a simulated run per tool class (random stable poses and yaw, seed 1),

@@ -59,7 +59,7 @@ class LabelledRecording:
 
 def parse_class_args(items: Sequence[str]) -> list[LabelledRecording]:
     """``NAME=REC.mcap`` arguments; the names are checked, the files must exist."""
-    out = []
+    out: list[LabelledRecording] = []
     for item in items:
         name, sep, path = item.partition("=")
         if not sep or not path:
@@ -72,6 +72,8 @@ def parse_class_args(items: Sequence[str]) -> list[LabelledRecording]:
         p = Path(path)
         if not p.is_file():
             raise ConfigError(f"--class {item!r}: {p} is not a file")
+        if any(r.path.resolve() == p.resolve() for r in out):
+            raise ConfigError(f"--class {item!r}: {p} is given twice")
         out.append(LabelledRecording(name, p))
     if not out:
         raise ConfigError("no --class NAME=RECORDING.mcap given")
@@ -215,12 +217,17 @@ def tracks_of_recording(
 
 
 def _fps(results: Sequence[TrackResult], truth: Mapping[str, Any] | None) -> float:
-    """Frame rate: the ground truth's, else the tracks' (frames over time seen)."""
+    """Frame rate: the ground truth's, else the tracks' (frames over time seen: the
+    highest, that of a track seen in every frame; a track that missed frames gives
+    less)."""
     if truth is not None and "fps" in truth:
         return float(truth["fps"])
-    rates = [(r.n_frames - 1) / ((r.t_last_ns - r.t_first_ns) * 1e-9) for r in results]
-    rates = [f for f in rates if f > 0 and math.isfinite(f)]
-    return float(np.median(rates)) if rates else math.nan
+    rates = [
+        (r.n_frames - 1) / ((r.t_last_ns - r.t_first_ns) * 1e-9)
+        for r in results
+        if r.t_last_ns > r.t_first_ns
+    ]
+    return max(rates, default=math.nan)
 
 
 def judge_tracks(tracks: Sequence[TrackFeatures], config: TeachConfig) -> list[str]:

@@ -13,7 +13,7 @@ from tofcell.app.config import FieldDoc, walk
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = [*sorted((ROOT / "docs").glob("*.md")), ROOT / "README.md"]
-SECTIONS = ("camera", "calibration", "pipeline", "tracker", "classify", "runner")
+SECTIONS = ("camera", "calibration", "pipeline", "tracker", "classify", "runner", "teach")
 #: a quoted unit -> factor to the key's unit (by the key's name: _m, _m2, _mm, ...)
 TO_SI = {"mm": 1e-3, "cm²": 1e-4, "m": 1.0, "cm": 1e-2}
 QUOTE = re.compile(

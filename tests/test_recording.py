@@ -18,7 +18,7 @@ from tofcell.hw.camera import open_camera
 from tofcell.hw.errors import EndOfStream, RecordingError
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
-from tofcell.hw.recording import RecordingWriter, camera_calibration, raw_image
+from tofcell.hw.recording import RecordingWriter, camera_calibration, ground_truth, raw_image
 from tofcell.hw.replay import read_frames
 from tofcell.hw.sim.scenario import load_scenario
 
@@ -48,6 +48,20 @@ def test_sim_recording_round_trips_bit_exactly(empty_recording: Path) -> None:
     truth = json.loads(att["ground_truth.json"].data)
     assert truth["scenario"] == "empty" and truth["seed"] == 1 and truth["frames"] == 20
     assert len(truth["camera"]["normal_cam"]) == 3
+    assert ground_truth(empty_recording) == truth
+
+
+def test_a_recording_without_ground_truth_has_none(tmp_path: Path) -> None:
+    path = tmp_path / "plain.mcap"
+    with RecordingWriter(path) as w:
+        for f in render_frames(load_scenario("empty"), 2, 2):
+            w.write(f)
+    assert ground_truth(path) is None
+    with RecordingWriter(path) as w:
+        w.write(render_frames(load_scenario("empty"), 2, 1)[0])
+        w.attach("ground_truth.json", b"[1, 2")
+    with pytest.raises(RecordingError, match=r"ground_truth\.json is not valid JSON"):
+        ground_truth(path)
 
 
 def test_16uc1_recording_keeps_millimetres_and_invalid_pixels(tmp_path: Path) -> None:

@@ -214,6 +214,15 @@ def test_bad_class_arguments_are_one_line(capsys: pytest.CaptureFixture[str]) ->
     assert "need NAME=RECORDING.mcap" in capsys.readouterr().err
 
 
+def test_a_recording_given_twice_is_refused(
+    taught: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    p = taught["plate"]
+    args = ["train", "--class", f"plate={p}", "--class", f"u_channel={p}"]
+    assert main([*args, "--calibration", str(taught["cal"]), "--out", "m"]) == 2
+    assert f"--class 'u_channel={p}': {p} is given twice" in capsys.readouterr().err
+
+
 def test_train_lists_and_drops_fragments(
     taught: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
