@@ -70,9 +70,15 @@ class Stats:
     measurement_faults: int = 0
     #: whole objects too small for shape features (they stay objects, without class)
     feature_faults: int = 0
-    #: tracks that ended without a result: never seen whole, or in too few frames
-    #: (a fragment of an object, or an object the stream ended on)
+    #: tracks that ended without a result: never seen whole and consistent, or in too
+    #: few frames (a fragment of an object, or an object the stream ended on) ...
     tracks_dropped: int = 0
+    #: ... and how many of them ended as a piece of another track
+    tracks_joined: int = 0
+    #: frames in which a track was seen in pieces (the segmentation split an object),
+    #: and in which touching objects' tracks were seen merged into one detection
+    split_frames: int = 0
+    merged_frames: int = 0
     #: drift checks made, and how many found the belt away from where the
     #: calibration says (has the camera moved?)
     drift_checks: int = 0
@@ -108,7 +114,9 @@ class Stats:
             f"{self.dropped_frames} dropped), {self.results} objects finalised "
             f"({self.boxes} boxes, {self.truncated} truncated), "
             f"{self.measurement_faults} measurement faults, {self.tracks_dropped} tracks "
-            f"without a result, camera moved in "
+            f"without a result ({self.tracks_joined} joined another track), "
+            f"{self.split_frames} split frames, {self.merged_frames} merged frames, camera "
+            f"moved in "
             f"{self.camera_moved} of {self.drift_checks} drift checks"
         )
         drops = {k: v for k, v in self.sink_drops.items() if v}

@@ -275,7 +275,9 @@ class Runner:
         self._bad_since_last = 0
 
     def _emit(self, tracks: list[TrackResult]) -> None:
-        self.stats.tracks_dropped = self.tracker.dropped
+        tr = self.tracker
+        self.stats.tracks_dropped, self.stats.tracks_joined = tr.dropped, tr.joined
+        self.stats.split_frames, self.stats.merged_frames = tr.split_frames, tr.merged_frames
         for t in tracks:
             r = self.classify(t)
             self.stats.results += 1

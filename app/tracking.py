@@ -1,14 +1,36 @@
-"""Tracks from entry to exit: association, belt speed, fusion, one final result each.
+"""Tracks from entry to exit: association by footprint, belt speed, fusion, one result each.
 
 Motion model: constant velocity along the belt (x), no motion across it. The belt
 speed is the median of the speeds of the tracks seen so far (each a least-squares
-slope of x over time), unless it is configured. Each detection goes to the
-nearest predicted track within ``gate_m`` (greedy, nearest pair first). A track's
-dimensions are fused over the frames in which it was whole (not truncated), by the
+slope of x over time), unless it is configured.
+
+Association is by footprint, so that an object the segmentation cuts into pieces
+for a few frames stays one track:
+
+1. Each live track has a footprint: the hull of its last whole single view (while
+   it has none, of its last single view), moved on by the belt speed to the frame's
+   time. A detection is linked to a track when its centre lies in the track's
+   predicted footprint, or the track's predicted centre lies in the detection's
+   hull (the detection covers the track: an object entering the view grows).
+2. A detection that covers the centres of several tracks joins them: if at most one
+   of them is confirmed (below), the others are pieces of it and end there (counted
+   as fragments, ``joined``); if several are confirmed, they are touching objects the
+   segmentation merged: each is seen, none takes the detection as a view of itself
+   (a merged frame, counted).
+3. A track that gets one detection has a single view of itself (fused when whole).
+   A track that gets several has been seen in pieces (a split frame, counted): the
+   pieces are not fused into its dimensions and do not move its footprint.
+4. Detections linked to no track go to the nearest predicted track within ``gate_m``
+   that got nothing (greedy, nearest pair first); the rest start new tracks.
+5. A track is lost when nothing of it was seen for more than ``max_missed`` frames.
+
+A track is confirmed once its latest ``confirm_frames`` whole single views agree in
+length, width and height (within ``confirm_share`` of their median, or
+``confirm_floor_m``). Its dimensions are fused over its whole single views by the
 median; a result is finalised exactly once, when the track's centre passes
-``trigger_x_m`` or the track is lost (not seen for ``max_missed`` frames). A track
-never seen whole (a fragment at the edge of the view, or an object the stream
-ended on) gives no result.
+``trigger_x_m`` or the track is lost, and only for a confirmed track: a track never
+confirmed (a fragment, a piece at the edge of the view, an object the stream ended
+on) ends without a result and is counted.
 """
 
 from __future__ import annotations
@@ -16,6 +38,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -32,22 +55,51 @@ class TrackerConfig(Checked):
     speed_m_s: Annotated[float, Ge(0.0)] | None = None
     #: belt speed assumed before any track gave an estimate
     initial_speed_m_s: Annotated[float, Ge(0.0)] = 0.25
-    #: a detection joins the nearest predicted track within this distance ...
+    #: a detection within no track's footprint joins the nearest predicted track within
+    #: this distance that got nothing else in the frame ...
     gate_m: Annotated[float, Gt(0.0)] = 0.08
     #: ... widened by this share of the belt's travel since the previous frame
     #: (dimensionless: a late frame's prediction is less certain)
     gate_travel_share: Annotated[float, Ge(0.0)] = 0.5
-    #: a track not seen for more frames than this is lost (and finalised)
+    #: a track of which nothing was seen for more frames than this is lost (and finalised)
     max_missed: Annotated[int, Ge(0)] = 3
     #: trigger line: finalise when the centre passes this x (belt frame); not set = when the
     #: track is lost
     trigger_x_m: float | None = None
     #: tracks seen in fewer frames give no result
     min_frames: Annotated[int, Ge(1)] = 3
+    #: a track is confirmed (it will give a result) once this many of its latest whole
+    #: single views agree in length, width and height
+    confirm_frames: Annotated[int, Ge(1)] = 3
+    #: they agree when each dimension is within this share of their median
+    #: (dimensionless) ...
+    confirm_share: Annotated[float, Gt(0.0)] = 0.1
+    #: ... or within this distance of it (small objects)
+    confirm_floor_m: Annotated[float, Ge(0.0)] = 0.005
     #: a finalised track seen in at least this many frames gives a speed estimate
     speed_min_frames: Annotated[int, Ge(3)] = 5
     #: the belt speed is the median of the speed estimates of this many latest tracks
     speed_window: Annotated[int, Ge(1)] = 50
+
+
+def footprint_of(m: ObjectMeasurement) -> NDArray[np.float64]:
+    """The (K, 2) footprint polygon of a measurement (belt frame, m): its hull, or,
+    without one, its rectangle."""
+    if m.hull_m.shape[0] >= 3:
+        return np.asarray(m.hull_m, dtype=np.float64)
+    c, s = np.cos(np.radians(m.yaw_deg)), np.sin(np.radians(m.yaw_deg))
+    a, b = 0.5 * m.length_m, 0.5 * m.width_m
+    corners = np.array([[a, b], [-a, b], [-a, -b], [a, -b]])
+    rot = np.array([[c, -s], [s, c]])
+    return np.asarray(corners @ rot.T + np.asarray(m.centre_m), dtype=np.float64)
+
+
+def inside(poly: NDArray[np.float64], xy: tuple[float, float]) -> bool:
+    """Whether the point ``xy`` lies in (or on) the convex polygon ``poly`` (K, 2)."""
+    if poly.shape[0] < 3:
+        return False
+    contour = poly.astype(np.float32).reshape(-1, 1, 2)
+    return bool(cv2.pointPolygonTest(contour, (float(xy[0]), float(xy[1])), False) >= 0)
 
 
 @dataclass
@@ -57,14 +109,33 @@ class Track:
     t_last_ns: int
     x_m: float
     y_m: float
+    #: the single views (one detection of the track in the frame) and their times
     times_ns: list[int] = field(default_factory=list)
     all: list[ObjectMeasurement] = field(default_factory=list)
     missed: int = 0
     finalised: bool = False
+    #: footprint polygon (K, 2) at ``fp_t_ns`` and its centre, and whether it comes from
+    #: a whole view
+    fp: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
+    fp_centre_m: tuple[float, float] = (0.0, 0.0)
+    fp_t_ns: int = 0
+    fp_whole: bool = False
+    #: frames in which the track was seen in pieces, or merged with another track, and
+    #: the merged frames since its last view of itself
+    split_frames: int = 0
+    merged_frames: int = 0
+    merged_run: int = 0
+    #: single views that a lasting merge showed to have been of a piece of the object
+    piece_views: int = 0
+    #: seen whole and consistent (it will give a result)
+    confirmed: bool = False
+    #: ended as a piece of another track
+    joined: bool = False
 
     @property
     def n_frames(self) -> int:
-        return len(self.times_ns)
+        """Frames in which something of the track was seen."""
+        return len(self.times_ns) + self.split_frames + self.merged_frames + self.piece_views
 
     def velocity_m_s(self) -> tuple[float, float] | None:
         """Least-squares slopes of x and y over time in the frames where the object was
@@ -81,12 +152,56 @@ class Track:
         v = self.velocity_m_s()
         return None if v is None else v[0]
 
+    def predicted(
+        self, t_ns: int, speed_m_s: float
+    ) -> tuple[NDArray[np.float64], tuple[float, float]]:
+        """The footprint and its centre moved on with the belt to ``t_ns``."""
+        dx = speed_m_s * (t_ns - self.fp_t_ns) * 1e-9
+        return self.fp + np.array([dx, 0.0]), (self.fp_centre_m[0] + dx, self.fp_centre_m[1])
+
     def add(self, t_ns: int, m: ObjectMeasurement) -> None:
+        """A single view of the track."""
         self.t_last_ns = t_ns
         self.x_m, self.y_m = m.centre_m
         self.times_ns.append(t_ns)
         self.all.append(m)
         self.missed = 0
+        self.merged_run = 0
+        if not m.truncated or not self.fp_whole:
+            # the last whole footprint stands while the object leaves the view
+            self.fp, self.fp_centre_m, self.fp_t_ns = footprint_of(m), m.centre_m, t_ns
+            self.fp_whole = not m.truncated
+
+    def seen_in_part(self, t_ns: int, speed_m_s: float, split: bool) -> None:
+        """Seen in pieces (``split``) or merged with another track: alive, at its
+        predicted place, with nothing fused."""
+        self.t_last_ns = t_ns
+        self.x_m, self.y_m = self.predicted(t_ns, speed_m_s)[1]
+        self.missed = 0
+        if split:
+            self.split_frames += 1
+        else:
+            self.merged_frames += 1
+            self.merged_run += 1
+
+    def restart(self) -> None:
+        """The views so far were of a piece of the object: not fused, and the track is
+        confirmed again from its next views."""
+        self.piece_views += len(self.times_ns)
+        self.times_ns, self.all = [], []
+        self.confirmed = self.fp_whole = False
+
+    def check_confirmed(self, config: TrackerConfig) -> None:
+        """Confirmed once the latest ``confirm_frames`` whole views agree."""
+        if self.confirmed:
+            return
+        last = self.whole[-config.confirm_frames :]
+        if len(last) < config.confirm_frames:
+            return
+        dims = np.array([(m.length_m, m.width_m, m.height_m) for m in last])
+        med = np.median(dims, axis=0)
+        tol = np.maximum(config.confirm_share * med, config.confirm_floor_m)
+        self.confirmed = bool(np.all(np.abs(dims - med) <= tol))
 
     @property
     def whole(self) -> list[ObjectMeasurement]:
@@ -202,8 +317,14 @@ class Tracker:
         self._next_id = 1
         self._speeds: list[float] = []
         self._last_ns: int | None = None
-        #: tracks ended without a result (never seen whole)
+        #: tracks ended without a result (never confirmed: fragments, pieces at the edge
+        #: of the view, objects the stream ended on), and how many of them ended as a
+        #: piece of another track
         self.dropped = 0
+        self.joined = 0
+        #: frames in which a track was seen in pieces, or merged with another track
+        self.split_frames = 0
+        self.merged_frames = 0
 
     @property
     def speed_m_s(self) -> float:
@@ -219,12 +340,72 @@ class Tracker:
         self._last_ns = t_ns
         v = self.speed_m_s
         live = [t for t in self.tracks if not t.finalised]
-        pairs = []
+        pred = [tr.predicted(t_ns, v) for tr in live]
+        hulls = [footprint_of(m) for m in objects]
+        got: dict[int, list[int]] = {}  # track index -> detection indices
+        merged: set[int] = set()
+        unlinked: list[int] = []
+        for oi, m in enumerate(objects):
+            covers = [ti for ti, (_, c) in enumerate(pred) if inside(hulls[oi], c)]
+            linked = [ti for ti, (fp, _) in enumerate(pred) if inside(fp, m.centre_m)]
+            linked = sorted(set(linked) | set(covers))
+            if not linked:
+                unlinked.append(oi)
+                continue
+            if len(covers) >= 2:
+                confirmed = [ti for ti in covers if live[ti].confirmed]
+                owner: int | None
+                if len(confirmed) >= 2 and min(live[ti].merged_run for ti in confirmed) < (
+                    cfg.max_missed
+                ):
+                    merged.update(confirmed)  # touching objects merged by the segmentation
+                    owner = None
+                elif len(confirmed) >= 2:
+                    # merged for longer than a track may go unseen: pieces of one object,
+                    # the oldest track goes on with it
+                    owner = min(confirmed)
+                    live[owner].restart()
+                    got.setdefault(owner, []).append(oi)
+                else:
+                    owner = confirmed[0] if confirmed else min(covers)
+                    got.setdefault(owner, []).append(oi)
+                for ti in covers:
+                    if ti != owner and ti not in merged:
+                        self._join(live[ti], got.pop(ti, []), got, owner)
+                continue
+            if len(covers) == 1:
+                ti = covers[0]
+            else:
+                c = m.centre_m
+                ti = min(linked, key=lambda k: np.hypot(pred[k][1][0] - c[0], pred[k][1][1] - c[1]))
+            got.setdefault(ti, []).append(oi)
         for ti, tr in enumerate(live):
-            px = tr.x_m + v * (t_ns - tr.t_last_ns) * 1e-9
-            for oi, m in enumerate(objects):
-                d = float(np.hypot(m.centre_m[0] - px, m.centre_m[1] - tr.y_m))
-                if d <= cfg.gate_m + abs(v) * dt * cfg.gate_travel_share:
+            if tr.finalised:  # joined another track in this frame
+                continue
+            seen = got.get(ti, [])
+            if ti in merged:
+                tr.seen_in_part(t_ns, v, split=False)
+                self.merged_frames += 1
+            elif len(seen) == 1:
+                tr.add(t_ns, objects[seen[0]])
+                tr.check_confirmed(cfg)
+            elif len(seen) > 1:
+                tr.seen_in_part(t_ns, v, split=True)
+                self.split_frames += 1
+        # detections within no footprint: the nearest track that got nothing, in the gate
+        idle = [
+            ti
+            for ti, tr in enumerate(live)
+            if not tr.finalised and ti not in got and ti not in merged
+        ]
+        pairs = []
+        gate = cfg.gate_m + abs(v) * dt * cfg.gate_travel_share
+        for ti in idle:
+            px, py = pred[ti][1]
+            for oi in unlinked:
+                c = objects[oi].centre_m
+                d = float(np.hypot(c[0] - px, c[1] - py))
+                if d <= gate:
                     pairs.append((d, ti, oi))
         pairs.sort()
         used_t, used_o = set(), set()
@@ -234,13 +415,16 @@ class Tracker:
             used_t.add(ti)
             used_o.add(oi)
             live[ti].add(t_ns, objects[oi])
-        for ti, tr in enumerate(live):
+            live[ti].check_confirmed(cfg)
+        for ti in idle:
             if ti not in used_t:
-                tr.missed += 1
-        for oi, m in enumerate(objects):
+                live[ti].missed += 1
+        for oi in unlinked:
             if oi not in used_o:
+                m = objects[oi]
                 tr = Track(self._next_id, t_ns, t_ns, m.centre_m[0], m.centre_m[1])
                 tr.add(t_ns, m)
+                tr.check_confirmed(cfg)
                 self._next_id += 1
                 self.tracks.append(tr)
         return self._finalise(
@@ -250,6 +434,19 @@ class Tracker:
             )
         )
 
+    def _join(
+        self, piece: Track, its: list[int], got: dict[int, list[int]], owner: int | None
+    ) -> None:
+        """End ``piece`` as a part of the track at ``owner`` (or of none, when the
+        detection merged confirmed tracks), which takes its detections of this frame."""
+        if piece.finalised:
+            return
+        piece.finalised = piece.joined = True
+        self.dropped += 1
+        self.joined += 1
+        if owner is not None:
+            got.setdefault(owner, []).extend(o for o in its if o not in got[owner])
+
     def flush(self) -> list[TrackResult]:
         """Finalise every open track (end of the stream)."""
         return self._finalise(lambda tr: True)
@@ -257,17 +454,17 @@ class Tracker:
     def _finalise(self, due: Any) -> list[TrackResult]:
         out = []
         for tr in self.tracks:
-            if tr.finalised or not due(tr):
+            if tr.joined or tr.finalised or not due(tr):
                 continue
             tr.finalised = True
             s = tr.speed_m_s()
-            if s is not None and tr.n_frames >= self.config.speed_min_frames:
+            if s is not None and len(tr.times_ns) >= self.config.speed_min_frames:
                 self._speeds.append(s)
                 del self._speeds[: -self.config.speed_window]
-            if tr.n_frames < self.config.min_frames or not tr.whole:
-                # never seen whole: a piece of an object at the edge of the view that
-                # another track took over, or an object the stream ended on: not an object
-                # to report (it would be a phantom at the PLC)
+            if tr.n_frames < self.config.min_frames or not tr.confirmed:
+                # never seen whole and consistent: a piece of an object that another
+                # track took over, a fragment at the edge of the view, or an object the
+                # stream ended on: not an object to report (it would be a phantom at the PLC)
                 self.dropped += 1
                 continue
             out.append(fuse(tr, s if s is not None else self.speed_m_s))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import render_frames
-from tofcell.app.tracking import Tracker, TrackerConfig
+from tofcell.app.tracking import Tracker, TrackerConfig, footprint_of
 from tofcell.app.vision.config import PipelineConfig
 from tofcell.app.vision.measure import ObjectMeasurement
 from tofcell.app.vision.pipeline import Pipeline
@@ -122,3 +122,76 @@ def test_tracker_uses_configured_belt_speed_for_association() -> None:
         tracker.update(k * 100_000_000, [m(-0.5 + 0.1 * k, 0.0)])
     (r,) = tracker.flush()
     assert r.n_frames == 10 and r.speed_m_s == pytest.approx(1.0)
+
+
+def halves(o: ObjectMeasurement) -> list[ObjectMeasurement]:
+    """The two halves of ``o`` along its length, as a segmentation that cut it in two
+    would measure them (footprints: the halves of its rectangle)."""
+    c, s = np.cos(np.radians(o.yaw_deg)), np.sin(np.radians(o.yaw_deg))
+    out = []
+    for sign in (-1.0, 1.0):
+        centre = (
+            o.centre_m[0] + sign * c * o.length_m / 4,
+            o.centre_m[1] + sign * s * o.length_m / 4,
+        )
+        half = dataclasses.replace(
+            o, length_m=o.length_m / 2, centre_m=centre, hull_m=np.zeros((0, 2))
+        )
+        out.append(dataclasses.replace(half, hull_m=footprint_of(half)))
+    return out
+
+
+def test_a_box_split_into_pieces_for_a_few_frames_is_one_track_and_one_result() -> None:
+    cal = calibrate(render_frames(load_scenario("empty"), 1, 20))
+    pipe = Pipeline(cal)
+    box = ObjectSpec("box", size_m=(0.3, 0.2, 0.1), yaw_deg=20.0, t_enter_s=at_x(-0.35))
+    frames = render_frames(scene(box), 3, 50)
+    seen = [pipe.process(f).objects for f in frames]
+    assert all(len(o) == 1 and not o[0].truncated for o in seen)
+    tracker = Tracker()
+    out = []
+    for k, (f, objs) in enumerate(zip(frames, seen, strict=True)):
+        if 20 <= k < 25:  # the segmentation cuts the box in two for five frames
+            objs = halves(objs[0])
+        out += tracker.update(f.device_ns, objs)
+    out += tracker.flush()
+    (r,) = out
+    assert tracker.split_frames == 5 and tracker.dropped == 0
+    assert r.n_frames == 50 and r.n_whole == 45  # the pieces are not fused
+    assert r.length_m == pytest.approx(0.3, abs=0.005)
+    assert r.width_m == pytest.approx(0.2, abs=0.005)
+
+
+def test_touching_tracks_merged_for_a_frame_stay_two_results() -> None:
+    tracker = Tracker(TrackerConfig(speed_m_s=0.25))
+    dt_ns = 33_333_333
+    out = []
+    for k in range(30):
+        t = k * dt_ns
+        x = -0.3 + 0.25 * t * 1e-9
+        a, b = m(x, 0.1), m(x, -0.1)  # 0.2 m wide: they touch along y = 0
+        if k == 15:  # one detection covering both
+            merged = dataclasses.replace(a, width_m=0.4, centre_m=(x, 0.0), hull_m=np.zeros((0, 2)))
+            out += tracker.update(t, [merged])
+        else:
+            out += tracker.update(t, [a, b])
+    out += tracker.flush()
+    assert len(out) == 2 and tracker.merged_frames == 2 and tracker.dropped == 0
+    assert all(r.width_m == pytest.approx(0.2) for r in out)
+
+
+def test_pieces_merged_for_longer_than_max_missed_become_one_track() -> None:
+    tracker = Tracker(TrackerConfig(speed_m_s=0.25))
+    dt_ns = 33_333_333
+    out = []
+    for k in range(40):
+        t = k * dt_ns
+        x = -0.3 + 0.25 * t * 1e-9
+        # two strips of one object, each consistent, then the whole object
+        strips = [m(x, 0.1), m(x, -0.1)]
+        out += tracker.update(
+            t, strips if k < 10 else [dataclasses.replace(m(x, 0.0), width_m=0.4)]
+        )
+    out += tracker.flush()
+    (r,) = out
+    assert r.width_m == pytest.approx(0.4) and tracker.joined == 1

@@ -45,7 +45,8 @@ class ConsoleSink(Sink):
         s = status.stats
         log.info(
             "frame %6d  %5.1f fps  valid %5.1f%%  occupied %5.1f%%  objects %d  "
-            "dropped %d  faults %d  belt offset %+5.2f mm  tilt %.3f deg%s",
+            "dropped %d  faults %d  fragments %d  split frames %d  belt offset %+5.2f mm  "
+            "tilt %.3f deg%s",
             status.counter,
             status.fps,
             100 * status.valid_share,
@@ -53,6 +54,8 @@ class ConsoleSink(Sink):
             status.in_view,
             s.dropped_frames,
             s.measurement_faults,
+            s.tracks_dropped,
+            s.split_frames,
             status.drift.offset_mm,
             status.drift.tilt_deg,
             "  CAMERA MOVED?" if status.moved else "",
