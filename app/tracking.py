@@ -12,14 +12,19 @@ for a few frames stays one track:
    time. A detection is linked to a track when its centre lies in the track's
    predicted footprint, or the track's predicted centre lies in the detection's
    hull (the detection covers the track: an object entering the view grows).
-2. A detection that covers the centres of several tracks joins them: if at most one
-   of them is confirmed (below), the others are pieces of it and end there (counted
-   as fragments, ``joined``); if several are confirmed, they are touching objects the
-   segmentation merged: each is seen, none takes the detection as a view of itself
-   (a merged frame, counted).
+2. A detection that covers the centres of several tracks is a merged frame for each
+   of them (counted): they are seen, none takes it as a view of itself (touching
+   objects the segmentation merged). A merge that lasts longer than ``max_missed``
+   frames is supported across frames: the tracks were pieces of one object; the
+   oldest confirmed one (or the oldest) goes on with the detection (its views so far
+   dropped when several were confirmed), the others end there (counted as joined).
 3. A track that gets one detection has a single view of itself (fused when whole).
    A track that gets several has been seen in pieces (a split frame, counted): the
-   pieces are not fused into its dimensions and do not move its footprint.
+   pieces are not fused into its dimensions and do not move its footprint. A split
+   is supported (the pieces are objects of their own: the track goes on with the one
+   as high as its last view, restarted; the others start tracks) when the pieces'
+   heights do not agree (as ``confirm_share`` / ``confirm_floor_m`` define), or when
+   a track never confirmed stays in pieces for longer than ``max_missed`` frames.
 4. Detections linked to no track go to the nearest predicted track within ``gate_m``
    that got nothing (greedy, nearest pair first); the rest start new tracks.
 5. A track is lost when nothing of it was seen for more than ``max_missed`` frames.
@@ -125,6 +130,7 @@ class Track:
     split_frames: int = 0
     merged_frames: int = 0
     merged_run: int = 0
+    split_run: int = 0
     #: single views that a lasting merge showed to have been of a piece of the object
     piece_views: int = 0
     #: seen whole and consistent (it will give a result)
@@ -166,7 +172,7 @@ class Track:
         self.times_ns.append(t_ns)
         self.all.append(m)
         self.missed = 0
-        self.merged_run = 0
+        self.merged_run = self.split_run = 0
         if not m.truncated or not self.fp_whole:
             # the last whole footprint stands while the object leaves the view
             self.fp, self.fp_centre_m, self.fp_t_ns = footprint_of(m), m.centre_m, t_ns
@@ -180,6 +186,7 @@ class Track:
         self.missed = 0
         if split:
             self.split_frames += 1
+            self.split_run += 1
         else:
             self.merged_frames += 1
             self.merged_run += 1
@@ -308,6 +315,14 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
     )
 
 
+def _agree(values: list[float], config: TrackerConfig) -> bool:
+    """Whether the values agree as a confirmed track's dimensions do: each within
+    ``confirm_share`` of their median, or ``confirm_floor_m``."""
+    a = np.asarray(values, dtype=np.float64)
+    med = float(np.median(a))
+    return bool(np.all(np.abs(a - med) <= max(config.confirm_share * med, config.confirm_floor_m)))
+
+
 class Tracker:
     """Feeds per-frame measurements; returns the results finalised by each frame."""
 
@@ -325,6 +340,8 @@ class Tracker:
         #: frames in which a track was seen in pieces, or merged with another track
         self.split_frames = 0
         self.merged_frames = 0
+        #: tracks whose lasting pieces became tracks of their own
+        self.separated = 0
 
     @property
     def speed_m_s(self) -> float:
@@ -355,19 +372,15 @@ class Tracker:
             if len(covers) >= 2:
                 confirmed = [ti for ti in covers if live[ti].confirmed]
                 owner: int | None
-                if len(confirmed) >= 2 and min(live[ti].merged_run for ti in confirmed) < (
-                    cfg.max_missed
-                ):
-                    merged.update(confirmed)  # touching objects merged by the segmentation
+                if min(live[ti].merged_run for ti in covers) < cfg.max_missed:
+                    merged.update(covers)  # touching objects merged by the segmentation?
                     owner = None
-                elif len(confirmed) >= 2:
-                    # merged for longer than a track may go unseen: pieces of one object,
-                    # the oldest track goes on with it
-                    owner = min(confirmed)
-                    live[owner].restart()
-                    got.setdefault(owner, []).append(oi)
                 else:
-                    owner = confirmed[0] if confirmed else min(covers)
+                    # merged for longer than a track may go unseen: pieces of one object,
+                    # the oldest (confirmed) track goes on with it
+                    owner = min(confirmed or covers)
+                    if len(confirmed) >= 2:
+                        live[owner].restart()
                     got.setdefault(owner, []).append(oi)
                 for ti in covers:
                     if ti != owner and ti not in merged:
@@ -389,6 +402,27 @@ class Tracker:
             elif len(seen) == 1:
                 tr.add(t_ns, objects[seen[0]])
                 tr.check_confirmed(cfg)
+            elif len(seen) > 1 and (
+                (not tr.confirmed and tr.split_run >= cfg.max_missed)
+                or not _agree([objects[oi].height_m for oi in seen], cfg)
+            ):
+                # pieces of different heights (a step between flat tops), or pieces of a
+                # track never seen whole and consistent, apart for longer than a track may
+                # go unseen: objects that came into view together. The track goes on with
+                # the piece as high as its last view, or the largest.
+                h_last = tr.all[-1].height_m if tr.all else 0.0
+                keep = min(
+                    seen,
+                    key=lambda oi: (
+                        abs(objects[oi].height_m - h_last),
+                        -cv2.contourArea(hulls[oi].astype(np.float32)),
+                    ),
+                )
+                tr.restart()
+                tr.add(t_ns, objects[keep])
+                tr.check_confirmed(cfg)
+                unlinked += [oi for oi in seen if oi != keep]
+                self.separated += 1
             elif len(seen) > 1:
                 tr.seen_in_part(t_ns, v, split=True)
                 self.split_frames += 1
