@@ -323,6 +323,14 @@ def _agree(values: list[float], config: TrackerConfig) -> bool:
     return bool(np.all(np.abs(a - med) <= max(config.confirm_share * med, config.confirm_floor_m)))
 
 
+def _height_step(pieces: list[ObjectMeasurement], config: TrackerConfig) -> bool:
+    """Whether whole pieces with flat tops (boxes) stand at heights that do not agree:
+    a step between two tops, which a cut through one object does not make."""
+    if not all(m.is_box and not m.truncated for m in pieces):
+        return False
+    return not _agree([m.height_m for m in pieces], config)
+
+
 class Tracker:
     """Feeds per-frame measurements; returns the results finalised by each frame."""
 
@@ -404,9 +412,9 @@ class Tracker:
                 tr.check_confirmed(cfg)
             elif len(seen) > 1 and (
                 (not tr.confirmed and tr.split_run >= cfg.max_missed)
-                or not _agree([objects[oi].height_m for oi in seen], cfg)
+                or _height_step([objects[oi] for oi in seen], cfg)
             ):
-                # pieces of different heights (a step between flat tops), or pieces of a
+                # whole flat-topped pieces of different heights (a step), or pieces of a
                 # track never seen whole and consistent, apart for longer than a track may
                 # go unseen: objects that came into view together. The track goes on with
                 # the piece as high as its last view, or the largest.
