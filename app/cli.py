@@ -35,6 +35,7 @@ from tofcell.hw.errors import ConfigError, TofcellError
 
 if TYPE_CHECKING:
     from tofcell.app.classify import TrackClassifier
+    from tofcell.app.config import CellConfig
 
 # one BLAS thread (set before numpy loads): the eigen-solves of the shape features are
 # small, and a fixed thread count keeps replays byte-identical
@@ -357,6 +358,14 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 # -- checks before work: one per command, run by main() --------------------------------
 
 
+def _load_tree(args: argparse.Namespace) -> CellConfig:
+    """The configuration of ``--config`` (the defaults without it), kept as ``args.tree``."""
+    from tofcell.app.config import CellConfig, load_config
+
+    args.tree = load_config(args.config) if args.config else CellConfig()
+    return args.tree
+
+
 def _check_model_args(args: argparse.Namespace, average_default: int) -> None:
     if args.model is not None:
         check_not_empty("--model", args.model)
@@ -373,12 +382,9 @@ def _check_model_args(args: argparse.Namespace, average_default: int) -> None:
 def _check_run(args: argparse.Namespace) -> None:
     """Each of run's settings from its option, else its environment variable, else the
     configuration file (--config), else the configuration's default."""
-    from tofcell.app.config import CellConfig, load_config
-
     if args.config is None:
         args.config = env_default(ENV_CONFIG, None)
-    tree = load_config(args.config) if args.config else CellConfig()
-    args.tree = tree
+    tree = _load_tree(args)
     if args.camera is None:
         args.camera = env_default(ENV_CAMERA, tree.camera.uri)
     check_not_empty("--camera", args.camera)
@@ -415,10 +421,9 @@ def _check_sim(args: argparse.Namespace) -> None:
 
 
 def _check_calibrate(args: argparse.Namespace) -> None:
-    from tofcell.app.config import CellConfig, load_config
     from tofcell.calib.calibration import MAX_SURFACE_DEGREE
 
-    args.tree = tree = load_config(args.config) if args.config else CellConfig()
+    tree = _load_tree(args)
     fit = tree.calibration.fit
     if args.frames is None:
         args.frames = f"0:{tree.calibration.frames}"
@@ -441,9 +446,7 @@ def _check_replay(args: argparse.Namespace) -> None:
     check_not_input(
         "--results", args.results, {"recording": args.recording, "--calibration": args.calibration}
     )
-    from tofcell.app.config import CellConfig, load_config
-
-    args.tree = load_config(args.config) if args.config else CellConfig()
+    _load_tree(args)
     if args.model is None and args.config:
         args.model = args.tree.classify.model  # as the run with that configuration did
     _check_model_args(args, args.tree.classify.average_frames)
@@ -459,12 +462,6 @@ def _check_train(args: argparse.Namespace) -> None:
 def _check_evaluate(args: argparse.Namespace) -> None:
     check_output_dir("--out-dir", args.out_dir)
     _load_tree(args)
-
-
-def _load_tree(args: argparse.Namespace) -> None:
-    from tofcell.app.config import CellConfig, load_config
-
-    args.tree = load_config(args.config) if args.config else CellConfig()
 
 
 # -- the parser ------------------------------------------------------------------------

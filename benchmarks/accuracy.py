@@ -1,6 +1,6 @@
 """Accuracy of fused results against the simulator's ground truth.
 
-    python benchmarks/accuracy.py [--duration 60] [--seeds 1]
+    python benchmarks/accuracy.py [--duration 60] [--seeds 1] [--first-seed 1]
 
 For each scenario (boxes, touching, tools) and resolution (640x480, 320x240):
 render the run, calibrate on its first 20 frames (empty belt), run the pipeline
@@ -54,11 +54,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--seeds", type=int, default=1)
+    ap.add_argument(
+        "--first-seed",
+        type=int,
+        default=1,
+        help="seeds 1, 2 are the development seeds; from 3 on held out",
+    )
     ap.add_argument("--scenarios", default="boxes,touching,tools")
     args = ap.parse_args()
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
-        f"{platform.python_version()}; {args.duration:.0f} s per run, seeds 1..{args.seeds}"
+        f"{platform.python_version()}; {args.duration:.0f} s per run, seeds "
+        f"{args.first_seed}..{args.first_seed + args.seeds - 1}"
     )
     print(
         "| scenario | resolution | objects | boxes measured | length err p50/p95/max mm "
@@ -72,7 +79,7 @@ def main() -> None:
             sc_all = Score()
             errs: list[dict[str, np.ndarray]] = []
             pairs = np.zeros(4, dtype=int)
-            for seed in range(1, args.seeds + 1):
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
                 sc, p = run(s, seed, args.duration)
                 pairs += p
                 sc_all.matched += sc.matched
