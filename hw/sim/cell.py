@@ -117,12 +117,13 @@ class SimCell:
         H, W = self.intrinsics.shape
         hw = b.width_m / 2
         far = 50.0
+        rail_y = hw + b.rail_gap_m + b.rail_width_m / 2
         # belt slab (top face z = 0), two rails, floor; ids say which surface a pixel sees
         c = np.array(
             [
                 [0.0, 0.0, -0.01],
-                [0.0, hw + b.rail_width_m / 2, (b.rail_height_m - b.floor_depth_m) / 2],
-                [0.0, -hw - b.rail_width_m / 2, (b.rail_height_m - b.floor_depth_m) / 2],
+                [0.0, rail_y, (b.rail_height_m - b.floor_depth_m) / 2],
+                [0.0, -rail_y, (b.rail_height_m - b.floor_depth_m) / 2],
                 [0.0, 0.0, -b.floor_depth_m - 0.05],
             ]
         )
@@ -160,7 +161,9 @@ class SimCell:
         tof = self.scenario.tof
         dist = np.maximum(hw - np.abs(y), 0.0)
         rail_w = tof.multipath_mm * 1e-3 * (b.rail_height_m / 0.1) * (b.rail_reflectivity / 0.5)
-        bias = np.where(belt, rail_w * np.exp(-dist / tof.multipath_length_m), 0.0)
+        bias = np.where(
+            belt, rail_w * np.exp(-(dist + b.rail_gap_m) / tof.multipath_length_m), 0.0
+        )
         self._belt_xy = np.ascontiguousarray(np.where(belt[..., None], p[..., :2], 0.0))
         self._bg = (t, cos, rho, sid, bias)
 

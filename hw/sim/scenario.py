@@ -17,6 +17,7 @@ as ``x(t) = spawn_x_m + speed_m_s * (t - t_enter_s)``.
 from __future__ import annotations
 
 import dataclasses
+import re
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -29,7 +30,16 @@ from numpy.typing import NDArray
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.intrinsics import Intrinsics
 from tofcell.hw.settings import from_mapping
-from tofcell.hw.sim.shapes import TOOL_SHAPES, Shape, box_shape, extent_along, rot_x, rot_y, rot_z
+from tofcell.hw.sim.shapes import (
+    TOOL_SHAPES,
+    Shape,
+    box_shape,
+    extent_along,
+    rot_x,
+    rot_y,
+    rot_z,
+    tool_shape,
+)
 
 
 @dataclass(frozen=True)
@@ -83,6 +93,8 @@ class BeltConfig:
     sag_mm: float = 0.5
     rail_height_m: float = 0.06
     rail_width_m: float = 0.04
+    #: gap between the belt's edge and the rail's inner face (the floor shows through it)
+    rail_gap_m: float = 0.0
     rail_reflectivity: float = 0.6
     #: floor below the belt surface
     floor_depth_m: float = 0.80
@@ -136,6 +148,10 @@ class ObjectSpec:
     #: time at which the reference point crosses ``spawn_x_m``
     t_enter_s: float = 0.0
     reflectivity: float = 0.5
+    #: member of the tool shape's family (its seed; -1 = the nominal shape)
+    variant: int = -1
+    #: how far that member's sizes vary from the nominal (0.15 = +-15 %; walls 1.5 times that)
+    variation: float = 0.15
 
 
 @dataclass(frozen=True)
@@ -155,6 +171,8 @@ class RandomStream:
     #: share of boxes that are dark (reflectivity 0.05 .. 0.10)
     dark_share: float = 0.1
     reflectivity: tuple[float, ...] = (0.2, 0.8)
+    #: tool shapes are drawn from their families with sizes within 1 +- this (0 = nominal)
+    shape_variation: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -190,7 +208,13 @@ class Scenario:
 
 
 def load_scenario(name_or_path: str) -> Scenario:
-    """Load a scenario by name (a file shipped in ``hw/sim/scenarios/``) or by path."""
+    """Load a scenario by name (a file shipped in ``hw/sim/scenarios/``), by path, or
+    a random cell ``random-N`` / ``random-N-320`` (:mod:`tofcell.hw.sim.random_cell`)."""
+    m = re.fullmatch(r"random-(\d+)(?:-(640|320))?", name_or_path)
+    if m:
+        from tofcell.hw.sim.random_cell import random_cell  # it builds on this module
+
+        return random_cell(int(m.group(1)), int(m.group(2) or 640))
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
@@ -302,6 +326,8 @@ class PlacedObject:
     group: int = -1
     #: for a touching pair: "step" (heights >= 20 mm apart) or "similar" (<= 3 mm)
     touching: str = ""
+    #: member of the tool shape's family (-1 = the nominal shape)
+    variant: int = -1
 
     @property
     def is_box(self) -> bool:
@@ -323,6 +349,7 @@ class PlacedObject:
             "reflectivity": self.reflectivity,
             "group": self.group,
             "touching": self.touching,
+            "variant": self.variant,
         }
 
 
@@ -333,7 +360,7 @@ def place(spec: ObjectSpec, obj_id: int) -> PlacedObject:
         shape: Shape = box_shape(L, W, H)
         pose = "flat"
     else:
-        shape = TOOL_SHAPES[spec.kind]
+        shape = tool_shape(spec.kind, spec.variant, spec.variation)
         pose = spec.pose or next(iter(shape.poses))
     R_pose = shape.pose_rotation(pose)
     kinds, Rs, centres, params, boxes = [], [], [], [], []
@@ -376,6 +403,7 @@ def place(spec: ObjectSpec, obj_id: int) -> PlacedObject:
         prim_params=np.asarray(params, dtype=np.float64),
         prim_box_centre=np.asarray([b[0] for b in boxes], dtype=np.float64),
         prim_box_half=np.asarray([b[1] for b in boxes], dtype=np.float64),
+        variant=int(spec.variant) if spec.kind != "box" else -1,
     )
 
 
@@ -455,10 +483,13 @@ def generate_objects(s: Scenario, seed: int) -> list[PlacedObject]:
                     )
                 )
         else:
+            variant = int(rng.integers(0, 2**31)) if r.shape_variation > 0 else -1
             shape = TOOL_SHAPES[kind]
             pose = str(rng.choice(sorted(shape.poses)))
             yaw = float(rng.uniform(0, 360))
-            probe = place(ObjectSpec(kind, pose, (0, 0, 0), yaw, 0, 0), 0)
+            probe = place(
+                ObjectSpec(kind, pose, (0, 0, 0), yaw, 0, 0, 0.5, variant, r.shape_variation), 0
+            )
             hx, hy = _half_width_y(probe.size_m[:2], yaw)
             lim = max(0.0, half_belt - hy)
             specs.append(
@@ -471,6 +502,8 @@ def generate_objects(s: Scenario, seed: int) -> list[PlacedObject]:
                         float(rng.uniform(-lim, lim)),
                         0,
                         float(rng.uniform(0.3, 0.7)),
+                        variant,
+                        r.shape_variation,
                     ),
                     0.0,
                 )

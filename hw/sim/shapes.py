@@ -8,6 +8,7 @@ the belt normal. All lengths in metres.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,8 +118,35 @@ class Shape:
         return rot_z(rz) @ rot_y(ry) @ rot_x(rx)
 
 
-def _u_channel() -> Shape:
-    L, W, Hw, t, tb = 0.40, 0.10, 0.06, 0.015, 0.015
+class _Dims:
+    """Dimensions of one member of a shape family.
+
+    ``size(nominal)`` is a length of the shape (an outer extent), ``wall(nominal)`` a
+    wall, flange or rod thickness. Without a generator both return the nominal value
+    (the shape as described); with one, each call draws its own factor, sizes within
+    ``1 +- variation`` and walls within ``1 +- 1.5 * variation``, so proportions vary
+    too (a member is not just the nominal shape scaled).
+    """
+
+    def __init__(self, rng: np.random.Generator | None = None, variation: float = 0.0) -> None:
+        self._rng = rng
+        self._v = float(variation)
+
+    def size(self, nominal_m: float) -> float:
+        if self._rng is None or self._v <= 0:
+            return nominal_m
+        return nominal_m * float(self._rng.uniform(1.0 - self._v, 1.0 + self._v))
+
+    def wall(self, nominal_m: float) -> float:
+        if self._rng is None or self._v <= 0:
+            return nominal_m
+        v = min(0.9, 1.5 * self._v)
+        return nominal_m * float(self._rng.uniform(1.0 - v, 1.0 + v))
+
+
+def _u_channel(d: _Dims) -> Shape:
+    L, W, Hw = d.size(0.40), d.size(0.10), d.size(0.06)
+    t, tb = d.wall(0.015), d.wall(0.015)
     return Shape(
         "u_channel",
         (
@@ -131,42 +159,49 @@ def _u_channel() -> Shape:
     )
 
 
-def _rod_washers() -> Shape:
+def _rod_washers(d: _Dims) -> Shape:
+    L, r, rw, tw = d.size(0.45), d.wall(0.010), d.size(0.030), d.wall(0.005)
+    a = min(d.size(0.20), L / 2 - 0.01)  # the washers stay on the rod
     return Shape(
         "rod_washers",
         (
-            _cyl_x(0.010, 0.45, (0.0, 0.0, 0.0)),
-            _cyl_x(0.030, 0.005, (0.20, 0.0, 0.0)),
-            _cyl_x(0.030, 0.005, (-0.20, 0.0, 0.0)),
+            _cyl_x(r, L, (0.0, 0.0, 0.0)),
+            _cyl_x(rw, tw, (a, 0.0, 0.0)),
+            _cyl_x(rw, tw, (-a, 0.0, 0.0)),
         ),
         {"lying": (0, 0, 0), "flipped": (180, 0, 0)},
         "20 mm rod 450 mm long with two 60 mm washers 400 mm apart (rod held off the belt)",
     )
 
 
-def _plate() -> Shape:
+def _plate(d: _Dims) -> Shape:
+    t = d.wall(0.006)
     return Shape(
         "plate",
-        (_box((0.30, 0.20, 0.006), (0.0, 0.0, 0.003)),),
+        (_box((d.size(0.30), d.size(0.20), t), (0.0, 0.0, t / 2)),),
         {"flat": (0, 0, 0), "flipped": (180, 0, 0)},
         "flat plate 300x200x6 mm",
     )
 
 
-def _helmet() -> Shape:
+def _helmet(d: _Dims) -> Shape:
+    ro = d.size(0.11)
+    ri = ro - d.wall(0.010)
+    tv = d.wall(0.006)
+    vl = d.size(0.06)
     return Shape(
         "helmet",
         (
-            Primitive(HEMISHELL, (0.11, 0.10, 0.0), (0.0, 0.0, 0.0)),
-            _box((0.06, 0.16, 0.006), (0.12, 0.0, 0.003)),
+            Primitive(HEMISHELL, (ro, ri, 0.0), (0.0, 0.0, 0.0)),
+            _box((vl, d.size(0.16), tv), (ro + vl / 2 - 0.02, 0.0, tv / 2)),
         ),
         {"upright": (0, 0, 0), "upside_down": (180, 0, 0), "on_side": (90, 0, 0)},
         "hard hat: 110 mm hemispherical shell (10 mm wall) with a 60 mm visor",
     )
 
 
-def _extrusion() -> Shape:
-    L, B, H, tf, tw = 0.50, 0.08, 0.08, 0.010, 0.008
+def _extrusion(d: _Dims) -> Shape:
+    L, B, H, tf, tw = d.size(0.50), d.size(0.08), d.size(0.08), d.wall(0.010), d.wall(0.008)
     return Shape(
         "extrusion",
         (
@@ -179,8 +214,9 @@ def _extrusion() -> Shape:
     )
 
 
-def _formwork_panel() -> Shape:
-    L, W, t, rib_w, rib_h = 0.35, 0.25, 0.008, 0.02, 0.03
+def _formwork_panel(d: _Dims) -> Shape:
+    L, W, t = d.size(0.35), d.size(0.25), d.wall(0.008)
+    rib_w, rib_h = d.wall(0.02), d.size(0.03)
     return Shape(
         "formwork_panel",
         (
@@ -194,8 +230,8 @@ def _formwork_panel() -> Shape:
     )
 
 
-def _angle_bracket() -> Shape:
-    L, leg, t = 0.25, 0.06, 0.008
+def _angle_bracket(d: _Dims) -> Shape:
+    L, leg, t = d.size(0.25), d.size(0.06), d.wall(0.008)
     return Shape(
         "angle_bracket",
         (
@@ -207,26 +243,27 @@ def _angle_bracket() -> Shape:
     )
 
 
-def _pipe() -> Shape:
+def _pipe(d: _Dims) -> Shape:
     return Shape(
         "pipe",
-        (_cyl_x(0.045, 0.35, (0.0, 0.0, 0.0)),),
+        (_cyl_x(d.size(0.045), d.size(0.35), (0.0, 0.0, 0.0)),),
         {"lying": (0, 0, 0)},
         "pipe 90 mm in diameter, 350 mm long",
     )
 
 
-def _bowl() -> Shape:
+def _bowl(d: _Dims) -> Shape:
+    ro = d.size(0.15)
     return Shape(
         "bowl",
-        (Primitive(HEMISHELL, (0.15, 0.14, 0.0), (0.0, 0.0, 0.0)),),
+        (Primitive(HEMISHELL, (ro, ro - d.wall(0.010), 0.0), (0.0, 0.0, 0.0)),),
         {"upside_down": (0, 0, 0), "upright": (180, 0, 0)},
         "mixing bowl: 150 mm hemispherical shell, 10 mm wall",
     )
 
 
-def _t_bar() -> Shape:
-    L, B, H, t = 0.30, 0.10, 0.10, 0.012
+def _t_bar(d: _Dims) -> Shape:
+    L, B, H, t = d.size(0.30), d.size(0.10), d.size(0.10), d.wall(0.012)
     return Shape(
         "t_bar",
         (
@@ -238,6 +275,81 @@ def _t_bar() -> Shape:
     )
 
 
+def _open_crate(d: _Dims) -> Shape:
+    L, W, H, t = d.size(0.30), d.size(0.20), d.size(0.12), d.wall(0.004)
+    return Shape(
+        "open_crate",
+        (
+            _box((L, W, t), (0.0, 0.0, t / 2)),
+            _box((L, t, H), (0.0, W / 2 - t / 2, H / 2)),
+            _box((L, t, H), (0.0, -(W / 2 - t / 2), H / 2)),
+            _box((t, W - 2 * t, H), (L / 2 - t / 2, 0.0, H / 2)),
+            _box((t, W - 2 * t, H), (-(L / 2 - t / 2), 0.0, H / 2)),
+        ),
+        {"open_up": (0, 0, 0), "on_side": (90, 0, 0), "on_end": (0, 90, 0)},
+        "open-topped crate 300x200x120 mm, 4 mm walls (thin walls, one open side)",
+    )
+
+
+def _tray(d: _Dims) -> Shape:
+    L, W, H, t = d.size(0.35), d.size(0.25), d.size(0.04), d.wall(0.003)
+    return Shape(
+        "tray",
+        (
+            _box((L, W, t), (0.0, 0.0, t / 2)),
+            _box((L, t, H), (0.0, W / 2 - t / 2, H / 2)),
+            _box((L, t, H), (0.0, -(W / 2 - t / 2), H / 2)),
+            _box((t, W - 2 * t, H), (L / 2 - t / 2, 0.0, H / 2)),
+            _box((t, W - 2 * t, H), (-(L / 2 - t / 2), 0.0, H / 2)),
+        ),
+        {"open_up": (0, 0, 0), "on_side": (90, 0, 0)},
+        "shallow tray 350x250x40 mm, 3 mm walls",
+    )
+
+
+def _clamp(d: _Dims) -> Shape:
+    L, W, b, t = d.size(0.20), d.size(0.12), d.wall(0.025), d.wall(0.015)
+    return Shape(
+        "clamp",
+        (
+            _box((L, b, t), (0.0, W / 2 - b / 2, t / 2)),
+            _box((L, b, t), (0.0, -(W / 2 - b / 2), t / 2)),
+            _box((b, W - 2 * b, t), (-(L / 2 - b / 2), 0.0, t / 2)),
+        ),
+        {"flat": (0, 0, 0), "on_edge": (90, 0, 0)},
+        "C-clamp frame 200x120 mm of 25x15 mm bar (open on one side)",
+    )
+
+
+_FAMILIES = {
+    "u_channel": _u_channel,
+    "rod_washers": _rod_washers,
+    "plate": _plate,
+    "helmet": _helmet,
+    "extrusion": _extrusion,
+    "formwork_panel": _formwork_panel,
+    "angle_bracket": _angle_bracket,
+    "pipe": _pipe,
+    "bowl": _bowl,
+    "t_bar": _t_bar,
+    "open_crate": _open_crate,
+    "tray": _tray,
+    "clamp": _clamp,
+}
+
+
+def tool_shape(kind: str, variant: int = -1, variation: float = 0.15) -> Shape:
+    """Member ``variant`` of the tool family ``kind`` (sizes within ``1 +- variation``,
+    walls within ``1 +- 1.5 * variation``, drawn from the seed ``variant``); ``variant
+    < 0`` is the nominal shape of :data:`TOOL_SHAPES`."""
+    if kind not in _FAMILIES:
+        raise ConfigError(f"unknown tool shape {kind!r} (known: {', '.join(_FAMILIES)})")
+    if variant < 0:
+        return TOOL_SHAPES[kind]
+    rng = np.random.default_rng([0x5A9E, zlib.crc32(kind.encode()), int(variant)])
+    return _FAMILIES[kind](_Dims(rng, variation))
+
+
 def box_shape(length: float, width: float, height: float) -> Shape:
     """A cuboid carton of the given full extents."""
     return Shape(
@@ -245,22 +357,9 @@ def box_shape(length: float, width: float, height: float) -> Shape:
     )
 
 
-#: Tool shapes by class name (the box is parametric: see :func:`box_shape`).
-TOOL_SHAPES: dict[str, Shape] = {
-    s.name: s
-    for s in (
-        _u_channel(),
-        _rod_washers(),
-        _plate(),
-        _helmet(),
-        _extrusion(),
-        _formwork_panel(),
-        _angle_bracket(),
-        _pipe(),
-        _bowl(),
-        _t_bar(),
-    )
-}
+#: Tool shapes by class name, nominal members of their families (the box is
+#: parametric: see :func:`box_shape`; a varied member: :func:`tool_shape`).
+TOOL_SHAPES: dict[str, Shape] = {name: build(_Dims()) for name, build in _FAMILIES.items()}
 
 #: The tool classes of the default model (the paper's set of six and the angle); the
 #: other shapes stay unseen in training: they measure how often a shape the model was
