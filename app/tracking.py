@@ -283,11 +283,21 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
     W = float(np.median([m.width_m for m in use]))
     H = float(np.median([m.height_m for m in use]))
     vol = L * W * H if is_box else float(np.median([m.volume_grid_m3 for m in use]))
-    # position at t_last from the last frame in which the object was whole, moved on
-    # with the belt (a truncated footprint's centre is not the object's)
-    k = max(i for i, m in enumerate(track.all) if m is ms[-1])
-    x_w, y_last = ms[-1].centre_m
-    x_last = x_w + speed_m_s * (track.t_last_ns - track.times_ns[k]) * 1e-9
+    # position at t_last: the median over the frames in which the object was whole of
+    # their centres moved on with the belt to t_last (a truncated footprint's centre is
+    # not the object's, and one frame that saw only part of it, e.g. pixels lost to low
+    # amplitude at the far end of the view, does not move the result)
+    frame_of = {id(m): i for i, m in enumerate(track.all)}
+    ks = [frame_of[id(m)] for m in ms]
+    x_last = float(
+        np.median(
+            [
+                m.centre_m[0] + speed_m_s * (track.t_last_ns - track.times_ns[k]) * 1e-9
+                for m, k in zip(ms, ks, strict=True)
+            ]
+        )
+    )
+    y_last = float(np.median([m.centre_m[1] for m in ms]))
     vel = track.velocity_m_s()
     heading = 0.0 if vel is None else float(np.degrees(np.arctan2(vel[1], vel[0])))
     with_f = [m for m in track.whole if m.features is not None]

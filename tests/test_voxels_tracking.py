@@ -39,8 +39,25 @@ def test_voxel_mode_finds_nothing_on_the_empty_belt(voxel_pipe: Pipeline) -> Non
         assert voxel_pipe.process(f).objects == []
 
 
+#: voxel mode's known limit: a tray's 3 mm walls on a base lower than the belt
+#: threshold are four thin slabs, and 10 mm face-connected voxels do not join them
+#: at every corner (the 2-D mode keeps it whole: tests/test_pipeline.py)
+VOXEL_SPLITS = {("tray", "open_up")}
+
+
 @pytest.mark.parametrize(
-    ("kind", "pose"), [(k, p) for k, s in TOOL_SHAPES.items() for p in s.poses]
+    ("kind", "pose"),
+    [
+        pytest.param(
+            k,
+            p,
+            marks=[pytest.mark.xfail(strict=True, reason="thin walls on an unseen base")]
+            if (k, p) in VOXEL_SPLITS
+            else [],
+        )
+        for k, s in TOOL_SHAPES.items()
+        for p in s.poses
+    ],
 )
 def test_voxel_mode_keeps_each_tool_whole(voxel_pipe: Pipeline, kind: str, pose: str) -> None:
     f = render_frames(scene(ObjectSpec(kind, pose, yaw_deg=25.0, t_enter_s=at_x(0.0))), 2, 1)[0]

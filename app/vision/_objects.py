@@ -79,3 +79,50 @@ def gather(
     pixel, ``width`` the image's)."""
     x, y, h, coef, u, v = _gather(rows, fg.pixel, fg.points, area_coef, width)
     return ObjectPoints(x, y, h, coef, u, v)
+
+
+@njit(cache=True)
+def _unseen_border_share(u, v, depth_flat, W, H):
+    """Share of the 4-neighbours outside the pixel set (u, v) that have no valid depth."""
+    n = u.shape[0]
+    if n == 0:
+        return 0.0
+    u0 = u.min()
+    v0 = v.min()
+    w = u.max() - u0 + 3
+    hgt = v.max() - v0 + 3
+    mask = np.zeros((hgt, w), dtype=np.uint8)
+    for i in range(n):
+        mask[v[i] - v0 + 1, u[i] - u0 + 1] = 1
+    outside = 0
+    unseen = 0
+    for r in range(hgt):
+        for c in range(w):
+            if mask[r, c] != 0:
+                continue
+            if not (
+                (r > 0 and mask[r - 1, c] != 0)
+                or (r < hgt - 1 and mask[r + 1, c] != 0)
+                or (c > 0 and mask[r, c - 1] != 0)
+                or (c < w - 1 and mask[r, c + 1] != 0)
+            ):
+                continue
+            uu = c - 1 + u0
+            vv = r - 1 + v0
+            if uu < 0 or uu >= W or vv < 0 or vv >= H:
+                continue
+            outside += 1
+            d = depth_flat[vv * W + uu]
+            if not (d > 0.0):  # NaN or 0: the camera saw nothing there
+                unseen += 1
+    return unseen / outside if outside > 0 else 0.0
+
+
+def unseen_border_share(
+    u: NDArray[np.int32], v: NDArray[np.int32], depth_flat: NDArray[np.float32], W: int, H: int
+) -> float:
+    """Share of the pixels just outside an object's pixels ``(u, v)`` (4-neighbours,
+    inside the image) where the frame has no valid depth: where the camera does not see,
+    the object may go on (a dark surface far out, where the amplitude is too low)."""
+    return float(_unseen_border_share(u, v, depth_flat, W, H))
+

@@ -153,6 +153,9 @@ class MeasureConfig(Checked):
     min_cells: Annotated[int, Ge(1)] = 3
     #: an object with a pixel this close to the image border is truncated
     edge_px: Annotated[int, Ge(0)] = 3
+    #: ... and so is one when more than this share of the pixels around it have no valid
+    #: depth (where the camera saw nothing, the object may go on)
+    max_unseen_border: Annotated[float, SHARE] = 0.3
     #: the top face among the object's points
     top_face: TopFaceConfig = field(default_factory=TopFaceConfig)
 

@@ -3,8 +3,9 @@
 Each labelled object's foreground points are gathered (a counting sort of the
 foreground by the label of its cell), its cells that got points are its footprint
 on the grid (not the shadow cells), it is *truncated* where it may reach beyond what
-the camera sees (it touches a cell out of view, the grid's edge, or comes within
-``edge_px`` of the image border), and it is measured
+the camera sees (it touches a cell out of view, the grid's edge, comes within
+``edge_px`` of the image border, or more than ``max_unseen_border`` of the pixels
+around it have no valid depth), and it is measured
 (:func:`tofcell.app.vision.measure.measure_points`). The classifier's shape features
 (:func:`tofcell.models.laplacian.feature_vector`) are computed for whole objects
 when asked for.
@@ -82,7 +83,8 @@ def measure_objects(
         e, u, v = mc.edge_px, pts.u, pts.v
         at_image_edge = bool(u.min() < e or u.max() >= W - e or v.min() < e or v.max() >= H - e)
         off_view = bool(np.any(grown & ~scene.in_view[i0:i1, j0:j1]))
-        truncated = off_view or bool(at_grid_edge) or at_image_edge
+        unseen = _objects.unseen_border_share(u, v, fg.depth_m, W, H) > mc.max_unseen_border
+        truncated = off_view or bool(at_grid_edge) or at_image_edge or unseen
         try:
             m = measure_points(
                 pts,
