@@ -16,12 +16,26 @@ with the object's length, width and height, each with the paper's decision rule
 alone or with the dimension check. Prints them, the Table 2 layout of the default
 configuration beside the paper's figures (86.3 % single-frame test, 98.3 % with
 8-frame averaging), and the feature cost per object-frame.
+
+``--cache DIR`` keeps each run's track features as a JSON file, named by the run
+(label, seed, duration, count), the feature settings (``FeatureParams.digest``) and
+two versions computed at start-up, so that nobody has to remember to bump a number
+or clear the cache: :data:`PIPELINE_SOURCES` (the code from a frame to a track's
+features: vision stages, tracker, runner, classify stage, teaching's track records,
+calibration, features; with the default ``PipelineConfig`` and ``TrackerConfig``)
+and :data:`SIMULATOR_SOURCES` (the simulator and its scenario files), each a digest
+of the files' bytes read through ``importlib.resources`` (:func:`source_digest`). An
+edit of any of those files gives new names, and the old files are never read again
+(delete them at leisure).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
+import importlib.resources
+import importlib.util
 import json
 import os
 import platform
@@ -45,7 +59,8 @@ from tofcell.app.teach import (
     tracks_from_results,
     train_from_tracks,
 )
-from tofcell.app.tracking import TrackResult
+from tofcell.app.tracking import TrackerConfig, TrackResult
+from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import BeltCalibration, calibrate
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import RandomStream, Scenario, load_scenario
@@ -55,6 +70,63 @@ from tofcell.models.laplacian import FeatureParams
 from tofcell.models.store import Model
 
 NOVEL = tuple(k for k in TOOL_SHAPES if k not in TRAINED_TOOLS)
+
+
+#: the modules and packages (all their .py files) whose code makes a run's track
+#: features from its frames: the "pipeline version" of the cache
+PIPELINE_SOURCES = (
+    "tofcell.app.vision",
+    "tofcell.app.tracking",
+    "tofcell.app.runner",
+    "tofcell.app.records",
+    "tofcell.app.classify",
+    "tofcell.app.teach",
+    "tofcell.calib",
+    "tofcell.models.laplacian",
+    "tofcell.models._features",
+    "tofcell.hw.frame",
+    "tofcell.hw.intrinsics",
+)
+#: the simulator's code and scenario files: the "simulator version" of the cache
+SIMULATOR_SOURCES = ("tofcell.hw.sim",)
+
+
+def source_digest(names: tuple[str, ...], extra: str = "") -> str:
+    """12 hex digits of SHA-256 over the files of ``names`` (modules: their file;
+    packages: every .py and .toml file under them, by relative path) and ``extra``."""
+    h = hashlib.sha256(extra.encode())
+    for name in names:
+        spec = importlib.util.find_spec(name)
+        if spec is None:
+            raise ModuleNotFoundError(name)
+        if spec.submodule_search_locations is None:  # a module
+            assert spec.origin is not None
+            files = [(name, Path(spec.origin).read_bytes())]
+        else:
+            files = sorted(_package_files(importlib.resources.files(name), name))
+        for rel, data in files:
+            h.update(rel.encode() + b"\0" + hashlib.sha256(data).digest())
+    return h.hexdigest()[:12]
+
+
+def _package_files(
+    root: importlib.resources.abc.Traversable, prefix: str
+) -> list[tuple[str, bytes]]:
+    out = []
+    for p in root.iterdir():
+        rel = f"{prefix}/{p.name}"
+        if p.is_dir():
+            if p.name != "__pycache__":
+                out += _package_files(p, rel)
+        elif p.name.endswith((".py", ".toml")):
+            out.append((rel, p.read_bytes()))
+    return out
+
+
+def cache_versions() -> str:
+    """The cache names' version part: pipeline and simulator digests."""
+    pipe = source_digest(PIPELINE_SOURCES, repr((PipelineConfig(), TrackerConfig())))
+    return f"p{pipe}-s{source_digest(SIMULATOR_SOURCES)}"
 
 
 def shape_run(kind: str, duration_s: float, count: int) -> Scenario:
@@ -74,10 +146,10 @@ def run_tracks(
     cache: Path | None = None,
 ) -> tuple[list[TrackFeatures], int]:
     """The labelled tracks of a run and the failures the ground truth shows (missed
-    objects and fragments); with ``cache``, kept there as JSON per run and feature
-    setting (delete it after changing the pipeline or the simulator)."""
+    objects and fragments); with ``cache``, kept there as JSON per run, feature
+    setting and pipeline and simulator version (see the module's docstring)."""
     key = f"{label}-{seed}-{s.duration_s:g}-{s.stream.random.count if s.stream.random else 0}"
-    path = None if cache is None else cache / f"{key}-{params.digest()}-v2.json"
+    path = None if cache is None else cache / f"{key}-{params.digest()}-{_VERSIONS}.json"
     if path is not None and path.is_file():
         d = json.loads(path.read_text())
         tracks = [
@@ -109,6 +181,9 @@ def run_tracks(
         src = tracks[0].source if tracks else key
         path.write_text(json.dumps({"source": src, "failed": failed, "tracks": rows}))
     return tracks, failed
+
+
+_VERSIONS = cache_versions()
 
 
 def _run_tracks(
