@@ -41,13 +41,13 @@ from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from tofcell.app.classify import ClassifyStage  # noqa: E402
-from tofcell.app.config import CellConfig  # noqa: E402
-from tofcell.app.runner import Runner  # noqa: E402
-from tofcell.app.sinks.memory import ListSink  # noqa: E402
-from tofcell.app.teach import (  # noqa: E402
+from tofcell.app.classify import ClassifyStage
+from tofcell.app.config import CellConfig
+from tofcell.app.runner import Runner
+from tofcell.app.sinks.memory import ListSink
+from tofcell.app.teach import (
     TeachConfig,
     TrackFeatures,
     belt_speed_m_s,
@@ -57,14 +57,14 @@ from tofcell.app.teach import (  # noqa: E402
     tracks_from_results,
     train_from_tracks,
 )
-from tofcell.calib.calibration import BeltCalibration, calibrate  # noqa: E402
-from tofcell.calib.errors import CalibrationError  # noqa: E402
-from tofcell.hw.sim.cell import SimCell  # noqa: E402
-from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, duration_for, random_cell  # noqa: E402
-from tofcell.hw.sim.scenario import RandomStream, Scenario  # noqa: E402
-from tofcell.hw.sim.score import score  # noqa: E402
-from tofcell.models.laplacian import FeatureParams  # noqa: E402
-from tofcell.models.store import Model  # noqa: E402
+from tofcell.calib.calibration import BeltCalibration, calibrate
+from tofcell.calib.errors import CalibrationError
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, duration_for, random_cell
+from tofcell.hw.sim.scenario import RandomStream, Scenario
+from tofcell.hw.sim.score import score
+from tofcell.models.laplacian import FeatureParams
+from tofcell.models.store import Model
 
 #: taught tool classes: the default model's seven and a thin-walled open shape
 TAUGHT = (
@@ -336,7 +336,8 @@ def main() -> None:
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         for u in pool.map(unit, todo):
             done.append(u)
-            print(f"cell {u['cell']} {u['width']}: {'; '.join(verdict(u)) or 'met'}", file=sys.stderr)
+            v = "; ".join(verdict(u)) or "met"
+            print(f"cell {u['cell']} {u['width']}: {v}", file=sys.stderr)
             if a.work:
                 a.work.mkdir(parents=True, exist_ok=True)
                 (a.work / f"cell-{u['cell']}-{u['width']}.json").write_text(json.dumps(u))

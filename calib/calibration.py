@@ -53,6 +53,10 @@ class CalibrationParams(Checked):
 
     #: RANSAC: a point within this distance of a plane hypothesis supports it
     ransac_threshold_m: Annotated[float, Gt(0.0)] = 0.005
+    #: ... or within this many standard errors of its mean depth, when more (the noise
+    #: measured from the frames per block, see ``noise_block_px``: a noisier or higher
+    #: camera's belt is no less flat)
+    ransac_sigmas: Annotated[float, Gt(0.0)] = 4.0
     #: RANSAC: plane hypotheses tried
     ransac_iterations: Annotated[int, Ge(1)] = 300
     #: seed of the random choices (the same frames give the same calibration)
@@ -276,6 +280,9 @@ class _DepthAverage:
     depth_m: NDArray[np.float32]
     valid: NDArray[np.bool_]
     valid_share: float
+    #: (H, W) standard error of each pixel's mean depth (m; NaN: not measured), from
+    #: the frames' noise per block
+    sigma_mean_m: NDArray[np.float64]
 
 
 @dataclass(frozen=True, eq=False)
@@ -369,7 +376,13 @@ def _average(frames: list[Frame], p: CalibrationParams) -> _DepthAverage:
             f"too few valid pixels: {valid_share:.0%} < {p.min_valid_share:.0%} "
             "(lens covered, camera too far, or the belt too dark)"
         )
-    return _DepthAverage(depth, valid, valid_share)
+    if len(frames) >= 2:
+        stack = np.stack([f.depth_m for f in frames]).astype(np.float32)
+        count = np.isfinite(stack).sum(axis=0)
+        sigma = block_noise(stack, p.noise_block_px) / np.sqrt(np.maximum(count, 1))
+    else:
+        sigma = np.full(depth.shape, np.nan)
+    return _DepthAverage(depth, valid, valid_share, sigma)
 
 
 def _fit_plane(
@@ -392,7 +405,9 @@ def _fit_plane(
             )
     rng = np.random.default_rng(p.seed)
     try:
-        plane, inl = ransac_plane(points[cand], p.ransac_threshold_m, p.ransac_iterations, rng)
+        se = np.nan_to_num(avg.sigma_mean_m[cand], nan=0.0)
+        thr = np.maximum(p.ransac_threshold_m, p.ransac_sigmas * se)
+        plane, inl = ransac_plane(points[cand], thr, p.ransac_iterations, rng)
     except CalibrationError as e:
         raise CalibrationError(f"no belt plane found: {e}") from None
     tilt = math.degrees(math.acos(min(1.0, max(-1.0, -float(plane.normal[2])))))

@@ -50,7 +50,7 @@ def pca_plane(points: NDArray[np.float64]) -> tuple[Plane, NDArray[np.float64]]:
 
 def ransac_plane(
     points: NDArray[np.float64],
-    threshold_m: float,
+    threshold_m: float | NDArray[np.float64],
     iterations: int,
     rng: np.random.Generator,
     max_samples: int = 20000,
@@ -59,7 +59,8 @@ def ransac_plane(
 
     Args:
         points: (N, 3) metres, finite.
-        threshold_m: inlier distance.
+        threshold_m: inlier distance, one for all points or (N,) one per point (a
+            noisier point may lie farther from the plane).
         iterations: RANSAC hypotheses.
         rng: source of every random choice (deterministic for a seeded generator).
         max_samples: hypotheses are scored on at most this many points.
@@ -74,7 +75,12 @@ def ransac_plane(
     n = points.shape[0]
     if n < 3:
         raise CalibrationError("RANSAC needs at least 3 points")
-    sub = points if n <= max_samples else points[rng.choice(n, max_samples, replace=False)]
+    thr_all = np.broadcast_to(np.asarray(threshold_m, dtype=np.float64), (n,))
+    if n <= max_samples:
+        sub, thr_sub = points, thr_all
+    else:
+        pick = rng.choice(n, max_samples, replace=False)
+        sub, thr_sub = points[pick], thr_all[pick]
     idx = rng.integers(0, sub.shape[0], size=(iterations, 3))
     a, b, c = sub[idx[:, 0]], sub[idx[:, 1]], sub[idx[:, 2]]
     normals = np.cross(b - a, c - a)
@@ -85,19 +91,19 @@ def ransac_plane(
     best, best_count = 0, -1
     for k in range(0, normals.shape[0], 64):  # score in blocks to bound memory
         d = np.abs(sub @ normals[k : k + 64].T + offsets[k : k + 64])
-        counts = (d < threshold_m).sum(axis=0)
+        counts = (d < thr_sub[:, None]).sum(axis=0)
         j = int(np.argmax(counts))
         if counts[j] > best_count:
             best, best_count = k + j, int(counts[j])
     if best_count < 3:
         raise CalibrationError("no plane found")
     plane = Plane(normals[best], float(offsets[best]))
-    thr = threshold_m
-    inliers = np.abs(plane.signed_distance(points)) < thr
+    inliers = np.abs(plane.signed_distance(points)) < thr_all
     for _ in range(3):
         plane, _ = pca_plane(points[inliers])
         r = plane.signed_distance(points)
-        sigma = 1.4826 * float(np.median(np.abs(r[inliers])))
-        thr = max(min(threshold_m, 3.0 * sigma), threshold_m / 3.0)
-        inliers = np.abs(r) < thr
+        # residuals in units of each point's threshold: one robust spread for all
+        z = r / thr_all
+        sigma = 1.4826 * float(np.median(np.abs(z[inliers])))
+        inliers = np.abs(z) < max(min(1.0, 3.0 * sigma), 1.0 / 3.0)
     return plane.toward_origin(), inliers

@@ -27,6 +27,7 @@ from tofcell.calib.report import render_report
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.random_cell import random_cell
 from tofcell.hw.sim.scenario import ObjectSpec, Scenario, StreamConfig, load_scenario
 
 POSES = {
@@ -323,3 +324,16 @@ def test_roi_parsing() -> None:
     assert parse_roi("1,2 3,4 5,6").shape == (3, 2)
     with pytest.raises(ConfigError, match="at least 3"):
         parse_roi("1,2 3,4")
+
+
+@pytest.mark.parametrize("cell", [16, 19])
+def test_a_noisy_random_cell_is_not_refused_for_its_noise(cell: int) -> None:
+    # development cells 16 (1.56 m up, 6.2 mm at 1 m) and 19 (0.9 m, 7.9 mm): with a fixed
+    # 5 mm RANSAC threshold only 47 % and 80 % of their belt "fitted the plane" (refused)
+    s = random_cell(cell, 320)
+    empty = dataclasses.replace(s, stream=StreamConfig(empty_s=s.stream.empty_s))
+    cal = calibrate(render_frames(empty, 0, 20))
+    truth = SimCell(empty, 0).plane_truth()
+    assert angle_deg(cal.plane.normal, np.asarray(truth["normal_cam"])) < 0.25
+    assert abs(cal.plane.offset - truth["distance_m"]) < 3e-3
+    assert cal.quality["inlier_share"] > 0.95

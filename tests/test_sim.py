@@ -256,3 +256,58 @@ def test_numba_sensor_model_matches_its_numpy_twin() -> None:
     assert np.count_nonzero(np.isfinite(depth) != np.isfinite(d_ref)) <= 10  # threshold ties
     assert np.abs(depth[both] - d_ref[both]).max() < 1e-5
     assert np.abs(amp - a_ref).max() < 1e-2
+
+
+# -- random cells and shape families ---------------------------------------------------
+
+
+def test_random_cells_are_deterministic_and_within_their_ranges() -> None:
+    from tofcell.hw.sim.random_cell import RANGES, random_cell
+
+    assert random_cell(7) == random_cell(7)
+    assert load_scenario("random-7-320") == random_cell(7, 320)
+    heights, tilts, noises = [], [], []
+    for c in range(30):
+        s = random_cell(c)
+        cam, tof = s.camera, s.tof
+        heights.append(cam.position_m[2])
+        tilts.append(max(abs(cam.tilt_deg[0]), abs(cam.tilt_deg[1])))
+        noises.append(tof.sigma_1m_mm)
+        assert RANGES["roll_deg"][0] <= cam.tilt_deg[2] <= RANGES["roll_deg"][1]
+        assert 0.0 <= s.belt.rail_height_m <= 0.12
+        assert tof.reference_reflectivity == 0.35  # noise quoted on a 35 % belt at 1 m
+        # objects appear and vanish outside the view
+        assert s.stream.spawn_x_m < -0.5 and s.stream.exit_x_m > 0.5
+    assert min(heights) >= 0.8 and max(heights) <= 1.6 and max(heights) - min(heights) > 0.5
+    assert max(tilts) <= 20.0 and max(tilts) > 15.0
+    assert min(noises) >= 1.0 and max(noises) <= 8.0 and max(noises) > 5.0
+
+
+def test_a_random_cell_shows_the_whole_belt_width() -> None:
+    from tofcell.hw.sim.random_cell import random_cell
+
+    for c in (2, 11):
+        s = random_cell(c, 320)
+        cell = SimCell(s, 0)
+        depth, _ = cell.render(0)
+        # the belt's pixels reach across the view: both belt edges are in the image
+        sid = cell._bg[3]
+        belt = sid == _render.BELT_ID
+        assert belt.any(axis=1).sum() > 0 and np.isfinite(depth[belt]).mean() > 0.9
+        rows = np.flatnonzero(belt.any(axis=1))
+        assert rows.min() > 0 and rows.max() < s.camera.height - 1
+
+
+def test_tool_families_vary_within_their_bounds() -> None:
+    from tofcell.hw.sim.scenario import ObjectSpec, place
+    from tofcell.hw.sim.shapes import TOOL_SHAPES
+
+    for kind in TOOL_SHAPES:
+        nominal = np.array(place(ObjectSpec(kind), 0).size_m)
+        sizes = np.array([place(ObjectSpec(kind, variant=v), 0).size_m for v in range(12)])
+        ratio = sizes / nominal
+        # sizes vary by +-15 %, walls (a clamp's height, a plate's thickness) by +-22.5 %
+        assert np.all(ratio > 0.77) and np.all(ratio < 1.23), kind
+        assert np.ptp(ratio[:, 0]) > 0.05, kind  # members differ
+        again = place(ObjectSpec(kind, variant=3), 0).size_m
+        assert again == place(ObjectSpec(kind, variant=3), 0).size_m

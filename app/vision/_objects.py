@@ -119,10 +119,9 @@ def _unseen_border_share(u, v, depth_flat, W, H):
 
 
 def unseen_border_share(
-    u: NDArray[np.int32], v: NDArray[np.int32], depth_flat: NDArray[np.float32], W: int, H: int
+    u: NDArray[np.int64], v: NDArray[np.int64], depth_flat: NDArray[np.float32], W: int, H: int
 ) -> float:
     """Share of the pixels just outside an object's pixels ``(u, v)`` (4-neighbours,
     inside the image) where the frame has no valid depth: where the camera does not see,
     the object may go on (a dark surface far out, where the amplitude is too low)."""
     return float(_unseen_border_share(u, v, depth_flat, W, H))
-

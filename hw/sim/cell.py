@@ -161,9 +161,7 @@ class SimCell:
         tof = self.scenario.tof
         dist = np.maximum(hw - np.abs(y), 0.0)
         rail_w = tof.multipath_mm * 1e-3 * (b.rail_height_m / 0.1) * (b.rail_reflectivity / 0.5)
-        bias = np.where(
-            belt, rail_w * np.exp(-(dist + b.rail_gap_m) / tof.multipath_length_m), 0.0
-        )
+        bias = np.where(belt, rail_w * np.exp(-(dist + b.rail_gap_m) / tof.multipath_length_m), 0.0)
         self._belt_xy = np.ascontiguousarray(np.where(belt[..., None], p[..., :2], 0.0))
         self._bg = (t, cos, rho, sid, bias)
 

@@ -120,7 +120,11 @@ def random_cell(
     rng = np.random.default_rng([0xCE11, int(cell)])
     for _ in range(_MAX_DRAWS):
         s = _draw(rng, cell, stream or DEFAULT_STREAM, empty_s)
-        if _belt_in_view(s):
+        try:
+            seen = _belt_in_view(s)
+        except ConfigError:  # a lens whose distortion cannot be inverted over the image
+            seen = False
+        if seen:
             s = _with_spawn_and_exit(s)
             validate(s)
             return s if width == 640 else scaled(s, 2)
@@ -252,7 +256,7 @@ def _view_x(s: Scenario, z_m: float) -> tuple[float, float]:
     c = s.camera
     T = c.world_from_camera()
     rays = c.intrinsics().normalized_rays()
-    d = np.concatenate([rays, np.ones(rays.shape[:2] + (1,))], axis=2) @ T[:3, :3].T
+    d = np.concatenate([rays, np.ones((*rays.shape[:2], 1))], axis=2) @ T[:3, :3].T
     down = d[..., 2] < -1e-6
     t = np.where(down, (z_m - T[2, 3]) / np.where(down, d[..., 2], -1.0), np.nan)
     x = T[0, 3] + t * d[..., 0]
