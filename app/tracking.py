@@ -274,6 +274,11 @@ def mean_yaw_deg(yaws: list[float]) -> float:
     return y + 180.0 if y <= -90.0 else y
 
 
+#: a result's position comes from the frames whose footprint (length x width) is at
+#: least this share of the largest footprint the track was seen whole with
+POSITION_AREA_SHARE = 0.8
+
+
 def fuse(track: Track, speed_m_s: float) -> TrackResult:
     ms = track.whole or track.all
     boxes = [m for m in ms if m.is_box]
@@ -283,21 +288,25 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
     W = float(np.median([m.width_m for m in use]))
     H = float(np.median([m.height_m for m in use]))
     vol = L * W * H if is_box else float(np.median([m.volume_grid_m3 for m in use]))
-    # position at t_last: the median over the frames in which the object was whole of
+    # position at t_last: the median over the frames that saw most of the object (a
+    # footprint at least POSITION_AREA_SHARE of the largest of its whole frames) of
     # their centres moved on with the belt to t_last (a truncated footprint's centre is
-    # not the object's, and one frame that saw only part of it, e.g. pixels lost to low
-    # amplitude at the far end of the view, does not move the result)
+    # not the object's, and frames that saw only part of it, e.g. pixels lost to low
+    # amplitude at the far end of the view or a thin object seen in pieces, do not move
+    # the result)
     frame_of = {id(m): i for i, m in enumerate(track.all)}
-    ks = [frame_of[id(m)] for m in ms]
+    areas = np.array([m.length_m * m.width_m for m in ms])
+    big = [m for m, a in zip(ms, areas, strict=True) if a >= POSITION_AREA_SHARE * areas.max()]
+    ks = [frame_of[id(m)] for m in big]
     x_last = float(
         np.median(
             [
                 m.centre_m[0] + speed_m_s * (track.t_last_ns - track.times_ns[k]) * 1e-9
-                for m, k in zip(ms, ks, strict=True)
+                for m, k in zip(big, ks, strict=True)
             ]
         )
     )
-    y_last = float(np.median([m.centre_m[1] for m in ms]))
+    y_last = float(np.median([m.centre_m[1] for m in big]))
     vel = track.velocity_m_s()
     heading = 0.0 if vel is None else float(np.degrees(np.arctan2(vel[1], vel[0])))
     with_f = [m for m in track.whole if m.features is not None]

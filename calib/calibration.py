@@ -31,6 +31,7 @@ from tofcell.calib.region import (
     mbr,
     polygon_mask,
 )
+from tofcell.calib.static_scene import StaticScene, static_scene
 from tofcell.calib.surface import SurfaceModel, fit_surface
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.frame import Frame
@@ -119,6 +120,9 @@ class BeltCalibration:
     surface: SurfaceModel
     quality: dict[str, float]
     source: dict[str, Any] = field(default_factory=dict)
+    #: what each pixel saw of the empty cell (None: a calibration file from before it
+    #: was kept; then nothing beside the belt polygon is watched)
+    static: StaticScene | None = None
 
     # -- geometry ------------------------------------------------------------------------
     def to_belt(self, points_cam: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -162,6 +166,7 @@ class BeltCalibration:
             "surface_model": self.surface.to_dict(),
             "quality": self.quality,
             "source": self.source,
+            **({"static_scene": self.static.to_dict()} if self.static is not None else {}),
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -253,7 +258,20 @@ def from_dict(d: Any, where: str) -> BeltCalibration:
         surface=surface,
         quality=quality,
         source=d.get("source", {}),
+        static=_static_of(d, camera, where),
     )
+
+
+def _static_of(d: dict[str, Any], camera: Intrinsics, where: str) -> StaticScene | None:
+    if "static_scene" not in d:
+        return None
+    st = StaticScene.from_dict(d["static_scene"], f"{where}: static_scene")
+    if st.shape != camera.shape:
+        raise CalibrationError(
+            f"{where}: static_scene is {st.shape[1]}x{st.shape[0]}, the camera "
+            f"{camera.width}x{camera.height}"
+        )
+    return st
 
 
 # ----------------------------------------------------------------------------------------
@@ -280,9 +298,12 @@ class _DepthAverage:
     depth_m: NDArray[np.float32]
     valid: NDArray[np.bool_]
     valid_share: float
-    #: (H, W) standard error of each pixel's mean depth (m; NaN: not measured), from
-    #: the frames' noise per block
+    #: (H, W) noise (1 sigma, m) of one frame's depth, measured per block (NaN: one frame)
+    noise_m: NDArray[np.float64]
+    #: (H, W) standard error of each pixel's mean depth (m; NaN: not measured)
     sigma_mean_m: NDArray[np.float64]
+    #: what each pixel saw of the empty cell
+    static: StaticScene
 
 
 @dataclass(frozen=True, eq=False)
@@ -376,13 +397,15 @@ def _average(frames: list[Frame], p: CalibrationParams) -> _DepthAverage:
             f"too few valid pixels: {valid_share:.0%} < {p.min_valid_share:.0%} "
             "(lens covered, camera too far, or the belt too dark)"
         )
+    stack = np.stack([f.depth_m for f in frames]).astype(np.float32)
     if len(frames) >= 2:
-        stack = np.stack([f.depth_m for f in frames]).astype(np.float32)
         count = np.isfinite(stack).sum(axis=0)
-        sigma = block_noise(stack, p.noise_block_px) / np.sqrt(np.maximum(count, 1))
+        noise = block_noise(stack, p.noise_block_px)
+        sigma = noise / np.sqrt(np.maximum(count, 1))
     else:
-        sigma = np.full(depth.shape, np.nan)
-    return _DepthAverage(depth, valid, valid_share, sigma)
+        noise = sigma = np.full(depth.shape, np.nan)
+    static = static_scene(stack, noise, p.min_pixel_valid_share)
+    return _DepthAverage(depth, valid, valid_share, noise, sigma, static)
 
 
 def _fit_plane(
@@ -647,7 +670,17 @@ def _surface_and_quality(
     if roi_uv is not None:
         src["roi"] = np.asarray(roi_uv).tolist()
     return BeltCalibration(
-        cam, fit.plane, T, belt.polygon, hull_xy, rect, edges.width_m, surface, quality, src
+        cam,
+        fit.plane,
+        T,
+        belt.polygon,
+        hull_xy,
+        rect,
+        edges.width_m,
+        surface,
+        quality,
+        src,
+        avg.static,
     )
 
 

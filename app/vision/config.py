@@ -25,6 +25,16 @@ class SceneConfig(Checked):
     fg_margin_m: Annotated[float, Gt(0.0)] = 0.003
     #: a cell is in view when its belt-level centre projects this far inside the image
     view_inset_px: Annotated[int, Ge(0)] = 2
+    #: with the calibration's static scene, the belt cells reach this far beyond the belt
+    #: region's sides (the belt hidden behind a guide or read long beside it, where an
+    #: object's top can still be seen); 0 = the belt region only
+    side_pad_m: Annotated[float, Ge(0.0)] = 0.04
+    #: a pixel that saw something other than the belt in the empty cell (a guide, its
+    #: edge, the floor) is foreground only when nearer than the nearest depth it saw then
+    #: by more than this many standard deviations of its noise ...
+    static_sigmas: Annotated[float, Gt(0.0)] = 4.0
+    #: ... and by at least this much
+    static_margin_m: Annotated[float, Ge(0.0)] = 0.005
 
 
 @dataclass(frozen=True)

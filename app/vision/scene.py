@@ -74,9 +74,10 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
     ray_belt = np.ascontiguousarray(ray3 @ R.T)
     t_belt = np.ascontiguousarray(cal.T_belt_from_camera[:3, 3])
     poly = cal.belt_polygon_m
+    pad = config.scene.side_pad_m if cal.static is not None else 0.0
     x0, y0 = poly.min(axis=0)
     x1, y1 = poly.max(axis=0)
-    x0, y0 = float(x0), float(y0)
+    x0, y0, y1 = float(x0), float(y0) - pad, float(y1) + pad
     nx = int(np.ceil((x1 - x0) / c))
     ny = int(np.ceil((y1 - y0) / c))
     xc = x0 + (np.arange(nx) + 0.5) * c
@@ -84,13 +85,20 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
     XC, YC = np.meshgrid(xc, yc, indexing="ij")
     surface = np.ascontiguousarray(cal.surface(XC, YC))
     belt_cells = _inside_polygon(poly, XC, YC, config.scene.belt_margin_m)
+    if pad > 0:  # the belt region swept across the belt by the pad, either way
+        k = round(pad / c)
+        belt_cells = cv2.dilate(
+            belt_cells.astype(np.uint8), np.ones((1, 2 * k + 1), np.uint8)
+        ).astype(bool)
     in_view = belt_cells & _cells_in_view(cal, XC, YC, config.scene.view_inset_px)
     # footprint area of each pixel on a plane parallel to the belt: D^2 * coef
     area_coef = _pixel_jacobian(rays) / np.abs(ray3 @ cal.plane.normal) ** 3
     ray_flat = np.ascontiguousarray(ray_belt.reshape(-1, 3), dtype=np.float32)
     static_cell, d_lo, d_hi = belt_depth_bounds(
-        ray_flat, t_belt, poly, belt_cells, surface, x0, y0, config
+        ray_flat, t_belt, poly, belt_cells, surface, x0, y0, config, pad
     )
+    if cal.static is not None:
+        d_lo = _beside_the_belt(cal, d_lo, static_cell, config)
     on = static_cell[static_cell >= 0]
     static_count = np.bincount(on, minlength=nx * ny).astype(np.int32)
     arrays = (
@@ -154,6 +162,7 @@ def belt_depth_bounds(
     x0: float,
     y0: float,
     config: PipelineConfig,
+    pad_m: float = 0.0,
 ) -> tuple[NDArray[np.int32], NDArray[np.float32], NDArray[np.float32]]:
     """The known scene per pixel, for frame subtraction: (static_cell, d_lo, d_hi).
 
@@ -163,7 +172,8 @@ def belt_depth_bounds(
     pixel off the belt cells ``d_hi`` is infinite and ``d_lo`` the depth where its ray
     leaves the column above the belt polygon (widened by what a cell holds beyond its
     centre), 0 when it never enters it: a point beyond cannot fall in a belt cell.
-    ``ray`` is (H*W, 3) in the belt frame, ``t_belt`` the camera centre there.
+    ``ray`` is (H*W, 3) in the belt frame, ``t_belt`` the camera centre there; the
+    column is widened by ``pad_m`` (the belt cells' side pad).
     """
     c = config.cell_m
     nx, ny = belt_cells.shape
@@ -196,7 +206,7 @@ def belt_depth_bounds(
     pts = np.asarray(poly, dtype=np.float64)
     if _signed_area(pts) < 0:
         pts = pts[::-1]
-    widen = c / np.sqrt(2.0) - config.scene.belt_margin_m + 1e-4
+    widen = c / np.sqrt(2.0) - config.scene.belt_margin_m + 1e-4 + pad_m
     for k in range(len(pts)):
         p, q = pts[k], pts[(k + 1) % len(pts)]
         e = q - p
@@ -213,6 +223,28 @@ def belt_depth_bounds(
     d_lo = np.where(on_belt, d_lo_belt, d_lo_off).astype(np.float32)
     d_hi = np.where(on_belt, d_hi_belt, np.inf).astype(np.float32)
     return cell.astype(np.int32), d_lo, d_hi
+
+
+def _beside_the_belt(
+    cal: BeltCalibration, d_lo: NDArray[np.float32], cell: NDArray[np.int32], config: PipelineConfig
+) -> NDArray[np.float32]:
+    """``d_lo`` lowered, for every pixel that saw something other than the belt in the
+    empty cell, to the nearest depth it saw less ``static_sigmas`` of its noise (at least
+    ``static_margin_m``): a guide, the mixed pixels at its edges, the floor or the belt
+    hidden behind the guide are never foreground; an object in front of them is.
+
+    "Other than the belt": off the belt cells, or nearer than the belt model's depth
+    there by more than the same margin (the belt itself keeps the model's bounds, so a
+    low object on it is seen as before)."""
+    st = cal.static
+    assert st is not None
+    sc = config.scene
+    near = st.near_m.ravel().astype(np.float64)
+    margin = np.maximum(sc.static_margin_m, sc.static_sigmas * np.nan_to_num(st.noise_m.ravel()))
+    seen = np.isfinite(near)
+    other = seen & ((cell < 0) | (near < d_lo.astype(np.float64) - margin))
+    lowered = np.where(other, np.minimum(d_lo, near - margin), d_lo)
+    return np.asarray(lowered, dtype=np.float32)
 
 
 def _signed_area(pts: NDArray[np.float64]) -> float:
