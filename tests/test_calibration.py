@@ -228,6 +228,16 @@ def test_calibration_file_round_trip_and_bad_files(tmp_path: Path) -> None:
     assert set(d["plane"]) >= {"normal_cam", "distance_m"}
     back = load_calibration(path)
     assert back.to_dict() == cal.to_dict()
+    # the static scene: nearest depth to 0.1 mm, noise to 0.01 mm, NaN where never valid
+    assert cal.static is not None and back.static is not None
+    ok = np.isfinite(cal.static.near_m)
+    assert np.array_equal(ok, np.isfinite(back.static.near_m))
+    assert np.abs(back.static.near_m[ok] - cal.static.near_m[ok]).max() <= 0.5e-4 + 1e-6
+    assert np.abs(back.static.noise_m - cal.static.noise_m).max() <= 0.5e-5 + 1e-7
+    d_old = json.loads(path.read_text())
+    d_old.pop("static_scene")  # a file from before the static scene still loads
+    (tmp_path / "old.json").write_text(json.dumps(d_old))
+    assert load_calibration(tmp_path / "old.json").static is None
 
     def broken(change, match: str) -> None:  # type: ignore[no-untyped-def]
         dd = json.loads(path.read_text())
@@ -249,6 +259,11 @@ def test_calibration_file_round_trip_and_bad_files(tmp_path: Path) -> None:
         lambda dd: dd["surface_model"].update(coefficients_m=[0.0]),
         "coefficients_m: degree 3 needs 10",
     )
+    broken(
+        lambda dd: dd["static_scene"].update(shape=[10, 10]),
+        r"static_scene\.near_depth_0\.1mm: holds 307200 values, the shape 10x10 needs 100",
+    )
+    broken(lambda dd: dd["static_scene"].pop("noise_0.01mm"), r"static_scene: missing")
     (tmp_path / "nojson.json").write_text("{")
     with pytest.raises(CalibrationError, match="not JSON"):
         load_calibration(tmp_path / "nojson.json")
