@@ -1,21 +1,22 @@
 """Tool classification on simulator runs, in the layout of the paper's Table 2.
 
     python benchmarks/classification.py [--duration 45] [--count 10] [--test-seeds 2]
-                                        [--cache DIR]
+                                        [--cache DIR] [--seed-offset 0]
 
-For each taught tool class (``hw.sim.shapes.TRAINED_TOOLS``: the paper's six kinds
-of object and an angle) runs of only that shape in random stable poses (flipped
-ones included) and random yaw: seed 1 to train, seeds 2, 3, ... to test. The shapes
-the model never sees (pipe, bowl, T-bar; seeds 100, ...) measure how often an
-untaught shape is reported unknown, and runs of the boxes scenario (seeds 200, ...)
-how often a carton keeps class box. Every run goes through the real pipeline and
-tracker (as a replay of its recording would: replay is bit-exact); every object the
-tracker missed or split (matched against the simulator's ground truth) counts as a
-failed track. Four variants from the same runs: the paper's eigenvalues alone or
-with the object's length, width and height, each with the paper's decision rule
+For each taught tool class (``hw.sim.shapes.TRAINED_TOOLS``: the paper's six kinds of
+object and an angle) runs of only that shape in random stable poses (flipped ones
+included) and random yaw: seed 1 to train, seeds 2, 3, ... to test. The shapes the model
+never sees (pipe, bowl, T-bar; seeds 100, ...) measure how often an untaught shape is
+reported unknown, and runs of the boxes scenario (seeds 200, ...) how often a carton
+keeps class box. ``--seed-offset 1000`` moves every seed by 1000: the held-out runs (the
+default model and its constants were chosen on seeds < 1000). Every run goes through the
+real pipeline and tracker (as a replay of its recording would: replay is bit-exact);
+every object the tracker missed or split (matched against the simulator's ground truth)
+counts as a failed track. Four variants from the same runs: the paper's eigenvalues
+alone or with the object's length, width and height, each with the paper's decision rule
 alone or with the dimension check. Prints them, the Table 2 layout of the default
-configuration beside the paper's figures (86.3 % single-frame test, 98.3 % with
-8-frame averaging), and the feature cost per object-frame.
+configuration beside the paper's figures (86.3 % single-frame test, 98.3 % with 8-frame
+averaging), and the feature cost per object-frame.
 
 ``--cache DIR`` keeps each run's track features as a JSON file, named by the run
 (label, seed, duration, count), the feature settings (``FeatureParams.digest``) and
@@ -218,6 +219,12 @@ def main() -> None:
     ap.add_argument("--count", type=int, default=10, help="objects per run")
     ap.add_argument("--cache", type=Path, help="keep the runs' track features here")
     ap.add_argument("--test-seeds", type=int, default=2, help="test runs per class")
+    ap.add_argument(
+        "--seed-offset",
+        type=int,
+        default=0,
+        help="added to every seed (development: 0; held out: 1000)",
+    )
     args = ap.parse_args()
     eig = FeatureParams()
     print(
@@ -230,7 +237,12 @@ def main() -> None:
     train_tracks: list[TrackFeatures] = []
     for kind in TRAINED_TOOLS:
         tr, _ = run_tracks(
-            shape_run(kind, args.duration, args.count), 1, cal, eig, kind, args.cache
+            shape_run(kind, args.duration, args.count),
+            1 + args.seed_offset,
+            cal,
+            eig,
+            kind,
+            args.cache,
         )
         train_tracks += tr
         print(f"  train {kind}: {len(tr)} tracks", file=sys.stderr)
@@ -239,7 +251,7 @@ def main() -> None:
     for kind in (*TRAINED_TOOLS, *NOVEL):
         extra[kind] = 0
         for i in range(args.test_seeds):
-            seed = (100 if kind in NOVEL else 2) + i
+            seed = (100 if kind in NOVEL else 2) + i + args.seed_offset
             tr, failed = run_tracks(
                 shape_run(kind, args.duration, args.count), seed, cal, eig, kind, args.cache
             )
@@ -252,7 +264,7 @@ def main() -> None:
     box_tracks: list[TrackFeatures] = []
     for i in range(args.test_seeds):
         s = dataclasses.replace(load_scenario("boxes"), duration_s=args.duration)
-        tr, _ = run_tracks(s, 200 + i, cal, eig, "box", args.cache)
+        tr, _ = run_tracks(s, 200 + i + args.seed_offset, cal, eig, "box", args.cache)
         box_tracks += [t for t in tr if t.kind == "box"]
     print(f"  boxes: {len(box_tracks)} box tracks", file=sys.stderr)
     summary = [
