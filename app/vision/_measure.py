@@ -175,14 +175,54 @@ def _height_moments(h):
 
 
 @njit(cache=True)
+def _pixel_noise(h, u, v):
+    """The noise (robust standard deviation, m) of single pixels of a face from the
+    height differences of its 4-neighbour pixel pairs (independent noise: a difference
+    has sqrt(2) sigma; a smooth face adds only its slope over one pixel), NaN with
+    fewer than 10 pairs."""
+    n = h.shape[0]
+    if n == 0:
+        return np.nan
+    u0 = u.min()
+    v0 = v.min()
+    w = u.max() - u0 + 2
+    hgt = v.max() - v0 + 2
+    img = np.full((hgt, w), np.nan)
+    for i in range(n):
+        img[v[i] - v0, u[i] - u0] = h[i]
+    d = np.empty(2 * n)
+    k = 0
+    for i in range(n):
+        r = v[i] - v0
+        c = u[i] - u0
+        a = img[r, c]
+        b = img[r, c + 1]
+        if np.isfinite(b):
+            d[k] = abs(a - b)
+            k += 1
+        b = img[r + 1, c]
+        if np.isfinite(b):
+            d[k] = abs(a - b)
+            k += 1
+    if k < 10:
+        return np.nan
+    dd = d[:k]
+    _, hi = _min_max(dd)
+    med = _hist_quantile(dd, 0.5, 0.0, hi + 1e-9, 0.00002)
+    return 1.4826 * med / np.sqrt(2.0)
+
+
+@njit(cache=True)
 def _top_face_points(x, y, h, coef, u, v, level, band):
     """The top face's points (within ``band`` of ``level``): their x, y, the sum of
-    their ``coef`` and which of them lie on the top face's outline in the image (a
-    4-neighbour pixel is not on the top face)."""
+    their ``coef``, which of them lie on the top face's outline in the image (a
+    4-neighbour pixel is not on the top face) and the noise of its single pixels
+    (:func:`_pixel_noise`)."""
     n = h.shape[0]
     top, k, s = _top_face_sums(h, coef, level, band)
     tx = np.empty(k)
     ty = np.empty(k)
+    th = np.empty(k)
     tu = np.empty(k, dtype=np.int64)
     tv = np.empty(k, dtype=np.int64)
     j = 0
@@ -190,11 +230,35 @@ def _top_face_points(x, y, h, coef, u, v, level, band):
         if top[i]:
             tx[j] = x[i]
             ty[j] = y[i]
+            th[j] = h[i]
             tu[j] = u[i]
             tv[j] = v[i]
             j += 1
     edge = _outline(tu, tv)
-    return tx, ty, s, edge
+    return tx, ty, s, edge, _pixel_noise(th, tu, tv)
+
+
+@njit(cache=True)
+def _spread_within(h, level, half):
+    """The spread (robust standard deviation, m) about ``level`` of the heights ``h``
+    within ``half`` of it, NaN when none is."""
+    dev = np.abs(h - level)
+    mad = _hist_quantile(dev, 0.5, 0.0, half, 0.00002)
+    return 1.4826 * mad
+
+
+@njit(cache=True)
+def _share_within(x, y, c, s, ca, cb, half_a, half_b):
+    """Share of the points (x, y) within the rectangle of centre (ca, cb) and half
+    sides ``half_a``, ``half_b`` along the axes a = (c, s) and b = (-s, c)."""
+    n = x.shape[0]
+    k = 0
+    for i in range(n):
+        a = x[i] * c + y[i] * s - ca
+        b = -x[i] * s + y[i] * c - cb
+        if abs(a) <= half_a and abs(b) <= half_b:
+            k += 1
+    return k / max(n, 1)
 
 
 # -- typed wrappers ------------------------------------------------------------------------
@@ -222,10 +286,27 @@ def top_face_sums(
 
 def top_face_points(
     x: _F, y: _F, h: _F, coef: _F, u: _I, v: _I, level: float, band: float
-) -> tuple[_F, _F, float, NDArray[np.bool_]]:
-    """The top face's x, y, the sum of its ``coef`` and its outline in the image."""
-    tx, ty, s, edge = _top_face_points(x, y, h, coef, u, v, level, band)
-    return tx, ty, s, edge
+) -> tuple[_F, _F, float, NDArray[np.bool_], float]:
+    """The top face's x, y, the sum of its ``coef``, its outline in the image and the
+    noise of its single pixels (m, NaN when too few neighbouring pairs)."""
+    tx, ty, s, edge, noise = _top_face_points(x, y, h, coef, u, v, level, band)
+    return tx, ty, s, edge, float(noise)
+
+
+def spread_within(h: _F, level: float, half: float) -> float:
+    """The robust standard deviation about ``level`` of the heights within ``half`` of
+    it (NaN when none is)."""
+    return float(_spread_within(h, level, half))
+
+
+def share_within(
+    x: _F, y: _F, c: float, s: float, centre: tuple[float, float], half_a: float, half_b: float
+) -> float:
+    """Share of the points within the rectangle of ``centre`` (x, y) and half sides
+    ``half_a`` along (c, s), ``half_b`` along (-s, c)."""
+    ca = centre[0] * c + centre[1] * s
+    cb = -centre[0] * s + centre[1] * c
+    return float(_share_within(x, y, c, s, ca, cb, half_a, half_b))
 
 
 def extents(

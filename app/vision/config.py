@@ -116,10 +116,16 @@ class CuboidConfig(Checked):
 
     #: the top face holds at least this many points ...
     min_top_points: Annotated[int, Ge(1)] = 20
-    #: ... and this share of the object's points (dimensionless)
+    #: this share of the object's points lie within its rectangle grown by the ring
+    #: below (the top face, and the side faces a tilted camera sees; dimensionless)
     min_top_share: Annotated[float, SHARE] = 0.6
-    #: its noise (robust standard deviation) is below this
+    #: its spread about its level (robust standard deviation) is below this (a
+    #: carton's sag and warp) ...
     max_top_sigma_m: Annotated[float, Gt(0.0)] = 0.006
+    #: ... or below this many times the noise of its single pixels (measured from the
+    #: differences of neighbouring pixels; a flat face spreads by its noise alone;
+    #: dimensionless)
+    max_top_noise_ratio: Annotated[float, Gt(0.0)] = 1.5
     #: it lies at least this high above the belt
     min_level_m: Annotated[float, Ge(0.0)] = 0.008
     #: it fills at least this share of its rectangle (dimensionless)

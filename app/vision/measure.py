@@ -209,12 +209,16 @@ def measure_points(
     holds them.
 
     Steps: (1) the top face's level, noise and band (:func:`_measure.top_face_level`);
-    (2) its points, their footprint area on the top plane and their outline in the
-    image; (3) the cuboid test, its cheap parts first: enough top-face points, a large
-    share of all points, a flat top above the belt, then the rectangle of the top face
+    (2) its points, their footprint area on the top plane, their outline in the
+    image and the noise of its single pixels (from neighbouring pixels' differences);
+    (3) the cuboid test, its cheap parts first: enough top-face points, a flat top
+    (its spread about the level within what its pixels' noise explains, or
+    ``max_top_sigma_m``) above the belt, then the rectangle of the top face
     (orientation from the outline, extents from quantiles, edge bias corrected with
     the area), which must be filled by the top face, cover the object's cells less a
-    ring of part-covered edge cells, and be wide enough; (4) a box is measured on its
+    ring of part-covered edge cells, hold a large share of all points within it and
+    that ring (the top and the side faces a tilted camera sees), and be wide enough;
+    (4) a box is measured on its
     top face; any other object on its cells, with a robust maximum of the heights;
     (5) grid volume, centre of gravity and footprint hull from the cells.
     """
@@ -225,21 +229,34 @@ def measure_points(
         top, n_top, coef_sum = _measure.top_face_sums(h, coef, level, band)
         top_x, top_y = np.ascontiguousarray(x[top]), np.ascontiguousarray(y[top])
         edge = np.ones(n_top, dtype=np.bool_)
+        pixel_noise = math.nan
     else:
-        top_x, top_y, coef_sum, edge = _measure.top_face_points(x, y, h, coef, u, v, level, band)
+        top_x, top_y, coef_sum, edge, pixel_noise = _measure.top_face_points(
+            x, y, h, coef, u, v, level, band
+        )
+        if math.isfinite(pixel_noise):
+            # the band from the noise of the top face's pixels: the spread of all the
+            # points about the level mixes in the side faces below it (too wide a band)
+            # and is measured within 10 mm (too narrow a band on a noisy face, which
+            # then loses its noisiest pixels, and area)
+            band = max(config.top_face.band_sigmas * pixel_noise, config.top_face.min_band_m)
+            top_x, top_y, coef_sum, edge, _ = _measure.top_face_points(
+                x, y, h, coef, u, v, level, band
+            )
     n_top = top_x.shape[0]
     area = float(coef_sum) * (camera_height_m - level) ** 2
     cells_area = cell_xy.shape[0] * cell_m * cell_m
     is_box = False
-    top_share = n_top / h.size
     k = cuboid
+    # flat: the top face spreads about its level less than max_top_sigma_m (a carton's
+    # sag), or, within band_sigmas of its pixels' noise, no more than a flat face with
+    # that noise does (a curved top spreads over the whole band)
+    flat = sigma < k.max_top_sigma_m
+    if not flat and math.isfinite(pixel_noise) and pixel_noise > 0:
+        spread = _measure.spread_within(h, level, config.top_face.band_sigmas * pixel_noise)
+        flat = spread < k.max_top_noise_ratio * pixel_noise
     # the cheap parts of the cuboid test first: the rectangle only for candidates
-    if (
-        n_top >= k.min_top_points
-        and top_share > k.min_top_share
-        and sigma < k.max_top_sigma_m
-        and level > k.min_level_m
-    ):
+    if n_top >= k.min_top_points and flat and level > k.min_level_m:
         outline = np.stack([top_x[edge], top_y[edge]], axis=1)
         if outline.shape[0] < 3:
             outline = np.stack([top_x, top_y], axis=1)
@@ -248,9 +265,20 @@ def measure_points(
         # the top face is the whole footprint: the object's cells hold it and a ring
         # of part-covered edge cells (mixed pixels, the majority filter) about one
         # cell wide, whatever the cell size
-        ring = 2.0 * (L + W) * cell_m * k.ring_cells
-        cover = area / max(cells_area - ring, 1e-12)
-        is_box = bool(fill > k.min_fill and cover > k.min_cover and k.min_width_m <= W)
+        ring_m = cell_m * k.ring_cells
+        cover = area / max(cells_area - 2.0 * (L + W) * ring_m, 1e-12)
+        # the points a cuboid shows: its top face and, from a tilted camera, its side
+        # faces, which lie under the top face's outline (within the ring)
+        t = math.radians(yaw)
+        under = _measure.share_within(
+            x, y, math.cos(t), math.sin(t), centre, 0.5 * L + ring_m, 0.5 * W + ring_m
+        )
+        is_box = bool(
+            fill > k.min_fill
+            and cover > k.min_cover
+            and under > k.min_top_share
+            and k.min_width_m <= W
+        )
     if is_box:
         height = level
         quality = (
