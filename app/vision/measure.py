@@ -210,7 +210,8 @@ def measure_points(
 
     Steps: (1) the top face's level, noise and band (:func:`_measure.top_face_level`);
     (2) its points, their footprint area on the top plane, their outline in the
-    image and the noise of its single pixels (from neighbouring pixels' differences);
+    image and the noise of its single pixels (from neighbouring pixels' differences),
+    which then sets the band (``band_sigmas`` of it) and the points are taken again;
     (3) the cuboid test, its cheap parts first: enough top-face points, a flat top
     (its spread about the level within what its pixels' noise explains, or
     ``max_top_sigma_m``) above the belt, then the rectangle of the top face
