@@ -40,6 +40,8 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/classification.py --test-seeds 2
 	$(BIN)/python benchmarks/sinks.py
 	$(BIN)/python benchmarks/teach_fragments.py
+	$(BIN)/python benchmarks/foreign.py
+	$(BIN)/python benchmarks/robustness.py --cells 20
 
 ## model: rebuild models/default, the shipped tool classifier, the way an operator
 ## teaches one: a simulated run per tool class (random stable poses and yaw, seed 1),

@@ -13,12 +13,12 @@ and width, with the default configuration throughout:
 - **boxes**: for each object seed (held out: 3 and 4), a stream of ``--boxes`` boxes
   (some dark); every box must give exactly one result (missed and extra results
   counted per cell), fused |error| p95 of length, width, height over the cell's boxes;
-- **tools**: teaching as ``tofcell train`` does, one recording per taught class
-  (``--teach`` objects each, the first seed; fragment tracks dropped by the teaching
-  rule), then a mixed test stream of taught and never-taught shapes (the second
-  seed, ``--test`` objects per kind): tracks named right (8-frame average, as the
-  live system decides), extra results, never-taught shapes reported unknown. Tools
-  are drawn from their families (sizes +-15 %, walls +-22 %).
+- **tools**: teaching as ``tofcell train`` does (``--teach`` objects per taught class
+  on the first seed, in one mixed run labelled by the ground truth; fragment tracks
+  dropped by the teaching rule), then a mixed test stream of taught and never-taught
+  shapes (the second seed, ``--test`` objects per kind): tracks named right (8-frame
+  average, as the live system decides), extra results, never-taught shapes reported
+  unknown. Tools are drawn from their families (sizes +-15 %, walls +-22 %).
 
 Then ``../shared/foreign`` (check data, if present) as ``benchmarks/foreign.py``.
 Prints (and with ``--out`` writes) a table per cell and the worst cell. ``--work``
@@ -161,20 +161,27 @@ def tools_part(
     n_teach: int,
     n_test: int,
 ) -> dict[str, Any]:
+    """Teach on the first seed, test on the last. Teaching is what ``tofcell train``
+    does with a recording per class, on one mixed run whose tracks are labelled with
+    the kind of the object they match (the ground truth): per class, the teaching rule
+    drops fragment tracks (:func:`tofcell.app.teach.judge_tracks`), and a result that
+    matches no object is counted, not taught."""
     teach_seed, test_seed = seeds[0], seeds[-1]
+    s = with_stream(s0, stream(TAUGHT, n_teach * len(TAUGHT)), teach_seed)
+    results, cell = run(s, teach_seed, cal, config, True)
+    tr = [r.track for r in results]
+    transit = belt_transit_s(cal, belt_speed_m_s(tr, config.tracker))
+    dicts = [r.to_dict() for r in results]
+    sc = score(dicts, cell.ground_truth(), CAL_FRAMES / s.fps, s.duration_s)
+    kind_of = {id(r): o["kind"] for r, o in sc.matched}
     teach: list[TrackFeatures] = []
-    dropped = teach_extra = 0
-    transit = float("nan")
+    dropped = 0
     for k in TAUGHT:
-        s = with_stream(s0, stream((k,), n_teach), teach_seed)
-        results, _cell = run(s, teach_seed, cal, config, True)
-        tr = [r.track for r in results]
-        transit = belt_transit_s(cal, belt_speed_m_s(tr, config.tracker))
-        tracks = tracks_from_results(k, f"{s.name}-{k}", tr, transit)
+        mine = [r.track for r, d in zip(results, dicts, strict=True) if kind_of.get(id(d)) == k]
+        tracks = tracks_from_results(k, f"{s.name}-{k}", mine, transit)
         why = judge_tracks(tracks, TeachConfig())
         dropped += sum(map(bool, why))
         teach += [t for t, w in zip(tracks, why, strict=True) if not w]
-        teach_extra += max(0, len(tracks) - sum(map(bool, why)) - n_teach)
     clf = train_from_tracks(teach, TAUGHT, seed=0, dimension_check=True)
     model = Model(clf, FeatureParams(with_dimensions=True), {})
     kinds = (*TAUGHT, *UNTAUGHT)
@@ -184,21 +191,18 @@ def tools_part(
     w = config.classify.average_frames
     known = [ev.classes[k] for k in TAUGHT if k in ev.classes]
     nov = [ev.classes[k] for k in UNTAUGHT if k in ev.classes]
-    right = sum(r.tracks_ok.get(w, 0) for r in known)
-    n_known = sum(r.n_tracks for r in known)
-    unk = sum(r.tracks_ok.get(w, 0) for r in nov)
-    n_nov = sum(r.n_tracks for r in nov)
     return {
         "teach_tracks": len(teach),
         "teach_fragments_dropped": dropped,
-        "teach_extra_whole": teach_extra,
+        "teach_missed": len(sc.missed),
+        "teach_extra": len(sc.phantoms),
         "cv": float(clf.info.get("cv_success", float("nan"))),
         "test_missed": missed,
         "test_extra": extra,
-        "right": right,
-        "taught_tracks": n_known,
-        "unknown": unk,
-        "untaught_tracks": n_nov,
+        "right": sum(r.tracks_ok.get(w, 0) for r in known),
+        "taught_tracks": sum(r.n_tracks for r in known),
+        "unknown": sum(r.tracks_ok.get(w, 0) for r in nov),
+        "untaught_tracks": sum(r.n_tracks for r in nov),
     }
 
 
@@ -314,7 +318,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="3,4", help="object seeds (boxes: each; tools: teach,test)")
     ap.add_argument("--parts", default="boxes,tools")
     ap.add_argument("--boxes", type=int, default=8, help="boxes per seed")
-    ap.add_argument("--teach", type=int, default=4, help="objects per taught class")
+    ap.add_argument("--teach", type=int, default=12, help="objects per taught class")
     ap.add_argument("--test", type=int, default=2, help="test objects per kind")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--work", type=Path, help="keep each cell's figures here (JSON)")
