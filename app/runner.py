@@ -79,6 +79,10 @@ class RunnerConfig(Checked):
     #: when has the camera moved (checked at the status interval, or every
     #: drift_every_frames frames)
     drift: DriftParams = field(default_factory=DriftParams)
+    #: the camera has moved only when this many drift checks in a row say so (a moved
+    #: camera stays moved; objects that make one frame's free belt read tilted, through
+    #: multipath beside them, pass)
+    drift_confirm_checks: Annotated[int, Ge(1)] = 2
     #: a belt-region pixel this high above the belt counts as occupied (status line)
     occupied_height_m: Annotated[float, Gt(0.0)] = 0.010
     #: timeout of one grab from a camera source
@@ -156,6 +160,7 @@ class Runner:
         self._last_counter: int | None = None
         self._bad_since_last = 0
         self._moved = False
+        self._beyond = 0  # drift checks in a row beyond the limits
         self._faults_base = 0
         self._feature_faults_base = 0
 
@@ -295,7 +300,8 @@ class Runner:
     def _drift(self, frame: Frame) -> tuple[DriftReport, bool]:
         cfg = self.config
         d = check_drift(frame, self.cal, cfg.drift)
-        moved = d.moved(cfg.drift)
+        self._beyond = self._beyond + 1 if d.moved(cfg.drift) else 0
+        moved = self._beyond >= cfg.drift_confirm_checks
         self.stats.drift_checks += 1
         if moved:
             self.stats.camera_moved += 1

@@ -730,7 +730,8 @@ def check_drift(frame: Frame, cal: BeltCalibration, params: DriftParams = _DRIFT
 
     Belt pixels are those of the belt region shrunk by ``params.margin_px`` within
     ``params.search_m`` of the modelled surface (objects are higher); a plane
-    ``z = a x + b y + c`` is fitted to their heights.
+    ``z = a x + b y + c`` is fitted to their heights by least squares, trimmed three
+    times to the pixels within 3 robust sigmas of the last fit.
     """
     region = cal.region_mask(params.margin_px)
     p = cal.to_belt(depth_to_points(frame.depth_m, cal.camera.normalized_rays()))[region]
@@ -740,6 +741,16 @@ def check_drift(frame: Frame, cal: BeltCalibration, params: DriftParams = _DRIFT
     if np.count_nonzero(ok) < params.min_pixels:
         return DriftReport(float("nan"), float("nan"), share)
     A = np.stack([p[ok, 0], p[ok, 1], np.ones(np.count_nonzero(ok))], axis=1)
-    coef, *_ = np.linalg.lstsq(A, h[ok], rcond=None)
+    hk = h[ok]
+    use = np.ones(hk.shape, dtype=bool)
+    for _ in range(3):  # trimmed: the belt read long beside objects (multipath), the
+        # low parts of their sides, mixed pixels at their edges do not tilt the fit
+        coef, *_ = np.linalg.lstsq(A[use], hk[use], rcond=None)
+        r = hk - A @ coef
+        sigma = 1.4826 * float(np.median(np.abs(r[use])))
+        keep = np.abs(r) < max(3.0 * sigma, 1e-4)
+        if np.count_nonzero(keep) < params.min_pixels:
+            break
+        use = keep
     tilt = math.degrees(math.atan(math.hypot(coef[0], coef[1])))
-    return DriftReport(float(np.median(h[ok])) * 1000, tilt, share)
+    return DriftReport(float(np.median(hk[use])) * 1000, tilt, share)

@@ -199,7 +199,8 @@ def test_a_moved_camera_is_reported_in_replay_and_run(
     if dz_m < 0.03:  # within the drift check's search: the offset is measured
         assert "offset -20." in warnings[0].message
     m = re.search(r"camera moved in (\d+) of (\d+) drift checks", capsys.readouterr().out)
-    assert m is not None and int(m[1]) == int(m[2]) >= 1
+    # every check after the first confirms it (runner.drift_confirm_checks = 2)
+    assert m is not None and int(m[1]) == int(m[2]) - 1 >= 1
     caplog.clear()
     stats = run(
         RunConfig(
@@ -212,7 +213,7 @@ def test_a_moved_camera_is_reported_in_replay_and_run(
     )
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "camera moved?" in warnings[0].message
-    assert stats.camera_moved == stats.drift_checks == stats.frames
+    assert stats.camera_moved == stats.drift_checks - 1 == stats.frames - 1
     assert "CAMERA MOVED?" in caplog.text
 
 
@@ -267,3 +268,23 @@ def test_runner_config_is_documented_with_units() -> None:
     for f in dataclasses.fields(RunnerConfig):
         i = next(k for k, line in enumerate(lines) if line.strip().startswith(f"{f.name}:"))
         assert lines[i - 1].strip().startswith("#:"), f.name
+
+
+def test_one_drift_check_beyond_the_limits_is_not_a_moved_camera(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    frames = render_frames(load_scenario("empty"), 1, 26)
+    cal = calibrate(frames[:20])
+
+    def far(f: Frame) -> Frame:  # the belt 20 mm further away, as if the camera rose
+        return dataclasses.replace(f, depth_m=f.depth_m + 0.02)
+
+    cfg = RunnerConfig(drift_every_frames=1)
+    # beyond, fine, beyond, fine: never two in a row
+    mixed = [far(frames[20]), frames[21], far(frames[22]), frames[23]]
+    stats = Runner(cal, config=cfg).run(iter(mixed))
+    assert stats.drift_checks == 4 and stats.camera_moved == 0
+    assert not [r for r in caplog.records if r.levelno == logging.WARNING]
+    stats = Runner(cal, config=cfg).run(iter([far(f) for f in frames[24:26]]))
+    assert stats.drift_checks == 2 and stats.camera_moved == 1
+    assert [r for r in caplog.records if "camera moved?" in r.message]
