@@ -31,8 +31,9 @@ for a few frames stays one track:
 
 A track is confirmed once its latest ``confirm_frames`` whole single views agree in
 length, width and height (within ``confirm_share`` of their median, or
-``confirm_floor_m``). Its dimensions are fused over its whole single views by the
-median; a result is finalised exactly once, when the track's centre passes
+``confirm_floor_m``) and in their place across the belt (within ``confirm_share`` of
+their length, or ``confirm_floor_m``). Its dimensions are fused over its whole single
+views by the median; a result is finalised exactly once, when the track's centre passes
 ``trigger_x_m`` or the track is lost, and only for a confirmed track: a track never
 confirmed (a fragment, a piece at the edge of the view, an object the stream ended
 on) ends without a result and is counted.
@@ -76,8 +77,8 @@ class TrackerConfig(Checked):
     #: a track is confirmed (it will give a result) once this many of its latest whole
     #: single views agree in length, width and height
     confirm_frames: Annotated[int, Ge(1)] = 3
-    #: they agree when each dimension is within this share of their median
-    #: (dimensionless) ...
+    #: they agree when each dimension is within this share of their median, and their
+    #: centres across the belt within this share of their length (dimensionless) ...
     confirm_share: Annotated[float, Gt(0.0)] = 0.1
     #: ... or within this distance of it (small objects)
     confirm_floor_m: Annotated[float, Ge(0.0)] = 0.005
@@ -208,7 +209,15 @@ class Track:
         dims = np.array([(m.length_m, m.width_m, m.height_m) for m in last])
         med = np.median(dims, axis=0)
         tol = np.maximum(config.confirm_share * med, config.confirm_floor_m)
-        self.confirmed = bool(np.all(np.abs(dims - med) <= tol))
+        # and their place across the belt (the belt moves nothing across it: no belt
+        # speed needed), within the same share of their length: flying and mixed pixels
+        # along a passing box's depth edge come as slivers that agree in size but sit
+        # at a different place along that edge in each view
+        y = np.array([m.centre_m[1] for m in last])
+        y_tol = max(config.confirm_share * float(med[0]), config.confirm_floor_m)
+        self.confirmed = bool(
+            np.all(np.abs(dims - med) <= tol) and np.all(np.abs(y - np.median(y)) <= y_tol)
+        )
 
     @property
     def whole(self) -> list[ObjectMeasurement]:

@@ -212,3 +212,44 @@ def test_pieces_merged_for_longer_than_max_missed_become_one_track() -> None:
     out += tracker.flush()
     (r,) = out
     assert r.width_m == pytest.approx(0.4) and tracker.joined == 1
+
+
+def test_slivers_along_a_passing_box_edge_give_no_result() -> None:
+    """Flying and mixed pixels along a box's depth edge (random cell 9, 640x480): a
+    thin low piece beside the box every few frames, of the same size each time but at
+    another place along the edge. It agrees in size, not in its place across the belt:
+    never confirmed, no result; the box gives its one result."""
+    tracker = Tracker(TrackerConfig(speed_m_s=0.25))
+    dt_ns = 33_333_333
+    out = []
+    sliver_y = {40: 0.173, 43: 0.170, 46: 0.137, 49: 0.160, 52: 0.128}
+    for k in range(120):
+        t = k * dt_ns
+        x = -0.6 + 0.25 * t * 1e-9
+        objs = [m(x, 0.0, L=0.3)]
+        if k in sliver_y:
+            sliver = dataclasses.replace(
+                m(x + 0.2, sliver_y[k], L=0.062), width_m=0.013, height_m=0.021, is_box=False
+            )
+            objs.append(sliver)
+        out += tracker.update(t, [o for o in objs if -0.7 < o.centre_m[0] < 0.7])
+    out += tracker.flush()
+    (r,) = out
+    assert r.length_m == pytest.approx(0.3) and r.kind == "box"
+    assert tracker.dropped == 1  # the sliver's track, counted
+
+
+def test_a_small_object_keeping_its_place_across_the_belt_is_confirmed() -> None:
+    tracker = Tracker(TrackerConfig(speed_m_s=0.25))
+    dt_ns = 33_333_333
+    out = []
+    for k in range(60):
+        t = k * dt_ns
+        x = -0.4 + 0.25 * t * 1e-9
+        small = dataclasses.replace(
+            m(x, 0.15 + 0.002 * (-1) ** k, L=0.062), width_m=0.013, height_m=0.021
+        )
+        out += tracker.update(t, [small])
+    out += tracker.flush()
+    (r,) = out
+    assert r.length_m == pytest.approx(0.062)
