@@ -279,7 +279,11 @@ def mean_yaw_deg(yaws: list[float]) -> float:
 POSITION_AREA_SHARE = 0.8
 
 
-def fuse(track: Track, speed_m_s: float) -> TrackResult:
+def fuse(track: Track, speed_m_s: float, belt_speed_m_s: float | None = None) -> TrackResult:
+    """One result of a track; ``speed_m_s`` is reported as its speed, and its position is
+    moved on to ``t_last`` with ``belt_speed_m_s`` (the belt's, all objects ride the
+    same belt; not given: ``speed_m_s``)."""
+    belt = speed_m_s if belt_speed_m_s is None else belt_speed_m_s
     ms = track.whole or track.all
     boxes = [m for m in ms if m.is_box]
     is_box = len(boxes) * 2 > len(ms)
@@ -293,7 +297,11 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
     # their centres moved on with the belt to t_last (a truncated footprint's centre is
     # not the object's, and frames that saw only part of it, e.g. pixels lost to low
     # amplitude at the far end of the view or a thin object seen in pieces, do not move
-    # the result)
+    # the result). They are moved on with the belt's speed, not the track's own: the
+    # visible part of a rounded or tall object shifts as the view angle changes (the
+    # far side of an upside-down bowl is hidden), so its centre moves slower than the
+    # belt, and over a long track that slope would move the result off the object
+    # (issue 9: 60-80 mm on upside-down bowls in dev cell 1)
     frame_of = {id(m): i for i, m in enumerate(track.all)}
     areas = np.array([m.length_m * m.width_m for m in ms])
     big = [m for m, a in zip(ms, areas, strict=True) if a >= POSITION_AREA_SHARE * areas.max()]
@@ -301,7 +309,7 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
     x_last = float(
         np.median(
             [
-                m.centre_m[0] + speed_m_s * (track.t_last_ns - track.times_ns[k]) * 1e-9
+                m.centre_m[0] + belt * (track.t_last_ns - track.times_ns[k]) * 1e-9
                 for m, k in zip(big, ks, strict=True)
             ]
         )
@@ -528,6 +536,8 @@ class Tracker:
                 # stream ended on: not an object to report (it would be a phantom at the PLC)
                 self.dropped += 1
                 continue
-            out.append(fuse(tr, s if s is not None else self.speed_m_s))
+            own = s if s is not None else self.speed_m_s
+            belt = own if self.config.speed_m_s is None and not self._speeds else self.speed_m_s
+            out.append(fuse(tr, own, belt))
         self.tracks = [t for t in self.tracks if not t.finalised]
         return out
