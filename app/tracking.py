@@ -527,15 +527,18 @@ class Tracker:
                 continue
             tr.finalised = True
             s = tr.speed_m_s()
-            if s is not None and len(tr.times_ns) >= self.config.speed_min_frames:
-                self._speeds.append(s)
-                del self._speeds[: -self.config.speed_window]
             if tr.n_frames < self.config.min_frames or not tr.confirmed:
                 # never seen whole and consistent: a piece of an object that another
                 # track took over, a fragment at the edge of the view, or an object the
                 # stream ended on: not an object to report (it would be a phantom at the PLC)
                 self.dropped += 1
                 continue
+            # only a track that gives a result gives a speed estimate: a fragment (a
+            # crate's wall seen apart for a few frames) moves at no belt's speed, and
+            # early in a run one such estimate would be the belt's speed
+            if s is not None and len(tr.times_ns) >= self.config.speed_min_frames:
+                self._speeds.append(s)
+                del self._speeds[: -self.config.speed_window]
             own = s if s is not None else self.speed_m_s
             belt = own if self.config.speed_m_s is None and not self._speeds else self.speed_m_s
             out.append(fuse(tr, own, belt))
