@@ -1,8 +1,9 @@
 """Tracks from entry to exit: association by footprint, belt speed, fusion, one result each.
 
 Motion model: constant velocity along the belt (x), no motion across it. The belt
-speed is the median of the speeds of the tracks seen so far (each a least-squares
-slope of x over time), unless it is configured.
+speed is the median of the speeds of the tracks that gave a result so far (each a
+least-squares slope of x over time; fragments' slopes are not the belt's), unless it
+is configured.
 
 Association is by footprint, so that an object the segmentation cuts into pieces
 for a few frames stays one track:
