@@ -1,8 +1,9 @@
 """Tracks from entry to exit: association by footprint, belt speed, fusion, one result each.
 
 Motion model: constant velocity along the belt (x), no motion across it. The belt
-speed is the median of the speeds of the tracks seen so far (each a least-squares
-slope of x over time), unless it is configured.
+speed is the median of the speeds of the tracks that gave a result so far (each a
+least-squares slope of x over time; fragments' slopes are not the belt's), unless it
+is configured.
 
 Association is by footprint, so that an object the segmentation cuts into pieces
 for a few frames stays one track:
@@ -288,7 +289,11 @@ def mean_yaw_deg(yaws: list[float]) -> float:
 POSITION_AREA_SHARE = 0.8
 
 
-def fuse(track: Track, speed_m_s: float) -> TrackResult:
+def fuse(track: Track, speed_m_s: float, belt_speed_m_s: float | None = None) -> TrackResult:
+    """One result of a track; ``speed_m_s`` is reported as its speed, and its position is
+    moved on to ``t_last`` with ``belt_speed_m_s`` (the belt's, all objects ride the
+    same belt; not given: ``speed_m_s``)."""
+    belt = speed_m_s if belt_speed_m_s is None else belt_speed_m_s
     ms = track.whole or track.all
     boxes = [m for m in ms if m.is_box]
     is_box = len(boxes) * 2 > len(ms)
@@ -302,7 +307,11 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
     # their centres moved on with the belt to t_last (a truncated footprint's centre is
     # not the object's, and frames that saw only part of it, e.g. pixels lost to low
     # amplitude at the far end of the view or a thin object seen in pieces, do not move
-    # the result)
+    # the result). They are moved on with the belt's speed, not the track's own: the
+    # visible part of a rounded or tall object shifts as the view angle changes (the
+    # far side of an upside-down bowl is hidden), so its centre moves slower than the
+    # belt, and over a long track that slope would move the result off the object
+    # (issue 9: 60-80 mm on upside-down bowls in dev cell 1)
     frame_of = {id(m): i for i, m in enumerate(track.all)}
     areas = np.array([m.length_m * m.width_m for m in ms])
     big = [m for m, a in zip(ms, areas, strict=True) if a >= POSITION_AREA_SHARE * areas.max()]
@@ -310,7 +319,7 @@ def fuse(track: Track, speed_m_s: float) -> TrackResult:
     x_last = float(
         np.median(
             [
-                m.centre_m[0] + speed_m_s * (track.t_last_ns - track.times_ns[k]) * 1e-9
+                m.centre_m[0] + belt * (track.t_last_ns - track.times_ns[k]) * 1e-9
                 for m, k in zip(big, ks, strict=True)
             ]
         )
@@ -528,15 +537,20 @@ class Tracker:
                 continue
             tr.finalised = True
             s = tr.speed_m_s()
-            if s is not None and len(tr.times_ns) >= self.config.speed_min_frames:
-                self._speeds.append(s)
-                del self._speeds[: -self.config.speed_window]
             if tr.n_frames < self.config.min_frames or not tr.confirmed:
                 # never seen whole and consistent: a piece of an object that another
                 # track took over, a fragment at the edge of the view, or an object the
                 # stream ended on: not an object to report (it would be a phantom at the PLC)
                 self.dropped += 1
                 continue
-            out.append(fuse(tr, s if s is not None else self.speed_m_s))
+            # only a track that gives a result gives a speed estimate: a fragment (a
+            # crate's wall seen apart for a few frames) moves at no belt's speed, and
+            # early in a run one such estimate would be the belt's speed
+            if s is not None and len(tr.times_ns) >= self.config.speed_min_frames:
+                self._speeds.append(s)
+                del self._speeds[: -self.config.speed_window]
+            own = s if s is not None else self.speed_m_s
+            belt = own if self.config.speed_m_s is None and not self._speeds else self.speed_m_s
+            out.append(fuse(tr, own, belt))
         self.tracks = [t for t in self.tracks if not t.finalised]
         return out
