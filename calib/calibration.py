@@ -404,7 +404,7 @@ def _average(frames: list[Frame], p: CalibrationParams) -> _DepthAverage:
         sigma = noise / np.sqrt(np.maximum(count, 1))
     else:
         noise = sigma = np.full(depth.shape, np.nan)
-    static = static_scene(stack, noise, p.min_pixel_valid_share)
+    static = static_scene(stack, noise, depth, p.min_pixel_valid_share)
     return _DepthAverage(depth, valid, valid_share, noise, sigma, static)
 
 

@@ -31,11 +31,14 @@ _NOISE_UNIT_M = 1e-5
 
 @dataclass(frozen=True, eq=False)
 class StaticScene:
-    """Per pixel (H, W): the nearest depth (z, m) of the empty cell (NaN: never valid)
-    and the noise (1 sigma, m) of one frame's depth there."""
+    """Per pixel (H, W): the nearest and the mean depth (z, m) of the empty cell (NaN:
+    never valid), the noise (1 sigma, m) of one frame's depth there, and the number of
+    frames they come from."""
 
     near_m: NDArray[np.float32]
     noise_m: NDArray[np.float32]
+    mean_m: NDArray[np.float32]
+    n_frames: int
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -47,10 +50,15 @@ class StaticScene:
             0, 65535
         )
         noise = np.round(np.nan_to_num(self.noise_m, nan=0.0) / _NOISE_UNIT_M).clip(0, 65535)
+        mean = np.where(np.isfinite(self.mean_m), np.round(self.mean_m / _DEPTH_UNIT_M), 0).clip(
+            0, 65535
+        )
         return {
             "shape": list(self.shape),
+            "n_frames": int(self.n_frames),
             "encoding": "zlib+base64 of little-endian uint16, row-major",
             "near_depth_0.1mm": _pack(near.astype("<u2")),
+            "mean_depth_0.1mm": _pack(mean.astype("<u2")),
             "noise_0.01mm": _pack(noise.astype("<u2")),
         }
 
@@ -61,11 +69,14 @@ class StaticScene:
         try:
             h, w = (int(v) for v in d["shape"])
             near = _unpack(d["near_depth_0.1mm"], (h, w), f"{where}.near_depth_0.1mm")
+            mean = _unpack(d["mean_depth_0.1mm"], (h, w), f"{where}.mean_depth_0.1mm")
             noise = _unpack(d["noise_0.01mm"], (h, w), f"{where}.noise_0.01mm")
+            n_frames = int(d["n_frames"])
         except (KeyError, TypeError, ValueError) as e:
             raise CalibrationError(f"{where}: missing or malformed field ({e})") from None
         near_m = np.where(near > 0, near * _DEPTH_UNIT_M, np.nan).astype(np.float32)
-        return StaticScene(near_m, (noise * _NOISE_UNIT_M).astype(np.float32))
+        mean_m = np.where(mean > 0, mean * _DEPTH_UNIT_M, np.nan).astype(np.float32)
+        return StaticScene(near_m, (noise * _NOISE_UNIT_M).astype(np.float32), mean_m, n_frames)
 
 
 def _pack(a: NDArray[Any]) -> str:
@@ -88,11 +99,14 @@ def _unpack(text: Any, shape: tuple[int, int], where: str) -> NDArray[np.float64
 
 
 def static_scene(
-    stack_m: NDArray[np.float32], noise_m: NDArray[np.float64], min_valid_share: float
+    stack_m: NDArray[np.float32],
+    noise_m: NDArray[np.float64],
+    mean_m: NDArray[np.float32],
+    min_valid_share: float,
 ) -> StaticScene:
     """The static scene of a stack (N, H, W) of empty frames' depths (NaN invalid): the
-    nearest depth of each pixel valid in at least ``min_valid_share`` of them, and the
-    given noise per pixel (:func:`tofcell.calib.calibration.block_noise`)."""
+    nearest depth of each pixel valid in at least ``min_valid_share`` of them, the given
+    mean depth and noise per pixel (:func:`tofcell.calib.calibration.block_noise`)."""
     n = stack_m.shape[0]
     count = np.isfinite(stack_m).sum(axis=0)
     enough = count >= max(1, math.ceil(min_valid_share * n))
@@ -101,4 +115,6 @@ def static_scene(
             enough, np.nanmin(np.where(np.isfinite(stack_m), stack_m, np.inf), axis=0), np.nan
         )
     near = np.where(np.isfinite(near), near, np.nan).astype(np.float32)
-    return StaticScene(near, np.asarray(noise_m, dtype=np.float32))
+    return StaticScene(
+        near, np.asarray(noise_m, dtype=np.float32), np.asarray(mean_m, np.float32), n
+    )

@@ -46,6 +46,12 @@ class MaskConfig(Checked):
     high_m: Annotated[float, Gt(0.0)] = 0.005
     #: hysteresis: cells above this height can belong to an object
     low_m: Annotated[float, Gt(0.0)] = 0.003
+    #: with the calibration's static scene, both heights rise to this many standard
+    #: deviations of the noise of the cell's mean height (the camera's noise there over
+    #: the pixels a belt cell holds) where that is more: ``high_sigmas`` for high_m ...
+    high_sigmas: Annotated[float, Ge(0.0)] = 4.0
+    #: ... and this for low_m
+    low_sigmas: Annotated[float, Ge(0.0)] = 2.5
     #: smooth the mask with a 3x3 majority filter (a cell is set when 5 of 9 are)
     majority: bool = True
 

@@ -54,6 +54,9 @@ class Scene:
     static_cell: NDArray[np.int32]
     #: (nx*ny,) pixels per cell when the frame is all belt
     static_count: NDArray[np.int32]
+    #: (nx, ny) noise (1 sigma, m) of each belt cell's mean height on the empty belt,
+    #: from the calibration's static scene (None without one)
+    cell_noise_m: NDArray[np.float64] | None
     #: (H*W,) a depth within [d_lo, d_hi] is the belt (see :func:`belt_depth_bounds`)
     d_lo: NDArray[np.float32]
     d_hi: NDArray[np.float32]
@@ -101,6 +104,9 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
         d_lo = _beside_the_belt(cal, d_lo, static_cell, config)
     on = static_cell[static_cell >= 0]
     static_count = np.bincount(on, minlength=nx * ny).astype(np.int32)
+    cell_noise = None if cal.static is None else _cell_noise(cal, static_cell, static_count)
+    if cell_noise is not None:
+        cell_noise = cell_noise.reshape(nx, ny)
     arrays = (
         ray_belt,
         ray_flat,
@@ -133,6 +139,7 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
         camera_height_m=float(cal.plane.offset),
         static_cell=static_cell,
         static_count=static_count,
+        cell_noise_m=cell_noise,
         d_lo=d_lo,
         d_hi=d_hi,
     )
@@ -225,6 +232,23 @@ def belt_depth_bounds(
     return cell.astype(np.int32), d_lo, d_hi
 
 
+def _cell_noise(
+    cal: BeltCalibration, cell: NDArray[np.int32], count: NDArray[np.int32]
+) -> NDArray[np.float64]:
+    """(n_cells,) noise of each cell's mean height: sqrt(mean sigma^2 / n) over the n
+    belt pixels that fall in it (a cell no pixel reaches gets the median of the others)."""
+    assert cal.static is not None
+    sig = np.nan_to_num(cal.static.noise_m.ravel().astype(np.float64), nan=0.0)
+    on = cell >= 0
+    s2 = np.bincount(cell[on], weights=sig[on] ** 2, minlength=count.size)
+    n = np.maximum(count, 1)
+    out = np.sqrt(s2 / n / n)
+    has = count > 0
+    if np.any(has):
+        out[~has] = float(np.median(out[has]))
+    return out
+
+
 def _beside_the_belt(
     cal: BeltCalibration, d_lo: NDArray[np.float32], cell: NDArray[np.int32], config: PipelineConfig
 ) -> NDArray[np.float32]:
@@ -233,16 +257,20 @@ def _beside_the_belt(
     ``static_margin_m``): a guide, the mixed pixels at its edges, the floor or the belt
     hidden behind the guide are never foreground; an object in front of them is.
 
-    "Other than the belt": off the belt cells, or nearer than the belt model's depth
-    there by more than the same margin (the belt itself keeps the model's bounds, so a
-    low object on it is seen as before)."""
+    "Other than the belt": off the belt cells, or a mean depth in the empty cell nearer
+    than the belt model's bounds by more than ``static_sigmas`` standard errors of that
+    mean (a 15 mm guide under 9 mm of noise per pixel is not the belt); the belt itself
+    keeps the model's bounds, so a low object on it is seen as before."""
     st = cal.static
     assert st is not None
     sc = config.scene
     near = st.near_m.ravel().astype(np.float64)
-    margin = np.maximum(sc.static_margin_m, sc.static_sigmas * np.nan_to_num(st.noise_m.ravel()))
+    noise = np.nan_to_num(st.noise_m.ravel().astype(np.float64))
+    margin = np.maximum(sc.static_margin_m, sc.static_sigmas * noise)
+    se = sc.static_sigmas * noise / np.sqrt(max(1, st.n_frames))
     seen = np.isfinite(near)
-    other = seen & ((cell < 0) | (near < d_lo.astype(np.float64) - margin))
+    mean = np.nan_to_num(st.mean_m.ravel().astype(np.float64), nan=np.inf)
+    other = seen & ((cell < 0) | (mean < d_lo.astype(np.float64) - se))
     lowered = np.where(other, np.minimum(d_lo, near - margin), d_lo)
     return np.asarray(lowered, dtype=np.float32)
 

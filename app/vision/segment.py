@@ -27,18 +27,36 @@ from tofcell.app.vision.scene import Scene
 TouchCounts = Callable[[NDArray[np.int32], int], NDArray[np.int32]]
 
 
-def object_mask(height_m: NDArray[np.float64], config: MaskConfig) -> NDArray[np.uint8]:
+def object_mask(
+    height_m: NDArray[np.float64],
+    config: MaskConfig,
+    cell_noise_m: NDArray[np.float64] | None = None,
+) -> NDArray[np.uint8]:
     """Stage 3: cells that belong to objects (uint8 0/1, same shape as the grid).
 
     Hysteresis: components of cells above ``low_m`` that hold a cell above
     ``high_m``; then a 3x3 majority filter (a cell is set when 5 of the 9 are) and
-    hole filling.
+    hole filling. With ``cell_noise_m`` (the noise of each cell's mean height, see
+    :class:`~tofcell.app.vision.scene.Scene`), the two heights rise per cell to
+    ``low_sigmas`` / ``high_sigmas`` times it where that is more.
     """
     h = np.ascontiguousarray(height_m, dtype=np.float64)
+    if cell_noise_m is None:
+        low: float | NDArray[np.float64] = config.low_m
+        high: float | NDArray[np.float64] = config.high_m
+    else:
+        low = np.maximum(config.low_m, config.low_sigmas * cell_noise_m)
+        # the rise of the high threshold is taken as the height above low a cell needs
+        high = np.maximum(config.high_m, config.high_sigmas * cell_noise_m)
     with np.errstate(invalid="ignore"):
-        weak = (h > config.low_m).astype(np.uint8)  # NaN (no points) is not
+        weak = (h > low).astype(np.uint8)  # NaN (no points) is not
     n, lab = cv2.connectedComponents(weak, connectivity=8)
-    mask = _segment.keep_strong(np.asarray(lab, dtype=np.int32), n, h, config.high_m)
+    # a cell counts as strong when above its own high threshold: h - (high - high_m)
+    # compared with the fixed high_m
+    h_strong = h - (np.asarray(high) - config.high_m)
+    mask = _segment.keep_strong(
+        np.asarray(lab, dtype=np.int32), n, np.ascontiguousarray(h_strong), config.high_m
+    )
     if config.majority:
         votes = cv2.boxFilter(
             mask, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
@@ -151,7 +169,7 @@ def segment(
         return touch_counts(parts, n, fg, scene, c.join_step_m)
 
     return label_objects(
-        object_mask(grid.height_m, mask_config),
+        object_mask(grid.height_m, mask_config, scene.cell_noise_m),
         c.min_area_m2,
         grid.cell_m,
         grid.count > 0,
