@@ -63,6 +63,7 @@ from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, duration_for, random_cell
 from tofcell.hw.sim.scenario import RandomStream, Scenario
 from tofcell.hw.sim.score import score
+from tofcell.models.errors import ModelError
 from tofcell.models.laplacian import FeatureParams
 from tofcell.models.store import Model
 
@@ -182,7 +183,10 @@ def tools_part(
         why = judge_tracks(tracks, TeachConfig())
         dropped += sum(map(bool, why))
         teach += [t for t, w in zip(tracks, why, strict=True) if not w]
-    clf = train_from_tracks(teach, TAUGHT, seed=0, dimension_check=True)
+    try:
+        clf = train_from_tracks(teach, TAUGHT, seed=0, dimension_check=True)
+    except ModelError as e:  # teaching refused (a class the camera cannot see): a failure
+        return {"refused": str(e), "teach_fragments_dropped": dropped}
     model = Model(clf, FeatureParams(with_dimensions=True), {})
     kinds = (*TAUGHT, *UNTAUGHT)
     s = with_stream(s0, stream(kinds, n_test * len(kinds)), test_seed)
@@ -253,7 +257,9 @@ def verdict(u: dict[str, Any]) -> list[str]:
             if not v <= lim:
                 bad.append(f"box {name} p95 {v:.1f} mm > {lim:g}")
     t = u.get("tools")
-    if t:
+    if t and "refused" in t:
+        bad.append(f"teaching refused: {t['refused']}")
+    elif t:
         n = t["taught_tracks"] + t["test_missed"]
         if n and t["right"] / n < TARGET_TOOLS_RIGHT:
             bad.append(f"tools right {t['right']}/{n}")
@@ -286,7 +292,9 @@ def table(units: list[dict[str, Any]]) -> str:
             if b
             else " - | - |"
         )
-        if t:
+        if t and "refused" in t:
+            ts = " refused | - | - | - |"
+        elif t:
             n = t["taught_tracks"] + t["test_missed"]
             ts = (
                 f" {t['right']}/{n} | {t['test_extra']} | {t['unknown']}/{t['untaught_tracks']} |"
