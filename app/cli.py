@@ -583,7 +583,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--scenario",
         default="default",
-        help="shipped scenario name or TOML path (see 'tofcell scenarios')",
+        help=(
+            "shipped scenario name, TOML path, or random-N[-320] (a random cell, "
+            "docs/simulator.md; see 'tofcell scenarios')"
+        ),
     )
     s.add_argument("--seed", type=int, default=0, help="random seed, >= 0 (default 0)")
     s.add_argument(
