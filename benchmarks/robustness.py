@@ -63,21 +63,13 @@ from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, duration_for, random_cell
 from tofcell.hw.sim.scenario import RandomStream, Scenario
 from tofcell.hw.sim.score import score
+from tofcell.hw.sim.shapes import TRAINED_TOOLS
 from tofcell.models.errors import ModelError
 from tofcell.models.laplacian import FeatureParams
 from tofcell.models.store import Model
 
 #: taught tool classes: the default model's seven and a thin-walled open shape
-TAUGHT = (
-    "u_channel",
-    "rod_washers",
-    "plate",
-    "helmet",
-    "extrusion",
-    "formwork_panel",
-    "angle_bracket",
-    "open_crate",
-)
+TAUGHT = (*TRAINED_TOOLS, "open_crate")
 #: never taught: must come out unknown (or box)
 UNTAUGHT = ("pipe", "bowl", "t_bar", "tray", "clamp")
 CAL_FRAMES = 20

@@ -78,19 +78,25 @@ def _top_face_level(h, band_sigmas, min_band, fallback_sigma):
 
 
 @njit(cache=True)
+def pixel_mask(u, v):
+    """(mask, u0, v0): the pixel set (u, v), n >= 1, as a 0/1 image with a one-pixel
+    border, pixel (u, v) at ``mask[v - v0 + 1, u - u0 + 1]``."""
+    u0 = u.min()
+    v0 = v.min()
+    mask = np.zeros((v.max() - v0 + 3, u.max() - u0 + 3), dtype=np.uint8)
+    for i in range(u.shape[0]):
+        mask[v[i] - v0 + 1, u[i] - u0 + 1] = 1
+    return mask, u0, v0
+
+
+@njit(cache=True)
 def _outline(u, v):
     """Which pixels (u, v) of a set lie on its outline (a 4-neighbour is missing)."""
     n = u.shape[0]
     out = np.zeros(n, dtype=np.bool_)
     if n == 0:
         return out
-    u0 = u.min()
-    v0 = v.min()
-    w = u.max() - u0 + 3
-    hgt = v.max() - v0 + 3
-    mask = np.zeros((hgt, w), dtype=np.uint8)
-    for i in range(n):
-        mask[v[i] - v0 + 1, u[i] - u0 + 1] = 1
+    mask, u0, v0 = pixel_mask(u, v)
     for i in range(n):
         r = v[i] - v0 + 1
         c = u[i] - u0 + 1

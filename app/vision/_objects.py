@@ -9,6 +9,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from tofcell.app.vision._measure import pixel_mask
 from tofcell.app.vision.measure import ObjectPoints
 
 if TYPE_CHECKING:
@@ -87,13 +88,8 @@ def _unseen_border_share(u, v, depth_flat, W, H):
     n = u.shape[0]
     if n == 0:
         return 0.0
-    u0 = u.min()
-    v0 = v.min()
-    w = u.max() - u0 + 3
-    hgt = v.max() - v0 + 3
-    mask = np.zeros((hgt, w), dtype=np.uint8)
-    for i in range(n):
-        mask[v[i] - v0 + 1, u[i] - u0 + 1] = 1
+    mask, u0, v0 = pixel_mask(u, v)
+    hgt, w = mask.shape
     outside = 0
     unseen = 0
     for r in range(hgt):

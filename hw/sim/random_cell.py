@@ -38,6 +38,7 @@ from tofcell.hw.sim.scenario import (
     scaled,
     validate,
 )
+from tofcell.hw.sim.shapes import TRAINED_TOOLS
 
 #: cells with a seed from here on are held out: no constant is chosen on them
 HELD_OUT_FIRST = 1000
@@ -84,18 +85,7 @@ RANGES: dict[str, tuple[float, float]] = {
 #: the tools drawn from their families (+-15 %)
 DEFAULT_STREAM = RandomStream(
     count=20,
-    kinds=(
-        "box",
-        "box",
-        "box",
-        "u_channel",
-        "rod_washers",
-        "plate",
-        "helmet",
-        "extrusion",
-        "formwork_panel",
-        "angle_bracket",
-    ),
+    kinds=("box", "box", "box", *TRAINED_TOOLS),
     gap_m=(0.15, 0.40),
     dark_share=0.15,
     shape_variation=0.15,

@@ -275,17 +275,22 @@ def _t_bar(d: _Dims) -> Shape:
     )
 
 
+def _open_box(L: float, W: float, H: float, t: float) -> tuple[Primitive, ...]:
+    """A box L x W x H open at the top: a base and four walls, all ``t`` thick."""
+    return (
+        _box((L, W, t), (0.0, 0.0, t / 2)),
+        _box((L, t, H), (0.0, W / 2 - t / 2, H / 2)),
+        _box((L, t, H), (0.0, -(W / 2 - t / 2), H / 2)),
+        _box((t, W - 2 * t, H), (L / 2 - t / 2, 0.0, H / 2)),
+        _box((t, W - 2 * t, H), (-(L / 2 - t / 2), 0.0, H / 2)),
+    )
+
+
 def _open_crate(d: _Dims) -> Shape:
     L, W, H, t = d.size(0.30), d.size(0.20), d.size(0.12), d.wall(0.004)
     return Shape(
         "open_crate",
-        (
-            _box((L, W, t), (0.0, 0.0, t / 2)),
-            _box((L, t, H), (0.0, W / 2 - t / 2, H / 2)),
-            _box((L, t, H), (0.0, -(W / 2 - t / 2), H / 2)),
-            _box((t, W - 2 * t, H), (L / 2 - t / 2, 0.0, H / 2)),
-            _box((t, W - 2 * t, H), (-(L / 2 - t / 2), 0.0, H / 2)),
-        ),
+        _open_box(L, W, H, t),
         {"open_up": (0, 0, 0), "on_side": (90, 0, 0), "on_end": (0, 90, 0)},
         "open-topped crate 300x200x120 mm, 4 mm walls (thin walls, one open side)",
     )
@@ -295,13 +300,7 @@ def _tray(d: _Dims) -> Shape:
     L, W, H, t = d.size(0.35), d.size(0.25), d.size(0.04), d.wall(0.003)
     return Shape(
         "tray",
-        (
-            _box((L, W, t), (0.0, 0.0, t / 2)),
-            _box((L, t, H), (0.0, W / 2 - t / 2, H / 2)),
-            _box((L, t, H), (0.0, -(W / 2 - t / 2), H / 2)),
-            _box((t, W - 2 * t, H), (L / 2 - t / 2, 0.0, H / 2)),
-            _box((t, W - 2 * t, H), (-(L / 2 - t / 2), 0.0, H / 2)),
-        ),
+        _open_box(L, W, H, t),
         {"open_up": (0, 0, 0), "on_side": (90, 0, 0)},
         "shallow tray 350x250x40 mm, 3 mm walls",
     )
