@@ -22,6 +22,11 @@ from tofcell.app.runner import Runner
 from tofcell.app.sinks.base import Overflow, Sink
 from tofcell.app.sinks.console import ConsoleSink
 from tofcell.app.sinks.jsonl import jsonl_sink
+from tofcell.app.sinks.modbus.client import PlcClient
+from tofcell.app.sinks.modbus.config import ModbusSection
+from tofcell.app.sinks.modbus.registers import WordOrder
+from tofcell.app.sinks.modbus.server import ModbusServer
+from tofcell.app.sinks.modbus.sink import ModbusSink
 from tofcell.app.sources import grab_range
 from tofcell.calib.calibration import BeltCalibration, calibrate
 from tofcell.hw.camera import Camera, open_camera
@@ -71,11 +76,35 @@ def log_calibration(cal: BeltCalibration) -> None:
     )
 
 
+def open_plc_link(section: ModbusSection) -> ModbusServer | PlcClient | None:
+    """The PLC interface of ``section``, started (None when ``mode`` is "off")."""
+    link: ModbusServer | PlcClient
+    if section.mode == "off":
+        return None
+    if section.mode == "server":
+        link = ModbusServer(section)
+    else:
+        link = PlcClient(section.client, section.queue_depth, WordOrder(section.word_order))
+    link.start()
+    return link
+
+
 def run(config: RunConfig, sinks: Sequence[Sink] = ()) -> Stats:
     """Run the cell until the duration ends, the stream ends or a signal stops it.
-    Results go to the log, to ``config.results_path`` and to ``sinks``. The first
-    SIGTERM/SIGINT stops the loop after the frame in hand and lets the sinks finish; a
-    second one acts as if tofcell had no handler (SIGINT: KeyboardInterrupt)."""
+    Results go to the log, to ``config.results_path``, to the PLC (``cell.modbus``) and
+    to ``sinks``. The PLC interface starts first (the PLC sees the heartbeat while the
+    cell calibrates) and stops last. The first SIGTERM/SIGINT stops the loop after the
+    frame in hand and lets the sinks finish; a second one acts as if tofcell had no
+    handler (SIGINT: KeyboardInterrupt)."""
+    link = open_plc_link(config.cell.modbus)
+    try:
+        return _run(config, sinks, link)
+    finally:
+        if link is not None:
+            link.stop()
+
+
+def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClient | None) -> Stats:
     cell = config.cell
     all_sinks: list[Sink] = [ConsoleSink()]
     if config.results_path is not None:
@@ -88,6 +117,8 @@ def run(config: RunConfig, sinks: Sequence[Sink] = ()) -> Stats:
                 close_timeout_s=cell.runner.sink_close_timeout_s,
             )
         )
+    if link is not None:
+        all_sinks.append(ModbusSink(link))
     all_sinks += sinks
     with open_camera(cell.camera.uri) as cam:
         log.info("camera %s open", cam.uri)

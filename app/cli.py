@@ -86,6 +86,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         tree,
         camera=dataclasses.replace(tree.camera, uri=args.camera),
         calibration=dataclasses.replace(tree.calibration, frames=args.calibration_frames),
+        modbus=args.modbus,
     )
     stats = run(
         RunConfig(
@@ -346,6 +347,22 @@ def cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_registers(args: argparse.Namespace) -> int:
+    from tofcell.app.sinks.modbus.docs import registers_markdown
+    from tofcell.app.sinks.modbus.registers import to_csv
+
+    sys.stdout.write(to_csv() if args.format == "csv" else registers_markdown())
+    return 0
+
+
+def cmd_plc(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from tofcell.app.sinks.modbus.plc import play_plc
+
+    return asyncio.run(play_plc(args))
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from tofcell.hw.sim.scenario import list_scenarios, load_scenario
 
@@ -409,6 +426,26 @@ def _check_run(args: argparse.Namespace) -> None:
     if args.model is None:
         args.model = env_default(ENV_MODEL, tree.classify.model)
     _check_model_args(args, tree.classify.average_frames)
+    modbus = tree.modbus
+    if args.modbus_port is not None:
+        check_int_range("--modbus-port", args.modbus_port, 0, 65535)
+        modbus = dataclasses.replace(modbus, port=args.modbus_port)
+    if args.modbus_bind is not None:
+        check_not_empty("--modbus-bind", args.modbus_bind)
+        modbus = dataclasses.replace(modbus, bind=args.modbus_bind)
+    if args.no_modbus:
+        modbus = dataclasses.replace(modbus, mode="off")
+    args.modbus = modbus
+
+
+def _check_plc(args: argparse.Namespace) -> None:
+    check_not_empty("--host", args.host)
+    check_int_range("--port", args.port, 1, 65535)
+    check_int_range("--unit", args.unit, 0, 255)
+    check_min_float("--poll", args.poll, 0.0, inclusive=False)
+    check_min_float("--duration", args.duration, 0.0)
+    check_int_range("--count", args.count, 0)
+    check_min_float("--status-every", args.status_every, 0.0)
 
 
 def _check_sim(args: argparse.Namespace) -> None:
@@ -569,6 +606,23 @@ def build_parser() -> argparse.ArgumentParser:
         f" (default ${ENV_MODEL}, else the configuration's classify.model, "
         f"{defaults.classify.model!r}; 'none' for no classes)",
         defaults.classify.average_frames,
+    )
+    mb = defaults.modbus
+    r.add_argument(
+        "--modbus-port",
+        type=int,
+        metavar="N",
+        help=f"Modbus TCP port of the PLC interface, 0 for any free one (default the "
+        f"configuration's modbus.port, {mb.port})",
+    )
+    r.add_argument(
+        "--modbus-bind",
+        metavar="ADDR",
+        help="address the Modbus server listens on: the interface to the PLC network in a "
+        f"cell (default the configuration's modbus.bind, {mb.bind}: loopback, for the demo)",
+    )
+    r.add_argument(
+        "--no-modbus", action="store_true", help='no PLC interface (as modbus.mode = "off")'
     )
     r.set_defaults(func=cmd_run, check=_check_run)
 
@@ -734,6 +788,49 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cf.add_argument("--format", choices=("toml", "md"), default="toml", help="output of --defaults")
     cf.set_defaults(func=cmd_config)
+
+    rg = sub.add_parser(
+        "registers",
+        parents=[verbose],
+        help="print the Modbus register map (CSV for PLC engineers, or Markdown)",
+        description="Print the register map the PLC reads, from the code that serves it: "
+        "CSV (a header row; name, 0-based address, 4xxxx and 3xxxx names, count, type, "
+        "unit, access, description) or Markdown (docs/registers.md).",
+    )
+    rg.add_argument("--format", choices=("csv", "md"), default="csv", help="output (default csv)")
+    rg.set_defaults(func=cmd_registers)
+
+    pl = sub.add_parser(
+        "plc",
+        parents=[verbose],
+        help="play the PLC: poll a running cell, take and acknowledge its results",
+        description="A commissioning tool: connect to the cell's Modbus server as the PLC "
+        "would, print every result as one JSON line (stdout) after acknowledging it, and "
+        "the status block every --status-every seconds (stderr). Reconnects when the cell "
+        "goes away. Ends after --count results or --duration seconds (0: until Ctrl-C).",
+    )
+    pl.add_argument("--host", default="127.0.0.1", help="the cell's address (default 127.0.0.1)")
+    pl.add_argument(
+        "--port", type=int, default=mb.port, help=f"Modbus TCP port (default {mb.port})"
+    )
+    pl.add_argument("--unit", type=int, default=1, help="unit id to send (default 1)")
+    pl.add_argument(
+        "--word-order",
+        choices=("ABCD", "CDAB"),
+        default=mb.word_order,
+        help="order of 32-bit values' registers, as the cell's modbus.word_order (default "
+        f"{mb.word_order})",
+    )
+    pl.add_argument("--poll", type=float, default=0.1, help="seconds between polls (default 0.1)")
+    pl.add_argument(
+        "--count", type=int, default=0, help="stop after this many results (0: no limit)"
+    )
+    pl.add_argument("--duration", type=float, default=0.0, help="seconds to run (0: until stopped)")
+    pl.add_argument(
+        "--status-every", type=float, default=1.0, help="seconds between status lines (0: none)"
+    )
+    pl.add_argument("--no-ack", action="store_true", help="read only: never acknowledge (watch)")
+    pl.set_defaults(func=cmd_plc, check=_check_plc)
 
     sc = sub.add_parser("scenarios", parents=[verbose], help="list the shipped simulator scenarios")
     sc.set_defaults(func=cmd_scenarios)

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from tofcell.app.runner import RunnerConfig
+from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.app.teach import TeachConfig
 from tofcell.app.tracking import TrackerConfig
 from tofcell.app.vision.config import PipelineConfig
@@ -85,6 +86,7 @@ class CellConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     classify: ClassifySection = field(default_factory=ClassifySection)
     runner: RunnerConfig = field(default_factory=RunnerConfig)
+    modbus: ModbusSection = field(default_factory=ModbusSection)
     teach: TeachConfig = field(default_factory=TeachConfig)
 
 

@@ -9,16 +9,17 @@ checks and what each sink dropped.
 from __future__ import annotations
 
 import copy
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
 from tofcell.app.reasons import Reason
-from tofcell.app.tracking import TrackResult
+from tofcell.app.tracking import LiveTrack, TrackResult
 from tofcell.app.vision.pipeline import FrameObjects
 from tofcell.calib.calibration import DriftReport
 from tofcell.hw.frame import Frame
 
-__all__ = ["FrameReport", "Reason", "Result", "RunContext", "Stats", "Status"]
+__all__ = ["FrameReport", "Reason", "Result", "RunCommands", "RunContext", "Stats", "Status"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,9 @@ class FrameReport:
     found: FrameObjects
     #: why it gave no objects (None: the frame was usable)
     reason: Reason | None
+    #: the tracks seen in this frame (downstream first), and the belt speed in use
+    tracks: tuple[LiveTrack, ...] = ()
+    belt_speed_m_s: float = 0.0
 
 
 @dataclass
@@ -151,6 +155,34 @@ class Status:
     stats: Stats
 
 
+class RunCommands:
+    """Requests to the running loop from another thread (the PLC's command block):
+    thread-safe; the loop takes them before each frame."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._drift = False
+        self._speed: tuple[float | None] | None = None
+
+    def request_drift_check(self) -> None:
+        """Check the belt against the calibration on the next frame (a status follows)."""
+        with self._lock:
+            self._drift = True
+
+    def set_belt_speed(self, speed_m_s: float | None) -> None:
+        """Use this belt speed from the next frame on (None: the measured one again)."""
+        with self._lock:
+            self._speed = (speed_m_s,)
+
+    def take(self) -> tuple[bool, tuple[float | None] | None]:
+        """(a drift check was asked for, the belt speed to set as a 1-tuple or None
+        when unchanged); both requests are cleared."""
+        with self._lock:
+            out = (self._drift, self._speed)
+            self._drift, self._speed = False, None
+        return out
+
+
 @dataclass(frozen=True)
 class RunContext:
     """What a sink learns when it is opened."""
@@ -159,3 +191,5 @@ class RunContext:
     source: str
     #: class names by id of the model, if results carry classes
     classes: dict[int, str] | None = None
+    #: requests a sink may pass to the loop (a live run's PLC)
+    commands: RunCommands | None = None

@@ -34,6 +34,7 @@ from tofcell.app.records import (
     FrameReport,
     Reason,
     Result,
+    RunCommands,
     RunContext,
     Stats,
     Status,
@@ -153,6 +154,8 @@ class Runner:
         self.tracker = Tracker(tracker_config)
         self.stats = Stats()
         self._stop = threading.Event()
+        #: requests from sinks (the PLC): a drift check, the belt speed
+        self.commands = RunCommands()
         self._frame_sinks = [s for s in self.sinks if s.wants_frames]
         self._errors = {s.name: 0 for s in self.sinks}
         self._region: NDArray[np.bool_] | None = None
@@ -175,7 +178,7 @@ class Runner:
         :meth:`stop`; the stats. Sinks are opened first and closed last; they see
         :meth:`Sink.end` only if the loop ended without error."""
         name = source.uri if isinstance(source, Camera) else type(source).__name__
-        context = RunContext(name, self.classify.class_names())
+        context = RunContext(name, self.classify.class_names(), self.commands)
         opened: list[Sink] = []
         ok = False
         try:
@@ -227,6 +230,13 @@ class Runner:
                 check_calibration(self.cal, frame.intrinsics, name, frame.counter)
                 self._fits = frame.intrinsics
             self._count_gap(frame.counter)
+            check_now, speed = self.commands.take()
+            if speed is not None:
+                self.tracker.speed_override_m_s = speed[0]
+                log.info(
+                    "belt speed: %s",
+                    "measured" if speed[0] is None else f"{speed[0] * 1000:.0f} mm/s from the PLC",
+                )
             found = self.pipeline.process(frame)
             reason = found.reason
             if reason is not None:
@@ -235,18 +245,26 @@ class Runner:
             n_status += 1
             self.stats.measurement_faults = self.pipeline.measure_errors - self._faults_base
             self.stats.feature_faults = self.pipeline.feature_errors - self._feature_faults_base
+            self._emit(self.tracker.update(frame.device_ns, found.objects))
             if self._frame_sinks:
-                report = FrameReport(frame, found, reason)
+                report = FrameReport(
+                    frame,
+                    found,
+                    reason,
+                    tuple(self.tracker.in_view()),
+                    self.tracker.speed_m_s,
+                )
                 for s in self._frame_sinks:
                     self._call(s, s.frame, report)
-            self._emit(self.tracker.update(frame.device_ns, found.objects))
             if self.live:
                 now = time.monotonic()
-                if now - t_status >= cfg.status_every_s:
+                if check_now or now - t_status >= cfg.status_every_s:
                     fps = n_status / max(now - t_status, 1e-9)
                     self._status(frame, fps, len(found.objects))
                     t_status, n_status = now, 0
-            elif cfg.drift_every_frames and (self.stats.frames - 1) % cfg.drift_every_frames == 0:
+            elif check_now or (
+                cfg.drift_every_frames and (self.stats.frames - 1) % cfg.drift_every_frames == 0
+            ):
                 self._drift(frame)
 
     def _next(self, cam: Camera | None) -> Frame | _End | None:

@@ -277,6 +277,23 @@ class TrackResult:
         }
 
 
+@dataclass(frozen=True)
+class LiveTrack:
+    """A track in view now, as its detection in the last frame shows it (for a robot
+    that follows objects before their result)."""
+
+    track_id: int
+    x_m: float
+    y_m: float
+    length_m: float
+    width_m: float
+    height_m: float
+    yaw_deg: float
+    #: seen whole and consistent (it will give a result)
+    confirmed: bool
+    is_box: bool
+
+
 def mean_yaw_deg(yaws: list[float]) -> float:
     """Mean of axis angles (period 180 deg), in (-90, 90]."""
     a = np.radians(np.asarray(yaws) * 2.0)
@@ -387,9 +404,16 @@ class Tracker:
         self.merged_frames = 0
         #: tracks whose lasting pieces became tracks of their own
         self.separated = 0
+        #: the belt speed given from outside (the PLC's command block); None: the
+        #: configured or measured one
+        self.speed_override_m_s: float | None = None
 
     @property
     def speed_m_s(self) -> float:
+        """The belt speed in use: the override, else the configured, else the median
+        of the finished tracks' speeds, else the initial guess."""
+        if self.speed_override_m_s is not None:
+            return self.speed_override_m_s
         if self.config.speed_m_s is not None:
             return self.config.speed_m_s
         if self._speeds:
@@ -525,6 +549,26 @@ class Tracker:
         self.joined += 1
         if owner is not None:
             got.setdefault(owner, []).extend(o for o in its if o not in got[owner])
+
+    def in_view(self) -> list[LiveTrack]:
+        """The tracks seen whole or in part as one detection in the last frame, the
+        one nearest the downstream end (largest x) first."""
+        out = [
+            LiveTrack(
+                track_id=tr.track_id,
+                x_m=tr.all[-1].centre_m[0],
+                y_m=tr.all[-1].centre_m[1],
+                length_m=tr.all[-1].length_m,
+                width_m=tr.all[-1].width_m,
+                height_m=tr.all[-1].height_m,
+                yaw_deg=tr.all[-1].yaw_deg,
+                confirmed=tr.confirmed,
+                is_box=tr.all[-1].is_box,
+            )
+            for tr in self.tracks
+            if not (tr.finalised or tr.joined) and tr.times_ns and tr.times_ns[-1] == self._last_ns
+        ]
+        return sorted(out, key=lambda t: -t.x_m)
 
     def flush(self) -> list[TrackResult]:
         """Finalise every open track (end of the stream)."""

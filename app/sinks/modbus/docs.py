@@ -1,0 +1,136 @@
+"""``docs/registers.md``: the PLC programmer's document, written from the register map.
+
+``tofcell registers --format md > docs/registers.md``; a test fails when the committed
+file differs from what this writes.
+"""
+
+from __future__ import annotations
+
+from tofcell.app.sinks.modbus import registers as rm
+from tofcell.app.sinks.modbus.config import ModbusClientSection, ModbusSection
+
+_S = ModbusSection()
+_C = ModbusClientSection()
+
+INTRO = f"""\
+# Modbus register map (protocol version {rm.PROTOCOL_VERSION})
+
+<!-- Written by `tofcell registers --format md > docs/registers.md` from
+`app/sinks/modbus/registers.py`; do not edit by hand (a test compares them). The same
+map as CSV for PLC tools: `tofcell registers --format csv > registers.csv`. -->
+
+This is the one document a PLC programmer needs to integrate the cell. tofcell is a
+**Modbus TCP server** (default; client mode below): the PLC reads registers, takes
+each result by acknowledging it, and may write a few commands.
+
+## Connection and addressing
+
+- TCP port `modbus.port` (default {_S.port}; 502 is Modbus' own and needs privileges),
+  address `modbus.bind` (default `{_S.bind}`, loopback, for the demo: in a cell set
+  the address of the interface to the PLC network). `tofcell run --modbus-port N
+  --modbus-bind ADDR` override the configuration. `modbus.allow` lists the client IPs
+  allowed (empty: any).
+- Unit id: `modbus.unit_id` (default {_S.unit_id}: any unit id is answered, as Modbus TCP
+  devices addressed by IP do; another value makes the server answer that id only, and
+  exception 0B to others).
+- **Addresses are 0-based protocol addresses** (what goes into the request). The
+  conventional names are beside them: holding register address *a* is 4xxxx =
+  40001 + *a* (read with FC03), and the same data is readable as input registers,
+  3xxxx = 30001 + *a* (FC04).
+- Writable: only the `ack` and `commands` blocks (FC06 or FC16; the 32-bit ack with
+  FC16 in one write). Everything else is read-only.
+- 32-bit values take two registers; `modbus.word_order` (default `{_S.word_order}`) sets
+  their order: `ABCD` high word first, `CDAB` low word first. Signed values are two's
+  complement.
+- Integers in fixed units: the unit is in the name (mm, mm/s, 0.1 deg, 0.01 deg, ms,
+  permille). A value outside its register's range is saturated and the result's
+  `CLAMPED` flag is set.
+- Exceptions: 01 an unsupported function code (coils, discrete inputs, ...); 02 an
+  address outside the blocks, a read across a gap between blocks, or a write to a
+  read-only register; 03 a value a field does not accept (a wrong ack, a command
+  out of range, half of a 32-bit register pair), or more than {rm.MAX_READ_COUNT}
+  registers in one read. A refused write changes nothing.
+
+## The result handshake
+
+Every finalised object gives one result. Results wait in a queue (`modbus.queue_depth`,
+default {_S.queue_depth}); the oldest one not yet taken is presented in the `result`
+block, which fits one read (FC03, {rm.RESULT.size} registers), so the PLC always reads
+a consistent record:
+
+1. Read the `result` block (address {rm.RESULT.base}, count {rm.RESULT.size}). If
+   `result_valid` = 0, no result is waiting.
+2. If `result_valid` = 1, use the record, then write its `result_id` into
+   `ack_result_id` (address {rm.ACK.base}, two registers, FC16).
+3. The next result is presented at once (read again in the same cycle to drain a
+   queue).
+
+- `result_id` counts 1, 2, 3, ... and is never reused while the process lives: a gap
+  means results were lost. Writing the id acknowledged last again is accepted and
+  changes nothing (a PLC that repeats its write because the reply was lost does not
+  skip a result); any other id gets exception 03 and changes nothing.
+- When the queue is full, a new result pushes out the oldest one *behind* the
+  presented one (the record the PLC may be reading never changes under it): the
+  status block's `overrun_count` counts it, the `OVERRUN` bit is set until the PLC
+  writes command 1 (reset counters), and the cell's log names the lost result.
+- A result's position (`x_mm`, `y_mm`) is at `t_last_ms` on the camera clock; the
+  status block's `camera_time_ms` is that clock at the last frame, so the object's
+  age is `camera_time_ms - t_last_ms` (modulo 2^32) and it has moved on by
+  `age * belt_speed_mm_s / 1000` mm.
+
+### The PLC side, in structured text (pseudo-code)
+
+```
+(* every PLC cycle, or every 10-100 ms *)
+MB_READ(addr := {rm.STATUS.base}, count := {rm.STATUS.size}, dest => Status);
+IF Status.heartbeat = LastHeartbeat THEN
+    HeartbeatStale := HeartbeatStale + 1;     (* > 10 cycles: cell not alive *)
+ELSE
+    HeartbeatStale := 0; LastHeartbeat := Status.heartbeat;
+END_IF;
+
+REPEAT                                          (* drain what is waiting *)
+    MB_READ(addr := {rm.RESULT.base}, count := {rm.RESULT.size}, dest => Res);
+    IF Res.result_valid = 1 THEN
+        IF Res.result_id <> LastId THEN        (* new: use it exactly once *)
+            IF LastId <> 0 AND Res.result_id <> LastId + 1 THEN
+                LostResults := LostResults + (Res.result_id - LastId - 1);
+            END_IF;
+            HANDLE_OBJECT(Res);                (* sort, pick, reject, ... *)
+            LastId := Res.result_id;
+        END_IF;
+        MB_WRITE_MULTIPLE(addr := {rm.ACK.base}, count := 2, src := Res.result_id);
+        (* on a timeout: write the same id again, it is harmless *)
+    END_IF;
+UNTIL Res.result_valid = 0 END_REPEAT;
+
+IF Status.status_bits.OVERRUN THEN
+    RAISE_ALARM('cell results lost');
+    MB_WRITE_SINGLE(addr := {rm.COMMANDS.address("command")}, value := 1);   (* reset counters *)
+END_IF;
+```
+
+## Client mode (for PLCs that can only be servers)
+
+With `modbus.mode = "client"` tofcell connects to the PLC (`modbus.client.host`,
+`port`, `unit_id`) and writes each result into the PLC's holding registers from
+`modbus.client.base_address` (default {_C.base_address}) in the `result` block's layout
+({rm.RESULT.size} registers, `result_valid` first), one FC16 write per result. The PLC
+acknowledges it (`modbus.client.ack`):
+
+- `"clear"` (default): the PLC writes 0 to `result_valid` (base + 0) and leaves the
+  rest of the record as it is;
+- `"echo"`: the PLC writes the result id into the two registers after the record
+  (base + {rm.RESULT.size}, base + {rm.RESULT.size + 1}).
+
+Then the next result is written. tofcell polls the ack every `modbus.client.poll_s`
+(default {_C.poll_s} s); a lost connection is retried with a back-off from
+`reconnect_min_s` to `reconnect_max_s`. After a reconnect tofcell reads the PLC's
+registers first: a result the PLC took while the link was down is not written again;
+one whose registers were lost (a PLC restart) is. Queue and overrun rules are the
+server's. In client mode the status and live blocks are not written.
+"""
+
+
+def registers_markdown() -> str:
+    return rm.to_markdown(INTRO)

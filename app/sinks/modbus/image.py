@@ -1,0 +1,471 @@
+"""The register image the server answers from, and the cell state behind it.
+
+:class:`RegisterImage` holds every register of the map (:mod:`.registers`) as the PLC
+reads them, the result queue with its handshake (:mod:`.handshake`) and the inputs of
+the status block. It lives on the server's event loop (not thread-safe): the sink
+hands results, frames and status over to that loop, and Modbus requests are answered
+from it between those updates, so every read is a consistent snapshot.
+
+The records that cross from the frame loop are built here too, in register units
+(:func:`result_values`, :class:`FrameUpdate`, :class:`StatusUpdate`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from tofcell.app.records import FrameReport, Result, Status
+from tofcell.app.sinks.modbus import registers as rm
+from tofcell.app.sinks.modbus.handshake import AckRefused, ResultQueue
+from tofcell.app.sinks.modbus.registers import (
+    Command,
+    FaultCode,
+    LiveFlag,
+    RegType,
+    ResultFlag,
+    StatusBit,
+    WordOrder,
+)
+
+log = logging.getLogger("tofcell.modbus")
+
+#: ids of lost results kept for inspection (every one is logged)
+LOST_KEPT = 10000
+
+#: the values of a result record in register units, without result_valid and result_id
+ResultValues = dict[str, int]
+
+
+class RequestError(Exception):
+    """A request the map refuses: ``code`` is the Modbus exception code."""
+
+    ILLEGAL_ADDRESS = 2
+    ILLEGAL_VALUE = 3
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _sat(block: rm.Block, name: str, value: float, clamped: list[str]) -> int:
+    v, c = rm.saturate(block.field(name).type, value)
+    if c:
+        clamped.append(name)
+    return v
+
+
+def result_values(result: Result) -> ResultValues:
+    """A result in the result block's units (saturated values set ``CLAMPED``)."""
+    t = result.track
+    b = rm.RESULT
+    clamped: list[str] = []
+    flags = ResultFlag(0)
+    if t.kind == "box":
+        flags |= ResultFlag.BOX
+    if t.truncated:
+        flags |= ResultFlag.TRUNCATED
+    if result.class_id is not None:
+        flags |= ResultFlag.CLASSIFIED
+    v = {
+        "track_id": _sat(b, "track_id", t.track_id, clamped),
+        "class_id": -1
+        if result.class_id is None
+        else _sat(b, "class_id", result.class_id, clamped),
+        "confidence_permille": _sat(
+            b, "confidence_permille", 1000 * (result.confidence or 0.0), clamped
+        ),
+        "length_mm": _sat(b, "length_mm", 1000 * t.length_m, clamped),
+        "width_mm": _sat(b, "width_mm", 1000 * t.width_m, clamped),
+        "height_mm": _sat(b, "height_mm", 1000 * t.height_m, clamped),
+        "volume_cm3": _sat(b, "volume_cm3", 1e6 * t.volume_m3, clamped),
+        "x_mm": _sat(b, "x_mm", 1000 * t.x_m, clamped),
+        "y_mm": _sat(b, "y_mm", 1000 * t.y_m, clamped),
+        "yaw_0p1deg": _sat(b, "yaw_0p1deg", 10 * t.yaw_deg, clamped),
+        "heading_0p1deg": _sat(b, "heading_0p1deg", 10 * t.heading_deg, clamped),
+        "speed_mm_s": _sat(b, "speed_mm_s", 1000 * t.speed_m_s, clamped),
+        "t_last_ms": (t.t_last_ns // 1_000_000) & 0xFFFFFFFF,
+        "quality_permille": _sat(b, "quality_permille", 1000 * t.quality, clamped),
+        "n_frames": _sat(b, "n_frames", t.n_frames, clamped),
+    }
+    if clamped:
+        flags |= ResultFlag.CLAMPED
+        log.warning(
+            "track %d: %s outside the registers' range, saturated (flag CLAMPED)",
+            t.track_id,
+            ", ".join(clamped),
+        )
+    v["flags"] = int(flags)
+    return v
+
+
+@dataclass(frozen=True)
+class FrameUpdate:
+    """What one processed frame changes in the registers."""
+
+    counter: int
+    device_ns: int
+    objects_in_view: int
+    belt_speed_mm_s: float
+    #: live-table slots (at most LIVE_SLOTS), as the live_slot block's values
+    live: tuple[dict[str, int], ...]
+
+    @classmethod
+    def of(cls, report: FrameReport) -> FrameUpdate:
+        b = rm.LIVE_SLOT
+        slots = []
+        for t in report.tracks[: rm.LIVE_SLOTS]:
+            c: list[str] = []
+            flags = (LiveFlag.CONFIRMED if t.confirmed else 0) | (LiveFlag.BOX if t.is_box else 0)
+            slots.append(
+                {
+                    "track_id": _sat(b, "track_id", t.track_id, c),
+                    "x_mm": _sat(b, "x_mm", 1000 * t.x_m, c),
+                    "y_mm": _sat(b, "y_mm", 1000 * t.y_m, c),
+                    "length_mm": _sat(b, "length_mm", 1000 * t.length_m, c),
+                    "width_mm": _sat(b, "width_mm", 1000 * t.width_m, c),
+                    "height_mm": _sat(b, "height_mm", 1000 * t.height_m, c),
+                    "yaw_0p1deg": _sat(b, "yaw_0p1deg", 10 * t.yaw_deg, c),
+                    "flags": int(flags),
+                }
+            )
+        return cls(
+            counter=report.frame.counter,
+            device_ns=report.frame.device_ns,
+            objects_in_view=len(report.found.objects),
+            belt_speed_mm_s=1000 * report.belt_speed_m_s,
+            live=tuple(slots),
+        )
+
+
+@dataclass(frozen=True)
+class StatusUpdate:
+    """What a status of the loop changes in the registers."""
+
+    moved: bool
+    drift_offset_mm: float
+    drift_tilt_deg: float
+    drift_checks: int
+    frames_lost: int
+    #: every other sink took every event (no drops, no errors)
+    others_ok: bool
+
+    @classmethod
+    def of(cls, status: Status, own_name: str) -> StatusUpdate:
+        s = status.stats
+        others_ok = all(
+            s.sink_drops.get(k, 0) == 0 and s.sink_errors.get(k, 0) == 0
+            for k in set(s.sink_drops) | set(s.sink_errors)
+            if k != own_name
+        )
+        return cls(
+            moved=status.moved,
+            drift_offset_mm=status.drift.offset_mm,
+            drift_tilt_deg=status.drift.tilt_deg,
+            drift_checks=s.drift_checks,
+            frames_lost=s.bad_frames + s.timeouts + s.dropped_frames,
+            others_ok=others_ok,
+        )
+
+
+class RegisterImage:
+    """Every register of the map, the result queue and the status inputs."""
+
+    def __init__(
+        self,
+        queue_depth: int,
+        order: WordOrder = WordOrder.ABCD,
+        camera_timeout_s: float = 2.0,
+        belt_moving_min_mm_s: float = 5.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.order = WordOrder(order)
+        self.queue: ResultQueue[ResultValues] = ResultQueue(queue_depth)
+        self.camera_timeout_s = camera_timeout_s
+        self.belt_moving_min_mm_s = belt_moving_min_mm_s
+        self._clock = clock
+        self._t0 = clock()
+        self.regs = [0] * rm.MAP_END
+        #: what the loop told: its context, the last frame, the last status
+        self.running = False
+        self.model_loaded = False
+        self._frame: FrameUpdate | None = None
+        self._frame_t = -math.inf
+        self._frames = 0
+        self._status: StatusUpdate | None = None
+        self.heartbeat = 0
+        self.clients = 0
+        #: the command block as the PLC set it
+        self.command = 0
+        self.speed_override = 0
+        self.speed_plc_mm_s = 0
+        #: what the PLC's commands ask of the loop (the server passes them on)
+        self.on_check: Callable[[], None] | None = None
+        self.on_belt_speed: Callable[[float | None], None] | None = None
+        #: ids of the results lost to a full queue (the newest LOST_KEPT; each is logged)
+        self.lost: deque[int] = deque(maxlen=LOST_KEPT)
+        self._write_result()
+        self._write_commands()
+        self._write_ack()
+        self._write_live()
+        self.refresh()
+
+    # -- inputs from the loop ------------------------------------------------------
+    def start(self, model_loaded: bool) -> None:
+        self.running = True
+        self.model_loaded = model_loaded
+        self.refresh()
+
+    def stop(self) -> None:
+        self.running = False
+        self.refresh()
+
+    def add_result(self, values: ResultValues) -> int:
+        """Queue a result; its id."""
+        was_empty = self.queue.head is None
+        q, lost = self.queue.push(values)
+        if lost is not None:
+            self.lost.append(lost.result_id)
+            v = lost.item
+            log.warning(
+                "result queue full (%d): result %d lost (track %d, class %d, %d x %d x %d mm); "
+                "%d overruns since the last reset",
+                self.queue.capacity,
+                lost.result_id,
+                v["track_id"],
+                v["class_id"],
+                v["length_mm"],
+                v["width_mm"],
+                v["height_mm"],
+                self.queue.overruns,
+            )
+        if was_empty:
+            self._write_result()
+        self.refresh()
+        return q.result_id
+
+    def add_frame(self, f: FrameUpdate) -> None:
+        self._frame = f
+        self._frame_t = self._clock()
+        self._frames += 1
+        self._write_live()
+        self.refresh()
+
+    def add_status(self, s: StatusUpdate) -> None:
+        self._status = s
+        self.refresh()
+
+    def tick(self) -> None:
+        """The heartbeat: advance it and re-evaluate what depends on time."""
+        self.heartbeat = (self.heartbeat + 1) & 0xFFFF
+        self.refresh()
+
+    # -- the blocks ----------------------------------------------------------------
+    def _put(self, block: rm.Block, values: dict[str, int], slot: int = 0) -> None:
+        a = block.base + slot * block.slot_size
+        self.regs[a : a + block.slot_size] = rm.encode(block, values, self.order)
+
+    def belt_speed_mm_s(self) -> float:
+        if self.speed_override:
+            return float(self.speed_plc_mm_s)
+        return self._frame.belt_speed_mm_s if self._frame else 0.0
+
+    def status_values(self) -> dict[str, int]:
+        now = self._clock()
+        st, f = self._status, self._frame
+        camera_ok = self.running and now - self._frame_t <= self.camera_timeout_s
+        moved = bool(st and st.moved)
+        fault = FaultCode.NONE
+        if not self.running:
+            fault = FaultCode.NOT_RUNNING
+        elif not camera_ok:
+            fault = FaultCode.NO_FRAMES
+        elif moved:
+            fault = FaultCode.CAMERA_MOVED
+        speed = self.belt_speed_mm_s()
+        bits = StatusBit(0)
+        for cond, bit in (
+            (camera_ok, StatusBit.CAMERA_OK),
+            (self.running, StatusBit.CALIBRATED),
+            (self.model_loaded, StatusBit.MODEL_LOADED),
+            (st is None or st.others_ok, StatusBit.LOGGING_OK),
+            (abs(speed) >= self.belt_moving_min_mm_s, StatusBit.BELT_MOVING),
+            (moved, StatusBit.CALIBRATION_DRIFT),
+            (fault != FaultCode.NONE, StatusBit.FAULT),
+            (self.queue.overruns > 0, StatusBit.OVERRUN),
+            (self.queue.head is not None, StatusBit.RESULT_VALID),
+            (bool(self.speed_override), StatusBit.BELT_SPEED_FROM_PLC),
+        ):
+            if cond:
+                bits |= bit
+        b = rm.STATUS
+        c: list[str] = []
+        off = st.drift_offset_mm if st else 0.0
+        tilt = st.drift_tilt_deg if st else 0.0
+        return {
+            "protocol_version": rm.PROTOCOL_VERSION,
+            "status_bits": int(bits),
+            "fault_code": int(fault),
+            "heartbeat": self.heartbeat,
+            "frame_counter": self._frames & 0xFFFFFFFF,
+            "camera_time_ms": ((f.device_ns // 1_000_000) & 0xFFFFFFFF) if f else 0,
+            "belt_speed_mm_s": _sat(b, "belt_speed_mm_s", speed, c),
+            "objects_in_view": _sat(b, "objects_in_view", f.objects_in_view if f else 0, c),
+            "queue_depth": len(self.queue),
+            "queue_capacity": self.queue.capacity,
+            "overrun_count": _sat(b, "overrun_count", self.queue.overruns, c),
+            "last_result_id": self.queue.last_id & 0xFFFFFFFF,
+            "acked_result_id": self.queue.acked_id & 0xFFFFFFFF,
+            "clients": _sat(b, "clients", self.clients, c),
+            "calibration_checks": (st.drift_checks if st else 0) & 0xFFFF,
+            "drift_offset_0p1mm": _sat(
+                b, "drift_offset_0p1mm", 0.0 if math.isnan(off) else 10 * off, c
+            ),
+            "drift_tilt_0p01deg": _sat(
+                b, "drift_tilt_0p01deg", 0.0 if math.isnan(tilt) else 100 * tilt, c
+            ),
+            "uptime_s": _sat(b, "uptime_s", now - self._t0, c),
+            "frames_lost": _sat(b, "frames_lost", st.frames_lost if st else 0, c),
+        }
+
+    def refresh(self) -> None:
+        """Rewrite the status block (and the result block's valid word)."""
+        self._put(rm.STATUS, self.status_values())
+
+    def _write_result(self) -> None:
+        head = self.queue.head
+        if head is None:
+            values = {f.name: 0 for f in rm.RESULT.fields}
+            values["class_id"] = -1
+        else:
+            values = {"result_valid": 1, "result_id": head.result_id, **head.item}
+        self._put(rm.RESULT, values)
+
+    def _write_ack(self) -> None:
+        self._put(rm.ACK, {"ack_result_id": self.queue.acked_id})
+
+    def _write_commands(self) -> None:
+        self._put(
+            rm.COMMANDS,
+            {
+                "command": self.command,
+                "belt_speed_override": self.speed_override,
+                "belt_speed_plc_mm_s": self.speed_plc_mm_s,
+            },
+        )
+
+    def _write_live(self) -> None:
+        f = self._frame
+        live = f.live if f else ()
+        self._put(
+            rm.LIVE,
+            {"live_count": len(live), "live_frame_counter": (f.counter if f else 0) & 0xFFFFFFFF},
+        )
+        empty = {fl.name: 0 for fl in rm.LIVE_SLOT.fields}
+        for k in range(rm.LIVE_SLOTS):
+            self._put(rm.LIVE_SLOT, live[k] if k < len(live) else empty, k)
+
+    # -- requests --------------------------------------------------------------------
+    def read(self, address: int, count: int) -> list[int]:
+        """The registers ``address .. address + count - 1`` (RequestError 02 if any is
+        outside the map's blocks)."""
+        if count < 1 or address < 0 or address + count > rm.MAP_END:
+            raise RequestError(
+                RequestError.ILLEGAL_ADDRESS, f"read {address}+{count}: outside the map"
+            )
+        for a in (address, address + count - 1):
+            if rm.block_at(a) is None:
+                raise RequestError(
+                    RequestError.ILLEGAL_ADDRESS,
+                    f"read {address}+{count}: address {a} is not in the map",
+                )
+        # a gap between blocks inside the range
+        a = address
+        while a < address + count:
+            b = rm.block_at(a)
+            if b is None:
+                raise RequestError(
+                    RequestError.ILLEGAL_ADDRESS,
+                    f"read {address}+{count}: address {a} is not in the map",
+                )
+            a = b.end
+        return self.regs[address : address + count]
+
+    def write(self, address: int, values: Sequence[int]) -> None:
+        """Apply a write by the PLC, whole or not at all (RequestError 02: not a
+        writable address; 03: a value the field does not take)."""
+        n = len(values)
+        b = rm.block_at(address)
+        if b is None or not b.writable or address + n > b.end or n < 1:
+            raise RequestError(
+                RequestError.ILLEGAL_ADDRESS,
+                f"write {address}+{n}: only the ack ({rm.ACK.base}-{rm.ACK.end - 1}) and "
+                f"command ({rm.COMMANDS.base}-{rm.COMMANDS.end - 1}) registers are writable",
+            )
+        if b is rm.ACK:
+            self._write_ack_request(address, values)
+        else:
+            self._write_command_request(address, values)
+
+    def _write_ack_request(self, address: int, values: Sequence[int]) -> None:
+        f = rm.ACK.field("ack_result_id")
+        if address != rm.ACK.base or len(values) != f.count:
+            raise RequestError(
+                RequestError.ILLEGAL_VALUE,
+                f"write {address}+{len(values)}: ack_result_id takes both registers "
+                f"{rm.ACK.base}-{rm.ACK.base + 1} in one write (FC16)",
+            )
+        rid = rm.from_registers(RegType.U32, list(values), self.order)
+        try:
+            taken = self.queue.ack(rid)
+        except AckRefused as e:
+            raise RequestError(RequestError.ILLEGAL_VALUE, str(e)) from None
+        if taken:
+            self._write_result()
+            self._write_ack()
+            self.refresh()
+
+    def _write_command_request(self, address: int, values: Sequence[int]) -> None:
+        b = rm.COMMANDS
+        new: dict[str, int] = {}
+        for f in b.fields:
+            a = b.base + f.offset
+            if address <= a and a + f.count <= address + len(values):
+                v = rm.from_registers(
+                    f.type, list(values[a - address : a - address + f.count]), self.order
+                )
+                assert f.write_range is not None
+                lo, hi = f.write_range
+                if not lo <= v <= hi:
+                    raise RequestError(
+                        RequestError.ILLEGAL_VALUE, f"{f.name} = {v}: need {lo}..{hi}"
+                    )
+                new[f.name] = v
+        if not new:
+            raise RequestError(
+                RequestError.ILLEGAL_VALUE, f"write {address}+{len(values)}: no whole field"
+            )
+        if "command" in new:
+            self.command = new["command"]
+            if self.command == Command.RESET_COUNTERS:
+                log.info("PLC command: reset counters (overruns %d -> 0)", self.queue.overruns)
+                self.queue.reset_counters()
+            elif self.command == Command.CHECK_CALIBRATION:
+                log.info("PLC command: check the calibration")
+                if self.on_check is not None:
+                    self.on_check()
+        speed_changed = False
+        if "belt_speed_override" in new and new["belt_speed_override"] != self.speed_override:
+            self.speed_override = new["belt_speed_override"]
+            speed_changed = True
+        if "belt_speed_plc_mm_s" in new and new["belt_speed_plc_mm_s"] != self.speed_plc_mm_s:
+            self.speed_plc_mm_s = new["belt_speed_plc_mm_s"]
+            speed_changed = speed_changed or bool(self.speed_override)
+        if speed_changed and self.on_belt_speed is not None:
+            self.on_belt_speed(self.speed_plc_mm_s / 1000 if self.speed_override else None)
+        self._write_commands()
+        self.refresh()

@@ -1,0 +1,182 @@
+"""Playing the PLC: a Modbus client that polls the cell, takes results and acks them.
+
+:class:`PlcPoller` is the PLC side of the handshake (docs/registers.md) written in
+Python: the commissioning tool ``tofcell plc`` uses it to check a cell before the PLC
+program exists, and the tests use it as the simulated PLC.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.exceptions import ModbusException
+
+from tofcell.app.sinks.modbus import registers as rm
+from tofcell.app.sinks.modbus.registers import RegType, WordOrder
+from tofcell.hw.errors import TofcellError
+
+
+class PlcError(TofcellError):
+    """The cell did not answer, or answered a request with a Modbus exception."""
+
+
+class PlcPoller:
+    """One client connection to the cell's Modbus server."""
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        unit_id: int = 1,
+        order: WordOrder | str = WordOrder.ABCD,
+        timeout_s: float = 1.0,
+    ) -> None:
+        self.host, self.port, self.unit_id = host, port, unit_id
+        self.order = WordOrder(order)
+        self.client = AsyncModbusTcpClient(
+            host, port=port, timeout=timeout_s, retries=0, reconnect_delay=0
+        )
+
+    async def connect(self) -> None:
+        if not await self.client.connect():
+            raise PlcError(f"no Modbus server at {self.host}:{self.port}")
+
+    def close(self) -> None:
+        self.client.close()
+
+    async def __aenter__(self) -> PlcPoller:
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+    async def read(self, address: int, count: int, fc: int = 3) -> list[int]:
+        """Registers ``address .. + count - 1`` by FC03 (or FC04); PlcError on an
+        exception response or no answer."""
+        try:
+            if fc == 4:
+                rr = await self.client.read_input_registers(
+                    address, count=count, device_id=self.unit_id
+                )
+            else:
+                rr = await self.client.read_holding_registers(
+                    address, count=count, device_id=self.unit_id
+                )
+        except ModbusException as e:
+            raise PlcError(f"read {address}+{count}: {e}") from None
+        if rr.isError():
+            raise PlcError(
+                f"read {address}+{count}: exception {getattr(rr, 'exception_code', '?')}"
+            )
+        return list(rr.registers)
+
+    async def write(self, address: int, values: list[int]) -> None:
+        try:
+            rr = await self.client.write_registers(address, values, device_id=self.unit_id)
+        except ModbusException as e:
+            raise PlcError(f"write {address}: {e}") from None
+        if rr.isError():
+            raise PlcError(f"write {address}: exception {getattr(rr, 'exception_code', '?')}")
+
+    async def status(self) -> dict[str, Any]:
+        regs = await self.read(rm.STATUS.base, rm.STATUS.size)
+        return rm.decode(rm.STATUS, regs, self.order)
+
+    async def result(self, fc: int = 3) -> dict[str, Any] | None:
+        """The presented result (one read), or None when none is valid."""
+        r = rm.decode(rm.RESULT, await self.read(rm.RESULT.base, rm.RESULT.size, fc), self.order)
+        return r if r["result_valid"] else None
+
+    async def ack(self, result_id: int) -> None:
+        await self.write(rm.ACK.base, rm.to_registers(RegType.U32, result_id, self.order))
+
+    async def take(self) -> dict[str, Any] | None:
+        """The PLC's cycle: read the result block; if valid, acknowledge its id."""
+        r = await self.result()
+        if r is not None:
+            await self.ack(r["result_id"])
+        return r
+
+    async def live(self) -> list[dict[str, Any]]:
+        n = rm.LIVE.size + rm.LIVE_SLOT.size
+        regs = await self.read(rm.LIVE.base, n)
+        head = rm.decode(rm.LIVE, regs[: rm.LIVE.size], self.order)
+        size = rm.LIVE_SLOT.slot_size
+        return [
+            rm.decode(
+                rm.LIVE_SLOT,
+                regs[rm.LIVE.size + k * size : rm.LIVE.size + (k + 1) * size],
+                self.order,
+            )
+            for k in range(min(head["live_count"], rm.LIVE_SLOTS))
+        ]
+
+    async def command(self, command: rm.Command) -> None:
+        await self.write(rm.COMMANDS.address("command"), [int(command)])
+
+
+def describe_status(s: dict[str, Any]) -> str:
+    """One line of the status block for a human."""
+    bits = rm.StatusBit(s["status_bits"])
+    names = [b.name.lower() for b in rm.StatusBit if b in bits and b.name]
+    return (
+        f"status: heartbeat {s['heartbeat']}, frames {s['frame_counter']}, fault "
+        f"{rm.FaultCode(s['fault_code']).name.lower()}, bits [{', '.join(names)}], belt "
+        f"{s['belt_speed_mm_s']} mm/s, in view {s['objects_in_view']}, queue "
+        f"{s['queue_depth']}/{s['queue_capacity']}, overruns {s['overrun_count']}, last id "
+        f"{s['last_result_id']}, acked {s['acked_result_id']}, clients {s['clients']}"
+    )
+
+
+async def play_plc(args: Any) -> int:
+    """``tofcell plc``: poll, take, acknowledge, print; reconnect when the cell goes
+    away. 0 when the run ended as asked (count or duration), 1 if no result came."""
+    import asyncio
+    import json
+    import logging
+    import sys
+    import time
+
+    log = logging.getLogger("tofcell.plc")
+    t0 = time.monotonic()
+    taken, seen_id = 0, 0
+    t_status = -1e9
+
+    def over() -> bool:
+        return bool(
+            (args.duration and time.monotonic() - t0 >= args.duration)
+            or (args.count and taken >= args.count)
+        )
+
+    while not over():
+        plc = PlcPoller(args.host, args.port, args.unit, args.word_order)
+        try:
+            await plc.connect()
+            log.info("connected to %s:%d", args.host, args.port)
+            while not over():
+                if args.status_every and time.monotonic() - t_status >= args.status_every:
+                    log.info("%s", describe_status(await plc.status()))
+                    t_status = time.monotonic()
+                r = await (plc.result() if args.no_ack else plc.take())
+                if r is not None and r["result_id"] != seen_id:
+                    if seen_id and r["result_id"] != seen_id + 1:
+                        log.warning(
+                            "results %d to %d never presented (overrun)",
+                            seen_id + 1,
+                            r["result_id"] - 1,
+                        )
+                    seen_id = r["result_id"]
+                    taken += 1
+                    sys.stdout.write(json.dumps(r) + "\n")
+                    sys.stdout.flush()
+                    continue
+                await asyncio.sleep(args.poll)
+        except PlcError as e:
+            log.warning("%s: retrying in 1 s", e)
+            await asyncio.sleep(1.0)
+        finally:
+            plc.close()
+    log.info("%d results taken", taken)
+    return 0 if taken or not args.count else 1

@@ -1,0 +1,334 @@
+"""Server mode: a Modbus TCP server (pymodbus, asyncio) in its own thread.
+
+The PLC reads the map of :mod:`.registers` (FC03 or FC04) and writes the ack and the
+command registers (FC06, FC16). The server's event loop owns the
+:class:`~.image.RegisterImage`: requests are answered from it, and the frame loop's
+results, frames and status reach it through ``call_soon_threadsafe`` (pymodbus'
+datastores are not thread-safe, and the frame loop must never wait on a client).
+Frames are coalesced (the newest wins), results are each queued.
+
+pymodbus is pinned exactly: the datastore below is its server context interface
+(``async_getValues``/``async_setValues``, ``old_simulator`` set so that the server
+calls it directly), and the connection handler derives from its request handler.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from pymodbus.constants import ExcCodes
+from pymodbus.datastore import ModbusServerContext
+from pymodbus.exceptions import NoSuchIdException
+from pymodbus.server import ModbusTcpServer
+from pymodbus.server.requesthandler import ServerRequestHandler
+
+from tofcell.app.sinks.base import SinkError
+from tofcell.app.sinks.modbus.config import ModbusSection
+from tofcell.app.sinks.modbus.image import (
+    FrameUpdate,
+    RegisterImage,
+    RequestError,
+    ResultValues,
+    StatusUpdate,
+)
+from tofcell.app.sinks.modbus.registers import WordOrder
+
+log = logging.getLogger("tofcell.modbus")
+
+#: function codes that read registers (a write's reply reads back too)
+_READS = frozenset({3, 4, 6, 16, 23})
+_WRITES = frozenset({6, 16, 23})
+
+
+class _Datastore(ModbusServerContext):
+    """pymodbus' view of the register image (called on the server's loop only)."""
+
+    def __init__(self, image: RegisterImage, unit_id: int) -> None:
+        # not ModbusServerContext.__init__: its device machinery is not used here
+        self.old_simulator = True
+        self.simdevices = []
+        self.image = image
+        self.unit_id = unit_id
+        #: requests refused, by exception code
+        self.refused: dict[int, int] = {}
+
+    def device_ids(self) -> list[int]:
+        return [self.unit_id]
+
+    def _check_unit(self, device_id: int) -> None:
+        if self.unit_id and device_id != self.unit_id:
+            self.refused[0x0B] = self.refused.get(0x0B, 0) + 1
+            raise NoSuchIdException(f"unit id {device_id}: this server is unit {self.unit_id}")
+
+    def _refuse(self, e: RequestError) -> ExcCodes:
+        self.refused[e.code] = self.refused.get(e.code, 0) + 1
+        log.debug("request refused (exception %02d): %s", e.code, e)
+        return ExcCodes(e.code)
+
+    async def async_getValues(
+        self, device_id: int, func_code: int, address: int, count: int = 1
+    ) -> list[int] | list[bool] | ExcCodes:
+        self._check_unit(device_id)
+        if func_code not in _READS:
+            self.refused[1] = self.refused.get(1, 0) + 1
+            return ExcCodes.ILLEGAL_FUNCTION
+        try:
+            return self.image.read(address, count)
+        except RequestError as e:
+            return self._refuse(e)
+
+    async def async_setValues(
+        self, device_id: int, func_code: int, address: int, values: Sequence[int] | Sequence[bool]
+    ) -> ExcCodes | None:
+        self._check_unit(device_id)
+        if func_code not in _WRITES:
+            self.refused[1] = self.refused.get(1, 0) + 1
+            return ExcCodes.ILLEGAL_FUNCTION
+        try:
+            self.image.write(address, [int(v) for v in values])
+        except RequestError as e:
+            return self._refuse(e)
+        return None
+
+
+class _Handler(ServerRequestHandler):
+    """One client connection: the allow-list and the client count."""
+
+    def __init__(self, server: _TcpServer) -> None:
+        super().__init__(server, server.trace_packet, server.trace_pdu, server.trace_connect)
+        self._tofcell = server
+        self._counted = False
+        self.peer = "?"
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        super().connection_made(transport)
+        peer = transport.get_extra_info("peername")
+        self.peer = f"{peer[0]}:{peer[1]}" if peer else "?"
+        allow = self._tofcell.allow
+        if allow and (not peer or peer[0] not in allow):
+            log.warning("client %s refused: not in modbus.allow", self.peer)
+            self._tofcell.refused_clients += 1
+            self.close()
+            return
+        self._counted = True
+        self._tofcell.on_clients(+1, self.peer)
+
+    def callback_disconnected(self, exc: Exception | None) -> None:
+        super().callback_disconnected(exc)
+        if self._counted:
+            self._counted = False
+            self._tofcell.on_clients(-1, self.peer)
+
+
+class _TcpServer(ModbusTcpServer):
+    def __init__(
+        self,
+        datastore: _Datastore,
+        address: tuple[str, int],
+        allow: tuple[str, ...],
+        on_clients: Callable[[int, str], None],
+    ) -> None:
+        super().__init__(datastore, address=address)
+        self.allow = frozenset(allow)
+        self.on_clients = on_clients
+        self.refused_clients = 0
+
+    def callback_new_connection(self) -> _Handler:
+        return _Handler(self)
+
+
+class ModbusServer:
+    """The server thread: start it, hand it results, frames and status from any
+    thread, stop it. ``address`` is where it listens once started."""
+
+    def __init__(self, section: ModbusSection) -> None:
+        self.section = section
+        self.image = RegisterImage(
+            section.queue_depth,
+            WordOrder(section.word_order),
+            section.camera_timeout_s,
+            section.belt_moving_min_mm_s,
+        )
+        self.address: tuple[str, int] = (section.bind, section.port)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._server: _TcpServer | None = None
+        self._store: _Datastore | None = None
+        self._stopped: asyncio.Event | None = None
+        self._frame_lock = threading.Lock()
+        self._pending_frame: FrameUpdate | None = None
+        #: set the first time the loop hands over a callable that raised (logged)
+        self.callback_errors = 0
+
+    # -- life ------------------------------------------------------------------------
+    def start(self, timeout_s: float = 10.0) -> None:
+        """Listen (SinkError naming the address if that is impossible)."""
+        ready = threading.Event()
+        failure: list[BaseException] = []
+
+        def main() -> None:
+            loop = asyncio.new_event_loop()
+            self._loop = loop
+            try:
+                loop.run_until_complete(self._serve(ready, failure))
+            except BaseException as e:  # noqa: BLE001 - reported to start()
+                failure.append(e)
+                ready.set()
+            finally:
+                loop.close()
+
+        self._thread = threading.Thread(target=main, name="modbus-server", daemon=True)
+        self._thread.start()
+        if not ready.wait(timeout_s):
+            raise SinkError(f"modbus: the server did not start within {timeout_s:g} s")
+        if failure:
+            self._thread.join(1.0)
+            e = failure[0]
+            raise SinkError(
+                f"modbus: cannot listen on {self.section.bind}:{self.section.port}: {e}"
+            )
+        log.info(
+            "Modbus TCP server on %s:%d (unit id %s, word order %s, queue %d)",
+            self.address[0],
+            self.address[1],
+            self.section.unit_id or "any",
+            self.section.word_order,
+            self.section.queue_depth,
+        )
+
+    async def _serve(self, ready: threading.Event, failure: list[BaseException]) -> None:
+        s = self.section
+        self._stopped = asyncio.Event()
+        self._store = _Datastore(self.image, s.unit_id)
+        server = _TcpServer(self._store, (s.bind, s.port), s.allow, self._on_clients)
+        self._server = server
+        if not await server.listen():
+            failure.append(OSError("address in use or not available"))
+            ready.set()
+            return
+        sockets = getattr(server.transport, "sockets", None) or ()
+        if sockets:
+            name = sockets[0].getsockname()
+            self.address = (str(name[0]), int(name[1]))
+        ready.set()
+        beat = asyncio.create_task(self._heartbeat(s.heartbeat_period_s))
+        try:
+            await self._stopped.wait()
+        finally:
+            beat.cancel()
+            await server.shutdown()
+
+    async def _heartbeat(self, period_s: float) -> None:
+        loop = asyncio.get_running_loop()
+        t = loop.time()
+        while True:
+            t += period_s
+            await asyncio.sleep(max(0.0, t - loop.time()))
+            if loop.time() - t > period_s:  # fell behind (a stalled machine): no burst
+                t = loop.time()
+            self.image.tick()
+
+    def stop(self) -> None:
+        loop, thread = self._loop, self._thread
+        if loop is None or thread is None or self._stopped is None:
+            return
+        self._call(self.image.stop)
+        stopped = self._stopped
+        with contextlib.suppress(RuntimeError):  # the loop has ended already
+            loop.call_soon_threadsafe(stopped.set)
+        thread.join(5.0)
+        if thread.is_alive():
+            log.error("modbus: the server thread did not stop within 5 s")
+        self._thread = None
+
+    def __enter__(self) -> ModbusServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- hand-over from other threads -------------------------------------------------
+    def _call(self, fn: Callable[..., Any], *args: Any) -> None:
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+
+        def guarded() -> None:
+            try:
+                fn(*args)
+            except Exception:
+                self.callback_errors += 1
+                log.exception("modbus: an update failed")
+
+        with contextlib.suppress(RuntimeError):  # closing
+            loop.call_soon_threadsafe(guarded)
+
+    def running(self, model_loaded: bool) -> None:
+        """The loop runs (calibrated), with or without a model."""
+        self._call(self.image.start, model_loaded)
+
+    def not_running(self) -> None:
+        self._call(self.image.stop)
+
+    def submit_result(self, values: ResultValues) -> None:
+        self._call(self.image.add_result, values)
+
+    def submit_status(self, update: StatusUpdate) -> None:
+        self._call(self.image.add_status, update)
+
+    def submit_frame(self, update: FrameUpdate) -> None:
+        """The newest frame wins: one pending hand-over at a time."""
+        with self._frame_lock:
+            pending = self._pending_frame is not None
+            self._pending_frame = update
+        if not pending:
+            self._call(self._take_frame)
+
+    def _take_frame(self) -> None:
+        with self._frame_lock:
+            update, self._pending_frame = self._pending_frame, None
+        if update is not None:
+            self.image.add_frame(update)
+
+    def set_command_handlers(
+        self,
+        on_check: Callable[[], None] | None,
+        on_belt_speed: Callable[[float | None], None] | None,
+    ) -> None:
+        def set_them() -> None:
+            self.image.on_check = on_check
+            self.image.on_belt_speed = on_belt_speed
+
+        self._call(set_them)
+
+    def _on_clients(self, delta: int, peer: str) -> None:
+        self.image.clients += delta
+        log.info(
+            "Modbus client %s %s (%d connected)",
+            peer,
+            "connected" if delta > 0 else "disconnected",
+            self.image.clients,
+        )
+        self.image.refresh()
+
+    @property
+    def refused(self) -> dict[int, int]:
+        """Requests refused so far, by Modbus exception code."""
+        return dict(self._store.refused) if self._store else {}
+
+    def run_on_loop(self, fn: Callable[[], Any], timeout_s: float = 5.0) -> Any:
+        """Call ``fn`` on the server's loop and return its value (for tests and tools)."""
+        loop = self._loop
+        if loop is None:
+            raise SinkError("modbus: the server is not running")
+
+        async def call() -> Any:
+            return fn()
+
+        return asyncio.run_coroutine_threadsafe(call(), loop).result(timeout_s)

@@ -1,0 +1,65 @@
+"""The Modbus sink: the frame loop's results, frames and status, handed to a link.
+
+A link is the server (:class:`~.server.ModbusServer`, the PLC reads) or the client
+(:class:`~.client.PlcClient`, we write into the PLC). It lives longer than one run
+of the loop (the PLC sees the heartbeat while the cell calibrates, and result ids are
+never reused while the process lives), so the sink does not own it. Every call only
+converts to register units and hands over to the link's own thread: the frame loop
+never waits on a PLC.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+from tofcell.app.records import FrameReport, Result, RunContext, Status
+from tofcell.app.sinks.base import Sink
+from tofcell.app.sinks.modbus.image import (
+    FrameUpdate,
+    ResultValues,
+    StatusUpdate,
+    result_values,
+)
+
+
+class Link(Protocol):
+    def running(self, model_loaded: bool) -> None: ...
+    def not_running(self) -> None: ...
+    def submit_result(self, values: ResultValues) -> None: ...
+    def submit_frame(self, update: FrameUpdate) -> None: ...
+    def submit_status(self, update: StatusUpdate) -> None: ...
+    def set_command_handlers(
+        self,
+        on_check: Callable[[], None] | None,
+        on_belt_speed: Callable[[float | None], None] | None,
+    ) -> None: ...
+
+
+class ModbusSink(Sink):
+    """Results, frames (live table, counters) and status to the PLC interface."""
+
+    name = "modbus"
+    wants_frames = True
+
+    def __init__(self, link: Link) -> None:
+        self.link = link
+
+    def open(self, context: RunContext) -> None:
+        c = context.commands
+        if c is not None:
+            self.link.set_command_handlers(c.request_drift_check, c.set_belt_speed)
+        self.link.running(context.classes is not None)
+
+    def frame(self, report: FrameReport) -> None:
+        self.link.submit_frame(FrameUpdate.of(report))
+
+    def result(self, result: Result) -> None:
+        self.link.submit_result(result_values(result))
+
+    def status(self, status: Status) -> None:
+        self.link.submit_status(StatusUpdate.of(status, self.name))
+
+    def close(self) -> None:
+        self.link.not_running()
+        self.link.set_command_handlers(None, None)
