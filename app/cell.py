@@ -89,13 +89,20 @@ def open_plc_link(section: ModbusSection) -> ModbusServer | PlcClient | None:
     return link
 
 
-def run(config: RunConfig, sinks: Sequence[Sink] = ()) -> Stats:
+def run(
+    config: RunConfig,
+    sinks: Sequence[Sink] = (),
+    plc_link: ModbusServer | PlcClient | None = None,
+) -> Stats:
     """Run the cell until the duration ends, the stream ends or a signal stops it.
     Results go to the log, to ``config.results_path``, to the PLC (``cell.modbus``) and
     to ``sinks``. The PLC interface starts first (the PLC sees the heartbeat while the
     cell calibrates) and stops last. The first SIGTERM/SIGINT stops the loop after the
     frame in hand and lets the sinks finish; a second one acts as if tofcell had no
-    handler (SIGINT: KeyboardInterrupt)."""
+    handler (SIGINT: KeyboardInterrupt). ``plc_link``: a started PLC interface to use
+    instead of the configuration's (it outlives the run: the caller stops it)."""
+    if plc_link is not None:
+        return _run(config, sinks, plc_link)
     link = open_plc_link(config.cell.modbus)
     try:
         return _run(config, sinks, link)

@@ -40,6 +40,29 @@ from tofcell.app.sinks.modbus.registers import WordOrder
 
 log = logging.getLogger("tofcell.modbus")
 
+#: pymodbus' own messages logged one by one before only every 100th is (a client that
+#: sends garbage must not flood the cell's log)
+LOG_FIRST_LIBRARY_MESSAGES = 10
+
+
+class _RateLimit(logging.Filter):
+    """Passes the first LOG_FIRST_LIBRARY_MESSAGES records, then every 100th."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen = 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        self.seen += 1
+        return self.seen <= LOG_FIRST_LIBRARY_MESSAGES or self.seen % 100 == 0
+
+
+def _limit_library_log() -> None:
+    lib = logging.getLogger("pymodbus")
+    if not any(isinstance(f, _RateLimit) for f in lib.filters):
+        lib.addFilter(_RateLimit())
+
+
 #: function codes that read registers (a write's reply reads back too)
 _READS = frozenset({3, 4, 6, 16, 23})
 _WRITES = frozenset({6, 16, 23})
@@ -168,6 +191,7 @@ class ModbusServer:
     # -- life ------------------------------------------------------------------------
     def start(self, timeout_s: float = 10.0) -> None:
         """Listen (SinkError naming the address if that is impossible)."""
+        _limit_library_log()
         ready = threading.Event()
         failure: list[BaseException] = []
 

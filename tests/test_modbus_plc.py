@@ -1,0 +1,282 @@
+"""The handshake under a simulated PLC, the server under load and malformed frames,
+and client mode against a pymodbus server playing the PLC (all real sockets on
+127.0.0.1, nothing mocked)."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import random
+import threading
+import time
+
+from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.server import ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from tests.modbus_load import load, produce, result_record
+from tofcell.app.sinks.modbus import registers as rm
+from tofcell.app.sinks.modbus.client import PlcClient
+from tofcell.app.sinks.modbus.config import ModbusClientSection, ModbusSection
+from tofcell.app.sinks.modbus.plc import PlcError, PlcPoller
+from tofcell.app.sinks.modbus.registers import RegType, WordOrder
+from tofcell.app.sinks.modbus.server import ModbusServer
+
+N_RESULTS = 10_000
+RATE_HZ = 50.0
+QUEUE = 64
+
+
+async def simulated_plc(
+    srv: ModbusServer, rng: random.Random, phase_b: threading.Event, done: threading.Event
+) -> tuple[list[int], list[int], int]:
+    """A PLC that polls at random 10-500 ms intervals and drains what waits. In phase B
+    it also drops its connection at random (for 0.1-3 s), sometimes between reading a
+    result and acknowledging it, sometimes right after sending the ack without waiting
+    for the reply. It handles a result once, by its id (as docs/registers.md's
+    example): (ids handled in order, ids presented again after they were handled,
+    overrun_count read at the start of phase B)."""
+    host, port = srv.address
+    handled: list[int] = []
+    repeats: list[int] = []
+    overruns_a = -1
+    pending_ack: int | None = None  # acked without waiting for the reply
+    first_b = True  # the first drop of phase B lasts 3 s: more than the queue holds
+    while True:
+        gap_s = rng.uniform(0.1, 3.0)
+        p = PlcPoller(host, port, timeout_s=3.0)
+        try:
+            await p.connect()
+            if pending_ack is not None:
+                await p.ack(pending_ack)  # repeated: harmless whether it arrived or not
+                pending_ack = None
+            while True:
+                await asyncio.sleep(rng.uniform(0.01, 0.5))
+                if phase_b.is_set() and overruns_a < 0:
+                    overruns_a = (await p.status())["overrun_count"]
+                if phase_b.is_set() and (first_b or rng.random() < 0.03):
+                    gap_s = 3.0 if first_b else gap_s
+                    first_b = False
+                    break  # drop the connection
+                while (r := await p.result()) is not None:
+                    rid = r["result_id"]
+                    if handled and rid <= handled[-1]:
+                        repeats.append(rid)
+                    else:
+                        handled.append(rid)
+                    if phase_b.is_set() and rng.random() < 0.02:
+                        raise ConnectionAbortedError  # gone before the ack
+                    if phase_b.is_set() and rng.random() < 0.02:
+                        pending_ack = rid
+                        await p.client.write_registers(
+                            rm.ACK.base,
+                            rm.to_registers(RegType.U32, rid, WordOrder.ABCD),
+                            device_id=1,
+                            no_response_expected=True,
+                        )
+                        raise ConnectionAbortedError
+                    await p.ack(rid)
+                if done.is_set() and srv.image.queue.head is None:
+                    return handled, repeats, overruns_a
+        except (ConnectionAbortedError, PlcError):
+            pass
+        finally:
+            p.close()
+        await asyncio.sleep(gap_s)
+
+
+def test_plc_simulator_every_result_exactly_once_or_counted_overrun() -> None:
+    rng = random.Random(10)
+    with ModbusServer(ModbusSection(port=0, queue_depth=QUEUE)) as srv:
+        srv.running(model_loaded=True)
+        stop, phase_b, done = threading.Event(), threading.Event(), threading.Event()
+        producer = produce(srv, N_RESULTS, RATE_HZ, stop)
+
+        def phases() -> None:
+            time.sleep(N_RESULTS / RATE_HZ / 2)
+            phase_b.set()
+            producer.join()
+            time.sleep(0.2)  # the last hand-over reaches the loop
+            done.set()
+
+        threading.Thread(target=phases, daemon=True).start()
+        handled, repeats, overruns_a = asyncio.run(simulated_plc(srv, rng, phase_b, done))
+        status = asyncio.run(_status(srv))
+        lost = list(srv.image.lost)
+    # in order, none twice: a result handled once even when the link dropped before
+    # its ack (it is presented again and recognised by its id)
+    assert handled == sorted(set(handled))
+    # every id either handled or lost to an overrun, never both, never neither
+    assert sorted(handled + lost) == list(range(1, N_RESULTS + 1))
+    # phase A: polls of at most 500 ms drain a 64-deep queue filled at 50/s: no loss
+    assert overruns_a == 0
+    # phase B: a connection gap longer than the queue lasts (64 / 50 Hz = 1.3 s) loses
+    # results; every one is counted, and the PLC sees exactly those as gaps in the ids
+    assert lost and status["overrun_count"] == len(lost)
+    gaps = sum(b - a - 1 for a, b in itertools.pairwise(handled))
+    assert gaps == len(lost)
+    assert status["last_result_id"] == N_RESULTS and status["queue_depth"] == 0
+    # a repeat is only a result presented again because its ack never arrived
+    assert all(r in handled for r in repeats)
+
+
+async def _status(srv: ModbusServer) -> dict[str, int]:
+    async with PlcPoller(*srv.address) as p:
+        return await p.status()
+
+
+def test_many_clients_and_malformed_frames_while_results_flow() -> None:
+    n = 300
+    checks: list[int] = []
+    speeds: list[float | None] = []
+    with ModbusServer(ModbusSection(port=0, queue_depth=1000)) as srv:
+        srv.running(model_loaded=True)
+        srv.set_command_handlers(lambda: checks.append(1), speeds.append)
+        stop = threading.Event()
+        producer = produce(srv, n, RATE_HZ, stop)
+        rep = asyncio.run(
+            load(srv, duration_s=n / RATE_HZ, n_pollers=32, n_results=n, malformed=True)
+        )
+        producer.join()
+        after = asyncio.run(_status(srv))
+        commands = srv.run_on_loop(lambda: srv.image.regs[rm.COMMANDS.base : rm.COMMANDS.end])
+        alive = srv._thread is not None and srv._thread.is_alive()
+    assert alive
+    assert rep.malformed_sent > 100
+    assert rep.failed == 0  # every well-formed request of the 33 clients was answered
+    assert len(rep.latencies_s) > 32 * 3 * 10
+    assert rep.taken == list(range(1, n + 1))  # the PLC got every result, in order
+    # nothing of the malformed stream reached the cell: no command, no ack
+    assert checks == [] and speeds == []
+    assert commands == [0, 0, 0]
+    assert after["acked_result_id"] == n and after["overrun_count"] == 0
+
+
+# -- client mode -------------------------------------------------------------------------
+
+
+class FakePlcMemory:
+    """The registers of a PLC that is a Modbus server, kept across its restarts (the
+    link goes away, the PLC's memory does not)."""
+
+    SIZE = rm.RESULT.size + 2
+
+    def __init__(self) -> None:
+        self.regs = [0] * self.SIZE
+
+    def device(self) -> SimDevice:
+        async def action(fc, start, address, count, registers, set_values):
+            # keep our copy the one the server answers from
+            if set_values:
+                for i, v in enumerate(set_values):
+                    self.regs[address - start + i] = int(v)
+            registers[: self.SIZE] = self.regs
+            return None
+
+        return SimDevice(
+            id=1,
+            simdata=[SimData(0, count=self.SIZE, values=0, datatype=DataType.REGISTERS)],
+            action=action,
+        )
+
+
+async def plc_server(memory: FakePlcMemory, port: int) -> ModbusTcpServer:
+    s = ModbusTcpServer(memory.device(), address=("127.0.0.1", port))
+    await s.serve_forever(background=True)
+    return s
+
+
+async def plc_program(
+    port: int, ack: str, until_id: int, taken: list[int], seen_again: list[int]
+) -> None:
+    """The PLC's program: take a valid record once, acknowledge it by clearing the
+    valid word or by echoing its id."""
+    while not taken or taken[-1] < until_id:
+        c = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=0.5, retries=0)
+        try:
+            if not await c.connect():
+                await asyncio.sleep(0.05)
+                continue
+            while not taken or taken[-1] < until_id:
+                rr = await c.read_holding_registers(0, count=FakePlcMemory.SIZE, device_id=1)
+                if rr.isError():
+                    break
+                regs = rr.registers
+                rid = rm.from_registers(RegType.U32, regs[1:3], WordOrder.ABCD)
+                echoed = rm.from_registers(RegType.U32, regs[-2:], WordOrder.ABCD)
+                fresh = regs[0] == 1 and (ack == "clear" or echoed != rid)
+                if fresh:
+                    if taken and rid <= taken[-1]:
+                        seen_again.append(rid)
+                    else:
+                        taken.append(rid)
+                    if ack == "clear":
+                        await c.write_register(0, 0, device_id=1)
+                    else:
+                        await c.write_registers(
+                            rm.RESULT.size,
+                            rm.to_registers(RegType.U32, rid, WordOrder.ABCD),
+                            device_id=1,
+                        )
+                await asyncio.sleep(0.005)
+        except Exception:  # noqa: BLE001 - the PLC's link went away: try again
+            await asyncio.sleep(0.05)
+        finally:
+            c.close()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def run_client_mode(ack: str, n: int) -> tuple[list[int], list[int], PlcClient]:
+    port = _free_port()
+    memory = FakePlcMemory()
+    section = ModbusClientSection(
+        port=port, ack=ack, poll_s=0.005, timeout_s=0.5, reconnect_min_s=0.05, reconnect_max_s=0.4
+    )
+    taken: list[int] = []
+    seen_again: list[int] = []
+
+    async def main() -> None:
+        server = await plc_server(memory, port)
+        client = PlcClient(section, queue_depth=n, order=WordOrder.ABCD)
+        client.start()
+        program = asyncio.create_task(plc_program(port, ack, n, taken, seen_again))
+        try:
+            for i in range(1, n + 1):
+                client.submit_result(result_record(i))
+                await asyncio.sleep(0.005)
+                if i in (n // 3, 2 * n // 3):  # the PLC goes away and comes back
+                    while client.connects < (1 if i == n // 3 else 2):  # linked first
+                        await asyncio.sleep(0.01)
+                    await server.shutdown()
+                    await asyncio.sleep(0.8)
+                    server = await plc_server(memory, port)
+            await asyncio.wait_for(program, 30.0)
+        finally:
+            client.stop()
+            await server.shutdown()
+        out.append(client)
+
+    out: list[PlcClient] = []
+    asyncio.run(main())
+    return taken, seen_again, out[0]
+
+
+def test_client_mode_clear_handshake_survives_the_plc_going_away() -> None:
+    taken, seen_again, client = run_client_mode("clear", 120)
+    assert taken == list(range(1, 121))
+    assert seen_again == []  # no result written again after the PLC took it
+    assert client.connects >= 3 and client.queue.overruns_total == 0
+
+
+def test_client_mode_echo_handshake() -> None:
+    taken, seen_again, client = run_client_mode("echo", 60)
+    assert taken == list(range(1, 61))
+    assert seen_again == []
+    assert client.connects >= 3

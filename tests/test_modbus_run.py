@@ -1,0 +1,119 @@
+"""The main job with its PLC interface: a simulated cell runs, a PLC takes every
+result over Modbus, and what it reads is what the pipeline reported; `tofcell plc`."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from pathlib import Path
+
+import pytest
+
+from tests.modbus_load import result_record
+from tofcell.app.cell import RunConfig, run
+from tofcell.app.classify import TrackClassifier
+from tofcell.app.cli import main
+from tofcell.app.config import CameraSection, CellConfig
+from tofcell.app.runner import RunnerConfig
+from tofcell.app.sinks.memory import ListSink
+from tofcell.app.sinks.modbus import registers as rm
+from tofcell.app.sinks.modbus.config import ModbusSection
+from tofcell.app.sinks.modbus.image import result_values
+from tofcell.app.sinks.modbus.plc import PlcError, PlcPoller
+from tofcell.app.sinks.modbus.server import ModbusServer
+from tofcell.models.store import load_model, model_dir_of
+
+SCENARIO = Path(__file__).parent / "data" / "e2e.toml"
+
+
+def test_the_plc_takes_exactly_the_results_of_a_run() -> None:
+    taken: list[dict[str, int]] = []
+    statuses: list[dict[str, int]] = []
+    stop = threading.Event()
+
+    async def plc(srv: ModbusServer) -> None:
+        async with PlcPoller(*srv.address) as p:
+            while not stop.is_set() or (await p.result()) is not None:
+                statuses.append(await p.status())
+                r = await p.take()
+                if r is not None:
+                    taken.append(r)
+                await asyncio.sleep(0.02)
+
+    out = ListSink()
+    with ModbusServer(ModbusSection(port=0)) as srv:
+        t = threading.Thread(target=lambda: asyncio.run(plc(srv)))
+        t.start()
+        try:
+            stats = run(
+                RunConfig(
+                    CellConfig(
+                        camera=CameraSection(f"sim://{SCENARIO}?seed=4"),
+                        runner=RunnerConfig(status_every_s=0.2),
+                    ),
+                    classifier=TrackClassifier(load_model(model_dir_of("default")), 8),
+                ),
+                [out],
+                plc_link=srv,
+            )
+        finally:
+            stop.set()
+            t.join(20)
+    assert stats.results == 3 == len(taken)
+    assert [r["result_id"] for r in taken] == [1, 2, 3]
+    for got, r in zip(taken, out.results, strict=True):
+        assert {k: v for k, v in got.items() if k not in ("result_valid", "result_id")} == (
+            result_values(r)
+        )
+        assert r.class_id is not None and got["class_id"] == r.class_id
+        assert got["length_mm"] == round(1000 * r.track.length_m)
+    running = [s for s in statuses if s["status_bits"] & rm.StatusBit.CALIBRATED]
+    assert running, "the PLC never saw the cell calibrated"
+    frames = [s["frame_counter"] for s in running]
+    assert frames == sorted(frames) and frames[-1] > 0
+    assert any(s["status_bits"] & rm.StatusBit.CAMERA_OK for s in running)
+    assert all(s["status_bits"] & rm.StatusBit.MODEL_LOADED for s in running)
+
+
+def test_plc_command_prints_each_result_once(capsys: pytest.CaptureFixture[str]) -> None:
+    with ModbusServer(ModbusSection(port=0)) as srv:
+        srv.running(model_loaded=False)
+        for k in range(3):
+            srv.submit_result(result_record(k + 1))
+        code = main(
+            [
+                "plc",
+                "--port",
+                str(srv.address[1]),
+                "--count",
+                "3",
+                "--poll",
+                "0.01",
+                "--status-every",
+                "0",
+            ]
+        )
+        left = srv.run_on_loop(lambda: len(srv.image.queue))
+    lines = capsys.readouterr().out.splitlines()
+    assert code == 0 and left == 0
+    assert [json.loads(x)["result_id"] for x in lines] == [1, 2, 3]
+    assert [json.loads(x)["track_id"] for x in lines] == [1, 2, 3]
+
+
+def test_run_refuses_a_port_in_use_in_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    with ModbusServer(ModbusSection(port=0)) as srv:
+        code = main(
+            ["run", "--camera", f"sim://{SCENARIO}?seed=4", "--modbus-port", str(srv.address[1])]
+        )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert err[-1].startswith("tofcell: error: modbus: cannot listen on 127.0.0.1:")
+
+
+def test_plc_poller_reports_a_missing_cell() -> None:
+    async def connect() -> None:
+        await PlcPoller("127.0.0.1", 9, timeout_s=0.2).connect()
+
+    with pytest.raises(PlcError, match=r"no Modbus server at 127\.0\.0\.1:9"):
+        asyncio.run(connect())
