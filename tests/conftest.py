@@ -8,9 +8,14 @@ from pathlib import Path
 import pytest
 
 from tofcell.app.cli import main
+from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import Scenario, load_scenario
+
+#: the PLC interface of a test's run: the server on any free port (two test runs on
+#: one machine never fight over a fixed one)
+ANY_PORT = ModbusSection(port=0)
 
 
 @pytest.fixture(scope="session")

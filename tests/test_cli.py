@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import render_frames
+from tests.conftest import ANY_PORT, render_frames
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.cli import main
 from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
@@ -28,6 +28,7 @@ def test_run_calibrates_then_streams(caplog: pytest.LogCaptureFixture) -> None:
                 camera=CameraSection("sim://empty?seed=1&frames=45"),
                 calibration=CalibrationSection(frames=20),
                 runner=RunnerConfig(status_every_s=0.0),
+                modbus=ANY_PORT,
             )
         )
     )
@@ -69,7 +70,7 @@ def test_replay_skips_one_bad_message_and_goes_on(tmp_path: Path) -> None:
                 break
     assert len(got) == 25 and got == sorted(got)
     assert len(errors) == 1 and "topic /tof/depth message 22" in errors[0]
-    stats = run(RunConfig(CellConfig(camera=CameraSection(f"replay://{path}"))))
+    stats = run(RunConfig(CellConfig(camera=CameraSection(f"replay://{path}"), modbus=ANY_PORT)))
     assert stats.frames == 5 and stats.bad_frames == 1
 
 
@@ -93,7 +94,10 @@ def test_run_reports_finalised_objects_live(caplog: pytest.LogCaptureFixture) ->
     caplog.set_level(logging.INFO)
     scenario = Path(__file__).parent / "data" / "e2e.toml"
     out = ListSink()
-    stats = run(RunConfig(CellConfig(camera=CameraSection(f"sim://{scenario}?seed=4"))), [out])
+    stats = run(
+        RunConfig(CellConfig(camera=CameraSection(f"sim://{scenario}?seed=4"), modbus=ANY_PORT)),
+        [out],
+    )
     kinds = sorted(r.track.kind for r in out.results)
     assert kinds == ["box", "box", "object"] and stats.results == 3
     for r in out.results:

@@ -126,7 +126,8 @@ def test_run_takes_its_settings_from_the_file(
     lines = {}
     for cfg in (plain, strict):
         out = tmp_path / f"{cfg.stem}.jsonl"
-        assert main(["run", "--config", str(cfg), "--model", "none", "--results", str(out)]) == 0
+        argv = ["run", "--config", str(cfg), "--model", "none", "--results", str(out)]
+        assert main([*argv, "--modbus-port", "0"]) == 0
         lines[cfg.stem] = out.read_text().splitlines()
     assert len(lines["plain"]) == 3 and lines["strict"] == []
 
