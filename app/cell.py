@@ -84,7 +84,12 @@ def open_plc_link(section: ModbusSection) -> ModbusServer | PlcClient | None:
     if section.mode == "server":
         link = ModbusServer(section)
     else:
-        link = PlcClient(section.client, section.queue_depth, WordOrder(section.word_order))
+        link = PlcClient(
+            section.client,
+            section.queue_depth,
+            WordOrder(section.word_order),
+            section.drain_timeout_s,
+        )
     link.start()
     return link
 

@@ -126,7 +126,9 @@ def test_values_round_trip_at_their_limits(tp: RegType, order: WordOrder) -> Non
 
 @pytest.fixture(params=["ABCD", "CDAB"])
 def server(request: pytest.FixtureRequest) -> Iterator[ModbusServer]:
-    srv = ModbusServer(ModbusSection(port=0, word_order=request.param, queue_depth=4))
+    srv = ModbusServer(
+        ModbusSection(port=0, word_order=request.param, queue_depth=4, drain_timeout_s=0.0)
+    )
     srv.start()
     srv.running(model_loaded=True)
     yield srv
@@ -139,6 +141,11 @@ def run_plc(srv: ModbusServer, coro_fn, unit_id: int = 1):
             return await coro_fn(p)
 
     return asyncio.run(main())
+
+
+def queued(srv: ModbusServer) -> int:
+    """Results waiting, read on the server's loop (the image lives there)."""
+    return int(srv.run_on_loop(lambda: len(srv.image.queue)))
 
 
 def wait_until(cond, timeout_s: float = 5.0) -> None:
@@ -157,7 +164,7 @@ def test_every_field_decodes_to_the_pipelines_values(server: ModbusServer) -> No
     async def read_both(p: PlcPoller):
         return await p.result(fc=3), await p.result(fc=4)
 
-    wait_until(lambda: len(server.image.queue) == 1)
+    wait_until(lambda: queued(server) == 1)
     hr, ir = run_plc(server, read_both)
     assert hr == ir  # the same data as holding and as input registers
     assert hr is not None
@@ -187,7 +194,7 @@ def test_every_field_decodes_to_the_pipelines_values(server: ModbusServer) -> No
 
 def test_raw_registers_on_the_wire_are_the_golden_table(server: ModbusServer) -> None:
     server.submit_result(result_values(fixed_result()))
-    wait_until(lambda: len(server.image.queue) == 1)
+    wait_until(lambda: queued(server) == 1)
     regs = run_plc(server, lambda p: p.read(rm.RESULT.base, rm.RESULT.size))
     golden = list(GOLDEN_ABCD)
     assert regs == (golden if server.section.word_order == "ABCD" else _swap_pairs(golden))
@@ -209,7 +216,7 @@ def test_handshake_presents_in_order_and_takes_on_ack(server: ModbusServer) -> N
         status = await p.status()
         return first, again, second, third, none, status
 
-    wait_until(lambda: len(server.image.queue) == 3)
+    wait_until(lambda: queued(server) == 3)
     first, again, second, third, none, status = run_plc(server, plc)
     assert first == again
     assert [first["result_id"], second["result_id"], third["result_id"]] == [1, 2, 3]
@@ -239,7 +246,7 @@ def test_bad_acks_get_exception_03_and_change_nothing(server: ModbusServer) -> N
             codes.append(rr.exception_code if rr.isError() else None)
         return codes, await p.result()
 
-    wait_until(lambda: len(server.image.queue) == 2)
+    wait_until(lambda: queued(server) == 2)
     codes, head = run_plc(server, plc)
     assert codes == [3] * 6
     assert head is not None and head["result_id"] == 1  # nothing was taken
@@ -280,6 +287,47 @@ def test_reads_outside_the_map_and_other_functions_are_refused(server: ModbusSer
     assert run_plc(server, plc) == [2, 2, 2, 2, 2, 1, 1, 1]
 
 
+def test_fc23_and_counts_out_of_range_are_refused_and_change_nothing(
+    server: ModbusServer,
+) -> None:
+    server.submit_result(result_values(fixed_result()))
+    order = WordOrder(server.section.word_order)
+
+    async def plc(p: PlcPoller):
+        c = p.client
+        ack = rm.to_registers(RegType.U32, 1, order)
+        fc23 = await c.readwrite_registers(
+            read_address=0, read_count=1, write_address=rm.ACK.base, values=ack, device_id=1
+        )
+        counts = []
+        for n in (126, 0):
+            try:
+                rr = await c.read_holding_registers(0, count=n, device_id=1)
+                counts.append(rr.exception_code if rr.isError() else None)
+            except Exception:  # noqa: BLE001 - pymodbus' client may refuse to send it
+                counts.append("not sent")
+        return fc23.exception_code, counts, await p.result()
+
+    wait_until(lambda: queued(server) == 1)
+    code, counts, head = run_plc(server, plc)
+    assert code == 1
+    assert head is not None and head["result_id"] == 1  # the FC23 ack was not applied
+    assert all(c in (1, "not sent") for c in counts)
+
+
+def test_stopping_logs_the_results_the_plc_did_not_take(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    caplog.set_level(logging.WARNING, "tofcell.modbus")
+    srv = ModbusServer(ModbusSection(port=0, drain_timeout_s=0.2))
+    srv.start()
+    for _ in range(3):
+        srv.submit_result(result_values(fixed_result()))
+    wait_until(lambda: queued(srv) == 3)
+    srv.stop()
+    assert "3 results the PLC did not take, lost: ids 1, 2, 3" in caplog.text
+
+
 def test_full_queue_pushes_out_the_oldest_behind_the_head_counted(
     server: ModbusServer, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -287,7 +335,7 @@ def test_full_queue_pushes_out_the_oldest_behind_the_head_counted(
     base = result_values(fixed_result())
     for k in range(7):  # capacity 4: results 2, 3, 4 are pushed out
         server.submit_result({**base, "track_id": k + 1})
-    wait_until(lambda: server.image.queue.last_id == 7)
+    wait_until(lambda: server.run_on_loop(lambda: server.image.queue.last_id) == 7)
 
     async def plc(p: PlcPoller):
         s0 = await p.status()
@@ -300,7 +348,7 @@ def test_full_queue_pushes_out_the_oldest_behind_the_head_counted(
     s0, got, s1 = run_plc(server, plc)
     assert got == [1, 5, 6, 7]  # the head (1) never changed under the PLC
     assert s0["overrun_count"] == 3 and s0["status_bits"] & rm.StatusBit.OVERRUN
-    assert list(server.image.lost) == [2, 3, 4]
+    assert server.run_on_loop(lambda: list(server.image.lost)) == [2, 3, 4]
     for rid in (2, 3, 4):
         assert f"result {rid} lost" in caplog.text
     assert s1["overrun_count"] == 0 and not s1["status_bits"] & rm.StatusBit.OVERRUN
@@ -309,9 +357,20 @@ def test_full_queue_pushes_out_the_oldest_behind_the_head_counted(
 def test_commands_reach_the_loop_and_bad_values_get_03(server: ModbusServer) -> None:
     checks: list[int] = []
     speeds: list[float | None] = []
-    server.set_command_handlers(lambda: checks.append(1), speeds.append)
     order = WordOrder(server.section.word_order)
     addr = rm.COMMANDS.address
+
+    async def before(p: PlcPoller):
+        # written while the cell calibrates: no loop takes commands yet
+        await p.write(addr("belt_speed_override"), [1, 300])
+        await p.command(rm.Command.CHECK_CALIBRATION)
+
+    run_plc(server, before)
+    server.set_command_handlers(lambda: checks.append(1), speeds.append)
+    wait_until(lambda: len(speeds) == 1)
+    assert speeds == [0.3] and checks == [1]  # passed on when the loop came
+    speeds.clear()
+    checks.clear()
 
     async def plc(p: PlcPoller):
         c = p.client
@@ -326,6 +385,7 @@ def test_commands_reach_the_loop_and_bad_values_get_03(server: ModbusServer) -> 
         # a multiple write with one bad value is refused whole
         rr = await c.write_registers(addr("command"), [2, 1, 9999], device_id=1)
         codes.append(rr.exception_code)
+        await p.write(addr("belt_speed_override"), [0])
         await p.command(rm.Command.CHECK_CALIBRATION)
         speed = rm.to_registers(RegType.I16, -250, order)[0]
         await p.write(addr("belt_speed_override"), [1, speed])
@@ -335,9 +395,9 @@ def test_commands_reach_the_loop_and_bad_values_get_03(server: ModbusServer) -> 
 
     codes, s_on, s_off = run_plc(server, plc)
     assert codes == [3, 3, 3, 3]
-    wait_until(lambda: len(speeds) == 2)
+    wait_until(lambda: len(speeds) == 3)
     assert checks == [1]
-    assert speeds == [-0.25, None]
+    assert speeds == [None, -0.25, None]
     assert (
         s_on["belt_speed_mm_s"] == -250 and s_on["status_bits"] & rm.StatusBit.BELT_SPEED_FROM_PLC
     )
@@ -355,7 +415,7 @@ def test_heartbeat_advances_and_status_tells_no_frames() -> None:
 
         a, b = run_plc(srv, plc)
         srv.running(model_loaded=False)
-        wait_until(lambda: srv.image.running)
+        wait_until(lambda: srv.run_on_loop(lambda: srv.image.running))
         c = run_plc(srv, lambda p: p.status())
     assert b["heartbeat"] - a["heartbeat"] >= 3  # >= 10 Hz on a busy machine too
     assert a["fault_code"] == rm.FaultCode.NOT_RUNNING
@@ -390,7 +450,7 @@ def test_unit_id_and_allow_list() -> None:
                 c.close()
 
         assert asyncio.run(refused())
-        assert srv.image.clients == 0
+        assert srv.run_on_loop(lambda: srv.image.clients) == 0
 
 
 def test_a_port_in_use_is_one_clear_error() -> None:

@@ -29,16 +29,17 @@ QUEUE = 64
 
 async def simulated_plc(
     srv: ModbusServer, rng: random.Random, phase_b: threading.Event, done: threading.Event
-) -> tuple[list[int], list[int], int]:
+) -> tuple[list[int], list[int], set[int], int]:
     """A PLC that polls at random 10-500 ms intervals and drains what waits. In phase B
     it also drops its connection at random (for 0.1-3 s), sometimes between reading a
     result and acknowledging it, sometimes right after sending the ack without waiting
     for the reply. It handles a result once, by its id (as docs/registers.md's
-    example): (ids handled in order, ids presented again after they were handled,
-    overrun_count read at the start of phase B)."""
+    example): (every id presented, in the order seen; ids handled, once each; ids
+    whose ack was confirmed by the reply; overrun_count at the start of phase B)."""
     host, port = srv.address
+    presented: list[int] = []
     handled: list[int] = []
-    repeats: list[int] = []
+    confirmed: set[int] = set()
     overruns_a = -1
     pending_ack: int | None = None  # acked without waiting for the reply
     first_b = True  # the first drop of phase B lasts 3 s: more than the queue holds
@@ -60,9 +61,8 @@ async def simulated_plc(
                     break  # drop the connection
                 while (r := await p.result()) is not None:
                     rid = r["result_id"]
-                    if handled and rid <= handled[-1]:
-                        repeats.append(rid)
-                    else:
+                    presented.append(rid)
+                    if not handled or rid != handled[-1]:
                         handled.append(rid)
                     if phase_b.is_set() and rng.random() < 0.02:
                         raise ConnectionAbortedError  # gone before the ack
@@ -76,8 +76,9 @@ async def simulated_plc(
                         )
                         raise ConnectionAbortedError
                     await p.ack(rid)
-                if done.is_set() and srv.image.queue.head is None:
-                    return handled, repeats, overruns_a
+                    confirmed.add(rid)
+                if done.is_set() and srv.run_on_loop(lambda: srv.image.queue.head) is None:
+                    return presented, handled, confirmed, overruns_a
         except (ConnectionAbortedError, PlcError):
             pass
         finally:
@@ -100,12 +101,18 @@ def test_plc_simulator_every_result_exactly_once_or_counted_overrun() -> None:
             done.set()
 
         threading.Thread(target=phases, daemon=True).start()
-        handled, repeats, overruns_a = asyncio.run(simulated_plc(srv, rng, phase_b, done))
+        presented, handled, confirmed, overruns_a = asyncio.run(
+            simulated_plc(srv, rng, phase_b, done)
+        )
         status = asyncio.run(_status(srv))
-        lost = list(srv.image.lost)
-    # in order, none twice: a result handled once even when the link dropped before
-    # its ack (it is presented again and recognised by its id)
-    assert handled == sorted(set(handled))
+        lost = srv.run_on_loop(lambda: list(srv.image.lost))
+    # presented in order (a new result never before an older one)
+    assert presented == sorted(presented)
+    # none twice: a result whose ack was confirmed is never presented again; the only
+    # repeats are results whose ack never arrived (the link dropped before it)
+    repeats = [b for a, b in itertools.pairwise(presented) if a == b]
+    assert not set(repeats) & confirmed
+    assert len(handled) == len(set(handled))
     # every id either handled or lost to an overrun, never both, never neither
     assert sorted(handled + lost) == list(range(1, N_RESULTS + 1))
     # phase A: polls of at most 500 ms drain a 64-deep queue filled at 50/s: no loss
@@ -116,8 +123,7 @@ def test_plc_simulator_every_result_exactly_once_or_counted_overrun() -> None:
     gaps = sum(b - a - 1 for a, b in itertools.pairwise(handled))
     assert gaps == len(lost)
     assert status["last_result_id"] == N_RESULTS and status["queue_depth"] == 0
-    # a repeat is only a result presented again because its ack never arrived
-    assert all(r in handled for r in repeats)
+    assert len(repeats) > 0  # the run did drop links between read and ack
 
 
 async def _status(srv: ModbusServer) -> dict[str, int]:
@@ -233,9 +239,13 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def run_client_mode(ack: str, n: int) -> tuple[list[int], list[int], PlcClient]:
+def run_client_mode(
+    ack: str, n: int, memory: FakePlcMemory | None = None, lose_memory: bool = False
+) -> tuple[list[int], list[int], PlcClient]:
+    """``n`` results through client mode while the PLC goes away twice (the second
+    time losing its registers if ``lose_memory``: a PLC restart)."""
     port = _free_port()
-    memory = FakePlcMemory()
+    memory = memory or FakePlcMemory()
     section = ModbusClientSection(
         port=port, ack=ack, poll_s=0.005, timeout_s=0.5, reconnect_min_s=0.05, reconnect_max_s=0.4
     )
@@ -256,6 +266,8 @@ def run_client_mode(ack: str, n: int) -> tuple[list[int], list[int], PlcClient]:
                         await asyncio.sleep(0.01)
                     await server.shutdown()
                     await asyncio.sleep(0.8)
+                    if lose_memory and i == 2 * n // 3:
+                        memory.regs[:] = [0] * memory.SIZE
                     server = await plc_server(memory, port)
             await asyncio.wait_for(program, 30.0)
         finally:
@@ -275,8 +287,18 @@ def test_client_mode_clear_handshake_survives_the_plc_going_away() -> None:
     assert client.connects >= 3 and client.queue.overruns_total == 0
 
 
-def test_client_mode_echo_handshake() -> None:
-    taken, seen_again, client = run_client_mode("echo", 60)
+def test_client_mode_echo_handshake_ignores_a_stale_echo() -> None:
+    memory = FakePlcMemory()
+    memory.regs[-2:] = [0, 1]  # the echo of result 1 of an earlier run of the cell
+    taken, seen_again, client = run_client_mode("echo", 60, memory)
     assert taken == list(range(1, 61))
     assert seen_again == []
     assert client.connects >= 3
+
+
+def test_client_mode_writes_again_what_a_restarted_plc_lost() -> None:
+    taken, seen_again, _ = run_client_mode("clear", 90, lose_memory=True)
+    assert taken == list(range(1, 91))  # nothing lost
+    # at most the one result the PLC took just before it lost its registers is
+    # written again (the PLC's program recognises it by its id)
+    assert len(seen_again) <= 1

@@ -24,6 +24,7 @@ import asyncio
 import contextlib
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -47,8 +48,15 @@ class _LinkDown(Exception):
 class PlcClient:
     """The client thread: start it, hand it results from any thread, stop it."""
 
-    def __init__(self, section: ModbusClientSection, queue_depth: int, order: WordOrder) -> None:
+    def __init__(
+        self,
+        section: ModbusClientSection,
+        queue_depth: int,
+        order: WordOrder,
+        drain_timeout_s: float = 3.0,
+    ) -> None:
         self.section = section
+        self.drain_timeout_s = drain_timeout_s
         self.order = WordOrder(order)
         self.queue: ResultQueue[ResultValues] = ResultQueue(queue_depth)
         #: ids lost to a full queue (each is logged)
@@ -92,9 +100,21 @@ class PlcClient:
         )
 
     def stop(self) -> None:
+        """Stop: first wait up to ``drain_timeout_s`` for the PLC to take what is
+        queued; the results still queued then are lost, and logged by id."""
         loop, thread, stop = self._loop, self._thread, self._stop
         if loop is None or thread is None or stop is None:
             return
+        t_end = time.monotonic() + self.drain_timeout_s
+        while len(self.queue) and time.monotonic() < t_end and thread.is_alive():
+            time.sleep(0.05)
+        left = self._ids()
+        if left:
+            log.warning(
+                "stopping with %d results the PLC did not take, lost: ids %s",
+                len(left),
+                ", ".join(map(str, left)),
+            )
         with contextlib.suppress(RuntimeError):
             loop.call_soon_threadsafe(stop.set)
         thread.join(5.0 + self.section.timeout_s)
@@ -138,6 +158,19 @@ class PlcClient:
         on_belt_speed: Callable[[float | None], None] | None,
     ) -> None:
         """Client mode takes no commands."""
+
+    def _ids(self) -> list[int]:
+        loop = self._loop
+        if loop is None or loop.is_closed() or not loop.is_running():
+            return self.queue.ids()
+
+        async def ids() -> list[int]:
+            return self.queue.ids()
+
+        try:
+            return asyncio.run_coroutine_threadsafe(ids(), loop).result(2.0)
+        except Exception:  # noqa: BLE001 - a loop that no longer answers
+            return self.queue.ids()
 
     def _push(self, values: ResultValues) -> None:
         _, lost = self.queue.push(values)
@@ -210,8 +243,12 @@ class PlcClient:
             if self._written != head.result_id:
                 values = {"result_valid": 1, "result_id": head.result_id, **head.item}
                 regs = rm.encode(rm.RESULT, values, self.order)
-                await self._request(client.write_registers(base, regs, device_id=unit))
+                if s.ack == "echo":
+                    regs += [0, 0]  # the echo of a result taken before (a stale 1) goes
+                # written before the request: if the PLC applied it but the reply was
+                # lost, the ack is read first after the reconnect (not written twice)
                 self._written = head.result_id
+                await self._request(client.write_registers(base, regs, device_id=unit))
                 continue
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._stop.wait(), s.poll_s)

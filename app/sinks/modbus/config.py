@@ -15,8 +15,9 @@ from tofcell.hw.settings import Between, Checked, Ge, Gt
 class ModbusClientSection(Checked):
     """Client mode: tofcell writes each result into the PLC's holding registers."""
 
-    #: the PLC's address (host name or IP) and Modbus TCP port
+    #: the PLC's address (host name or IP)
     host: str = "127.0.0.1"
+    #: the PLC's Modbus TCP port
     port: Annotated[int, Between(1, 65535)] = 502
     #: the PLC's unit id
     unit_id: Annotated[int, Between(0, 255)] = 1
@@ -30,8 +31,9 @@ class ModbusClientSection(Checked):
     poll_s: Annotated[float, Gt(0.0)] = 0.02
     #: seconds one request may take before the connection counts as lost
     timeout_s: Annotated[float, Gt(0.0)] = 1.0
-    #: reconnect back-off: the first wait, doubled up to the last (seconds)
+    #: reconnect back-off: the first wait after a lost link, doubled after each failure ...
     reconnect_min_s: Annotated[float, Gt(0.0)] = 0.1
+    #: ... up to this one
     reconnect_max_s: Annotated[float, Gt(0.0)] = 5.0
 
 
@@ -57,6 +59,9 @@ class ModbusSection(Checked):
     #: results the queue holds, the presented one included; more pushes out the
     #: oldest one behind it (counted: overrun_count, OVERRUN bit, log)
     queue_depth: Annotated[int, Between(MIN_CAPACITY, 10000)] = 64
+    #: at the end of a run the PLC may take this long to take the results still queued;
+    #: what is left then is lost, and logged by id
+    drain_timeout_s: Annotated[float, Ge(0.0)] = 3.0
     #: client IPs allowed to connect (empty: any); others are disconnected at once
     allow: tuple[str, ...] = ()
     #: the camera counts as lost (CAMERA_OK clear, fault NO_FRAMES) after this long

@@ -45,11 +45,13 @@ each result by acknowledging it, and may write a few commands.
 - Integers in fixed units: the unit is in the name (mm, mm/s, 0.1 deg, 0.01 deg, ms,
   permille). A value outside its register's range is saturated and the result's
   `CLAMPED` flag is set.
-- Exceptions: 01 an unsupported function code (coils, discrete inputs, ...); 02 an
-  address outside the blocks, a read across a gap between blocks, or a write to a
-  read-only register; 03 a value a field does not accept (a wrong ack, a command
-  out of range, half of a 32-bit register pair), or more than {rm.MAX_READ_COUNT}
-  registers in one read. A refused write changes nothing.
+- Exceptions: 01 an unsupported function code (coils, discrete inputs, FC23
+  read/write multiple, ...), and a read of 0 or more than {rm.MAX_READ_COUNT} registers
+  (refused by pymodbus' decoder, with function code 0x80 in the reply); 02 an address
+  outside the blocks, a read across a gap between blocks, or a write to a read-only
+  register; 03 a value a field does not accept (a wrong ack, a command out of range,
+  half of a 32-bit register pair); 0B a unit id the server does not answer (only
+  with `modbus.unit_id` set). A refused write changes nothing.
 
 ## The result handshake
 
@@ -66,9 +68,11 @@ a consistent record:
    queue).
 
 - `result_id` counts 1, 2, 3, ... and is never reused while the process lives: a gap
-  means results were lost. Writing the id acknowledged last again is accepted and
-  changes nothing (a PLC that repeats its write because the reply was lost does not
-  skip a result); any other id gets exception 03 and changes nothing.
+  means results were lost. (It starts again at 1 when the process restarts, which
+  `uptime_s` shows by dropping, and after 2^32 - 1 results, 2.7 years at 50/s.)
+  Writing the id acknowledged last again is accepted and changes nothing (a PLC that
+  repeats its write because the reply was lost does not skip a result); any other id
+  gets exception 03 and changes nothing.
 - When the queue is full, a new result pushes out the oldest one *behind* the
   presented one (the record the PLC may be reading never changes under it): the
   status block's `overrun_count` counts it, the `OVERRUN` bit is set until the PLC
@@ -93,9 +97,9 @@ REPEAT                                          (* drain what is waiting *)
     MB_READ(addr := {rm.RESULT.base}, count := {rm.RESULT.size}, dest => Res);
     IF Res.result_valid = 1 THEN
         IF Res.result_id <> LastId THEN        (* new: use it exactly once *)
-            IF LastId <> 0 AND Res.result_id <> LastId + 1 THEN
+            IF LastId <> 0 AND Res.result_id > LastId + 1 THEN
                 LostResults := LostResults + (Res.result_id - LastId - 1);
-            END_IF;
+            END_IF;                              (* smaller: the cell restarted *)
             HANDLE_OBJECT(Res);                (* sort, pick, reject, ... *)
             LastId := Res.result_id;
         END_IF;
@@ -123,6 +127,7 @@ acknowledges it (`modbus.client.ack`):
 - `"echo"`: the PLC writes the result id into the two registers after the record
   (base + {rm.RESULT.size}, base + {rm.RESULT.size + 1}).
 
+In "echo" mode the record is written together with the two echo registers set to 0.
 Then the next result is written. tofcell polls the ack every `modbus.client.poll_s`
 (default {_C.poll_s} s); a lost connection is retried with a back-off from
 `reconnect_min_s` to `reconnect_max_s`. After a reconnect tofcell reads the PLC's

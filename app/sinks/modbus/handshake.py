@@ -2,7 +2,8 @@
 
 The rules, the same in server and client mode:
 
-- every result gets the next id (1, 2, 3, ...; never reused while the queue lives);
+- every result gets the next id (1, 2, 3, ...; never reused while the queue lives,
+  short of 2^32 - 1 results: then the ids start again at 1, after 2.7 years at 50/s);
 - the oldest result not yet acknowledged is presented (the head); it leaves the queue
   only when the PLC acknowledges its id, and then the next is presented;
 - an ack of the id acknowledged last is accepted again and changes nothing (a PLC
@@ -29,6 +30,9 @@ T = TypeVar("T")
 #: the smallest queue: the head and one behind it
 MIN_CAPACITY = 2
 
+#: the largest id (a 32-bit register pair); the one after it is 1
+MAX_ID = 0xFFFFFFFF
+
 
 class AckRefused(ValueError):
     """An ack that names neither the presented result nor the one acknowledged last."""
@@ -51,6 +55,7 @@ class ResultQueue(Generic[T]):
         self.capacity = capacity
         self._q: deque[Queued[T]] = deque()
         self._next_id = first_id
+        self._last_id = 0
         #: the id acknowledged last (0: none yet)
         self.acked_id = 0
         #: results pushed out by a full queue since the last reset, and ever
@@ -65,7 +70,7 @@ class ResultQueue(Generic[T]):
     @property
     def last_id(self) -> int:
         """The id of the newest result (0: none yet)."""
-        return self._next_id - 1
+        return self._last_id
 
     @property
     def head(self) -> Queued[T] | None:
@@ -74,7 +79,8 @@ class ResultQueue(Generic[T]):
     def push(self, item: T) -> tuple[Queued[T], Queued[T] | None]:
         """Queue ``item`` with the next id; (it, the result lost to a full queue or None)."""
         q = Queued(self._next_id, item)
-        self._next_id += 1
+        self._last_id = self._next_id
+        self._next_id = self._next_id % MAX_ID + 1
         lost = None
         if len(self._q) >= self.capacity:
             lost = self._q[1]  # the oldest behind the head
@@ -100,3 +106,7 @@ class ResultQueue(Generic[T]):
 
     def reset_counters(self) -> None:
         self.overruns = 0
+
+    def ids(self) -> list[int]:
+        """The ids waiting, the head first."""
+        return [q.result_id for q in self._q]

@@ -109,13 +109,16 @@ class FrameUpdate:
 
     counter: int
     device_ns: int
+    #: frames the loop processed since the sink opened (the newest frame wins the
+    #: hand-over, so the count travels with it)
+    frames: int
     objects_in_view: int
     belt_speed_mm_s: float
     #: live-table slots (at most LIVE_SLOTS), as the live_slot block's values
     live: tuple[dict[str, int], ...]
 
     @classmethod
-    def of(cls, report: FrameReport) -> FrameUpdate:
+    def of(cls, report: FrameReport, frames: int) -> FrameUpdate:
         b = rm.LIVE_SLOT
         slots = []
         for t in report.tracks[: rm.LIVE_SLOTS]:
@@ -136,6 +139,7 @@ class FrameUpdate:
         return cls(
             counter=report.frame.counter,
             device_ns=report.frame.device_ns,
+            frames=frames,
             objects_in_view=len(report.found.objects),
             belt_speed_mm_s=1000 * report.belt_speed_m_s,
             live=tuple(slots),
@@ -195,7 +199,6 @@ class RegisterImage:
         self.model_loaded = False
         self._frame: FrameUpdate | None = None
         self._frame_t = -math.inf
-        self._frames = 0
         self._status: StatusUpdate | None = None
         self.heartbeat = 0
         self.clients = 0
@@ -203,9 +206,11 @@ class RegisterImage:
         self.command = 0
         self.speed_override = 0
         self.speed_plc_mm_s = 0
-        #: what the PLC's commands ask of the loop (the server passes them on)
+        #: what the PLC's commands ask of the loop (the server passes them on); a check
+        #: asked for before the loop runs waits for it
         self.on_check: Callable[[], None] | None = None
         self.on_belt_speed: Callable[[float | None], None] | None = None
+        self.check_pending = False
         #: ids of the results lost to a full queue (the newest LOST_KEPT; each is logged)
         self.lost: deque[int] = deque(maxlen=LOST_KEPT)
         self._write_result()
@@ -251,7 +256,6 @@ class RegisterImage:
     def add_frame(self, f: FrameUpdate) -> None:
         self._frame = f
         self._frame_t = self._clock()
-        self._frames += 1
         self._write_live()
         self.refresh()
 
@@ -263,6 +267,20 @@ class RegisterImage:
         """The heartbeat: advance it and re-evaluate what depends on time."""
         self.heartbeat = (self.heartbeat + 1) & 0xFFFF
         self.refresh()
+
+    def set_handlers(
+        self,
+        on_check: Callable[[], None] | None,
+        on_belt_speed: Callable[[float | None], None] | None,
+    ) -> None:
+        """Where the PLC's commands go; what the PLC asked before there was a loop to
+        take it (the belt speed set during calibration, a check) is passed on now."""
+        self.on_check, self.on_belt_speed = on_check, on_belt_speed
+        if on_belt_speed is not None and self.speed_override:
+            on_belt_speed(self.speed_plc_mm_s / 1000)
+        if on_check is not None and self.check_pending:
+            self.check_pending = False
+            on_check()
 
     # -- the blocks ----------------------------------------------------------------
     def _put(self, block: rm.Block, values: dict[str, int], slot: int = 0) -> None:
@@ -311,15 +329,15 @@ class RegisterImage:
             "status_bits": int(bits),
             "fault_code": int(fault),
             "heartbeat": self.heartbeat,
-            "frame_counter": self._frames & 0xFFFFFFFF,
+            "frame_counter": (f.frames if f else 0) & 0xFFFFFFFF,
             "camera_time_ms": ((f.device_ns // 1_000_000) & 0xFFFFFFFF) if f else 0,
             "belt_speed_mm_s": _sat(b, "belt_speed_mm_s", speed, c),
             "objects_in_view": _sat(b, "objects_in_view", f.objects_in_view if f else 0, c),
             "queue_depth": len(self.queue),
             "queue_capacity": self.queue.capacity,
             "overrun_count": _sat(b, "overrun_count", self.queue.overruns, c),
-            "last_result_id": self.queue.last_id & 0xFFFFFFFF,
-            "acked_result_id": self.queue.acked_id & 0xFFFFFFFF,
+            "last_result_id": self.queue.last_id,
+            "acked_result_id": self.queue.acked_id,
             "clients": _sat(b, "clients", self.clients, c),
             "calibration_checks": (st.drift_checks if st else 0) & 0xFFFF,
             "drift_offset_0p1mm": _sat(
@@ -458,6 +476,8 @@ class RegisterImage:
                 log.info("PLC command: check the calibration")
                 if self.on_check is not None:
                     self.on_check()
+                else:
+                    self.check_pending = True
         speed_changed = False
         if "belt_speed_override" in new and new["belt_speed_override"] != self.speed_override:
             self.speed_override = new["belt_speed_override"]

@@ -159,9 +159,11 @@ async def play_plc(args: Any) -> int:
                 if args.status_every and time.monotonic() - t_status >= args.status_every:
                     log.info("%s", describe_status(await plc.status()))
                     t_status = time.monotonic()
-                r = await (plc.result() if args.no_ack else plc.take())
+                r = await plc.result()
                 if r is not None and r["result_id"] != seen_id:
-                    if seen_id and r["result_id"] != seen_id + 1:
+                    # print first, then acknowledge (as a PLC handles, then acks): an
+                    # ack whose reply is lost is repeated, and the record not printed twice
+                    if seen_id and r["result_id"] > seen_id + 1:
                         log.warning(
                             "results %d to %d never presented (overrun)",
                             seen_id + 1,
@@ -171,6 +173,8 @@ async def play_plc(args: Any) -> int:
                     taken += 1
                     sys.stdout.write(json.dumps(r) + "\n")
                     sys.stdout.flush()
+                if r is not None and not args.no_ack:
+                    await plc.ack(r["result_id"])
                     continue
                 await asyncio.sleep(args.poll)
         except PlcError as e:

@@ -401,6 +401,8 @@ def saturate(tp: RegType, value: float) -> tuple[int, bool]:
     """``value`` rounded to an integer in ``tp``'s range; True if it had to be clamped."""
     if value != value:  # NaN
         return 0, True
+    if value in (float("inf"), float("-inf")):
+        return (tp.hi if value > 0 else tp.lo), True
     v = round(value)
     if v < tp.lo:
         return tp.lo, True

@@ -18,6 +18,7 @@ import asyncio
 import contextlib
 import logging
 import threading
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -58,14 +59,18 @@ class _RateLimit(logging.Filter):
 
 
 def _limit_library_log() -> None:
-    lib = logging.getLogger("pymodbus")
+    # pymodbus logs through the logger "pymodbus.logging" (a parent's filter would not
+    # see its records)
+    lib = logging.getLogger("pymodbus.logging")
     if not any(isinstance(f, _RateLimit) for f in lib.filters):
         lib.addFilter(_RateLimit())
 
 
-#: function codes that read registers (a write's reply reads back too)
-_READS = frozenset({3, 4, 6, 16, 23})
-_WRITES = frozenset({6, 16, 23})
+#: function codes that read registers (a write's reply reads back too); FC23
+#: (read/write multiple) is refused: pymodbus applies its write before its read is
+#: checked, so a refused FC23 could still have changed something
+_READS = frozenset({3, 4, 6, 16})
+_WRITES = frozenset({6, 16})
 
 
 class _Datastore(ModbusServerContext):
@@ -133,7 +138,8 @@ class _Handler(ServerRequestHandler):
         peer = transport.get_extra_info("peername")
         self.peer = f"{peer[0]}:{peer[1]}" if peer else "?"
         allow = self._tofcell.allow
-        if allow and (not peer or peer[0] not in allow):
+        ip = str(peer[0]).removeprefix("::ffff:") if peer else ""  # IPv4 on a dual-stack bind
+        if allow and ip not in allow:
             log.warning("client %s refused: not in modbus.allow", self.peer)
             self._tofcell.refused_clients += 1
             self.close()
@@ -255,12 +261,34 @@ class ModbusServer:
             await asyncio.sleep(max(0.0, t - loop.time()))
             if loop.time() - t > period_s:  # fell behind (a stalled machine): no burst
                 t = loop.time()
-            self.image.tick()
+            try:
+                self.image.tick()
+            except Exception:  # the heartbeat must go on
+                self.callback_errors += 1
+                log.exception("modbus: heartbeat update failed")
 
-    def stop(self) -> None:
+    def stop(self, drain_s: float | None = None) -> None:
+        """Stop serving: first wait up to ``drain_s`` (default
+        ``modbus.drain_timeout_s``) for the PLC to take what is queued; the results
+        still queued then are lost, and logged by id."""
         loop, thread = self._loop, self._thread
         if loop is None or thread is None or self._stopped is None:
             return
+        drain = self.section.drain_timeout_s if drain_s is None else drain_s
+        try:
+            left = self.run_on_loop(self.image.queue.ids)
+            t_end = time.monotonic() + drain
+            while left and time.monotonic() < t_end:
+                time.sleep(0.05)
+                left = self.run_on_loop(self.image.queue.ids)
+            if left:
+                log.warning(
+                    "stopping with %d results the PLC did not take, lost: ids %s",
+                    len(left),
+                    ", ".join(map(str, left)),
+                )
+        except Exception:
+            log.exception("modbus: could not read the queue at stop")
         self._call(self.image.stop)
         stopped = self._stopped
         with contextlib.suppress(RuntimeError):  # the loop has ended already
@@ -325,11 +353,7 @@ class ModbusServer:
         on_check: Callable[[], None] | None,
         on_belt_speed: Callable[[float | None], None] | None,
     ) -> None:
-        def set_them() -> None:
-            self.image.on_check = on_check
-            self.image.on_belt_speed = on_belt_speed
-
-        self._call(set_them)
+        self._call(self.image.set_handlers, on_check, on_belt_speed)
 
     def _on_clients(self, delta: int, peer: str) -> None:
         self.image.clients += delta

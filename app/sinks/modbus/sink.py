@@ -44,15 +44,18 @@ class ModbusSink(Sink):
 
     def __init__(self, link: Link) -> None:
         self.link = link
+        self._frames = 0
 
     def open(self, context: RunContext) -> None:
+        self._frames = 0
         c = context.commands
         if c is not None:
             self.link.set_command_handlers(c.request_drift_check, c.set_belt_speed)
         self.link.running(context.classes is not None)
 
     def frame(self, report: FrameReport) -> None:
-        self.link.submit_frame(FrameUpdate.of(report))
+        self._frames += 1
+        self.link.submit_frame(FrameUpdate.of(report, self._frames))
 
     def result(self, result: Result) -> None:
         self.link.submit_result(result_values(result))
