@@ -22,6 +22,7 @@ from tofcell.app.runner import Runner
 from tofcell.app.sinks.base import Overflow, Sink
 from tofcell.app.sinks.console import ConsoleSink
 from tofcell.app.sinks.jsonl import jsonl_sink
+from tofcell.app.sinks.mcaplog import LogSink
 from tofcell.app.sinks.modbus.client import PlcClient
 from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.app.sinks.modbus.registers import WordOrder
@@ -129,6 +130,8 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
                 close_timeout_s=cell.runner.sink_close_timeout_s,
             )
         )
+    if cell.log.enabled:
+        all_sinks.append(LogSink(cell.log, cell.runner.sink_close_timeout_s))
     if link is not None:
         all_sinks.append(ModbusSink(link))
     all_sinks += sinks

@@ -87,6 +87,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         camera=dataclasses.replace(tree.camera, uri=args.camera),
         calibration=dataclasses.replace(tree.calibration, frames=args.calibration_frames),
         modbus=args.modbus,
+        log=args.log,
     )
     stats = run(
         RunConfig(
@@ -436,6 +437,13 @@ def _check_run(args: argparse.Namespace) -> None:
     if args.no_modbus:
         modbus = dataclasses.replace(modbus, mode="off")
     args.modbus = modbus
+    logging_ = tree.log
+    if args.log_dir is not None:
+        check_not_empty("--log-dir", args.log_dir)
+        logging_ = dataclasses.replace(logging_, dir=args.log_dir, enabled=True)
+    if args.no_log:
+        logging_ = dataclasses.replace(logging_, enabled=False)
+    args.log = logging_
 
 
 def _check_plc(args: argparse.Namespace) -> None:

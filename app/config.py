@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from tofcell.app.runner import RunnerConfig
+from tofcell.app.sinks.mcaplog import LogSection
 from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.app.teach import TeachConfig
 from tofcell.app.tracking import TrackerConfig
@@ -87,6 +88,7 @@ class CellConfig:
     classify: ClassifySection = field(default_factory=ClassifySection)
     runner: RunnerConfig = field(default_factory=RunnerConfig)
     modbus: ModbusSection = field(default_factory=ModbusSection)
+    log: LogSection = field(default_factory=LogSection)
     teach: TeachConfig = field(default_factory=TeachConfig)
 
 

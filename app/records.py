@@ -16,7 +16,7 @@ from typing import Any
 from tofcell.app.reasons import Reason
 from tofcell.app.tracking import LiveTrack, TrackResult
 from tofcell.app.vision.pipeline import FrameObjects
-from tofcell.calib.calibration import DriftReport
+from tofcell.calib.calibration import BeltCalibration, DriftReport
 from tofcell.hw.frame import Frame
 
 __all__ = ["FrameReport", "Reason", "Result", "RunCommands", "RunContext", "Stats", "Status"]
@@ -193,3 +193,6 @@ class RunContext:
     classes: dict[int, str] | None = None
     #: requests a sink may pass to the loop (a live run's PLC)
     commands: RunCommands | None = None
+    #: the calibration the loop runs with, and the model's metadata (model.json)
+    calibration: BeltCalibration | None = None
+    model_meta: dict[str, Any] | None = None

@@ -178,7 +178,14 @@ class Runner:
         :meth:`stop`; the stats. Sinks are opened first and closed last; they see
         :meth:`Sink.end` only if the loop ended without error."""
         name = source.uri if isinstance(source, Camera) else type(source).__name__
-        context = RunContext(name, self.classify.class_names(), self.commands)
+        clf = self.classify.classifier
+        context = RunContext(
+            name,
+            self.classify.class_names(),
+            self.commands,
+            calibration=self.cal,
+            model_meta=clf.model.meta if clf is not None else None,
+        )
         opened: list[Sink] = []
         ok = False
         try:

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from tofcell.app.cli import main
+from tofcell.app.sinks.mcaplog import LogSection
 from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
@@ -16,6 +17,8 @@ from tofcell.hw.sim.scenario import Scenario, load_scenario
 #: the PLC interface of a test's run: the server on any free port (two test runs on
 #: one machine never fight over a fixed one)
 ANY_PORT = ModbusSection(port=0)
+#: no MCAP log (a test that checks the log names its own folder)
+NO_LOG = LogSection(enabled=False)
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import ANY_PORT, render_frames
+from tests.conftest import ANY_PORT, NO_LOG, render_frames
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.cli import main
 from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
@@ -29,6 +29,7 @@ def test_run_calibrates_then_streams(caplog: pytest.LogCaptureFixture) -> None:
                 calibration=CalibrationSection(frames=20),
                 runner=RunnerConfig(status_every_s=0.0),
                 modbus=ANY_PORT,
+                log=NO_LOG,
             )
         )
     )
@@ -70,7 +71,9 @@ def test_replay_skips_one_bad_message_and_goes_on(tmp_path: Path) -> None:
                 break
     assert len(got) == 25 and got == sorted(got)
     assert len(errors) == 1 and "topic /tof/depth message 22" in errors[0]
-    stats = run(RunConfig(CellConfig(camera=CameraSection(f"replay://{path}"), modbus=ANY_PORT)))
+    stats = run(
+        RunConfig(CellConfig(camera=CameraSection(f"replay://{path}"), modbus=ANY_PORT, log=NO_LOG))
+    )
     assert stats.frames == 5 and stats.bad_frames == 1
 
 
@@ -95,7 +98,11 @@ def test_run_reports_finalised_objects_live(caplog: pytest.LogCaptureFixture) ->
     scenario = Path(__file__).parent / "data" / "e2e.toml"
     out = ListSink()
     stats = run(
-        RunConfig(CellConfig(camera=CameraSection(f"sim://{scenario}?seed=4"), modbus=ANY_PORT)),
+        RunConfig(
+            CellConfig(
+                camera=CameraSection(f"sim://{scenario}?seed=4"), modbus=ANY_PORT, log=NO_LOG
+            )
+        ),
         [out],
     )
     kinds = sorted(r.track.kind for r in out.results)

@@ -127,7 +127,7 @@ def test_run_takes_its_settings_from_the_file(
     for cfg in (plain, strict):
         out = tmp_path / f"{cfg.stem}.jsonl"
         argv = ["run", "--config", str(cfg), "--model", "none", "--results", str(out)]
-        assert main([*argv, "--modbus-port", "0"]) == 0
+        assert main([*argv, "--modbus-port", "0", "--no-log"]) == 0
         lines[cfg.stem] = out.read_text().splitlines()
     assert len(lines["plain"]) == 3 and lines["strict"] == []
 

@@ -29,7 +29,7 @@ QUEUE = 64
 
 async def simulated_plc(
     srv: ModbusServer, rng: random.Random, phase_b: threading.Event, done: threading.Event
-) -> tuple[list[int], list[int], set[int], int]:
+) -> tuple[list[int], list[int], list[int], int]:
     """A PLC that polls at random 10-500 ms intervals and drains what waits. In phase B
     it also drops its connection at random (for 0.1-3 s), sometimes between reading a
     result and acknowledging it, sometimes right after sending the ack without waiting
@@ -40,6 +40,7 @@ async def simulated_plc(
     presented: list[int] = []
     handled: list[int] = []
     confirmed: set[int] = set()
+    again: list[int] = []
     overruns_a = -1
     pending_ack: int | None = None  # acked without waiting for the reply
     first_b = True  # the first drop of phase B lasts 3 s: more than the queue holds
@@ -61,6 +62,8 @@ async def simulated_plc(
                     break  # drop the connection
                 while (r := await p.result()) is not None:
                     rid = r["result_id"]
+                    if rid in confirmed:
+                        again.append(rid)  # presented after its ack was confirmed
                     presented.append(rid)
                     if not handled or rid != handled[-1]:
                         handled.append(rid)
@@ -78,7 +81,7 @@ async def simulated_plc(
                     await p.ack(rid)
                     confirmed.add(rid)
                 if done.is_set() and srv.run_on_loop(lambda: srv.image.queue.head) is None:
-                    return presented, handled, confirmed, overruns_a
+                    return presented, handled, again, overruns_a
         except (ConnectionAbortedError, PlcError):
             pass
         finally:
@@ -101,9 +104,7 @@ def test_plc_simulator_every_result_exactly_once_or_counted_overrun() -> None:
             done.set()
 
         threading.Thread(target=phases, daemon=True).start()
-        presented, handled, confirmed, overruns_a = asyncio.run(
-            simulated_plc(srv, rng, phase_b, done)
-        )
+        presented, handled, again, overruns_a = asyncio.run(simulated_plc(srv, rng, phase_b, done))
         status = asyncio.run(_status(srv))
         lost = srv.run_on_loop(lambda: list(srv.image.lost))
     # presented in order (a new result never before an older one)
@@ -111,7 +112,7 @@ def test_plc_simulator_every_result_exactly_once_or_counted_overrun() -> None:
     # none twice: a result whose ack was confirmed is never presented again; the only
     # repeats are results whose ack never arrived (the link dropped before it)
     repeats = [b for a, b in itertools.pairwise(presented) if a == b]
-    assert not set(repeats) & confirmed
+    assert again == []
     assert len(handled) == len(set(handled))
     # every id either handled or lost to an overrun, never both, never neither
     assert sorted(handled + lost) == list(range(1, N_RESULTS + 1))

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import NO_LOG
 from tests.modbus_load import result_record
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.classify import TrackClassifier
@@ -51,6 +52,7 @@ def test_the_plc_takes_exactly_the_results_of_a_run() -> None:
                     CellConfig(
                         camera=CameraSection(f"sim://{SCENARIO}?seed=4"),
                         runner=RunnerConfig(status_every_s=0.2),
+                        log=NO_LOG,
                     ),
                     classifier=TrackClassifier(load_model(model_dir_of("default")), 8),
                 ),
@@ -103,9 +105,8 @@ def test_plc_command_prints_each_result_once(capsys: pytest.CaptureFixture[str])
 
 def test_run_refuses_a_port_in_use_in_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     with ModbusServer(ModbusSection(port=0)) as srv:
-        code = main(
-            ["run", "--camera", f"sim://{SCENARIO}?seed=4", "--modbus-port", str(srv.address[1])]
-        )
+        argv = ["run", "--camera", f"sim://{SCENARIO}?seed=4", "--no-log"]
+        code = main([*argv, "--modbus-port", str(srv.address[1])])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2
     assert err[-1].startswith("tofcell: error: modbus: cannot listen on 127.0.0.1:")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import ANY_PORT, render_frames
+from tests.conftest import ANY_PORT, NO_LOG, render_frames
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.cli import main
 from tofcell.app.config import CameraSection, CellConfig
@@ -60,7 +60,7 @@ def test_run_and_replay_write_the_same_results(e2e: dict[str, Path], tmp_path: P
     code = main(["replay", rec, "--calibration", cal, "--model", "default", "--results", str(a)])
     assert code == 0
     argv = ["run", "--camera", f"replay://{rec}", "--calibration", cal, "--results", str(b)]
-    code = main([*argv, "--modbus-port", "0"])
+    code = main([*argv, "--modbus-port", "0", "--no-log"])
     assert code == 0
     rows = [json.loads(line) for line in a.read_text().splitlines()]
     assert sorted(r["kind"] for r in rows) == ["box", "box", "object"]
@@ -209,6 +209,7 @@ def test_a_moved_camera_is_reported_in_replay_and_run(
                 camera=CameraSection(f"replay://{e2e['rec']}"),
                 runner=RunnerConfig(status_every_s=0.0),
                 modbus=ANY_PORT,
+                log=NO_LOG,
             ),
             calibration=load_calibration(moved),
         )
@@ -229,6 +230,7 @@ def test_the_calibration_that_fits_gives_no_drift_warning(
                 camera=CameraSection(f"replay://{e2e['rec']}"),
                 runner=RunnerConfig(status_every_s=0.0),
                 modbus=ANY_PORT,
+                log=NO_LOG,
             ),
             calibration=load_calibration(e2e["cal"]),
         )

@@ -159,13 +159,18 @@ class StatusUpdate:
     others_ok: bool
 
     @classmethod
-    def of(cls, status: Status, own_name: str) -> StatusUpdate:
+    def of(cls, status: Status, own_name: str, before: dict[str, int]) -> StatusUpdate:
+        """``before``: the other sinks' drops and errors at the previous status (updated
+        here): LOGGING_OK tells whether they took every event since then."""
         s = status.stats
-        others_ok = all(
-            s.sink_drops.get(k, 0) == 0 and s.sink_errors.get(k, 0) == 0
+        totals = {
+            k: s.sink_drops.get(k, 0) + s.sink_errors.get(k, 0)
             for k in set(s.sink_drops) | set(s.sink_errors)
             if k != own_name
-        )
+        }
+        others_ok = all(v == before.get(k, 0) for k, v in totals.items())
+        before.clear()
+        before.update(totals)
         return cls(
             moved=status.moved,
             drift_offset_mm=status.drift.offset_mm,

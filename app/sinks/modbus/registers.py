@@ -75,7 +75,7 @@ class StatusBit(enum.IntFlag):
     CALIBRATED = 1 << 1
     #: a tool model is loaded (results carry class ids)
     MODEL_LOADED = 1 << 2
-    #: every other output (results file, log) took every event since the last status
+    #: every other output (MCAP log, results file) took every event since the last status
     LOGGING_OK = 1 << 3
     #: the belt speed in use is at least ``modbus.belt_moving_min_mm_s``
     BELT_MOVING = 1 << 4

@@ -45,9 +45,11 @@ class ModbusSink(Sink):
     def __init__(self, link: Link) -> None:
         self.link = link
         self._frames = 0
+        self._others: dict[str, int] = {}
 
     def open(self, context: RunContext) -> None:
         self._frames = 0
+        self._others = {}
         c = context.commands
         if c is not None:
             self.link.set_command_handlers(c.request_drift_check, c.set_belt_speed)
@@ -61,7 +63,7 @@ class ModbusSink(Sink):
         self.link.submit_result(result_values(result))
 
     def status(self, status: Status) -> None:
-        self.link.submit_status(StatusUpdate.of(status, self.name))
+        self.link.submit_status(StatusUpdate.of(status, self.name, self._others))
 
     def close(self) -> None:
         self.link.not_running()

@@ -1,0 +1,513 @@
+"""The MCAP log: every frame, detection, result, status and log line of a run, in
+files that Foxglove opens and ``tofcell replay`` replays.
+
+The writer runs behind its own bounded queue and thread (:class:`LogSink`): a slow
+or full disk never stalls the frame loop or the PLC interface. What could not be
+logged is counted (the sink's ``dropped`` and ``errors``, and so the PLC's
+``LOGGING_OK`` bit) and the writer tries again with a new file every
+``retry_s``.
+
+Channels (protobuf with the standard Foxglove schemas where one exists, JSON with a
+JSON Schema otherwise):
+
+- ``/tof/depth`` ``foxglove.RawImage`` 16UC1 (mm, 0 invalid); ``/tof/amplitude``
+  ``foxglove.RawImage`` 16UC1 (counts, clipped); ``/tof/camera_info``
+  ``foxglove.CameraCalibration`` (first in every file and on change);
+- ``/tf`` ``foxglove.FrameTransform``: the belt frame from the calibration (parent
+  ``belt``, child the camera's frame id), first in every file;
+- ``/cell/objects`` (per frame: the detections), ``/cell/results`` (every result as
+  ``tofcell replay --results`` writes it), ``/cell/status`` (health, counters),
+  ``/log`` ``foxglove.Log`` (the process' log records at INFO and above).
+
+Every file starts with the calibration (attachment ``calibration.json``) and the
+model's metadata (``model.json``) and a metadata record ``tofcell`` (version,
+source, classes), so that one file replays on its own. Files are written as
+``NAME.mcap.active`` and renamed to ``NAME.mcap`` when complete (rotation by size
+and duration, as rosbag2's max bag size and duration); the oldest complete files are
+deleted while the folder holds more than ``max_total_mb`` or the disk has less than
+``min_free_mb`` free. Chunks are compressed (``compression``; docs/benchmarks.md
+says why zstd): after a crash the chunks completed before it are recoverable
+(``mcap recover``).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import logging
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Annotated, Any, Literal
+
+import numpy as np
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.schema import register_schema
+
+from tofcell.app.records import FrameReport, Result, RunContext, Stats, Status
+from tofcell.app.sinks.base import Overflow, Sink, ThreadedSink
+from tofcell.hw.frame import Frame
+from tofcell.hw.recording import Topics, camera_calibration, depth_to_u16_mm, raw_image
+from tofcell.hw.settings import Checked, Ge, Gt
+
+log = logging.getLogger("tofcell.log")
+
+ACTIVE = ".active"
+
+#: the JSON channels and their JSON Schemas (documented in docs/logging.md)
+JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
+    "/cell/objects": (
+        "tofcell.FrameObjects",
+        {
+            "type": "object",
+            "properties": {
+                "counter": {"type": "integer"},
+                "device_ns": {"type": "integer"},
+                "reason": {"type": ["string", "null"]},
+                "objects": {"type": "array", "items": {"type": "object"}},
+            },
+        },
+    ),
+    "/cell/results": ("tofcell.Result", {"type": "object"}),
+    "/cell/status": ("tofcell.Status", {"type": "object"}),
+}
+
+
+@dataclass(frozen=True)
+class LogSection(Checked):
+    """The MCAP log of the run (docs/logging.md)."""
+
+    #: write the log
+    enabled: bool = True
+    #: folder of the log files (created); relative to the working directory
+    dir: str = "logs"
+    #: chunk compression: "zstd" (default, docs/benchmarks.md), "lz4" or "none"
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    #: chunk size before compression (kB): what a crash can lose at most
+    chunk_kb: Annotated[int, Ge(64)] = 4096
+    #: a file is completed and the next one started at this size (MB) ...
+    max_file_mb: Annotated[float, Gt(0.0)] = 1024.0
+    #: ... or after this many seconds
+    max_file_s: Annotated[float, Gt(0.0)] = 600.0
+    #: the oldest complete files are deleted while the folder holds more than this (MB)
+    max_total_mb: Annotated[float, Gt(0.0)] = 20480.0
+    #: ... or the disk has less than this free (MB)
+    min_free_mb: Annotated[float, Ge(0.0)] = 1024.0
+    #: raw frames (depth, amplitude) of every Nth frame only (1: all); detections,
+    #: results and status are always logged. A replay of a decimated log runs the
+    #: pipeline on the frames kept only: its tracks and results differ from the run's
+    frame_every: Annotated[int, Ge(1)] = 1
+    #: events the writer's queue holds (a slow disk: then events are dropped, counted)
+    queue_size: Annotated[int, Ge(1)] = 256
+    #: after a write failure (full disk, unwritable folder) try a new file this often
+    retry_s: Annotated[float, Gt(0.0)] = 10.0
+
+
+def _compression(name: str) -> CompressionType:
+    return {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[
+        name
+    ]
+
+
+def _quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation matrix."""
+    w = float(np.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0)
+    x = float(np.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2.0)
+    y = float(np.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2.0)
+    z = float(np.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2.0)
+    x = float(np.copysign(x, R[2, 1] - R[1, 2]))
+    y = float(np.copysign(y, R[0, 2] - R[2, 0]))
+    z = float(np.copysign(z, R[1, 0] - R[0, 1]))
+    return x, y, z, w
+
+
+class _File:
+    """One open log file: the MCAP writer and its channels."""
+
+    def __init__(self, path: Path, section: LogSection) -> None:
+        self.path = path
+        self.active = path.with_name(path.name + ACTIVE)
+        self.t_open = time.monotonic()
+        self._f: IO[bytes] = open(self.active, "wb")  # noqa: SIM115 - closed in finish()
+        self.w = McapWriter(
+            self._f,
+            chunk_size=section.chunk_kb * 1024,
+            compression=_compression(section.compression),
+        )
+        self.w.start(profile="", library="tofcell")
+        self._channels: dict[str, int] = {}
+        self._proto_schemas: dict[str, int] = {}
+        self._json_schemas: dict[str, int] = {}
+        self.intrinsics: object = None
+        self.tf_written = False
+
+    def _proto_channel(self, topic: str, msg: Any) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            name = type(msg).DESCRIPTOR.full_name
+            sid = self._proto_schemas.get(name)
+            if sid is None:
+                sid = self._proto_schemas[name] = register_schema(self.w, type(msg))
+            ch = self._channels[topic] = self.w.register_channel(
+                topic=topic, message_encoding=MessageEncoding.Protobuf, schema_id=sid
+            )
+        return ch
+
+    def _json_channel(self, topic: str) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            name, schema = JSON_CHANNELS[topic]
+            sid = self.w.register_schema(
+                name=name, encoding=SchemaEncoding.JSONSchema, data=json.dumps(schema).encode()
+            )
+            ch = self._channels[topic] = self.w.register_channel(
+                topic=topic, message_encoding=MessageEncoding.JSON, schema_id=sid
+            )
+        return ch
+
+    def proto(self, topic: str, msg: Any, t_ns: int, seq: int = 0) -> None:
+        self.w.add_message(
+            self._proto_channel(topic, msg),
+            log_time=t_ns,
+            data=msg.SerializeToString(),
+            publish_time=t_ns,
+            sequence=seq,
+        )
+
+    def json(self, topic: str, record: dict[str, Any], t_ns: int, seq: int = 0) -> None:
+        data = json.dumps(record, separators=(",", ":")).encode()
+        self.w.add_message(
+            self._json_channel(topic), log_time=t_ns, data=data, publish_time=t_ns, sequence=seq
+        )
+
+    @property
+    def size(self) -> int:
+        return self._f.tell()
+
+    def finish(self) -> Path:
+        """Complete the file (summary, index, footer) and give it its final name."""
+        try:
+            self.w.finish()
+        finally:
+            self._f.close()
+        os.replace(self.active, self.path)
+        return self.path
+
+    def abandon(self) -> None:
+        """Close after a write failure: what reached the disk stays (``.active``,
+        recoverable)."""
+        with contextlib.suppress(OSError):
+            self._f.close()
+
+
+class McapLogWriter(Sink):
+    """The writer (runs in :class:`LogSink`'s thread)."""
+
+    name = "mcap"
+    wants_frames = True
+
+    def __init__(self, section: LogSection, topics: Topics | None = None) -> None:
+        self.section = section
+        self.topics = topics or Topics()
+        self.dir = Path(section.dir)
+        self.file: _File | None = None
+        self.context: RunContext | None = None
+        #: files completed, events that could not be written (a fault), and when the
+        #: next try of a new file is due after a fault
+        self.completed: list[Path] = []
+        self.lost = 0
+        self.faults = 0
+        self._retry_at = 0.0
+        self._frames = 0
+        self._seq = 0
+        #: log time of results and status: the host time of the frame that gave them
+        #: (the log's time order is the frames')
+        self._t_ns = 0
+        #: log records waiting for the writer's thread (the handler appends)
+        self.records: collections.deque[logging.LogRecord] = collections.deque(maxlen=1000)
+
+    # -- files -------------------------------------------------------------------------
+    def _name(self) -> Path:
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+        self._seq += 1
+        return self.dir / f"tofcell-{stamp}-{self._seq:03d}.mcap"
+
+    def _open(self) -> _File | None:
+        """The current file, or a new one; None while faulted (counted)."""
+        if self.file is not None:
+            return self.file
+        now = time.monotonic()
+        if now < self._retry_at:
+            return None
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            self._retain(incoming_mb=0.0)
+            f = _File(self._name(), self.section)
+            self._header(f)
+        except OSError as e:
+            self._fault(f"cannot open a log file in {self.dir}: {e}")
+            return None
+        self.file = f
+        log.info("logging to %s", f.active)
+        return f
+
+    def _header(self, f: _File) -> None:
+        ctx = self.context
+        meta = {
+            "version": _version(),
+            "source": ctx.source if ctx else "",
+            "classes": json.dumps(ctx.classes if ctx and ctx.classes else {}),
+        }
+        f.w.add_metadata("tofcell", meta)
+        if ctx is not None and ctx.calibration is not None:
+            f.w.add_attachment(
+                0,
+                0,
+                "calibration.json",
+                "application/json",
+                json.dumps(ctx.calibration.to_dict()).encode(),
+            )
+        if ctx is not None and ctx.model_meta is not None:
+            f.w.add_attachment(
+                0, 0, "model.json", "application/json", json.dumps(ctx.model_meta).encode()
+            )
+
+    def _tf(self, f: _File, frame: Frame) -> None:
+        """The belt frame from the calibration, once per file (before its first frame)."""
+        ctx = self.context
+        f.tf_written = True
+        if ctx is None or ctx.calibration is None:
+            return
+        T = ctx.calibration.T_belt_from_camera
+        tf = FrameTransform()
+        tf.timestamp.seconds = frame.device_ns // 1_000_000_000
+        tf.timestamp.nanos = frame.device_ns % 1_000_000_000
+        tf.parent_frame_id = "belt"
+        tf.child_frame_id = frame.frame_id
+        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in T[:3, 3])
+        q = _quaternion(T[:3, :3])
+        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
+        f.proto("/tf", tf, frame.host_ns)
+
+    def _fault(self, message: str) -> None:
+        self.faults += 1
+        self._retry_at = time.monotonic() + self.section.retry_s
+        if self.faults <= 10 or self.faults % 100 == 0:
+            log.error(
+                "log: %s (%d faults; next try in %.0f s)",
+                message,
+                self.faults,
+                self.section.retry_s,
+            )
+
+    def _failed(self, e: OSError) -> None:
+        f, self.file = self.file, None
+        if f is not None:
+            f.abandon()
+        self.lost += 1
+        self._fault(f"write failed ({e}): file {f.active if f else '?'} left as it is")
+
+    def _rotate_if_due(self) -> None:
+        f = self.file
+        s = self.section
+        if f is None:
+            return
+        if f.size >= s.max_file_mb * 1e6 or time.monotonic() - f.t_open >= s.max_file_s:
+            self._complete()
+
+    def _complete(self) -> None:
+        f, self.file = self.file, None
+        if f is None:
+            return
+        try:
+            path = f.finish()
+        except OSError as e:
+            self.lost += 1
+            self._fault(f"cannot complete {f.active}: {e}")
+            return
+        self.completed.append(path)
+        log.info("log file complete: %s", path)
+        self._retain(incoming_mb=0.0)
+
+    def _retain(self, incoming_mb: float) -> None:
+        """Delete the oldest complete files while the folder is over its cap or the
+        disk is short of free space (never the active file)."""
+        s = self.section
+        files = sorted(p for p in self.dir.glob("tofcell-*.mcap") if p.is_file())
+        total = sum(p.stat().st_size for p in files) / 1e6
+        while files:
+            free = shutil.disk_usage(self.dir).free / 1e6
+            if total + incoming_mb <= s.max_total_mb and free >= s.min_free_mb:
+                break
+            old = files.pop(0)
+            size = old.stat().st_size / 1e6
+            old.unlink()
+            total -= size
+            log.info("log retention: deleted %s (%.1f MB)", old.name, size)
+
+    # -- events --------------------------------------------------------------------------
+    def _write(self, fn: Any) -> None:
+        self._drain_records()
+        f = self._open()
+        if f is None:
+            self.lost += 1
+            return
+        try:
+            fn(f)
+        except OSError as e:
+            self._failed(e)
+            return
+        self._rotate_if_due()
+
+    def open(self, context: RunContext) -> None:
+        self.context = context
+        self._open()  # a fault here is counted; the run goes on
+
+    def frame(self, report: FrameReport) -> None:
+        fr = report.frame
+        self._frames += 1
+        self._t_ns = max(self._t_ns, fr.host_ns)
+        raw = (self._frames - 1) % self.section.frame_every == 0
+
+        def write(f: _File) -> None:
+            t = fr.host_ns
+            seq = fr.counter & 0xFFFFFFFF
+            if not f.tf_written:
+                self._tf(f, fr)
+            if raw:
+                if f.intrinsics != fr.intrinsics:
+                    f.proto(
+                        self.topics.camera_info,
+                        camera_calibration(fr.intrinsics, fr.device_ns, fr.frame_id),
+                        t,
+                    )
+                    f.intrinsics = fr.intrinsics
+                f.proto(
+                    self.topics.depth,
+                    raw_image(depth_to_u16_mm(fr.depth_m), "16UC1", fr.device_ns, fr.frame_id),
+                    t,
+                    seq,
+                )
+                if fr.amplitude is not None:
+                    amp = np.clip(np.nan_to_num(fr.amplitude), 0, 65535).astype(np.uint16)
+                    f.proto(
+                        self.topics.amplitude,
+                        raw_image(amp, "16UC1", fr.device_ns, fr.frame_id),
+                        t,
+                        seq,
+                    )
+            f.json(
+                "/cell/objects",
+                {
+                    "counter": fr.counter,
+                    "device_ns": fr.device_ns,
+                    "reason": report.reason.value if report.reason else None,
+                    "objects": [m.to_dict() for m in report.found.objects],
+                },
+                t,
+                seq,
+            )
+
+        self._write(write)
+
+    def result(self, result: Result) -> None:
+        t = self._t_ns
+        self._write(lambda f: f.json("/cell/results", result.to_dict(), t))
+
+    def status(self, status: Status) -> None:
+        t = self._t_ns
+        rec = {
+            "counter": status.counter,
+            "fps": round(status.fps, 2),
+            "valid_share": round(status.valid_share, 4),
+            "occupied_share": round(status.occupied_share, 4),
+            "in_view": status.in_view,
+            "drift_offset_mm": status.drift.offset_mm,
+            "drift_tilt_deg": status.drift.tilt_deg,
+            "moved": status.moved,
+            "log_lost": self.lost,
+            "log_faults": self.faults,
+            "summary": status.stats.summary(),
+        }
+        self._write(lambda f: f.json("/cell/status", rec, t))
+
+    def _drain_records(self) -> None:
+        f = self.file
+        while self.records:
+            r = self.records.popleft()
+            if f is None:
+                continue
+            msg = Log()
+            ns = int(r.created * 1e9)
+            msg.timestamp.seconds, msg.timestamp.nanos = ns // 1_000_000_000, ns % 1_000_000_000
+            msg.level = {10: Log.DEBUG, 20: Log.INFO, 30: Log.WARNING, 40: Log.ERROR}.get(
+                r.levelno, Log.FATAL if r.levelno > 40 else Log.INFO
+            )
+            msg.message = r.getMessage()
+            msg.name = r.name
+            msg.file = r.pathname
+            msg.line = r.lineno
+            try:
+                f.proto("/log", msg, ns)
+            except OSError as e:
+                self._failed(e)
+                return
+
+    def end(self, stats: Stats) -> None:
+        self._drain_records()
+
+    def close(self) -> None:
+        self._drain_records()
+        self._complete()
+
+
+class _RecordHandler(logging.Handler):
+    """Hands the process' log records (INFO and above) to the writer's deque."""
+
+    def __init__(self, writer: McapLogWriter) -> None:
+        super().__init__(logging.INFO)
+        self.writer = writer
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.name.startswith("tofcell.log"):
+            return  # the log's own messages would feed back into it
+        self.writer.records.append(record)
+
+
+class LogSink(ThreadedSink):
+    """The MCAP log behind its own queue and thread; it also takes the process' log
+    records while it is open. ``errors`` counts the events the writer could not write
+    (a fault), ``dropped`` those its full queue dropped."""
+
+    def __init__(self, section: LogSection, close_timeout_s: float = 5.0) -> None:
+        self.writer = McapLogWriter(section)
+        super().__init__(self.writer, section.queue_size, Overflow.DROP, close_timeout_s)
+        self._handler = _RecordHandler(self.writer)
+
+    @property
+    def errors(self) -> int:
+        return super().errors + self.writer.lost
+
+    def open(self, context: RunContext) -> None:
+        super().open(context)
+        logging.getLogger("tofcell").addHandler(self._handler)
+
+    def close(self) -> None:
+        logging.getLogger("tofcell").removeHandler(self._handler)
+        super().close()
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("tofcell")
+    except Exception:  # noqa: BLE001 - not installed as a distribution
+        return "unknown"

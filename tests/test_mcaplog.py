@@ -1,0 +1,165 @@
+"""The MCAP log of a run, read back with the plain mcap reader: Foxglove schemas,
+decodable messages, time order, the results as reported, self-contained files,
+rotation and retention, and a log that cannot be written while the cell runs on."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from pathlib import Path
+
+import pytest
+from mcap.decoder import DecoderFactory as McapDecoderFactory
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from tests.conftest import ANY_PORT
+from tofcell.app.cell import RunConfig, run
+from tofcell.app.classify import TrackClassifier
+from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
+from tofcell.app.runner import RunnerConfig
+from tofcell.app.sinks.mcaplog import ACTIVE, LogSection
+from tofcell.app.sinks.memory import ListSink
+from tofcell.app.sinks.modbus import registers as rm
+from tofcell.app.sinks.modbus.config import ModbusSection
+from tofcell.app.sinks.modbus.plc import PlcPoller
+from tofcell.app.sinks.modbus.server import ModbusServer
+from tofcell.models.store import load_model, model_dir_of
+
+SCENARIO = Path(__file__).parent / "data" / "e2e.toml"
+
+
+class JsonDecoderFactory(McapDecoderFactory):
+    """Messages with JSON encoding, decoded by the standard library."""
+
+    def decoder_for(self, message_encoding, schema):
+        return json.loads if message_encoding == "json" else None
+
+
+def cell(log: LogSection, uri: str = f"sim://{SCENARIO}?seed=4") -> CellConfig:
+    return CellConfig(
+        camera=CameraSection(uri),
+        runner=RunnerConfig(status_every_s=0.5),
+        modbus=ANY_PORT,
+        log=log,
+    )
+
+
+def read_log(path: Path) -> tuple[dict[str, list], dict[str, str], list[str], dict[str, dict]]:
+    """(messages by topic as (log_time, schema name, decoded), schema name by topic,
+    attachment names, metadata by name) of one file, with the plain mcap reader."""
+    by_topic: dict[str, list] = {}
+    schemas: dict[str, str] = {}
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            assert schema is not None
+            schemas[channel.topic] = schema.name
+            by_topic.setdefault(channel.topic, []).append((message.log_time, decoded))
+        f.seek(0)
+        reader = make_reader(f)
+        attachments = [a.name for a in reader.iter_attachments()]
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    return by_topic, schemas, attachments, metadata
+
+
+def test_a_run_logs_every_channel_readable_by_the_plain_reader(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO)  # as the CLI sets it: the log channel gets INFO too
+    out = ListSink()
+    model = TrackClassifier(load_model(model_dir_of("default")), 8)
+    stats = run(RunConfig(cell(LogSection(dir=str(tmp_path))), classifier=model), [out])
+    files = sorted(tmp_path.iterdir())
+    assert [p.suffix for p in files] == [".mcap"]  # complete: no .active left
+    msgs, schemas, attachments, metadata = read_log(files[0])
+    assert schemas["/tof/depth"] == "foxglove.RawImage"
+    assert schemas["/tof/amplitude"] == "foxglove.RawImage"
+    assert schemas["/tof/camera_info"] == "foxglove.CameraCalibration"
+    assert schemas["/tf"] == "foxglove.FrameTransform"
+    assert schemas["/log"] == "foxglove.Log"
+    assert schemas["/cell/results"] == "tofcell.Result"
+    depth = msgs["/tof/depth"]
+    assert len(depth) == stats.frames
+    assert all(d.encoding == "16UC1" and d.width == 320 and d.height == 240 for _, d in depth)
+    times = [t for t, _ in depth]
+    assert times == sorted(times)  # time order holds
+    # the results, exactly as reported (JSON, the same record as `replay --results`)
+    results = [
+        json.loads(d) if isinstance(d, (bytes, str)) else d for _, d in msgs["/cell/results"]
+    ]
+    assert results == [r.to_dict() for r in out.results] and len(results) == 3
+    assert len(msgs["/cell/objects"]) == stats.frames
+    assert msgs["/cell/status"], "no status logged"
+    assert any("object 1:" in d.message for _, d in msgs["/log"])
+    # self-contained: the calibration and the model travel with the file
+    assert {"calibration.json", "model.json"} <= set(attachments)
+    assert json.loads(metadata["tofcell"]["classes"])  # class names by id
+    tf = msgs["/tf"][0][1]
+    assert tf.parent_frame_id == "belt" and abs(tf.rotation.w) > 0
+
+
+def test_rotation_and_retention_keep_the_folder_under_its_cap(tmp_path: Path) -> None:
+    # files of about 0.3 MB, at most 1 MB kept: a 12 s run at 15 fps writes several
+    log = LogSection(dir=str(tmp_path), max_file_mb=0.3, max_total_mb=1.0, chunk_kb=64)
+    stats = run(RunConfig(cell(log)))
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert not list(tmp_path.glob("*" + ACTIVE))
+    total_mb = sum(p.stat().st_size for p in files) / 1e6
+    assert total_mb <= 1.0 + 0.35  # the cap, and the last file completed after the check
+    assert len(files) >= 2
+    # every kept file is complete and replays on its own: its own calibration and,
+    # before its first frame, the camera's intrinsics and the belt frame
+    frames = 0
+    for p in files:
+        msgs, _, attachments, _ = read_log(p)
+        assert "calibration.json" in attachments
+        if "/tof/depth" in msgs:
+            assert "/tof/camera_info" in msgs and "/tf" in msgs
+            assert msgs["/tof/camera_info"][0][0] <= msgs["/tof/depth"][0][0]
+            frames += len(msgs["/tof/depth"])
+    assert 0 < frames < stats.frames  # the oldest files were deleted
+
+
+def test_an_unwritable_log_keeps_the_cell_running_and_the_plc_told(tmp_path: Path) -> None:
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("a file where the log folder should be")
+    out = ListSink()
+    with ModbusServer(ModbusSection(port=0, drain_timeout_s=0.0)) as srv:
+        stats = run(
+            RunConfig(cell(LogSection(dir=str(blocker / "logs"), retry_s=0.2))),
+            [out],
+            plc_link=srv,
+        )
+
+        async def status() -> dict[str, int]:
+            async with PlcPoller(*srv.address) as p:
+                return await p.status()
+
+        s = asyncio.run(status())
+    assert stats.results == 3 == len(out.results)  # the pipeline went on
+    assert stats.sink_errors["mcap"] > 0  # what could not be logged is counted
+    assert not s["status_bits"] & rm.StatusBit.LOGGING_OK
+
+
+def test_decimated_raw_frames(tmp_path: Path) -> None:
+    stats = run(RunConfig(cell(LogSection(dir=str(tmp_path), frame_every=5))))
+    msgs, _, _, _ = read_log(next(tmp_path.glob("*.mcap")))
+    assert len(msgs["/tof/depth"]) == -(-stats.frames // 5)
+    assert len(msgs["/cell/objects"]) == stats.frames  # detections always
+
+
+def test_calibrating_run_logs_too(tmp_path: Path) -> None:
+    c = cell(LogSection(dir=str(tmp_path)), "sim://empty?seed=1&frames=30")
+    c = CellConfig(
+        camera=c.camera,
+        calibration=CalibrationSection(frames=20),
+        runner=c.runner,
+        modbus=c.modbus,
+        log=c.log,
+    )
+    stats = run(RunConfig(c))
+    msgs, _, attachments, _ = read_log(next(tmp_path.glob("*.mcap")))
+    assert len(msgs["/tof/depth"]) == stats.frames == 10
+    assert "calibration.json" in attachments
