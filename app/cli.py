@@ -204,10 +204,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from tofcell.app.offline import replay
+    from tofcell.app.offline import compare_results, recorded_calibration, replay
     from tofcell.calib.calibration import load_calibration
 
-    cal = load_calibration(args.calibration)
+    rec = Path(args.recording)
+    if args.calibration:
+        cal = load_calibration(args.calibration)
+    else:
+        cal = recorded_calibration(rec)
+        log.info("calibration: the one recorded in %s", rec)
     clf = _classifier(args.model, args.average_frames) if args.model else None
     out_path = Path(args.results)
     tree = args.tree
@@ -223,6 +228,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     sys.stdout.write(f"{s.summary()} -> {out_path}\n")
     if s.reasons:
         sys.stdout.write(f"lost or unusable frames by reason: {s.reasons_line()}\n")
+    if args.compare:
+        same, text = compare_results(rec, out_path)
+        sys.stdout.write(text)
+        return 0 if same else 1
     return 0
 
 
@@ -489,7 +498,9 @@ def _check_calibrate(args: argparse.Namespace) -> None:
 def _check_replay(args: argparse.Namespace) -> None:
     check_output_file("--results", args.results)
     check_not_input(
-        "--results", args.results, {"recording": args.recording, "--calibration": args.calibration}
+        "--results",
+        args.results,
+        {"recording": args.recording, "--calibration": args.calibration or ""},
     )
     _load_tree(args)
     if args.model is None and args.config:
@@ -632,6 +643,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--no-modbus", action="store_true", help='no PLC interface (as modbus.mode = "off")'
     )
+    r.add_argument(
+        "--log-dir",
+        metavar="DIR",
+        help="folder of the MCAP log, created (default the configuration's log.dir, "
+        f"{defaults.log.dir!r}, relative to the working directory)",
+    )
+    r.add_argument("--no-log", action="store_true", help="no MCAP log (as log.enabled = false)")
     r.set_defaults(func=cmd_run, check=_check_run)
 
     s = sub.add_parser(
@@ -709,12 +727,23 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser(
         "replay",
         parents=[verbose],
-        help="measure the objects of a recording, one JSON line each",
+        help="measure the objects of a recording or log, one JSON line each",
         description="Run the per-frame pipeline and the tracker over a "
-        "recording and write one JSON line per finalised object.",
+        "recording and write one JSON line per finalised object. A log written by "
+        "tofcell run carries its calibration (used unless --calibration is given) and "
+        "its results (--compare checks the replay against them).",
     )
-    rp.add_argument("recording", help="recording .mcap")
-    rp.add_argument("--calibration", required=True, help="calibration JSON")
+    rp.add_argument("recording", help="recording .mcap, or a log of tofcell run")
+    rp.add_argument(
+        "--calibration",
+        help="calibration JSON (default: the one a tofcell log carries, calibration.json)",
+    )
+    rp.add_argument(
+        "--compare",
+        action="store_true",
+        help="compare the results with those the log recorded (/cell/results): exit 0 if "
+        "identical, else print the differences and exit 1",
+    )
     rp.add_argument(
         "--results", required=True, help="JSON-lines file to write (its folder must exist)"
     )

@@ -14,9 +14,13 @@ from tofcell.app.sinks.progress import ProgressSink
 from tofcell.app.sources import count_frames
 from tofcell.app.tracking import TrackerConfig
 from tofcell.app.vision.config import PipelineConfig
-from tofcell.calib.calibration import BeltCalibration
+from tofcell.calib.calibration import BeltCalibration, from_dict
+from tofcell.calib.errors import CalibrationError
 from tofcell.hw.camera import open_camera
-from tofcell.hw.recording import Topics
+from tofcell.hw.recording import Topics, attachment, json_messages
+
+#: topic of the results in a tofcell log (app/sinks/mcaplog.py)
+RESULTS_TOPIC = "/cell/results"
 
 
 def replay(
@@ -82,3 +86,46 @@ def track_recording(
         tracker_config=tracker_config,
     )
     return out.results, stats
+
+
+def recorded_calibration(path: Path) -> BeltCalibration:
+    """The calibration a tofcell log carries (attachment ``calibration.json``)."""
+    import json
+
+    data = attachment(path, "calibration.json")
+    if data is None:
+        raise CalibrationError(
+            f"{path}: carries no calibration.json (not a tofcell log?): give --calibration"
+        )
+    try:
+        d = json.loads(data)
+    except ValueError as e:
+        raise CalibrationError(f"{path}: calibration.json is not JSON ({e})") from None
+    return from_dict(d, f"{path}: calibration.json")
+
+
+def compare_results(recording: Path, results_path: Path) -> tuple[bool, str]:
+    """(identical, a readable report) of a replay's results against those the log
+    recorded on ``/cell/results``."""
+    import json
+
+    recorded = json_messages(recording, RESULTS_TOPIC)
+    replayed = [json.loads(line) for line in results_path.read_text().splitlines() if line]
+    if recorded == replayed:
+        return True, f"identical: {len(replayed)} results, as recorded\n"
+    lines = [f"different: {len(recorded)} recorded, {len(replayed)} replayed"]
+    for i in range(max(len(recorded), len(replayed))):
+        a = recorded[i] if i < len(recorded) else None
+        b = replayed[i] if i < len(replayed) else None
+        if a == b:
+            continue
+        if a is None or b is None:
+            lines.append(f"  result {i}: only {'replayed' if a is None else 'recorded'}: {a or b}")
+            continue
+        diff = ", ".join(
+            f"{k} {a.get(k)!r} -> {b.get(k)!r}"
+            for k in sorted(set(a) | set(b))
+            if a.get(k) != b.get(k)
+        )
+        lines.append(f"  result {i} (track {a.get('track_id')}): {diff}")
+    return False, "\n".join(lines) + "\n"

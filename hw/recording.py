@@ -284,22 +284,50 @@ def amplitude_from_image(img: DecodedImage) -> NDArray[np.float32]:
 GROUND_TRUTH = "ground_truth.json"
 
 
-def ground_truth(path: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """The simulator's ground truth attached to a recording (None: there is none, or
-    the file has no readable summary to find attachments by)."""
+def attachment(path: str | os.PathLike[str], name: str) -> bytes | None:
+    """The attachment ``name`` of a recording (None: there is none, or the file has no
+    readable summary to find attachments by)."""
     from mcap.reader import make_reader
 
-    data = None
     try:
         with open(path, "rb") as f:
             for att in make_reader(f).iter_attachments():
-                if att.name == GROUND_TRUTH:
-                    data = bytes(att.data)
-                    break
+                if att.name == name:
+                    return bytes(att.data)
     except OSError as e:
         raise RecordingError(f"{path}: cannot read ({e.strerror or e})") from None
-    except Exception:  # noqa: BLE001 - no attachment index (a cut file): no ground truth
+    except Exception:  # noqa: BLE001 - no attachment index (a cut file): none
         return None
+    return None
+
+
+def json_messages(path: str | os.PathLike[str], topic: str) -> list[Any]:
+    """The JSON messages of ``topic`` in log-time order (a tofcell log's
+    ``/cell/results``, ``/cell/status``); RecordingError naming the file and message if
+    one is not JSON."""
+    from mcap.reader import make_reader
+
+    out: list[Any] = []
+    try:
+        with open(path, "rb") as f:
+            for i, (_, channel, message) in enumerate(make_reader(f).iter_messages(topics=[topic])):
+                if channel.message_encoding != "json":
+                    raise RecordingError(f"{path}: topic {topic} is not JSON")
+                try:
+                    out.append(json.loads(message.data))
+                except ValueError as e:
+                    raise RecordingError(
+                        f"{path}: topic {topic} message {i}: not JSON ({e})"
+                    ) from None
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot read ({e.strerror or e})") from None
+    return out
+
+
+def ground_truth(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The simulator's ground truth attached to a recording (None: there is none, or
+    the file has no readable summary to find attachments by)."""
+    data = attachment(path, GROUND_TRUTH)
     if data is None:
         return None
     try:

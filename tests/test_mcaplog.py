@@ -163,3 +163,40 @@ def test_calibrating_run_logs_too(tmp_path: Path) -> None:
     msgs, _, attachments, _ = read_log(next(tmp_path.glob("*.mcap")))
     assert len(msgs["/tof/depth"]) == stats.frames == 10
     assert "calibration.json" in attachments
+
+
+def test_replay_of_a_log_reproduces_its_results_exactly(tmp_path: Path) -> None:
+    # a camera that delivers whole millimetres (a recording in 16UC1): the log keeps
+    # every bit the pipeline saw, and a replay of the log gives the run's results
+    from tofcell.app.cli import main
+
+    rec, cal = tmp_path / "rec.mcap", tmp_path / "cal.json"
+    assert (
+        main(
+            [
+                "sim",
+                "--scenario",
+                str(SCENARIO),
+                "--seed",
+                "4",
+                "--depth-encoding",
+                "16UC1",
+                "--out",
+                str(rec),
+            ]
+        )
+        == 0
+    )
+    assert main(["calibrate", "--input", str(rec), "--frames", "0:20", "--out", str(cal)]) == 0
+    logs = tmp_path / "logs"
+    argv = ["run", "--camera", f"replay://{rec}", "--calibration", str(cal), "--log-dir", str(logs)]
+    assert main([*argv, "--modbus-port", "0"]) == 0
+    log_file = next(logs.glob("*.mcap"))
+    out = tmp_path / "replayed.jsonl"
+    # no --calibration: the one the log carries; --compare against /cell/results
+    code = main(["replay", str(log_file), "--model", "default", "--results", str(out), "--compare"])
+    assert code == 0
+    assert len(out.read_text().splitlines()) == 3
+    # a different model gives different results: the comparison says what differs
+    code = main(["replay", str(log_file), "--results", str(out), "--compare"])
+    assert code == 1

@@ -10,8 +10,9 @@ logged is counted (the sink's ``dropped`` and ``errors``, and so the PLC's
 Channels (protobuf with the standard Foxglove schemas where one exists, JSON with a
 JSON Schema otherwise):
 
-- ``/tof/depth`` ``foxglove.RawImage`` 16UC1 (mm, 0 invalid); ``/tof/amplitude``
-  ``foxglove.RawImage`` 16UC1 (counts, clipped); ``/tof/camera_info``
+- ``/tof/depth`` ``foxglove.RawImage`` 16UC1 (mm, 0 invalid; ``depth_encoding``);
+  ``/tof/amplitude`` ``foxglove.RawImage`` 16UC1 (whole counts; 32FC1 for a source
+  with fractional amplitude); ``/tof/camera_info``
   ``foxglove.CameraCalibration`` (first in every file and on change);
 - ``/tf`` ``foxglove.FrameTransform``: the belt frame from the calibration (parent
   ``belt``, child the camera's frame id), first in every file;
@@ -88,6 +89,10 @@ class LogSection(Checked):
     enabled: bool = True
     #: folder of the log files (created); relative to the working directory
     dir: str = "logs"
+    #: depth as "16UC1" (whole mm, as ToF cameras deliver it: lossless for them) or
+    #: "32FC1" (float metres: lossless for a source with sub-mm depth, the simulator;
+    #: only then does a replay of the log reproduce the run's results exactly)
+    depth_encoding: Literal["16UC1", "32FC1"] = "16UC1"
     #: chunk compression: "zstd" (default, docs/benchmarks.md), "lz4" or "none"
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     #: chunk size before compression (kB): what a crash can lose at most
@@ -126,6 +131,16 @@ def _quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
     y = float(np.copysign(y, R[0, 2] - R[2, 0]))
     z = float(np.copysign(z, R[1, 0] - R[0, 1]))
     return x, y, z, w
+
+
+def _amplitude(fr: Frame) -> Any:
+    """The amplitude image: 16UC1 when its values are whole counts (a camera's),
+    32FC1 otherwise (the simulator's), so that it is logged without loss."""
+    a = fr.amplitude
+    assert a is not None
+    if np.all(np.isfinite(a)) and np.all((a >= 0) & (a <= 65535)) and np.all(a == np.rint(a)):
+        return raw_image(a.astype(np.uint16), "16UC1", fr.device_ns, fr.frame_id)
+    return raw_image(a, "32FC1", fr.device_ns, fr.frame_id)
 
 
 class _File:
