@@ -357,6 +357,17 @@ def cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from tofcell.app.inspect import summarize
+
+    s = summarize(Path(args.log))
+    sys.stdout.write(s.text())
+    if args.csv:
+        Path(args.csv).write_text(s.csv(), encoding="utf-8")
+        sys.stdout.write(f"{len(s.results)} results -> {args.csv}\n")
+    return 0
+
+
 def cmd_registers(args: argparse.Namespace) -> int:
     from tofcell.app.sinks.modbus.docs import registers_markdown
     from tofcell.app.sinks.modbus.registers import to_csv
@@ -453,6 +464,12 @@ def _check_run(args: argparse.Namespace) -> None:
     if args.no_log:
         logging_ = dataclasses.replace(logging_, enabled=False)
     args.log = logging_
+
+
+def _check_inspect(args: argparse.Namespace) -> None:
+    if args.csv is not None:
+        check_output_file("--csv", args.csv)
+        check_not_input("--csv", args.csv, {"log": args.log})
 
 
 def _check_plc(args: argparse.Namespace) -> None:
@@ -825,6 +842,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cf.add_argument("--format", choices=("toml", "md"), default="toml", help="output of --defaults")
     cf.set_defaults(func=cmd_config)
+
+    ins = sub.add_parser(
+        "inspect",
+        parents=[verbose],
+        help="summarise a tofcell log (time span, frames, results, faults)",
+        description="Print what a log of tofcell run holds: time span, frames and gaps in "
+        "their counter, detections, results, warnings and errors logged, the last status "
+        "and the messages per topic; --csv writes its results as CSV.",
+    )
+    ins.add_argument("log", help="a log file of tofcell run (.mcap)")
+    ins.add_argument("--csv", metavar="FILE", help="write the results as CSV (header row)")
+    ins.set_defaults(func=cmd_inspect, check=_check_inspect)
 
     rg = sub.add_parser(
         "registers",

@@ -200,3 +200,22 @@ def test_replay_of_a_log_reproduces_its_results_exactly(tmp_path: Path) -> None:
     # a different model gives different results: the comparison says what differs
     code = main(["replay", str(log_file), "--results", str(out), "--compare"])
     assert code == 1
+
+
+def test_inspect_summarises_a_log_and_exports_its_results(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import csv
+
+    from tofcell.app.cli import main
+
+    stats = run(RunConfig(cell(LogSection(dir=str(tmp_path / "logs")))))
+    log_file = next((tmp_path / "logs").glob("*.mcap"))
+    out = tmp_path / "results.csv"
+    assert main(["inspect", str(log_file), "--csv", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f"{stats.frames} frames (0 missing in the frame counter" in text
+    assert "3 results (2 boxes)" in text
+    rows = list(csv.DictReader(out.open()))
+    assert [r["kind"] for r in rows].count("box") == 2 and len(rows) == 3
+    assert {"track_id", "length_mm", "class_id"} <= set(rows[0])
