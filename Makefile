@@ -43,6 +43,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/foreign.py
 	$(BIN)/python benchmarks/robustness.py --cells 20
 	$(BIN)/python benchmarks/modbus_load.py
+	$(BIN)/python benchmarks/logging_cost.py
 
 ## model: rebuild models/default, the shipped tool classifier, the way an operator
 ## teaches one: a simulated run per tool class (random stable poses and yaw, seed 1),
