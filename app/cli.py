@@ -368,6 +368,17 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_recover(args: argparse.Namespace) -> int:
+    from tofcell.app.recover import recover
+
+    r = recover(Path(args.file), Path(args.out))
+    where = "the file was complete" if r.stopped is None else f"read up to the cut ({r.stopped})"
+    sys.stdout.write(
+        f"{r.messages} messages, {r.attachments} attachments -> {args.out} ({where})\n"
+    )
+    return 0
+
+
 def cmd_registers(args: argparse.Namespace) -> int:
     from tofcell.app.sinks.modbus.docs import registers_markdown
     from tofcell.app.sinks.modbus.registers import to_csv
@@ -464,6 +475,11 @@ def _check_run(args: argparse.Namespace) -> None:
     if args.no_log:
         logging_ = dataclasses.replace(logging_, enabled=False)
     args.log = logging_
+
+
+def _check_recover(args: argparse.Namespace) -> None:
+    check_output_file("--out", args.out)
+    check_not_input("--out", args.out, {"file": args.file})
 
 
 def _check_inspect(args: argparse.Namespace) -> None:
@@ -854,6 +870,19 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("log", help="a log file of tofcell run (.mcap)")
     ins.add_argument("--csv", metavar="FILE", help="write the results as CSV (header row)")
     ins.set_defaults(func=cmd_inspect, check=_check_inspect)
+
+    rc = sub.add_parser(
+        "recover",
+        parents=[verbose],
+        help="a valid MCAP file from a log the process could not finish (.active)",
+        description="Read a log file that ends in the middle (the process was killed, "
+        "the power failed) front to back, keep every record up to the first incomplete "
+        "one (the completed chunks) and write them into a new, complete file, which "
+        "replays and opens in Foxglove. The standard 'mcap recover' does the same.",
+    )
+    rc.add_argument("file", help="the cut log (NAME.mcap.active)")
+    rc.add_argument("--out", required=True, help="the recovered file to write")
+    rc.set_defaults(func=cmd_recover, check=_check_recover)
 
     rg = sub.add_parser(
         "registers",

@@ -219,3 +219,50 @@ def test_inspect_summarises_a_log_and_exports_its_results(
     rows = list(csv.DictReader(out.open()))
     assert [r["kind"] for r in rows].count("box") == 2 and len(rows) == 3
     assert {"track_id", "length_mm", "class_id"} <= set(rows[0])
+
+
+def test_a_run_killed_mid_file_is_recovered_and_replays(tmp_path: Path) -> None:
+    # a real process, killed with SIGKILL while it writes: no summary, no footer
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tofcell.app.cli import main
+
+    logs = tmp_path / "logs"
+    cmd = [
+        sys.executable,
+        "-m",
+        "tofcell.app.cli",
+        "run",
+        "--camera",
+        f"sim://{SCENARIO}?seed=4&realtime=1",
+    ]
+    cmd += ["--log-dir", str(logs), "--modbus-port", "0", "--model", "none"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        # wait until the log holds some chunks (64 kB chunks: see below), then kill
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 120:
+            active = list(logs.glob("*.mcap.active")) if logs.exists() else []
+            if active and active[0].stat().st_size > 3_000_000:
+                break
+            time.sleep(0.2)
+        else:
+            raise AssertionError("the run never wrote 3 MB of log")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    cut = next(logs.glob("*.mcap.active"))
+    out = tmp_path / "recovered.mcap"
+    assert main(["recover", str(cut), "--out", str(out)]) == 0
+    msgs, schemas, attachments, _ = read_log(out)  # the plain reader takes it
+    assert "calibration.json" in attachments and schemas["/tof/depth"] == "foxglove.RawImage"
+    assert len(msgs["/tof/depth"]) > 0
+    # at most the chunk being written is lost (log.chunk_kb = 4096 before compression)
+    assert out.stat().st_size >= cut.stat().st_size - 4096 * 1024 - 65536
+    results = tmp_path / "replayed.jsonl"
+    assert main(["replay", str(out), "--results", str(results)]) == 0
