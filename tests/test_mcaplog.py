@@ -266,3 +266,77 @@ def test_a_run_killed_mid_file_is_recovered_and_replays(tmp_path: Path) -> None:
     assert out.stat().st_size >= cut.stat().st_size - 4096 * 1024 - 65536
     results = tmp_path / "replayed.jsonl"
     assert main(["replay", str(out), "--results", str(results)]) == 0
+
+
+def test_a_full_disk_keeps_the_pipeline_and_the_plc_interface_running(tmp_path: Path) -> None:
+    # a real process whose files may not grow past 6 MB (RLIMIT_FSIZE: what a full
+    # disk looks like to the writer, EFBIG), on a stream long enough to hit it
+    import re
+    import resource
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    limit = 6_000_000
+
+    def limited() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a failed write, not a killed process
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    logs = tmp_path / "logs"
+    cmd = [
+        sys.executable,
+        "-m",
+        "tofcell.app.cli",
+        "run",
+        "--camera",
+        f"sim://{SCENARIO}?seed=4&realtime=1",
+    ]
+    cmd += ["--log-dir", str(logs), "--modbus-port", "0", "--model", "none", "--duration", "60"]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=limited
+    )
+    lines: list[str] = []
+    try:
+        assert proc.stdout is not None
+        port = None
+        t0 = time.monotonic()
+        while port is None and time.monotonic() - t0 < 60:
+            line = proc.stdout.readline()
+            lines.append(line)
+            m = re.search(r"Modbus TCP server on 127\.0\.0\.1:(\d+)", line)
+            port = int(m[1]) if m else None
+        assert port is not None, "".join(lines)
+
+        async def watch() -> list[dict[str, int]]:
+            seen = []
+            async with PlcPoller("127.0.0.1", port) as p:
+                t1 = time.monotonic()
+                while time.monotonic() - t1 < 40:
+                    s = await p.status()
+                    seen.append(s)
+                    faulted = [x for x in seen if not x["status_bits"] & rm.StatusBit.LOGGING_OK]
+                    if (
+                        len(faulted) >= 2
+                        and seen[-1]["frame_counter"] > faulted[0]["frame_counter"]
+                    ):
+                        break
+                    await asyncio.sleep(0.25)
+            return seen
+
+        seen = asyncio.run(watch())
+        proc.send_signal(signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=30)
+        lines.append(rest)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = "".join(lines)
+    faulted = [s for s in seen if not s["status_bits"] & rm.StatusBit.LOGGING_OK]
+    assert faulted, "the PLC never saw the logging fault"
+    # after the fault, frames still advance and the heartbeat goes on
+    assert seen[-1]["frame_counter"] > faulted[0]["frame_counter"]
+    assert seen[-1]["heartbeat"] != faulted[0]["heartbeat"]
+    assert "write failed" in text and proc.returncode == 0
+    assert "objects finalised" in text  # the run ended with its summary
