@@ -98,6 +98,19 @@ def test_a_run_logs_every_channel_readable_by_the_plain_reader(
     assert json.loads(metadata["tofcell"]["classes"])  # class names by id
     tf = msgs["/tf"][0][1]
     assert tf.parent_frame_id == "belt" and abs(tf.rotation.w) > 0
+    # the belt in 3-D: a cube per object in view, labelled, in the belt frame
+    assert schemas["/cell/scene"] == "foxglove.SceneUpdate"
+    cubes = [e for _, u in msgs["/cell/scene"] for e in u.entities]
+    assert cubes and all(e.frame_id == "belt" and len(e.cubes) == 1 for e in cubes)
+    ids = {e.id for e in cubes}
+    assert {f"track-{r.track.track_id}" for r in out.results} <= ids
+    # the scenario's 300 x 200 x 120 mm box, as a box
+    assert any(
+        "box" in e.texts[0].text
+        and abs(e.cubes[0].size.x - 0.30) < 0.02
+        and abs(e.cubes[0].size.y - 0.20) < 0.02
+        for e in cubes
+    )
 
 
 def test_rotation_and_retention_keep_the_folder_under_its_cap(tmp_path: Path) -> None:

@@ -16,6 +16,8 @@ JSON Schema otherwise):
   ``foxglove.CameraCalibration`` (first in every file and on change);
 - ``/tf`` ``foxglove.FrameTransform``: the belt frame from the calibration (parent
   ``belt``, child the camera's frame id), first in every file;
+- ``/cell/scene`` ``foxglove.SceneUpdate``: one cube per object in view, labelled,
+  in the belt frame (Foxglove's 3D panel shows the belt);
 - ``/cell/objects`` (per frame: the detections), ``/cell/results`` (every result as
   ``tofcell replay --results`` writes it), ``/cell/status`` (health, counters),
   ``/log`` ``foxglove.Log`` (the process' log records at INFO and above).
@@ -47,6 +49,7 @@ from typing import IO, Annotated, Any, Literal
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
@@ -131,6 +134,48 @@ def _quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
     y = float(np.copysign(y, R[0, 2] - R[2, 0]))
     z = float(np.copysign(z, R[1, 0] - R[0, 1]))
     return x, y, z, w
+
+
+#: how long a scene entity stays in Foxglove's 3D panel unless the next frame renews it
+SCENE_LIFETIME_NS = 500_000_000
+
+
+def scene_update(report: FrameReport) -> SceneUpdate:
+    """The objects in view as boxes in the belt frame (``foxglove.SceneUpdate``): one
+    cube per track seen in the frame, its size and pose from that view, labelled with
+    the track id and size; green once the track is confirmed, orange before."""
+    import math
+
+    msg = SceneUpdate()
+    fr = report.frame
+    for t in report.tracks:
+        e = msg.entities.add()
+        e.timestamp.seconds, e.timestamp.nanos = divmod(fr.device_ns, 1_000_000_000)
+        e.frame_id = "belt"
+        e.id = f"track-{t.track_id}"
+        e.lifetime.seconds, e.lifetime.nanos = divmod(SCENE_LIFETIME_NS, 1_000_000_000)
+        c = e.cubes.add()
+        c.pose.position.x, c.pose.position.y, c.pose.position.z = t.x_m, t.y_m, t.height_m / 2
+        half = math.radians(t.yaw_deg) / 2
+        c.pose.orientation.z, c.pose.orientation.w = math.sin(half), math.cos(half)
+        c.size.x, c.size.y, c.size.z = t.length_m, t.width_m, max(t.height_m, 0.001)
+        c.color.r, c.color.g, c.color.b, c.color.a = (
+            (0.1, 0.8, 0.2, 0.6) if t.confirmed else (1.0, 0.6, 0.1, 0.6)
+        )
+        label = e.texts.add()
+        label.pose.position.x, label.pose.position.y = t.x_m, t.y_m
+        label.pose.position.z = t.height_m + 0.03
+        label.pose.orientation.w = 1.0
+        label.billboard = True
+        label.font_size = 14
+        label.scale_invariant = True
+        label.color.r = label.color.g = label.color.b = label.color.a = 1.0
+        kind = "box" if t.is_box else "object"
+        label.text = (
+            f"{t.track_id} {kind} {t.length_m * 1000:.0f}x{t.width_m * 1000:.0f}x"
+            f"{t.height_m * 1000:.0f} mm"
+        )
+    return msg
 
 
 def _amplitude(fr: Frame) -> Any:
@@ -418,6 +463,7 @@ class McapLogWriter(Sink):
                         t,
                         seq,
                     )
+            f.proto("/cell/scene", scene_update(report), t, seq)
             f.json(
                 "/cell/objects",
                 {
