@@ -130,10 +130,15 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
                 close_timeout_s=cell.runner.sink_close_timeout_s,
             )
         )
-    if cell.log.enabled:
-        all_sinks.append(LogSink(cell.log, cell.runner.sink_close_timeout_s))
+    # the PLC's sink before the log: it closes first, waiting for the PLC to take the
+    # last results, so that the log records that too
     if link is not None:
         all_sinks.append(ModbusSink(link))
+    if cell.log.enabled:
+        log_sink = LogSink(cell.log, cell.runner.sink_close_timeout_s)
+        all_sinks.append(log_sink)
+        if isinstance(link, ModbusServer):
+            link.set_event_listener(log_sink.writer.plc_events.append)
     all_sinks += sinks
     with open_camera(cell.camera.uri) as cam:
         log.info("camera %s open", cam.uri)
@@ -169,4 +174,6 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
+            if isinstance(link, ModbusServer):
+                link.set_event_listener(None)  # the log of this run is closed
     return stats

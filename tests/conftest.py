@@ -16,7 +16,7 @@ from tofcell.hw.sim.scenario import Scenario, load_scenario
 
 #: the PLC interface of a test's run: the server on any free port (two test runs on
 #: one machine never fight over a fixed one)
-ANY_PORT = ModbusSection(port=0)
+ANY_PORT = ModbusSection(port=0, drain_timeout_s=0.0)
 #: no MCAP log (a test that checks the log names its own folder)
 NO_LOG = LogSection(enabled=False)
 

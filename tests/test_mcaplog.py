@@ -353,3 +353,40 @@ def test_a_full_disk_keeps_the_pipeline_and_the_plc_interface_running(tmp_path: 
     assert seen[-1]["heartbeat"] != faulted[0]["heartbeat"]
     assert "write failed" in text and proc.returncode == 0
     assert "objects finalised" in text  # the run ended with its summary
+
+
+def test_the_log_tells_the_plc_side_with_result_ids(tmp_path: Path) -> None:
+    import threading
+
+    taken: list[dict[str, int]] = []
+    stop = threading.Event()
+
+    async def plc(srv: ModbusServer) -> None:
+        async with PlcPoller(*srv.address) as p:
+            while not stop.is_set() or (await p.result()) is not None:
+                r = await p.take()
+                if r is not None:
+                    taken.append(r)
+                await asyncio.sleep(0.02)
+
+    out = ListSink()
+    with ModbusServer(ModbusSection(port=0)) as srv:
+        t = threading.Thread(target=lambda: asyncio.run(plc(srv)))
+        t.start()
+        try:
+            run(RunConfig(cell(LogSection(dir=str(tmp_path)))), [out], plc_link=srv)
+        finally:
+            stop.set()
+            t.join(20)
+    msgs, schemas, _, _ = read_log(next(tmp_path.glob("*.mcap")))
+    assert schemas["/cell/plc"] == "tofcell.PlcEvent"
+    events = [d for _, d in msgs["/cell/plc"]]
+    queued = [(e["result_id"], e["track_id"]) for e in events if e["event"] == "queued"]
+    # what the PLC got is in the log: result id -> track id -> the result's record
+    assert queued == [(r["result_id"], r["track_id"]) for r in taken]
+    assert [e["result_id"] for e in events if e["event"] == "ack" and e["taken"]] == [
+        r["result_id"] for r in taken
+    ]
+    assert any(e["event"] == "connect" for e in events)
+    by_track = {d["track_id"]: d for _, d in msgs["/cell/results"]}
+    assert all(by_track[tr]["length_mm"] > 0 for _, tr in queued)

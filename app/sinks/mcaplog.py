@@ -19,7 +19,9 @@ JSON Schema otherwise):
 - ``/cell/scene`` ``foxglove.SceneUpdate``: one cube per object in view, labelled,
   in the belt frame (Foxglove's 3D panel shows the belt);
 - ``/cell/objects`` (per frame: the detections), ``/cell/results`` (every result as
-  ``tofcell replay --results`` writes it), ``/cell/status`` (health, counters),
+  ``tofcell replay --results`` writes it), ``/cell/plc`` (what happened at the PLC
+  interface: results queued with their result id and track id, lost, acknowledged,
+  commands, clients), ``/cell/status`` (health, counters),
   ``/log`` ``foxglove.Log`` (the process' log records at INFO and above).
 
 Every file starts with the calibration (attachment ``calibration.json``) and the
@@ -81,6 +83,19 @@ JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
     ),
     "/cell/results": ("tofcell.Result", {"type": "object"}),
     "/cell/status": ("tofcell.Status", {"type": "object"}),
+    "/cell/plc": (
+        "tofcell.PlcEvent",
+        {
+            "type": "object",
+            "properties": {
+                "event": {"enum": ["queued", "lost", "ack", "command", "connect", "disconnect"]},
+                "t_ns": {"type": "integer"},
+                "result_id": {"type": "integer"},
+                "track_id": {"type": "integer"},
+            },
+            "required": ["event", "t_ns"],
+        },
+    ),
 }
 
 
@@ -290,8 +305,10 @@ class McapLogWriter(Sink):
         #: log time of results and status: the host time of the frame that gave them
         #: (the log's time order is the frames')
         self._t_ns = 0
-        #: log records waiting for the writer's thread (the handler appends)
+        #: log records and PLC events waiting for the writer's thread (appended from
+        #: other threads; a deque's append and popleft are thread-safe)
         self.records: collections.deque[logging.LogRecord] = collections.deque(maxlen=1000)
+        self.plc_events: collections.deque[dict[str, Any]] = collections.deque(maxlen=10000)
 
     # -- files -------------------------------------------------------------------------
     def _name(self) -> Path:
@@ -501,6 +518,15 @@ class McapLogWriter(Sink):
 
     def _drain_records(self) -> None:
         f = self.file
+        while self.plc_events:
+            ev = self.plc_events.popleft()
+            if f is None:
+                continue
+            try:
+                f.json("/cell/plc", ev, max(self._t_ns, 0))
+            except OSError as e:
+                self._failed(e)
+                return
         while self.records:
             r = self.records.popleft()
             if f is None:

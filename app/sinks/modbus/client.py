@@ -105,10 +105,7 @@ class PlcClient:
         loop, thread, stop = self._loop, self._thread, self._stop
         if loop is None or thread is None or stop is None:
             return
-        t_end = time.monotonic() + self.drain_timeout_s
-        while len(self.queue) and time.monotonic() < t_end and thread.is_alive():
-            time.sleep(0.05)
-        left = self._ids()
+        left = self.drain()
         if left:
             log.warning(
                 "stopping with %d results the PLC did not take, lost: ids %s",
@@ -158,6 +155,16 @@ class PlcClient:
         on_belt_speed: Callable[[float | None], None] | None,
     ) -> None:
         """Client mode takes no commands."""
+
+    def drain(self, timeout_s: float | None = None) -> list[int]:
+        """Wait up to ``timeout_s`` (default ``drain_timeout_s``) for the PLC to take
+        the results queued; the ids still queued then."""
+        wait = self.drain_timeout_s if timeout_s is None else timeout_s
+        t_end = time.monotonic() + wait
+        thread = self._thread
+        while len(self.queue) and time.monotonic() < t_end and thread and thread.is_alive():
+            time.sleep(0.02)
+        return self._ids()
 
     def _ids(self) -> list[int]:
         loop = self._loop

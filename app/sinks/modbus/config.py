@@ -59,8 +59,8 @@ class ModbusSection(Checked):
     #: results the queue holds, the presented one included; more pushes out the
     #: oldest one behind it (counted: overrun_count, OVERRUN bit, log)
     queue_depth: Annotated[int, Between(MIN_CAPACITY, 10000)] = 64
-    #: at the end of a run the PLC may take this long to take the results still queued;
-    #: what is left then is lost, and logged by id
+    #: at the end of a run a connected PLC may take this long to take the results still
+    #: queued (no client connected: no wait); what is left then is lost, logged by id
     drain_timeout_s: Annotated[float, Ge(0.0)] = 3.0
     #: client IPs allowed to connect (empty: any); others are disconnected at once
     allow: tuple[str, ...] = ()

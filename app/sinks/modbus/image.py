@@ -216,6 +216,9 @@ class RegisterImage:
         self.on_check: Callable[[], None] | None = None
         self.on_belt_speed: Callable[[float | None], None] | None = None
         self.check_pending = False
+        #: where the PLC's side of the story goes (the MCAP log's /cell/plc): called on
+        #: the server's loop with one event record, must not block
+        self.on_event: Callable[[dict[str, object]], None] | None = None
         #: ids of the results lost to a full queue (the newest LOST_KEPT; each is logged)
         self.lost: deque[int] = deque(maxlen=LOST_KEPT)
         self._write_result()
@@ -234,12 +237,25 @@ class RegisterImage:
         self.running = False
         self.refresh()
 
+    def event(self, kind: str, **fields: object) -> None:
+        """Tell the listener (the MCAP log) what happened at the PLC interface."""
+        if self.on_event is not None:
+            try:
+                self.on_event({"event": kind, "t_ns": time.time_ns(), **fields})
+            except Exception:
+                log.exception("modbus: event listener failed")
+
     def add_result(self, values: ResultValues) -> int:
         """Queue a result; its id."""
         was_empty = self.queue.head is None
         q, lost = self.queue.push(values)
+        self.event("queued", result_id=q.result_id, track_id=values["track_id"])
         if lost is not None:
             self.lost.append(lost.result_id)
+            self.event(
+                "lost", result_id=lost.result_id, track_id=lost.item["track_id"],
+                overruns=self.queue.overruns,
+            )  # fmt: skip
             v = lost.item
             log.warning(
                 "result queue full (%d): result %d lost (track %d, class %d, %d x %d x %d mm); "
@@ -447,6 +463,7 @@ class RegisterImage:
             taken = self.queue.ack(rid)
         except AckRefused as e:
             raise RequestError(RequestError.ILLEGAL_VALUE, str(e)) from None
+        self.event("ack", result_id=rid, taken=taken)
         if taken:
             self._write_result()
             self._write_ack()
@@ -472,6 +489,7 @@ class RegisterImage:
             raise RequestError(
                 RequestError.ILLEGAL_VALUE, f"write {address}+{len(values)}: no whole field"
             )
+        self.event("command", **new)
         if "command" in new:
             self.command = new["command"]
             if self.command == Command.RESET_COUNTERS:

@@ -267,28 +267,39 @@ class ModbusServer:
                 self.callback_errors += 1
                 log.exception("modbus: heartbeat update failed")
 
+    def drain(self, timeout_s: float | None = None) -> list[int]:
+        """Wait up to ``timeout_s`` (default ``modbus.drain_timeout_s``) for the PLC to
+        take the results queued, while a client is connected (no PLC, no wait); the ids
+        still queued then."""
+        if self._loop is None:
+            return []
+        wait = self.section.drain_timeout_s if timeout_s is None else timeout_s
+        try:
+            left: list[int] = self.run_on_loop(self.image.queue.ids)
+            t_end = time.monotonic() + wait
+            while (
+                left and time.monotonic() < t_end and self.run_on_loop(lambda: self.image.clients)
+            ):
+                time.sleep(0.02)
+                left = self.run_on_loop(self.image.queue.ids)
+        except Exception:
+            log.exception("modbus: could not read the queue")
+            return []
+        return left
+
     def stop(self, drain_s: float | None = None) -> None:
-        """Stop serving: first wait up to ``drain_s`` (default
-        ``modbus.drain_timeout_s``) for the PLC to take what is queued; the results
-        still queued then are lost, and logged by id."""
+        """Stop serving: first :meth:`drain`; the results still queued then are lost,
+        and logged by id."""
         loop, thread = self._loop, self._thread
         if loop is None or thread is None or self._stopped is None:
             return
-        drain = self.section.drain_timeout_s if drain_s is None else drain_s
-        try:
-            left = self.run_on_loop(self.image.queue.ids)
-            t_end = time.monotonic() + drain
-            while left and time.monotonic() < t_end:
-                time.sleep(0.05)
-                left = self.run_on_loop(self.image.queue.ids)
-            if left:
-                log.warning(
-                    "stopping with %d results the PLC did not take, lost: ids %s",
-                    len(left),
-                    ", ".join(map(str, left)),
-                )
-        except Exception:
-            log.exception("modbus: could not read the queue at stop")
+        left = self.drain(drain_s)
+        if left:
+            log.warning(
+                "stopping with %d results the PLC did not take, lost: ids %s",
+                len(left),
+                ", ".join(map(str, left)),
+            )
         self._call(self.image.stop)
         stopped = self._stopped
         with contextlib.suppress(RuntimeError):  # the loop has ended already
@@ -355,8 +366,18 @@ class ModbusServer:
     ) -> None:
         self._call(self.image.set_handlers, on_check, on_belt_speed)
 
+    def set_event_listener(self, fn: Callable[[dict[str, object]], None] | None) -> None:
+        """``fn`` gets every event at the PLC interface (results queued, lost and
+        acknowledged, commands, clients), on the server's loop: it must not block."""
+
+        def set_it() -> None:
+            self.image.on_event = fn
+
+        self._call(set_it)
+
     def _on_clients(self, delta: int, peer: str) -> None:
         self.image.clients += delta
+        self.image.event("connect" if delta > 0 else "disconnect", peer=peer)
         log.info(
             "Modbus client %s %s (%d connected)",
             peer,

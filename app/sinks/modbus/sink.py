@@ -34,6 +34,7 @@ class Link(Protocol):
         on_check: Callable[[], None] | None,
         on_belt_speed: Callable[[float | None], None] | None,
     ) -> None: ...
+    def drain(self, timeout_s: float | None = None) -> list[int]: ...
 
 
 class ModbusSink(Sink):
@@ -66,5 +67,8 @@ class ModbusSink(Sink):
         self.link.submit_status(StatusUpdate.of(status, self.name, self._others))
 
     def close(self) -> None:
+        # the PLC may take what the end of the run queued (the flushed tracks) while
+        # the sinks after this one (the MCAP log) still record it
+        self.link.drain()
         self.link.not_running()
         self.link.set_command_handlers(None, None)
