@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 
 ## run: the main job on the simulated cell (calibrate, then stream) for 20 s
 run: $(STAMP)
-	$(BIN)/tofcell run --camera 'sim://default?realtime=1' --duration $(or $(DURATION),20)
+	$(BIN)/tofcell run --camera 'sim://default?realtime=1' --live --duration $(or $(DURATION),20)
 
 ## test: lint (ruff), types (mypy) and the whole test suite
 test: $(STAMP) typecheck-tree

@@ -22,6 +22,7 @@ from tofcell.app.runner import Runner
 from tofcell.app.sinks.base import Overflow, Sink
 from tofcell.app.sinks.console import ConsoleSink
 from tofcell.app.sinks.jsonl import jsonl_sink
+from tofcell.app.sinks.liveview import LiveViewSink
 from tofcell.app.sinks.mcaplog import LogSink
 from tofcell.app.sinks.modbus.client import PlcClient
 from tofcell.app.sinks.modbus.config import ModbusSection
@@ -139,6 +140,8 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
         all_sinks.append(log_sink)
         if isinstance(link, ModbusServer):
             link.set_event_listener(log_sink.writer.plc_events.append)
+    if cell.live.enabled:
+        all_sinks.append(LiveViewSink(cell.live, cell.runner.sink_close_timeout_s))
     all_sinks += sinks
     with open_camera(cell.camera.uri) as cam:
         log.info("camera %s open", cam.uri)

@@ -88,6 +88,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         calibration=dataclasses.replace(tree.calibration, frames=args.calibration_frames),
         modbus=args.modbus,
         log=args.log,
+        live=args.live_section,
     )
     stats = run(
         RunConfig(
@@ -475,6 +476,13 @@ def _check_run(args: argparse.Namespace) -> None:
     if args.no_log:
         logging_ = dataclasses.replace(logging_, enabled=False)
     args.log = logging_
+    live = tree.live
+    if args.live or args.live_port is not None:
+        live = dataclasses.replace(live, enabled=True)
+    if args.live_port is not None:
+        check_int_range("--live-port", args.live_port, 0, 65535)
+        live = dataclasses.replace(live, port=args.live_port)
+    args.live_section = live
 
 
 def _check_recover(args: argparse.Namespace) -> None:
@@ -683,6 +691,19 @@ def build_parser() -> argparse.ArgumentParser:
         f"{defaults.log.dir!r}, relative to the working directory)",
     )
     r.add_argument("--no-log", action="store_true", help="no MCAP log (as log.enabled = false)")
+    r.add_argument(
+        "--live",
+        action="store_true",
+        help="serve the live view for Foxglove (WebSocket, default "
+        f"ws://{defaults.live.host}:{defaults.live.port}; as live.enabled = true)",
+    )
+    r.add_argument(
+        "--live-port",
+        type=int,
+        metavar="N",
+        help="port of the live view, 0 for any free one (implies --live; default "
+        f"{defaults.live.port})",
+    )
     r.set_defaults(func=cmd_run, check=_check_run)
 
     s = sub.add_parser(

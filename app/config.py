@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from tofcell.app.runner import RunnerConfig
+from tofcell.app.sinks.liveview import LiveSection
 from tofcell.app.sinks.mcaplog import LogSection
 from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.app.teach import TeachConfig
@@ -89,6 +90,7 @@ class CellConfig:
     runner: RunnerConfig = field(default_factory=RunnerConfig)
     modbus: ModbusSection = field(default_factory=ModbusSection)
     log: LogSection = field(default_factory=LogSection)
+    live: LiveSection = field(default_factory=LiveSection)
     teach: TeachConfig = field(default_factory=TeachConfig)
 
 

@@ -59,6 +59,7 @@ from mcap_protobuf.schema import register_schema
 
 from tofcell.app.records import FrameReport, Result, RunContext, Stats, Status
 from tofcell.app.sinks.base import Overflow, Sink, ThreadedSink
+from tofcell.calib.calibration import BeltCalibration
 from tofcell.hw.frame import Frame
 from tofcell.hw.recording import Topics, camera_calibration, depth_to_u16_mm, raw_image
 from tofcell.hw.settings import Checked, Ge, Gt
@@ -149,6 +150,34 @@ def _quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
     y = float(np.copysign(y, R[0, 2] - R[2, 0]))
     z = float(np.copysign(z, R[1, 0] - R[0, 1]))
     return x, y, z, w
+
+
+def belt_transform(cal: BeltCalibration, frame: Frame) -> FrameTransform:
+    """The belt frame (parent ``belt``) of the camera's frame, from the calibration."""
+    T = cal.T_belt_from_camera
+    tf = FrameTransform()
+    tf.timestamp.seconds, tf.timestamp.nanos = divmod(frame.device_ns, 1_000_000_000)
+    tf.parent_frame_id = "belt"
+    tf.child_frame_id = frame.frame_id
+    tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in T[:3, 3])
+    q = _quaternion(T[:3, :3])
+    tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
+    return tf
+
+
+def status_record(status: Status) -> dict[str, Any]:
+    """The JSON record of ``/cell/status``."""
+    return {
+        "counter": status.counter,
+        "fps": round(status.fps, 2),
+        "valid_share": round(status.valid_share, 4),
+        "occupied_share": round(status.occupied_share, 4),
+        "in_view": status.in_view,
+        "drift_offset_mm": status.drift.offset_mm,
+        "drift_tilt_deg": status.drift.tilt_deg,
+        "moved": status.moved,
+        "summary": status.stats.summary(),
+    }
 
 
 #: how long a scene entity stays in Foxglove's 3D panel unless the next frame renews it
@@ -360,18 +389,8 @@ class McapLogWriter(Sink):
         """The belt frame from the calibration, once per file (before its first frame)."""
         ctx = self.context
         f.tf_written = True
-        if ctx is None or ctx.calibration is None:
-            return
-        T = ctx.calibration.T_belt_from_camera
-        tf = FrameTransform()
-        tf.timestamp.seconds = frame.device_ns // 1_000_000_000
-        tf.timestamp.nanos = frame.device_ns % 1_000_000_000
-        tf.parent_frame_id = "belt"
-        tf.child_frame_id = frame.frame_id
-        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in T[:3, 3])
-        q = _quaternion(T[:3, :3])
-        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
-        f.proto("/tf", tf, frame.host_ns)
+        if ctx is not None and ctx.calibration is not None:
+            f.proto("/tf", belt_transform(ctx.calibration, frame), frame.host_ns)
 
     def _fault(self, message: str) -> None:
         self.faults += 1
@@ -501,19 +520,7 @@ class McapLogWriter(Sink):
 
     def status(self, status: Status) -> None:
         t = self._t_ns
-        rec = {
-            "counter": status.counter,
-            "fps": round(status.fps, 2),
-            "valid_share": round(status.valid_share, 4),
-            "occupied_share": round(status.occupied_share, 4),
-            "in_view": status.in_view,
-            "drift_offset_mm": status.drift.offset_mm,
-            "drift_tilt_deg": status.drift.tilt_deg,
-            "moved": status.moved,
-            "log_lost": self.lost,
-            "log_faults": self.faults,
-            "summary": status.stats.summary(),
-        }
+        rec = {**status_record(status), "log_lost": self.lost, "log_faults": self.faults}
         self._write(lambda f: f.json("/cell/status", rec, t))
 
     def _drain_records(self) -> None:

@@ -1,0 +1,155 @@
+"""The live view: the log's channels served over the Foxglove WebSocket protocol.
+
+A technician opens Foxglove, connects to ``ws://CELL:8765`` and sees the depth
+image, the belt in 3-D with each object's box and label, the results and the status.
+The server is the ``foxglove-sdk`` package's (its own threads, in Rust): a message
+goes to each subscribed client's bounded backlog (``live.backlog``), and a client
+that stops reading loses its oldest messages, never slows the frame loop. The sink
+itself runs behind its own queue and thread (the images are encoded there).
+
+The channels and encodings are the MCAP log's (:mod:`.mcaplog`): ``/tof/depth``
+(``foxglove.RawImage`` 16UC1), ``/cell/scene`` (``foxglove.SceneUpdate``), ``/tf``
+(``foxglove.FrameTransform``, again every second for clients that connect later),
+``/cell/results`` and ``/cell/status`` (JSON). Off by default; bound to loopback
+unless configured (``[live]``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from tofcell.app.records import FrameReport, Result, RunContext, Status
+from tofcell.app.sinks.base import Overflow, Sink, SinkError, ThreadedSink
+from tofcell.app.sinks.mcaplog import JSON_CHANNELS, belt_transform, scene_update, status_record
+from tofcell.hw.recording import depth_to_u16_mm, raw_image
+from tofcell.hw.settings import Between, Checked, Ge
+
+log = logging.getLogger("tofcell.live")
+
+#: seconds between repeats of /tf (a client that connects later needs it)
+TF_EVERY_S = 1.0
+
+
+@dataclass(frozen=True)
+class LiveSection(Checked):
+    """The live view for Foxglove (docs/logging.md)."""
+
+    #: serve it (off in production unless wanted; `tofcell run --live` turns it on)
+    enabled: bool = False
+    #: address to listen on (loopback: only this machine; a technician's laptop on the
+    #: cell network needs the interface's address)
+    host: str = "127.0.0.1"
+    #: WebSocket port (Foxglove's default 8765; 0: any free one, logged)
+    port: Annotated[int, Between(0, 65535)] = 8765
+    #: depth images of every Nth frame only (1: all)
+    frame_every: Annotated[int, Ge(1)] = 1
+    #: messages the server keeps per client before it drops the oldest
+    backlog: Annotated[int, Ge(1)] = 64
+    #: frames the sink's queue holds (a busy machine: then frames are dropped, counted)
+    queue_size: Annotated[int, Ge(1)] = 4
+
+
+class _Publisher(Sink):
+    """Encodes and publishes (runs in :class:`LiveViewSink`'s thread)."""
+
+    name = "live"
+    wants_frames = True
+
+    def __init__(self, section: LiveSection) -> None:
+        import foxglove
+
+        self.section = section
+        self.context = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(
+                name="tofcell",
+                host=section.host,
+                port=section.port,
+                context=self.context,
+                message_backlog_size=section.backlog,
+            )
+        except Exception as e:  # noqa: BLE001 - the SDK's own error type: one line
+            raise SinkError(
+                f"live view: cannot listen on {section.host}:{section.port}: {e}"
+            ) from None
+        self.port = int(self.server.port)
+        self._channels: dict[str, Any] = {}
+        self._frames = 0
+        self._tf: FrameTransform | None = None
+        self._tf_at = 0.0
+        self._cal: Any = None
+        log.info("live view for Foxglove on ws://%s:%d", section.host, self.port)
+
+    def _proto(self, topic: str, cls: Any) -> Any:
+        import foxglove
+
+        ch = self._channels.get(topic)
+        if ch is None:
+            fds = build_file_descriptor_set(cls).SerializeToString()
+            schema = foxglove.Schema(name=cls.DESCRIPTOR.full_name, encoding="protobuf", data=fds)
+            ch = self._channels[topic] = foxglove.Channel(
+                topic, schema=schema, message_encoding="protobuf", context=self.context
+            )
+        return ch
+
+    def _json(self, topic: str) -> Any:
+        import foxglove
+
+        ch = self._channels.get(topic)
+        if ch is None:
+            name, schema = JSON_CHANNELS[topic]
+            s = foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+            ch = self._channels[topic] = foxglove.Channel(
+                topic, schema=s, message_encoding="json", context=self.context
+            )
+        return ch
+
+    def open(self, context: RunContext) -> None:
+        self._cal = context.calibration
+
+    def frame(self, report: FrameReport) -> None:
+        fr = report.frame
+        self._frames += 1
+        t = fr.host_ns
+        now = time.monotonic()
+        if self._cal is not None and now - self._tf_at >= TF_EVERY_S:
+            self._proto("/tf", FrameTransform).log(
+                belt_transform(self._cal, fr).SerializeToString(), log_time=t
+            )
+            self._tf_at = now
+        if (self._frames - 1) % self.section.frame_every == 0:
+            img = raw_image(depth_to_u16_mm(fr.depth_m), "16UC1", fr.device_ns, fr.frame_id)
+            self._proto("/tof/depth", RawImage).log(img.SerializeToString(), log_time=t)
+        self._proto("/cell/scene", SceneUpdate).log(
+            scene_update(report).SerializeToString(), log_time=t
+        )
+
+    def result(self, result: Result) -> None:
+        self._json("/cell/results").log(json.dumps(result.to_dict()).encode())
+
+    def status(self, status: Status) -> None:
+        self._json("/cell/status").log(json.dumps(status_record(status)).encode())
+
+    def close(self) -> None:
+        self.server.stop()
+
+
+class LiveViewSink(ThreadedSink):
+    """The live view behind its own queue and thread; ``port`` where it listens."""
+
+    def __init__(self, section: LiveSection, close_timeout_s: float = 5.0) -> None:
+        self.publisher = _Publisher(section)
+        super().__init__(self.publisher, section.queue_size, Overflow.DROP, close_timeout_s)
+
+    @property
+    def port(self) -> int:
+        return self.publisher.port
