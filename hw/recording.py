@@ -10,8 +10,10 @@ Layout (any tool may write it; tofcell writes it so):
 * ``/tof/camera_info`` — ``foxglove.CameraCalibration`` (K, D, plumb_bob), at
   least once before the first depth image.
 
-Encodings read: ``protobuf`` (foxglove-schemas-protobuf) and ``json`` (Foxglove's
-JSON schemas, ``bytes`` fields in base64). Topic names are configurable.
+Encodings read: ``protobuf`` (foxglove-schemas-protobuf), ``json`` (Foxglove's
+JSON schemas, ``bytes`` fields in base64) and ``cdr``: ROS 2 bags with
+``sensor_msgs/msg/Image`` and ``sensor_msgs/msg/CameraInfo`` (mcap-ros2-support).
+Topic names are configurable (``replay://PATH?depth_topic=...&info_topic=...``).
 """
 
 from __future__ import annotations
@@ -176,8 +178,45 @@ def _json_stamp(d: Any) -> int:
     return int(d.get("sec", 0)) * 1_000_000_000 + int(d.get("nsec", d.get("nanos", 0)) or 0)
 
 
-def decode_image(encoding: str, schema_name: str, data: bytes) -> DecodedImage:
-    """Decode a ``foxglove.RawImage`` in protobuf or JSON encoding."""
+#: ROS 2's message types of images and camera calibrations (encoding "cdr")
+ROS2_IMAGE = "sensor_msgs/msg/Image"
+ROS2_CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+
+
+def _ros2(schema: Any, data: bytes) -> Any:
+    """A ROS 2 (CDR) message decoded by mcap-ros2-support, by its schema's msgdef
+    (decoders cached per schema)."""
+    from mcap_ros2.decoder import DecoderFactory
+
+    key = (schema.id, schema.name, schema.data)
+    dec = _ROS2_DECODERS.get(key)
+    if dec is None:
+        dec = DecoderFactory().decoder_for("cdr", schema)
+        if dec is None:
+            raise ValueError(f"no ROS 2 decoder for schema {schema.name!r}")
+        _ROS2_DECODERS[key] = dec
+    return dec(data)
+
+
+_ROS2_DECODERS: dict[Any, Any] = {}
+
+
+def decode_image(encoding: str, schema_name: str, data: bytes, schema: Any = None) -> DecodedImage:
+    """Decode a ``foxglove.RawImage`` in protobuf or JSON encoding, or a ROS 2
+    ``sensor_msgs/msg/Image`` (CDR; ``schema`` the MCAP schema record)."""
+    if encoding == "cdr" and schema_name == ROS2_IMAGE and schema is not None:
+        m = _ros2(schema, data)
+        if m.is_bigendian:
+            raise ValueError("big-endian images are not supported")
+        return DecodedImage(
+            int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec),
+            int(m.width),
+            int(m.height),
+            str(m.encoding),
+            int(m.step),
+            bytes(m.data),
+            str(m.header.frame_id),
+        )
     if schema_name != "foxglove.RawImage":
         raise ValueError(f"schema {schema_name!r} is not foxglove.RawImage")
     if encoding == "protobuf":
@@ -205,13 +244,26 @@ def decode_image(encoding: str, schema_name: str, data: bytes) -> DecodedImage:
     raise ValueError(f"message encoding {encoding!r} is not supported (protobuf, json)")
 
 
-def decode_calibration(encoding: str, schema_name: str, data: bytes) -> Intrinsics:
-    """Decode a ``foxglove.CameraCalibration`` (protobuf or JSON) to :class:`Intrinsics`."""
-    if schema_name != "foxglove.CameraCalibration":
+def decode_calibration(
+    encoding: str, schema_name: str, data: bytes, schema: Any = None
+) -> Intrinsics:
+    """Decode a ``foxglove.CameraCalibration`` (protobuf or JSON) or a ROS 2
+    ``sensor_msgs/msg/CameraInfo`` (CDR) to :class:`Intrinsics`."""
+    d: dict[str, Any]
+    if encoding == "cdr" and schema_name == ROS2_CAMERA_INFO and schema is not None:
+        m = _ros2(schema, data)
+        d = {
+            "width": int(m.width),
+            "height": int(m.height),
+            "K": [float(v) for v in m.k],
+            "D": [float(v) for v in m.d],
+            "distortion_model": str(m.distortion_model),
+        }
+    elif schema_name != "foxglove.CameraCalibration":
         raise ValueError(f"schema {schema_name!r} is not foxglove.CameraCalibration")
-    if encoding == "protobuf":
+    elif encoding == "protobuf":
         m = CameraCalibration.FromString(data)
-        d: dict[str, Any] = {
+        d = {
             "width": m.width,
             "height": m.height,
             "K": list(m.K),

@@ -133,9 +133,9 @@ class _Assembler:
         enc = channel.message_encoding
         sname = schema.name if schema is not None else ""
         if topic == self.topics.camera_info:
-            self.intr = decode_calibration(enc, sname, message.data)
+            self.intr = decode_calibration(enc, sname, message.data, schema)
             return []
-        img = decode_image(enc, sname, message.data)
+        img = decode_image(enc, sname, message.data, schema)
         if topic == self.topics.amplitude:
             self.seen_amplitude = True
             amp = amplitude_from_image(img)
