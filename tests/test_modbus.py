@@ -318,14 +318,17 @@ def test_fc23_and_counts_out_of_range_are_refused_and_change_nothing(
 def test_stopping_logs_the_results_the_plc_did_not_take(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    caplog.set_level(logging.WARNING, "tofcell.modbus")
+    caplog.set_level(logging.INFO, "tofcell.modbus")
     srv = ModbusServer(ModbusSection(port=0, drain_timeout_s=0.2))
     srv.start()
     for _ in range(3):
         srv.submit_result(result_values(fixed_result()))
     wait_until(lambda: queued(srv) == 3)
+    run_plc(srv, lambda p: p.status())  # a PLC was there, and left them
     srv.stop()
-    assert "3 results the PLC did not take, lost: ids 1, 2, 3" in caplog.text
+    lost = [r for r in caplog.records if "did not take" in r.getMessage()]
+    assert len(lost) == 1 and lost[0].levelno == logging.WARNING
+    assert "3 results the PLC did not take, lost: ids 1, 2, 3" in lost[0].getMessage()
 
 
 def test_full_queue_pushes_out_the_oldest_behind_the_head_counted(

@@ -24,7 +24,10 @@ from tofcell.app.sinks.modbus.server import ModbusServer
 
 N_RESULTS = 10_000
 RATE_HZ = 50.0
-QUEUE = 64
+#: 10 s of results: no hiccup of a busy machine overflows it while the PLC polls; the
+#: one long link drop of phase B (LONG_GAP_S) does
+QUEUE = 512
+LONG_GAP_S = 12.0
 
 
 async def simulated_plc(
@@ -43,7 +46,7 @@ async def simulated_plc(
     again: list[int] = []
     overruns_a = -1
     pending_ack: int | None = None  # acked without waiting for the reply
-    first_b = True  # the first drop of phase B lasts 3 s: more than the queue holds
+    first_b = True  # the first drop of phase B lasts longer than the queue holds
     while True:
         gap_s = rng.uniform(0.1, 3.0)
         p = PlcPoller(host, port, timeout_s=3.0)
@@ -57,7 +60,7 @@ async def simulated_plc(
                 if phase_b.is_set() and overruns_a < 0:
                     overruns_a = (await p.status())["overrun_count"]
                 if phase_b.is_set() and (first_b or rng.random() < 0.03):
-                    gap_s = 3.0 if first_b else gap_s
+                    gap_s = LONG_GAP_S if first_b else gap_s
                     first_b = False
                     break  # drop the connection
                 while (r := await p.result()) is not None:
@@ -116,9 +119,9 @@ def test_plc_simulator_every_result_exactly_once_or_counted_overrun() -> None:
     assert len(handled) == len(set(handled))
     # every id either handled or lost to an overrun, never both, never neither
     assert sorted(handled + lost) == list(range(1, N_RESULTS + 1))
-    # phase A: polls of at most 500 ms drain a 64-deep queue filled at 50/s: no loss
+    # phase A: polls of at most 500 ms drain a queue that holds 10 s of results: no loss
     assert overruns_a == 0
-    # phase B: a connection gap longer than the queue lasts (64 / 50 Hz = 1.3 s) loses
+    # phase B: a link drop longer than the queue lasts (512 / 50 Hz = 10.2 s) loses
     # results; every one is counted, and the PLC sees exactly those as gaps in the ids
     assert lost and status["overrun_count"] == len(lost)
     gaps = sum(b - a - 1 for a, b in itertools.pairwise(handled))

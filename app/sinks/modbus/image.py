@@ -207,6 +207,7 @@ class RegisterImage:
         self._status: StatusUpdate | None = None
         self.heartbeat = 0
         self.clients = 0
+        self.ever_connected = False
         #: the command block as the PLC set it
         self.command = 0
         self.speed_override = 0

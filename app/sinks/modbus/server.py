@@ -295,10 +295,15 @@ class ModbusServer:
             return
         left = self.drain(drain_s)
         if left:
-            log.warning(
-                "stopping with %d results the PLC did not take, lost: ids %s",
+            # lost: a WARNING if a PLC was there to take them; with no client ever
+            # connected (a demo, a test) there was no one to lose them to
+            ever = self.run_on_loop(lambda: self.image.ever_connected)
+            log.log(
+                logging.WARNING if ever else logging.INFO,
+                "stopping with %d results the PLC did not take, lost: ids %s%s",
                 len(left),
                 ", ".join(map(str, left)),
+                "" if ever else " (no PLC ever connected)",
             )
         self._call(self.image.stop)
         stopped = self._stopped
@@ -377,6 +382,7 @@ class ModbusServer:
 
     def _on_clients(self, delta: int, peer: str) -> None:
         self.image.clients += delta
+        self.image.ever_connected = self.image.ever_connected or delta > 0
         self.image.event("connect" if delta > 0 else "disconnect", peer=peer)
         log.info(
             "Modbus client %s %s (%d connected)",
