@@ -399,11 +399,17 @@ def test_unit_writes_only_where_its_sandbox_lets_it() -> None:
     env = unit_environment(service)
     writable = writable_under_protect_system_strict(service)
     assert "NUMBA_CACHE_DIR" in env, "numba's cache=True kernels need a writable cache"
-    # every path the process writes: numba's cache (nothing else: logs go to the journal)
+    # every path the process writes: numba's cache, and the MCAP log's default folder
+    # (log.dir, relative to the working directory); its log lines go to the journal
     for name in ("NUMBA_CACHE_DIR", "TMPDIR", "HOME", "XDG_CACHE_HOME"):
         if name in env:
             p = Path(env[name])
             assert any(p == w or w in p.parents for w in writable), (name, p, writable)
+    from tofcell.app.sinks.mcaplog import LogSection
+
+    (cwd,) = service["WorkingDirectory"]
+    logs = Path(cwd) / LogSection().dir
+    assert any(w in logs.parents for w in writable), (logs, writable)
 
 
 def test_unit_command_line_names_no_variable() -> None:
