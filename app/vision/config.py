@@ -52,11 +52,21 @@ class MaskConfig(Checked):
     high_sigmas: Annotated[float, Ge(0.0)] = 4.0
     #: ... and this for low_m
     low_sigmas: Annotated[float, Ge(0.0)] = 2.5
+    #: the noise-scaled heights are also tested on the mean height over a square of this
+    #: many cells (odd; its noise that of the mean, about 1/this of a cell's): a thin
+    #: object under one cell's noise (a 5 mm plate, 5-10 mm noise per cell) is found by
+    #: its area; a cell needs a mean above the belt of its own too (no ring around tall
+    #: objects); 1 = off
+    smooth_cells: Annotated[int, Ge(1)] = 5
     #: smooth the mask with a 3x3 majority filter (a cell is set when 5 of 9 are)
     majority: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.smooth_cells % 2 == 0:
+            raise ConfigError(
+                f"smooth_cells {self.smooth_cells} must be odd (a square about a cell)"
+            )
         if self.low_m > self.high_m:
             raise ConfigError(
                 f"low_m {self.low_m} is above high_m {self.high_m}: hysteresis "

@@ -38,7 +38,13 @@ def object_mask(
     ``high_m``; then a 3x3 majority filter (a cell is set when 5 of the 9 are) and
     hole filling. With ``cell_noise_m`` (the noise of each cell's mean height, see
     :class:`~tofcell.app.vision.scene.Scene`), the two heights rise per cell to
-    ``low_sigmas`` / ``high_sigmas`` times it where that is more.
+    ``low_sigmas`` / ``high_sigmas`` times it where that is more, and (with
+    ``smooth_cells`` k > 1) a cell also passes when the mean height of the k x k cells
+    about it passes the same test with the noise of that mean (``sqrt(sum sigma^2) /
+    n`` over its n cells with points): a thin object (a plate a few mm high under a
+    cell's noise of 5-10 mm) is found by its area, not cell by cell. A weak cell
+    found that way must have a mean height above the belt itself (> 0), so the
+    square's mean does not grow a ring of belt cells (height 0) around tall objects.
     """
     h = np.ascontiguousarray(height_m, dtype=np.float64)
     if cell_noise_m is None:
@@ -46,23 +52,48 @@ def object_mask(
         high: float | NDArray[np.float64] = config.high_m
     else:
         low = np.maximum(config.low_m, config.low_sigmas * cell_noise_m)
-        # the rise of the high threshold is taken as the height above low a cell needs
         high = np.maximum(config.high_m, config.high_sigmas * cell_noise_m)
     with np.errstate(invalid="ignore"):
-        weak = (h > low).astype(np.uint8)  # NaN (no points) is not
-    n, lab = cv2.connectedComponents(weak, connectivity=8)
-    # a cell counts as strong when above its own high threshold: h - (high - high_m)
-    # compared with the fixed high_m
-    h_strong = h - (np.asarray(high) - config.high_m)
-    mask = _segment.keep_strong(
-        np.asarray(lab, dtype=np.int32), n, np.ascontiguousarray(h_strong), config.high_m
-    )
+        weak = h > low  # NaN (no points) is not
+        strong = h > high
+    if cell_noise_m is not None and config.smooth_cells > 1:
+        mean, noise = square_mean(h, cell_noise_m, config.smooth_cells)
+        with np.errstate(invalid="ignore"):
+            weak |= (h > 0.0) & (mean > np.maximum(config.low_m, config.low_sigmas * noise))
+            strong |= mean > np.maximum(config.high_m, config.high_sigmas * noise)
+    n, lab = cv2.connectedComponents(weak.astype(np.uint8), connectivity=8)
+    # keep_strong compares with high_m: a strong cell is given a height above it
+    h_strong = np.where(strong, config.high_m + 1.0, 0.0)
+    mask = _segment.keep_strong(np.asarray(lab, dtype=np.int32), n, h_strong, config.high_m)
     if config.majority:
         votes = cv2.boxFilter(
             mask, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
         )
         mask = (votes >= 5).astype(np.uint8)
     return fill_holes(mask)
+
+
+def square_mean(
+    height_m: NDArray[np.float64], cell_noise_m: NDArray[np.float64], k: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The mean height over the k x k cells about each cell (those with points; NaN
+    height = no points) and its noise, ``sqrt(sum sigma^2) / n`` over those n cells
+    (independent cells); NaN where none of the k x k cells has points."""
+    has = np.isfinite(height_m)
+    f = has.astype(np.float64)
+
+    def box(a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(
+            cv2.boxFilter(a, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        )
+
+    n = box(f)
+    s = box(np.where(has, height_m, 0.0))
+    v = box(f * np.asarray(cell_noise_m, dtype=np.float64) ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n > 0.5, s / n, np.nan)
+        noise = np.where(n > 0.5, np.sqrt(np.maximum(v, 0.0)) / n, np.nan)
+    return mean, noise
 
 
 def fill_holes(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
