@@ -44,5 +44,7 @@ def test_foreign_boxes_give_exactly_one_result_each() -> None:
     matched, missed, extra = bench.match(results, objects, cal, truth, 0.06)
     assert (len(matched), missed, extra) == (len(objects), [], [])
     assert all(r["kind"] == "box" and not r["truncated"] for r, _ in matched)
-    # the pieces the segmentation cut some boxes into joined their tracks
-    assert stats.split_frames > 0 and stats.tracks_joined > 0
+    # some boxes are still seen in pieces in some frames, and each stays one track
+    # (since the mask's majority counts only cells with points, no piece starts a
+    # track of its own here: tracks_joined went from 14 to 0)
+    assert stats.split_frames > 0 and stats.tracks_dropped == stats.tracks_joined

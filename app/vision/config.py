@@ -58,7 +58,8 @@ class MaskConfig(Checked):
     #: its area; a cell needs a mean above the belt of its own too (no ring around tall
     #: objects); 1 = off
     smooth_cells: Annotated[int, Ge(1)] = 5
-    #: smooth the mask with a 3x3 majority filter (a cell is set when 5 of 9 are)
+    #: smooth the mask with a 3x3 majority filter (a cell is set when 5 of 9 are, or, if
+    #: it has points, when most of the 9 that have points are)
     majority: bool = True
 
     def __post_init__(self) -> None:

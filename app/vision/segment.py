@@ -1,8 +1,10 @@
 """Stages 3-4: the object mask of the height grid, and its labelling into objects.
 
 3. Object mask: hysteresis on the height (cells above ``high_m``, grown through
-   cells above ``low_m``: thin and low parts stay attached), a 3x3 majority filter,
-   holes filled (empty cells inside an object, its occlusion shadows, are bridged).
+   cells above ``low_m``: thin and low parts stay attached; the thresholds scaled
+   with the noise, also on the mean of a square of cells), a 3x3 majority filter
+   (over the cells that have points), holes filled (empty cells inside an object,
+   its occlusion shadows, are bridged).
 4. Labels: connected components (OpenCV, 8-connected); parts that touch in the
    image across a small depth step are joined (:func:`join_touching_in_image`, the
    3-D connection the grid does not show); the area filter (the paper's
@@ -35,8 +37,9 @@ def object_mask(
     """Stage 3: cells that belong to objects (uint8 0/1, same shape as the grid).
 
     Hysteresis: components of cells above ``low_m`` that hold a cell above
-    ``high_m``; then a 3x3 majority filter (a cell is set when 5 of the 9 are) and
-    hole filling. With ``cell_noise_m`` (the noise of each cell's mean height, see
+    ``high_m``; then a 3x3 majority filter (:func:`majority`: over the cells that have
+    points) and hole filling. With
+    ``cell_noise_m`` (the noise of each cell's mean height, see
     :class:`~tofcell.app.vision.scene.Scene`), the two heights rise per cell to
     ``low_sigmas`` / ``high_sigmas`` times it where that is more, and (with
     ``smooth_cells`` k > 1) a cell also passes when the mean height of the k x k cells
@@ -66,11 +69,28 @@ def object_mask(
     h_strong = np.where(strong, config.high_m + 1.0, 0.0)
     mask = _segment.keep_strong(np.asarray(lab, dtype=np.int32), n, h_strong, config.high_m)
     if config.majority:
-        votes = cv2.boxFilter(
-            mask, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
-        )
-        mask = (votes >= 5).astype(np.uint8)
+        mask = majority(mask, np.isfinite(h))
     return fill_holes(mask)
+
+
+def majority(mask: NDArray[np.uint8], seen: NDArray[np.bool_]) -> NDArray[np.uint8]:
+    """The 3x3 majority filter of a 0/1 mask: a cell is set when 5 of the 9 are, or, when
+    it has points itself (``seen``), when more than half of the 9 cells that have points
+    are set.
+
+    Where the camera's pixels are sparser than the cells (far out in a tilted view, at
+    a low resolution: a top face seen as a checkerboard of cells with and without
+    points) the cells without points are not votes against: an object's cells are not
+    dropped for the empty cells between them. A cell without points (an occlusion
+    shadow, a gap between two objects) is set only as before, by 5 of 9.
+    """
+    k = (3, 3)
+    votes = cv2.boxFilter(mask, cv2.CV_16U, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    n_seen = cv2.boxFilter(
+        seen.astype(np.uint8), cv2.CV_16U, k, normalize=False, borderType=cv2.BORDER_CONSTANT
+    )
+    v = votes.astype(np.int32)
+    return ((v >= 5) | (seen & (2 * v > n_seen.astype(np.int32)))).astype(np.uint8)
 
 
 def square_mean(
