@@ -1,8 +1,10 @@
 """Stages 3-4: the object mask of the height grid, and its labelling into objects.
 
 3. Object mask: hysteresis on the height (cells above ``high_m``, grown through
-   cells above ``low_m``: thin and low parts stay attached), a 3x3 majority filter,
-   holes filled (empty cells inside an object, its occlusion shadows, are bridged).
+   cells above ``low_m``: thin and low parts stay attached; the thresholds scaled
+   with the noise, also on the mean of a square of cells), a 3x3 majority filter
+   (over the cells that have points), holes filled (empty cells inside an object,
+   its occlusion shadows, are bridged).
 4. Labels: connected components (OpenCV, 8-connected); parts that touch in the
    image across a small depth step are joined (:func:`join_touching_in_image`, the
    3-D connection the grid does not show); the area filter (the paper's
@@ -35,10 +37,17 @@ def object_mask(
     """Stage 3: cells that belong to objects (uint8 0/1, same shape as the grid).
 
     Hysteresis: components of cells above ``low_m`` that hold a cell above
-    ``high_m``; then a 3x3 majority filter (a cell is set when 5 of the 9 are) and
-    hole filling. With ``cell_noise_m`` (the noise of each cell's mean height, see
+    ``high_m``; then a 3x3 majority filter (:func:`majority`: over the cells that have
+    points) and hole filling. With
+    ``cell_noise_m`` (the noise of each cell's mean height, see
     :class:`~tofcell.app.vision.scene.Scene`), the two heights rise per cell to
-    ``low_sigmas`` / ``high_sigmas`` times it where that is more.
+    ``low_sigmas`` / ``high_sigmas`` times it where that is more, and (with
+    ``smooth_cells`` k > 1) a cell also passes when the mean height of the k x k cells
+    about it passes the same test with the noise of that mean (``sqrt(sum sigma^2) /
+    n`` over its n cells with points): a thin object (a plate a few mm high under a
+    cell's noise of 5-10 mm) is found by its area, not cell by cell. A weak cell
+    found that way must have a mean height above the belt itself (> 0), so the
+    square's mean does not grow a ring of belt cells (height 0) around tall objects.
     """
     h = np.ascontiguousarray(height_m, dtype=np.float64)
     if cell_noise_m is None:
@@ -46,23 +55,65 @@ def object_mask(
         high: float | NDArray[np.float64] = config.high_m
     else:
         low = np.maximum(config.low_m, config.low_sigmas * cell_noise_m)
-        # the rise of the high threshold is taken as the height above low a cell needs
         high = np.maximum(config.high_m, config.high_sigmas * cell_noise_m)
     with np.errstate(invalid="ignore"):
-        weak = (h > low).astype(np.uint8)  # NaN (no points) is not
-    n, lab = cv2.connectedComponents(weak, connectivity=8)
-    # a cell counts as strong when above its own high threshold: h - (high - high_m)
-    # compared with the fixed high_m
-    h_strong = h - (np.asarray(high) - config.high_m)
-    mask = _segment.keep_strong(
-        np.asarray(lab, dtype=np.int32), n, np.ascontiguousarray(h_strong), config.high_m
-    )
+        weak = h > low  # NaN (no points) is not
+        strong = h > high
+    if cell_noise_m is not None and config.smooth_cells > 1:
+        mean, noise = square_mean(h, cell_noise_m, config.smooth_cells)
+        with np.errstate(invalid="ignore"):
+            weak |= (h > 0.0) & (mean > np.maximum(config.low_m, config.low_sigmas * noise))
+            strong |= mean > np.maximum(config.high_m, config.high_sigmas * noise)
+    n, lab = cv2.connectedComponents(weak.astype(np.uint8), connectivity=8)
+    # keep_strong compares with high_m: a strong cell is given a height above it
+    h_strong = np.where(strong, config.high_m + 1.0, 0.0)
+    mask = _segment.keep_strong(np.asarray(lab, dtype=np.int32), n, h_strong, config.high_m)
     if config.majority:
-        votes = cv2.boxFilter(
-            mask, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
-        )
-        mask = (votes >= 5).astype(np.uint8)
+        mask = majority(mask, np.isfinite(h))
     return fill_holes(mask)
+
+
+def majority(mask: NDArray[np.uint8], seen: NDArray[np.bool_]) -> NDArray[np.uint8]:
+    """The 3x3 majority filter of a 0/1 mask: a cell is set when 5 of the 9 are, or, when
+    it has points itself (``seen``), when more than half of the 9 cells that have points
+    are set.
+
+    Where the camera's pixels are sparser than the cells (far out in a tilted view, at
+    a low resolution: a top face seen as a checkerboard of cells with and without
+    points) the cells without points are not votes against: an object's cells are not
+    dropped for the empty cells between them. A cell without points (an occlusion
+    shadow, a gap between two objects) is set only as before, by 5 of 9.
+    """
+    k = (3, 3)
+    votes = cv2.boxFilter(mask, cv2.CV_16U, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    n_seen = cv2.boxFilter(
+        seen.astype(np.uint8), cv2.CV_16U, k, normalize=False, borderType=cv2.BORDER_CONSTANT
+    )
+    v = votes.astype(np.int32)
+    return ((v >= 5) | (seen & (2 * v > n_seen.astype(np.int32)))).astype(np.uint8)
+
+
+def square_mean(
+    height_m: NDArray[np.float64], cell_noise_m: NDArray[np.float64], k: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The mean height over the k x k cells about each cell (those with points; NaN
+    height = no points) and its noise, ``sqrt(sum sigma^2) / n`` over those n cells
+    (independent cells); NaN where none of the k x k cells has points."""
+    has = np.isfinite(height_m)
+    f = has.astype(np.float64)
+
+    def box(a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(
+            cv2.boxFilter(a, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        )
+
+    n = box(f)
+    s = box(np.where(has, height_m, 0.0))
+    v = box(f * np.asarray(cell_noise_m, dtype=np.float64) ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n > 0.5, s / n, np.nan)
+        noise = np.where(n > 0.5, np.sqrt(np.maximum(v, 0.0)) / n, np.nan)
+    return mean, noise
 
 
 def fill_holes(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
