@@ -161,6 +161,10 @@ class MeasureConfig(Checked):
 
     #: share of points trimmed at each end when taking extents along an axis
     extent_quantile: Annotated[float, Range(0.0, 0.5, hi_open=True)] = 0.002
+    #: a box's top face: share of its points (taken back to the top plane along their
+    #: rays) left out at each end of an axis; the extent is that of a uniform strip
+    #: with the same inner quantiles, which the blur at the edges does not reach
+    box_extent_quantile: Annotated[float, Range(0.0, 0.5, lo_open=True, hi_open=True)] = 0.1
     #: histogram bin of the quantiles: the error it leaves is far below the noise
     extent_bin_m: Annotated[float, Gt(0.0)] = 0.00005
     #: height of an object that is not a box: this quantile of its point heights

@@ -93,6 +93,7 @@ def measure_objects(
                 truncated,
                 mc,
                 config.cuboid,
+                (float(scene.t_belt[0]), float(scene.t_belt[1])),
             )
         except Exception:
             out.measure_errors += 1
