@@ -96,8 +96,8 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=2)
     a = ap.parse_args()
     print(
-        "| cell | px | noise mm | tilt deg | frames | L med / p95abs | W med / p95abs | H med / p95abs "
-        "| near edge med | far edge med | area med % |"
+        "| cell | px | noise mm | tilt deg | frames | L med / p95abs | W med / p95abs "
+        "| H med / p95abs | near edge med | far edge med | area med % |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for c in (int(v) for v in a.cells.split(",")):
@@ -114,7 +114,8 @@ def main() -> None:
         tilt = "/".join(f"{t:+.0f}" for t in s0.camera.tilt_deg)
         print(
             f"| {c} | {a.width} | {s0.tof.sigma_1m_mm:.1f} | {tilt} | {f['L'].size} | {mp(f['L'])} "
-            f"| {mp(f['W'])} | {mp(f['H'])} | {med(f['near'])} | {med(f['far'])} | {np.median(f['A']):+.1f} |"
+            f"| {mp(f['W'])} | {mp(f['H'])} | {med(f['near'])} | {med(f['far'])} "
+            f"| {np.median(f['A']):+.1f} |"
         )
 
 

@@ -220,7 +220,7 @@ def _pixel_noise(h, u, v):
 
 @njit(cache=True)
 def _top_face_points(x, y, h, coef, u, v, level, band):
-    """The top face's points (within ``band`` of ``level``): their x, y, the sum of
+    """The top face's points (within ``band`` of ``level``): their x, y, h, the sum of
     their ``coef``, which of them lie on the top face's outline in the image (a
     4-neighbour pixel is not on the top face) and the noise of its single pixels
     (:func:`_pixel_noise`)."""
@@ -241,7 +241,7 @@ def _top_face_points(x, y, h, coef, u, v, level, band):
             tv[j] = v[i]
             j += 1
     edge = _outline(tu, tv)
-    return tx, ty, s, edge, _pixel_noise(th, tu, tv)
+    return tx, ty, th, s, edge, _pixel_noise(th, tu, tv)
 
 
 @njit(cache=True)
@@ -292,11 +292,11 @@ def top_face_sums(
 
 def top_face_points(
     x: _F, y: _F, h: _F, coef: _F, u: _I, v: _I, level: float, band: float
-) -> tuple[_F, _F, float, NDArray[np.bool_], float]:
-    """The top face's x, y, the sum of its ``coef``, its outline in the image and the
+) -> tuple[_F, _F, _F, float, NDArray[np.bool_], float]:
+    """The top face's x, y, h, the sum of its ``coef``, its outline in the image and the
     noise of its single pixels (m, NaN when too few neighbouring pairs)."""
-    tx, ty, s, edge, noise = _top_face_points(x, y, h, coef, u, v, level, band)
-    return tx, ty, s, edge, float(noise)
+    tx, ty, th, s, edge, noise = _top_face_points(x, y, h, coef, u, v, level, band)
+    return tx, ty, th, s, edge, float(noise)
 
 
 def spread_within(h: _F, level: float, half: float) -> float:

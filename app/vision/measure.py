@@ -119,76 +119,72 @@ def _rectangle(
 
 
 def side_extension(band_sigmas: float) -> float:
-    """How far (in units of noise x run per drop) the points of a side face seen below
-    an edge reach beyond it, in the mean, among the points taken as top face: those
-    within ``band_sigmas`` above the level.
+    """How far the points of a side face seen below an edge reach beyond it among the
+    points taken as top face (those within ``band_sigmas`` of the level), in the mean,
+    in units of noise x the rays' run across the edge per unit of drop.
 
     A side-face point ``d`` below the level, seen along a ray that runs ``t`` across
-    the edge per unit of drop, meets the top plane ``d t`` beyond the edge, and its
-    measured height (``level - d`` plus Gaussian noise ``s``) lies in ``[level, level +
-    b s)`` with probability ``Phi(b + d/s) - Phi(d/s)``; the top face inside has
-    ``Phi(b) - 1/2``. The extra length, in units of ``s t``, is the integral over
-    ``d/s`` of the first over the second: ``int_0^b Q(u) du / (Phi(b) - 1/2)`` with
-    ``Q = 1 - Phi``, and ``int Q = u Q(u) - phi(u)``.
+    the edge per unit of drop, meets the top plane ``d t`` beyond the edge; its
+    measured height (``level - d`` plus Gaussian noise of sigma ``s``) lies within the
+    band with probability ``Phi(b - d/s) - Phi(-b - d/s)``, a point of the top face
+    with ``Phi(b) - Phi(-b)``. The extra length, in units of ``s t``, is the integral
+    of the first over ``d/s`` from 0 on, over the second: ``int_-b^b Q(u) du / (Phi(b)
+    - Phi(-b))`` with ``Q = 1 - Phi`` and ``int Q = u Q(u) - phi(u)``; about ``b`` for
+    a band of several sigmas (the side face's points less than the band below the
+    level), so it hardly depends on the noise.
     """
     b = band_sigmas
 
     def big_q(u: float) -> float:
         return 0.5 * math.erfc(u / math.sqrt(2.0))
 
-    def phi(u: float) -> float:
-        return math.exp(-0.5 * u * u) / math.sqrt(2.0 * math.pi)
+    def prim(u: float) -> float:  # int Q
+        return u * big_q(u) - math.exp(-0.5 * u * u) / math.sqrt(2.0 * math.pi)
 
-    integral = (b * big_q(b) - phi(b)) - (0.0 - phi(0.0))
-    return integral / max(0.5 - big_q(b), 1e-12)
+    return (prim(b) - prim(-b)) / max(big_q(-b) - big_q(b), 1e-12)
 
 
 def _box_rectangle(
-    h: NDArray[np.float64],
+    top_x: NDArray[np.float64],
+    top_y: NDArray[np.float64],
+    top_h: NDArray[np.float64],
     level: float,
     band: float,
     noise_m: float,
-    top_x: NDArray[np.float64],
-    top_y: NDArray[np.float64],
     outline: NDArray[np.float64],
     camera_xy_m: tuple[float, float],
     camera_height_m: float,
     pitch_m: float,
     config: MeasureConfig,
 ) -> tuple[float, float, float, tuple[float, float]]:
-    """Length, width, yaw (deg) and centre of a box's top face, unbiased under depth
-    noise.
+    """Length, width, yaw (deg) and centre of a box's top face (points within ``band``
+    of ``level``), unbiased under depth noise.
 
     (1) Orientation from the outline (minimum-area rectangle). (2) Depth noise moves a
-    point along its pixel's ray: each top-face point is taken back along its ray (from
-    the camera centre) to the top plane, where it lies where the noise-free ray meets
-    it; only the points at or above the level are kept (a side face seen below an
-    edge has its points below the level, apart from noise). (3) Each extent from
-    the inner quantiles, ``(a_(1-q) - a_q) / (1 - 2 q)`` with ``q =
+    point along its pixel's ray, and a tilted camera's rays run across the belt: each
+    top-face point is taken back along its ray (from the camera centre) to the top
+    plane, where it lies where its pixel's noise-free ray meets it. (3) Each extent
+    from the inner quantiles, ``(a_(1-q) - a_q) / (1 - 2 q)`` with ``q =
     box_extent_quantile``: the length of a uniform strip of the same density, which
-    neither the sampling nor a blur at the edges biases. (4) Below an edge the camera
-    looks across (its foot point beyond it), the side face's points within the noise
-    band of the level reach beyond the edge by :func:`side_extension` x noise x run
-    per drop of the rays there (in the mean): that edge is moved in by as much. Any
-    other edge is moved out by half the footprint of a pixel across it (``pitch_m``
-    on the top plane, the pixel grid taken as aligned with the belt): a pixel the
-    edge crosses mixes in the belt, falls below the band, and only the pixels wholly
-    on the top face are counted.
+    the edges' sampling does not bias. (4) Below an edge the camera looks across (its
+    foot point beyond it), the side face's points within the band continue the top
+    face beyond the edge, on average by :func:`side_extension` x noise x the rays' run
+    per drop there: that edge is moved in by as much. Any other edge is moved out by
+    half the footprint of a pixel across it (``pitch_m`` on the top plane, the pixel
+    grid taken as aligned with the belt): a pixel the edge crosses mixes in the belt,
+    falls below the band, and only the pixels wholly on the top face are counted.
     """
     (_, _), (_, _), ang = cv2.minAreaRect(outline.astype(np.float32))
     theta = math.radians(ang)
     c, s = math.cos(theta), math.sin(theta)
-    top = np.abs(h - level) < band
-    th = h[top]
-    up = th >= level
-    drop = camera_height_m - level
-    f = drop / np.maximum(camera_height_m - th[up], 1e-6)
-    cx, cy = camera_xy_m
-    px = np.ascontiguousarray(cx + (top_x[up] - cx) * f)
-    py = np.ascontiguousarray(cy + (top_y[up] - cy) * f)
     q = config.box_extent_quantile
-    if px.shape[0] < 4:
+    if top_x.shape[0] < 4:
         return _rectangle(top_x, top_y, None, outline, config)
+    drop = camera_height_m - level
+    f = drop / np.maximum(camera_height_m - top_h, 1e-6)
+    cx, cy = camera_xy_m
+    px = np.ascontiguousarray(cx + (top_x - cx) * f)
+    py = np.ascontiguousarray(cy + (top_y - cy) * f)
     a0, a1, b0, b1 = _measure.extents(px, py, c, s, q, config.extent_bin_m)
     la, lb = (a1 - a0) / (1 - 2 * q), (b1 - b0) / (1 - 2 * q)
     ca, cb = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
@@ -197,8 +193,7 @@ def _box_rectangle(
     lo_a, hi_a = ca - 0.5 * la, ca + 0.5 * la
     lo_b, hi_b = cb - 0.5 * lb, cb + 0.5 * lb
     # an edge the camera looks across: moved in by the side face's reach; any other
-    # edge: out by half a pixel's footprint across it (a pixel the edge crosses mixes
-    # in the belt below and falls out of the band: only whole pixels are counted)
+    # edge: out by half a pixel's footprint across it
     half_px = 0.5 * pitch_m * (abs(c) + abs(s))
     hi_a += -ext * (cam_a - hi_a) if cam_a > hi_a else half_px
     lo_a -= -ext * (lo_a - cam_a) if cam_a < lo_a else half_px
@@ -324,10 +319,11 @@ def measure_points(
     if u is None or v is None:
         top, n_top, coef_sum = _measure.top_face_sums(h, coef, level, band)
         top_x, top_y = np.ascontiguousarray(x[top]), np.ascontiguousarray(y[top])
+        top_h = np.ascontiguousarray(h[top])
         edge = np.ones(n_top, dtype=np.bool_)
         pixel_noise = math.nan
     else:
-        top_x, top_y, coef_sum, edge, pixel_noise = _measure.top_face_points(
+        top_x, top_y, top_h, coef_sum, edge, pixel_noise = _measure.top_face_points(
             x, y, h, coef, u, v, level, band
         )
         if math.isfinite(pixel_noise):
@@ -336,7 +332,7 @@ def measure_points(
             # and is measured within 10 mm (too narrow a band on a noisy face, which
             # then loses its noisiest pixels, and area)
             band = max(config.top_face.band_sigmas * pixel_noise, config.top_face.min_band_m)
-            top_x, top_y, coef_sum, edge, _ = _measure.top_face_points(
+            top_x, top_y, top_h, coef_sum, edge, _ = _measure.top_face_points(
                 x, y, h, coef, u, v, level, band
             )
     n_top = top_x.shape[0]
@@ -358,12 +354,12 @@ def measure_points(
             outline = np.stack([top_x, top_y], axis=1)
         if camera_xy_m is not None and math.isfinite(pixel_noise):
             L, W, yaw, centre = _box_rectangle(
-                h,
+                top_x,
+                top_y,
+                top_h,
                 level,
                 band,
                 pixel_noise,
-                top_x,
-                top_y,
                 outline,
                 camera_xy_m,
                 camera_height_m,
