@@ -112,3 +112,19 @@ def test_a_box_seen_from_a_tilted_camera_with_its_sides_is_a_box() -> None:
     for m in views:
         assert m.is_box
         assert abs(m.height_m - H) < 0.002
+
+
+@pytest.mark.parametrize("box_id", [4, 7])
+def test_a_box_footprint_under_a_tilted_noisy_camera_is_unbiased(box_id: int) -> None:
+    """Dev cell 16 at 640x480 (camera 1.56 m up, tilted 11 deg across and 9 along,
+    6.2 mm noise at 1 m): the top face's points spread along their rays, and the rows
+    of the side face the camera sees fall within the top face's noise band. Before,
+    extents from the outermost quantiles and one area correction for both sides left
+    box 4 (208 x 137 mm) 3-4 mm short and 5 mm wide and box 7 (208 x 180 mm) 4-6 mm
+    long in these views; now each is within 2.5 mm (these views: within 1.2 mm)."""
+    views, truth = _cell_box_views(16, 640, 1, box_id, [-0.1, 0.0, 0.1])
+    L, W, H = truth["size_m"]
+    for m in views:
+        assert m.is_box and not m.truncated
+        assert abs(m.length_m - L) < 0.0025 and abs(m.width_m - W) < 0.0025
+        assert abs(m.height_m - H) < 0.003
