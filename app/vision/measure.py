@@ -352,22 +352,9 @@ def measure_points(
         outline = np.stack([top_x[edge], top_y[edge]], axis=1)
         if outline.shape[0] < 3:
             outline = np.stack([top_x, top_y], axis=1)
-        if camera_xy_m is not None and math.isfinite(pixel_noise):
-            L, W, yaw, centre = _box_rectangle(
-                top_x,
-                top_y,
-                top_h,
-                level,
-                band,
-                pixel_noise,
-                outline,
-                camera_xy_m,
-                camera_height_m,
-                math.sqrt(float(np.median(coef))) * (camera_height_m - level),
-                config,
-            )
-        else:
-            L, W, yaw, centre = _rectangle(top_x, top_y, area, outline, config)
+        # the cuboid test on the rectangle whose sides the area sets (filled by its
+        # construction unless the extents are far too short); a box's footprint below
+        L, W, yaw, centre = _rectangle(top_x, top_y, area, outline, config)
         fill = area / max(L * W, 1e-12)
         # the top face is the whole footprint: the object's cells hold it and a ring
         # of part-covered edge cells (mixed pixels, the majority filter) about one
@@ -387,6 +374,20 @@ def measure_points(
             and k.min_width_m <= W
         )
     if is_box:
+        if camera_xy_m is not None and math.isfinite(pixel_noise) and pixel_noise > 0:
+            L, W, yaw, centre = _box_rectangle(
+                top_x,
+                top_y,
+                top_h,
+                level,
+                band,
+                pixel_noise,
+                outline,
+                camera_xy_m,
+                camera_height_m,
+                math.sqrt(float(np.median(coef))) * (camera_height_m - level),
+                config,
+            )
         height = level
         quality = (
             _clip01(fill)
