@@ -1,12 +1,18 @@
 """Measurements of one object from its belt-frame points (numpy and numba kernels).
 
 Height is the top face above the belt surface model, never a bounding box of the
-points. A box's footprint comes from its top face: orientation from the minimum
-bounding rectangle of the top-face points, extents from robust quantiles, then the
-edge bias of point sampling corrected with the top-face area (the sum of the
-pixels' footprints on the top plane, an unbiased area estimate): the same
-correction ``delta`` is added to both sides so that ``(L + delta) (W + delta)``
-equals that area.
+points. A box's footprint comes from its top face (:func:`_box_rectangle`):
+orientation from the minimum bounding rectangle of the top face's outline; its
+points taken back along their rays to the top plane (depth noise moves a point
+along its ray, which a tilted camera's rays turn into a horizontal spread); each
+extent from inner quantiles, as the length of a uniform strip; the side face's rows
+that fall within the top face's noise band below an edge the camera looks across
+removed by their expected reach (:func:`side_extension`); half a pixel added at the
+other edges, whose mixed pixels fall below the band. The cuboid test itself (is this a
+box?) uses the rectangle of the earlier rule: extents from outer quantiles and the
+edge bias corrected with the top-face area (the sum of the pixels' footprints on the
+top plane): the same correction ``delta`` is added to both sides so that ``(L +
+delta) (W + delta)`` equals that area.
 """
 
 from __future__ import annotations
@@ -246,6 +252,7 @@ def measure_object(
     pixel_uv: NDArray[np.int64] | None = None,
     config: MeasureConfig = _MEASURE,
     cuboid: CuboidConfig = _CUBOID,
+    camera_xy_m: tuple[float, float] | None = None,
 ) -> ObjectMeasurement:
     """Measure one object.
 
@@ -260,6 +267,9 @@ def measure_object(
         pixel_uv: (N, 2) image column and row of each point; without it the top
             face's orientation is searched over all its points (same result, slower).
         config, cuboid: the measurement's settings and the cuboid test's.
+        camera_xy_m: the camera centre's belt-frame x and y; with it (and
+            ``pixel_uv``) a box's footprint is corrected for the spread of depth
+            noise along the rays and for its side faces (see :func:`_box_rectangle`).
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
@@ -283,6 +293,7 @@ def measure_object(
         truncated,
         config,
         cuboid,
+        camera_xy_m,
     )
 
 
@@ -309,8 +320,10 @@ def measure_points(
     the area), which must be filled by the top face, cover the object's cells less a
     ring of part-covered edge cells, hold a large share of all points within it and
     that ring (the top and the side faces a tilted camera sees), and be wide enough;
-    (4) a box is measured on its
-    top face; any other object on its cells, with a robust maximum of the heights;
+    (4) a box is measured on its top face (its footprint by :func:`_box_rectangle`
+    when ``camera_xy_m``, the camera centre's belt-frame x and y, is given, else by
+    the test's rectangle); any other object on its cells, with a robust maximum of
+    the heights;
     (5) grid volume, centre of gravity and footprint hull from the cells.
     """
     x, y, h, coef, u, v = points.x_m, points.y_m, points.h_m, points.area_coef, points.u, points.v
