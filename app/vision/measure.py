@@ -1,12 +1,18 @@
 """Measurements of one object from its belt-frame points (numpy and numba kernels).
 
 Height is the top face above the belt surface model, never a bounding box of the
-points. A box's footprint comes from its top face: orientation from the minimum
-bounding rectangle of the top-face points, extents from robust quantiles, then the
-edge bias of point sampling corrected with the top-face area (the sum of the
-pixels' footprints on the top plane, an unbiased area estimate): the same
-correction ``delta`` is added to both sides so that ``(L + delta) (W + delta)``
-equals that area.
+points. A box's footprint comes from its top face (:func:`_box_rectangle`):
+orientation from the minimum bounding rectangle of the top face's outline; its
+points taken back along their rays to the top plane (depth noise moves a point
+along its ray, which a tilted camera's rays turn into a horizontal spread); each
+extent from inner quantiles, as the length of a uniform strip; the side face's rows
+that fall within the top face's noise band below an edge the camera looks across
+removed by their expected reach (:func:`side_extension`); half a pixel added at the
+other edges, whose mixed pixels fall below the band. The cuboid test itself (is this a
+box?) uses the rectangle of the earlier rule: extents from outer quantiles and the
+edge bias corrected with the top-face area (the sum of the pixels' footprints on the
+top plane): the same correction ``delta`` is added to both sides so that ``(L +
+delta) (W + delta)`` equals that area.
 """
 
 from __future__ import annotations
@@ -118,6 +124,95 @@ def _rectangle(
     return lb, la, yaw_of(theta + math.pi / 2), centre
 
 
+def side_extension(band_sigmas: float) -> float:
+    """How far the points of a side face seen below an edge reach beyond it among the
+    points taken as top face (those within ``band_sigmas`` of the level), in the mean,
+    in units of noise x the rays' run across the edge per unit of drop.
+
+    A side-face point ``d`` below the level, seen along a ray that runs ``t`` across
+    the edge per unit of drop, meets the top plane ``d t`` beyond the edge; its
+    measured height (``level - d`` plus Gaussian noise of sigma ``s``) lies within the
+    band with probability ``Phi(b - d/s) - Phi(-b - d/s)``, a point of the top face
+    with ``Phi(b) - Phi(-b)``. The extra length, in units of ``s t``, is the integral
+    of the first over ``d/s`` from 0 on, over the second: ``int_-b^b Q(u) du / (Phi(b)
+    - Phi(-b))`` with ``Q = 1 - Phi`` and ``int Q = u Q(u) - phi(u)``; about ``b`` for
+    a band of several sigmas (the side face's points less than the band below the
+    level), so it hardly depends on the noise.
+    """
+    b = band_sigmas
+
+    def big_q(u: float) -> float:
+        return 0.5 * math.erfc(u / math.sqrt(2.0))
+
+    def prim(u: float) -> float:  # int Q
+        return u * big_q(u) - math.exp(-0.5 * u * u) / math.sqrt(2.0 * math.pi)
+
+    return (prim(b) - prim(-b)) / max(big_q(-b) - big_q(b), 1e-12)
+
+
+def _box_rectangle(
+    top_x: NDArray[np.float64],
+    top_y: NDArray[np.float64],
+    top_h: NDArray[np.float64],
+    level: float,
+    band: float,
+    noise_m: float,
+    outline: NDArray[np.float64],
+    camera_xy_m: tuple[float, float],
+    camera_height_m: float,
+    pitch_m: float,
+    config: MeasureConfig,
+) -> tuple[float, float, float, tuple[float, float]]:
+    """Length, width, yaw (deg) and centre of a box's top face (points within ``band``
+    of ``level``), unbiased under depth noise.
+
+    (1) Orientation from the outline (minimum-area rectangle). (2) Depth noise moves a
+    point along its pixel's ray, and a tilted camera's rays run across the belt: each
+    top-face point is taken back along its ray (from the camera centre) to the top
+    plane, where it lies where its pixel's noise-free ray meets it. (3) Each extent
+    from the inner quantiles, ``(a_(1-q) - a_q) / (1 - 2 q)`` with ``q =
+    box_extent_quantile``: the length of a uniform strip of the same density, which
+    the edges' sampling does not bias. (4) Below an edge the camera looks across (its
+    foot point beyond it), the side face's points within the band continue the top
+    face beyond the edge, on average by :func:`side_extension` x noise x the rays' run
+    per drop there: that edge is moved in by as much. Any other edge is moved out by
+    half the footprint of a pixel across it (``pitch_m`` on the top plane, the pixel
+    grid taken as aligned with the belt): a pixel the edge crosses mixes in the belt,
+    falls below the band, and only the pixels wholly on the top face are counted.
+    """
+    (_, _), (_, _), ang = cv2.minAreaRect(outline.astype(np.float32))
+    theta = math.radians(ang)
+    c, s = math.cos(theta), math.sin(theta)
+    q = config.box_extent_quantile
+    if top_x.shape[0] < 4:
+        return _rectangle(top_x, top_y, None, outline, config)
+    drop = camera_height_m - level
+    f = drop / np.maximum(camera_height_m - top_h, 1e-6)
+    cx, cy = camera_xy_m
+    px = np.ascontiguousarray(cx + (top_x - cx) * f)
+    py = np.ascontiguousarray(cy + (top_y - cy) * f)
+    a0, a1, b0, b1 = _measure.extents(px, py, c, s, q, config.extent_bin_m)
+    la, lb = (a1 - a0) / (1 - 2 * q), (b1 - b0) / (1 - 2 * q)
+    ca, cb = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+    ext = side_extension(band / noise_m) * noise_m / max(drop, 1e-6)
+    cam_a, cam_b = cx * c + cy * s, -cx * s + cy * c
+    lo_a, hi_a = ca - 0.5 * la, ca + 0.5 * la
+    lo_b, hi_b = cb - 0.5 * lb, cb + 0.5 * lb
+    # an edge the camera looks across: moved in by the side face's reach; any other
+    # edge: out by half a pixel's footprint across it
+    half_px = 0.5 * pitch_m * (abs(c) + abs(s))
+    hi_a += -ext * (cam_a - hi_a) if cam_a > hi_a else half_px
+    lo_a -= -ext * (lo_a - cam_a) if cam_a < lo_a else half_px
+    hi_b += -ext * (cam_b - hi_b) if cam_b > hi_b else half_px
+    lo_b -= -ext * (lo_b - cam_b) if cam_b < lo_b else half_px
+    la, lb = hi_a - lo_a, hi_b - lo_b
+    ca, cb = 0.5 * (lo_a + hi_a), 0.5 * (lo_b + hi_b)
+    centre = (ca * c - cb * s, ca * s + cb * c)
+    if la >= lb:
+        return la, lb, yaw_of(theta), centre
+    return lb, la, yaw_of(theta + math.pi / 2), centre
+
+
 @dataclass(frozen=True, eq=False)
 class ObjectPoints:
     """One object's foreground points as contiguous columns (belt frame, metres)."""
@@ -157,6 +252,7 @@ def measure_object(
     pixel_uv: NDArray[np.int64] | None = None,
     config: MeasureConfig = _MEASURE,
     cuboid: CuboidConfig = _CUBOID,
+    camera_xy_m: tuple[float, float] | None = None,
 ) -> ObjectMeasurement:
     """Measure one object.
 
@@ -171,6 +267,9 @@ def measure_object(
         pixel_uv: (N, 2) image column and row of each point; without it the top
             face's orientation is searched over all its points (same result, slower).
         config, cuboid: the measurement's settings and the cuboid test's.
+        camera_xy_m: the camera centre's belt-frame x and y; with it (and
+            ``pixel_uv``) a box's footprint is corrected for the spread of depth
+            noise along the rays and for its side faces (see :func:`_box_rectangle`).
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
@@ -194,6 +293,7 @@ def measure_object(
         truncated,
         config,
         cuboid,
+        camera_xy_m,
     )
 
 
@@ -204,6 +304,7 @@ def measure_points(
     truncated: bool,
     config: MeasureConfig = _MEASURE,
     cuboid: CuboidConfig = _CUBOID,
+    camera_xy_m: tuple[float, float] | None = None,
 ) -> ObjectMeasurement:
     """:func:`measure_object` on the points as contiguous columns, as the pipeline
     holds them.
@@ -219,8 +320,10 @@ def measure_points(
     the area), which must be filled by the top face, cover the object's cells less a
     ring of part-covered edge cells, hold a large share of all points within it and
     that ring (the top and the side faces a tilted camera sees), and be wide enough;
-    (4) a box is measured on its
-    top face; any other object on its cells, with a robust maximum of the heights;
+    (4) a box is measured on its top face (its footprint by :func:`_box_rectangle`
+    when ``camera_xy_m``, the camera centre's belt-frame x and y, is given, else by
+    the test's rectangle); any other object on its cells, with a robust maximum of
+    the heights;
     (5) grid volume, centre of gravity and footprint hull from the cells.
     """
     x, y, h, coef, u, v = points.x_m, points.y_m, points.h_m, points.area_coef, points.u, points.v
@@ -229,10 +332,11 @@ def measure_points(
     if u is None or v is None:
         top, n_top, coef_sum = _measure.top_face_sums(h, coef, level, band)
         top_x, top_y = np.ascontiguousarray(x[top]), np.ascontiguousarray(y[top])
+        top_h = np.ascontiguousarray(h[top])
         edge = np.ones(n_top, dtype=np.bool_)
         pixel_noise = math.nan
     else:
-        top_x, top_y, coef_sum, edge, pixel_noise = _measure.top_face_points(
+        top_x, top_y, top_h, coef_sum, edge, pixel_noise = _measure.top_face_points(
             x, y, h, coef, u, v, level, band
         )
         if math.isfinite(pixel_noise):
@@ -241,7 +345,7 @@ def measure_points(
             # and is measured within 10 mm (too narrow a band on a noisy face, which
             # then loses its noisiest pixels, and area)
             band = max(config.top_face.band_sigmas * pixel_noise, config.top_face.min_band_m)
-            top_x, top_y, coef_sum, edge, _ = _measure.top_face_points(
+            top_x, top_y, top_h, coef_sum, edge, _ = _measure.top_face_points(
                 x, y, h, coef, u, v, level, band
             )
     n_top = top_x.shape[0]
@@ -261,6 +365,8 @@ def measure_points(
         outline = np.stack([top_x[edge], top_y[edge]], axis=1)
         if outline.shape[0] < 3:
             outline = np.stack([top_x, top_y], axis=1)
+        # the cuboid test on the rectangle whose sides the area sets (filled by its
+        # construction unless the extents are far too short); a box's footprint below
         L, W, yaw, centre = _rectangle(top_x, top_y, area, outline, config)
         fill = area / max(L * W, 1e-12)
         # the top face is the whole footprint: the object's cells hold it and a ring
@@ -281,6 +387,20 @@ def measure_points(
             and k.min_width_m <= W
         )
     if is_box:
+        if camera_xy_m is not None and math.isfinite(pixel_noise) and pixel_noise > 0:
+            L, W, yaw, centre = _box_rectangle(
+                top_x,
+                top_y,
+                top_h,
+                level,
+                band,
+                pixel_noise,
+                outline,
+                camera_xy_m,
+                camera_height_m,
+                math.sqrt(float(np.median(coef))) * (camera_height_m - level),
+                config,
+            )
         height = level
         quality = (
             _clip01(fill)
