@@ -33,6 +33,7 @@ def object_mask(
     height_m: NDArray[np.float64],
     config: MaskConfig,
     cell_noise_m: NDArray[np.float64] | None = None,
+    cell_pixels: NDArray[np.int32] | None = None,
 ) -> NDArray[np.uint8]:
     """Stage 3: cells that belong to objects (uint8 0/1, same shape as the grid).
 
@@ -61,9 +62,18 @@ def object_mask(
         strong = h > high
     if cell_noise_m is not None and config.smooth_cells > 1:
         mean, noise = square_mean(h, cell_noise_m, config.smooth_cells)
+        # where a cell holds at most smooth_max_pixels of the belt's pixels (cell_pixels,
+        # the static scene's count; without it every cell)
+        sparse = (
+            np.ones(h.shape, dtype=np.bool_)
+            if cell_pixels is None
+            else np.asarray(cell_pixels).reshape(h.shape) <= config.smooth_max_pixels
+        )
         with np.errstate(invalid="ignore"):
-            weak |= (h > 0.0) & (mean > np.maximum(config.low_m, config.low_sigmas * noise))
-            strong |= mean > np.maximum(config.high_m, config.high_sigmas * noise)
+            weak |= (
+                sparse & (h > 0.0) & (mean > np.maximum(config.low_m, config.low_sigmas * noise))
+            )
+            strong |= sparse & (mean > np.maximum(config.high_m, config.high_sigmas * noise))
     n, lab = cv2.connectedComponents(weak.astype(np.uint8), connectivity=8)
     # keep_strong compares with high_m: a strong cell is given a height above it
     h_strong = np.where(strong, config.high_m + 1.0, 0.0)
@@ -220,7 +230,7 @@ def segment(
         return touch_counts(parts, n, fg, scene, c.join_step_m)
 
     return label_objects(
-        object_mask(grid.height_m, mask_config, scene.cell_noise_m),
+        object_mask(grid.height_m, mask_config, scene.cell_noise_m, scene.static_count),
         c.min_area_m2,
         grid.cell_m,
         grid.count > 0,
