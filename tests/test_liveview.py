@@ -55,7 +55,12 @@ async def watch(port: int, want: set[str], stop: threading.Event) -> dict[str, l
     sub_next = 1
     subs: dict[int, str] = {}
     try:
-        while not stop.is_set() and not all(got.values()):
+
+        def enough() -> bool:  # every topic, and a scene with objects in it
+            scenes = got.get("/cell/scene", [])
+            return all(got.values()) and any(len(u.entities) > 0 for u in scenes)
+
+        while not stop.is_set() and not enough():
             try:
                 raw = await asyncio.wait_for(ws.recv(), 1.0)
             except TimeoutError:
