@@ -65,6 +65,8 @@ async def watch(port: int, want: set[str], stop: threading.Event) -> dict[str, l
                 raw = await asyncio.wait_for(ws.recv(), 1.0)
             except TimeoutError:
                 continue
+            except websockets.ConnectionClosed:
+                break  # the run ended and its server with it: what came is what we have
             if isinstance(raw, str):
                 msg = json.loads(raw)
                 if msg.get("op") == "advertise":
@@ -125,9 +127,14 @@ def test_a_foxglove_client_receives_depth_scene_and_status_while_the_cell_runs()
         stop.set()
         t.join(30)
     depth, scene, status = got["/tof/depth"], got["/cell/scene"], got["/cell/status"]
-    assert depth and all(d.encoding == "16UC1" and (d.width, d.height) == (320, 240) for d in depth)
-    assert scene and status and "counter" in status[0]
-    assert any(len(u.entities) > 0 for u in scene)  # objects on the belt, in 3-D
+    seen = (
+        f"{len(depth)} depth, {len(scene)} scene, {len(status)} status messages; run: "
+        f"{stats.summary()}"
+    )
+    assert depth, seen
+    assert all(d.encoding == "16UC1" and (d.width, d.height) == (320, 240) for d in depth)
+    assert scene and status and "counter" in status[0], seen
+    assert any(len(u.entities) > 0 for u in scene), seen  # objects on the belt, in 3-D
     # the client that never read again held up neither the server nor the loop: the
     # reading client got its messages, and the run ended with all its results
     assert stats.results == 3 == len(out.results)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -37,6 +38,8 @@ log = logging.getLogger("tofcell.live")
 
 #: seconds between repeats of /tf (a client that connects later needs it)
 TF_EVERY_S = 1.0
+#: seconds the end of a run waits for the server to stop
+STOP_WAIT_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -140,7 +143,17 @@ class _Publisher(Sink):
         self._json("/cell/status").log(json.dumps(status_record(status)).encode())
 
     def close(self) -> None:
-        self.server.stop()
+        # foxglove-sdk's stop waits for every client's connection to close, and a client
+        # that does not read never lets its own close: bounded here, the rest is left to
+        # end with the process
+        t = threading.Thread(target=self.server.stop, name="live-stop", daemon=True)
+        t.start()
+        t.join(STOP_WAIT_S)
+        if t.is_alive():
+            log.warning(
+                "live view: a client that does not read holds the server's stop; left to "
+                "end with the process"
+            )
 
 
 class LiveViewSink(ThreadedSink):
