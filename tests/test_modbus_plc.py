@@ -199,15 +199,20 @@ async def plc_server(memory: FakePlcMemory, port: int) -> ModbusTcpServer:
 async def plc_program(
     port: int, ack: str, until_id: int, taken: list[int], seen_again: list[int]
 ) -> None:
-    """The PLC's program: take a valid record once, acknowledge it by clearing the
-    valid word or by echoing its id."""
-    while not taken or taken[-1] < until_id:
+    """The PLC's program: handle a valid record once (by its id), acknowledge it by
+    clearing the valid word or by echoing its id. ``seen_again``: records presented
+    again after the PLC's acknowledgement of them was confirmed (a write of the cell
+    after it: a duplicate on the cell's side). A record seen again because the PLC's
+    own acknowledgement was lost (the link went away during it) is not one: the PLC
+    recognises it by its id, as docs/registers.md says."""
+    confirmed: set[int] = set()
+    while not taken or taken[-1] < until_id or taken[-1] not in confirmed:
         c = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=0.5, retries=0)
         try:
             if not await c.connect():
                 await asyncio.sleep(0.05)
                 continue
-            while not taken or taken[-1] < until_id:
+            while not taken or taken[-1] < until_id or taken[-1] not in confirmed:
                 rr = await c.read_holding_registers(0, count=FakePlcMemory.SIZE, device_id=1)
                 if rr.isError():
                     break
@@ -216,18 +221,20 @@ async def plc_program(
                 echoed = rm.from_registers(RegType.U32, regs[-2:], WordOrder.ABCD)
                 fresh = regs[0] == 1 and (ack == "clear" or echoed != rid)
                 if fresh:
-                    if taken and rid <= taken[-1]:
+                    if rid in confirmed:
                         seen_again.append(rid)
-                    else:
+                    elif not taken or rid != taken[-1]:
                         taken.append(rid)
                     if ack == "clear":
-                        await c.write_register(0, 0, device_id=1)
+                        w = await c.write_register(0, 0, device_id=1)
                     else:
-                        await c.write_registers(
+                        w = await c.write_registers(
                             rm.RESULT.size,
                             rm.to_registers(RegType.U32, rid, WordOrder.ABCD),
                             device_id=1,
                         )
+                    if not w.isError():
+                        confirmed.add(rid)
                 await asyncio.sleep(0.005)
         except Exception:  # noqa: BLE001 - the PLC's link went away: try again
             await asyncio.sleep(0.05)
@@ -303,6 +310,6 @@ def test_client_mode_echo_handshake_ignores_a_stale_echo() -> None:
 def test_client_mode_writes_again_what_a_restarted_plc_lost() -> None:
     taken, seen_again, _ = run_client_mode("clear", 90, lose_memory=True)
     assert taken == list(range(1, 91))  # nothing lost
-    # at most the one result the PLC took just before it lost its registers is
-    # written again (the PLC's program recognises it by its id)
+    # at most the one result the PLC took just before it lost its registers (and the
+    # record of it) is written again; the PLC's program recognises it by its id
     assert len(seen_again) <= 1
