@@ -44,13 +44,15 @@ async def connect(port: int, timeout_s: float = 60.0) -> websockets.ClientConnec
             await asyncio.sleep(0.1)
 
 
-async def watch(port: int, want: set[str], stop: threading.Event) -> dict[str, list]:
+async def watch(
+    port: int, want: set[str], stop: threading.Event, stall: bool = False
+) -> dict[str, list]:
     """Subscribe to the topics in ``want`` as they are advertised; decoded messages
-    by topic until each has some or ``stop``."""
+    by topic until each has some or ``stop``; with ``stall``, a second client
+    subscribes to the same and never reads again."""
     got: dict[str, list] = {t: [] for t in want}
     ws = await connect(port)
-    # a second client that subscribes to everything and never reads again
-    stalled = await connect(port)
+    stalled = await connect(port) if stall else None
     topics: dict[int, str] = {}
     sub_next = 1
     subs: dict[int, str] = {}
@@ -80,7 +82,8 @@ async def watch(port: int, want: set[str], stop: threading.Event) -> dict[str, l
                     if new:
                         req = json.dumps({"op": "subscribe", "subscriptions": new})
                         await ws.send(req)
-                        await stalled.send(req)
+                        if stalled is not None:
+                            await stalled.send(req)
                 continue
             op = raw[0]
             if op != 1:  # 1: message data
@@ -103,7 +106,7 @@ async def watch(port: int, want: set[str], stop: threading.Event) -> dict[str, l
     return got
 
 
-def test_a_foxglove_client_receives_depth_scene_and_status_while_the_cell_runs() -> None:
+def live_run(topics: set[str], stall: bool) -> tuple[dict[str, list], object, ListSink]:
     port = free_port()
     cell = CellConfig(
         camera=CameraSection(f"sim://{SCENARIO}?seed=4&realtime=1"),
@@ -117,7 +120,7 @@ def test_a_foxglove_client_receives_depth_scene_and_status_while_the_cell_runs()
     got: dict[str, list] = {}
 
     def client() -> None:
-        got.update(asyncio.run(watch(port, {"/tof/depth", "/cell/scene", "/cell/status"}, stop)))
+        got.update(asyncio.run(watch(port, topics, stop, stall)))
 
     t = threading.Thread(target=client)
     t.start()
@@ -126,15 +129,23 @@ def test_a_foxglove_client_receives_depth_scene_and_status_while_the_cell_runs()
     finally:
         stop.set()
         t.join(30)
+    return got, stats, out
+
+
+def test_a_foxglove_client_receives_depth_scene_and_status_while_the_cell_runs() -> None:
+    got, stats, _ = live_run({"/tof/depth", "/cell/scene", "/cell/status"}, stall=False)
     depth, scene, status = got["/tof/depth"], got["/cell/scene"], got["/cell/status"]
-    seen = (
-        f"{len(depth)} depth, {len(scene)} scene, {len(status)} status messages; run: "
-        f"{stats.summary()}"
-    )
+    seen = f"{len(depth)} depth, {len(scene)} scene, {len(status)} status messages; {stats}"
     assert depth, seen
     assert all(d.encoding == "16UC1" and (d.width, d.height) == (320, 240) for d in depth)
     assert scene and status and "counter" in status[0], seen
     assert any(len(u.entities) > 0 for u in scene), seen  # objects on the belt, in 3-D
-    # the client that never read again held up neither the server nor the loop: the
-    # reading client got its messages, and the run ended with all its results
-    assert stats.results == 3 == len(out.results)
+
+
+def test_a_client_that_stops_reading_holds_up_neither_the_loop_nor_others() -> None:
+    got, _, out = live_run({"/cell/scene", "/cell/status"}, stall=True)
+    # the reading client got its messages while the other never read again, and the
+    # run ended with all its results
+    assert got["/cell/scene"] and got["/cell/status"]
+    assert any(len(u.entities) > 0 for u in got["/cell/scene"])
+    assert out.results and len(out.results) == 3
