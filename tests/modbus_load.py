@@ -42,6 +42,31 @@ def produce(srv: ModbusServer, n: int, rate_hz: float, stop: threading.Event) ->
     return t
 
 
+def plc_beside(
+    srv: ModbusServer,
+    taken: list[dict[str, int]],
+    stop: threading.Event,
+    statuses: list[dict[str, int]] | None = None,
+) -> threading.Thread:
+    """A PLC in its own thread: every 20 ms it reads the status block (into
+    ``statuses`` if given) and takes a result (into ``taken``), until ``stop`` is set
+    and no result is left."""
+
+    async def plc() -> None:
+        async with PlcPoller(*srv.address) as p:
+            while not stop.is_set() or (await p.result()) is not None:
+                if statuses is not None:
+                    statuses.append(await p.status())
+                r = await p.take()
+                if r is not None:
+                    taken.append(r)
+                await asyncio.sleep(0.02)
+
+    t = threading.Thread(target=lambda: asyncio.run(plc()), name="plc")
+    t.start()
+    return t
+
+
 def _mbap(tid: int, pdu: bytes, unit: int = 1, length: int | None = None, pid: int = 0) -> bytes:
     n = len(pdu) + 1 if length is None else length
     return struct.pack(">HHHB", tid, pid, n, unit) + pdu

@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from tests.conftest import ANY_PORT
+from tests.modbus_load import plc_beside
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.classify import TrackClassifier
 from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
@@ -361,18 +362,9 @@ def test_the_log_tells_the_plc_side_with_result_ids(tmp_path: Path) -> None:
     taken: list[dict[str, int]] = []
     stop = threading.Event()
 
-    async def plc(srv: ModbusServer) -> None:
-        async with PlcPoller(*srv.address) as p:
-            while not stop.is_set() or (await p.result()) is not None:
-                r = await p.take()
-                if r is not None:
-                    taken.append(r)
-                await asyncio.sleep(0.02)
-
     out = ListSink()
     with ModbusServer(ModbusSection(port=0)) as srv:
-        t = threading.Thread(target=lambda: asyncio.run(plc(srv)))
-        t.start()
+        t = plc_beside(srv, taken, stop)
         try:
             run(RunConfig(cell(LogSection(dir=str(tmp_path)))), [out], plc_link=srv)
         finally:

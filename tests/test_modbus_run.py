@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import NO_LOG
-from tests.modbus_load import result_record
+from tests.modbus_load import plc_beside, result_record
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.classify import TrackClassifier
 from tofcell.app.cli import main
@@ -33,19 +33,9 @@ def test_the_plc_takes_exactly_the_results_of_a_run() -> None:
     statuses: list[dict[str, int]] = []
     stop = threading.Event()
 
-    async def plc(srv: ModbusServer) -> None:
-        async with PlcPoller(*srv.address) as p:
-            while not stop.is_set() or (await p.result()) is not None:
-                statuses.append(await p.status())
-                r = await p.take()
-                if r is not None:
-                    taken.append(r)
-                await asyncio.sleep(0.02)
-
     out = ListSink()
     with ModbusServer(ModbusSection(port=0)) as srv:
-        t = threading.Thread(target=lambda: asyncio.run(plc(srv)))
-        t.start()
+        t = plc_beside(srv, taken, stop, statuses)
         try:
             stats = run(
                 RunConfig(
