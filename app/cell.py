@@ -161,6 +161,8 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
             pipeline_config=cell.pipeline,
             tracker_config=cell.tracker,
             live=True,
+            # the PLC interface outlives the run: its ids are never given twice
+            result_ids=link.result_ids if link is not None else None,
         )
         signals = (signal.SIGTERM, signal.SIGINT)
         old = {s: signal.getsignal(s) for s in signals}

@@ -205,7 +205,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from tofcell.app.offline import compare_results, recorded_calibration, replay
+    from tofcell.app.offline import (
+        compare_results,
+        recorded_belt_speeds,
+        recorded_calibration,
+        recorded_first_result_id,
+        replay,
+    )
     from tofcell.calib.calibration import load_calibration
 
     rec = Path(args.recording)
@@ -225,6 +231,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         config=tree.runner,
         pipeline_config=tree.pipeline,
         tracker_config=tree.tracker,
+        # numbered as the log numbered them, the belt speed as the PLC set it (a
+        # missing file: the replay names it)
+        first_result_id=recorded_first_result_id(rec) if rec.is_file() else 1,
+        belt_speeds_at=recorded_belt_speeds(rec) if rec.is_file() else None,
     )
     sys.stdout.write(f"{s.summary()} -> {out_path}\n")
     if s.reasons:
@@ -735,9 +745,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output .mcap (its folder must exist)")
     s.add_argument(
         "--depth-encoding",
-        choices=("32FC1", "16UC1"),
-        default="32FC1",
-        help="32FC1 metres, bit-exact (default), or 16UC1 millimetres (smaller)",
+        choices=("16UC1", "32FC1"),
+        default="16UC1",
+        help="16UC1 whole millimetres, as ToF cameras deliver and as the cell's log writes "
+        "(default), or 32FC1 float metres, every bit of the simulator's sub-mm depth (larger)",
     )
     s.set_defaults(func=cmd_sim, check=_check_sim)
 

@@ -13,8 +13,8 @@ from tofcell.hw.errors import RecordingError
 
 #: the columns of ``tofcell inspect --csv`` (the keys of a result record)
 CSV_COLUMNS = (
-    "track_id", "t_first_ns", "t_last_ns", "n_frames", "n_whole", "kind", "length_mm",
-    "width_mm", "height_mm", "volume_l", "yaw_deg", "x_mm", "y_mm", "speed_mm_s",
+    "result_id", "track_id", "t_first_ns", "t_last_ns", "n_frames", "n_whole", "kind",
+    "length_mm", "width_mm", "height_mm", "volume_l", "yaw_deg", "x_mm", "y_mm", "speed_mm_s",
     "heading_deg", "quality", "truncated", "class_id", "class_name", "confidence",
 )  # fmt: skip
 

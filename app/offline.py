@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from tofcell.app.classify import ClassifyStage, TrackClassifier
-from tofcell.app.records import Result, Stats
+from tofcell.app.records import Result, ResultIds, Stats
 from tofcell.app.runner import Runner, RunnerConfig
 from tofcell.app.sinks.base import Overflow, Sink
 from tofcell.app.sinks.jsonl import jsonl_sink
@@ -19,8 +19,9 @@ from tofcell.calib.errors import CalibrationError
 from tofcell.hw.camera import open_camera
 from tofcell.hw.recording import Topics, attachment, json_messages
 
-#: topic of the results in a tofcell log (app/sinks/mcaplog.py)
+#: topics of the results and the detections in a tofcell log (app/sinks/mcaplog.py)
 RESULTS_TOPIC = "/cell/results"
+OBJECTS_TOPIC = "/cell/objects"
 
 
 def replay(
@@ -31,17 +32,30 @@ def replay(
     config: RunnerConfig | None = None,
     pipeline_config: PipelineConfig | None = None,
     tracker_config: TrackerConfig | None = None,
+    first_result_id: int = 1,
+    belt_speeds_at: dict[int, float | None] | None = None,
 ) -> Stats:
     """Run a recording through the runner; one JSON line per finalised object in
     ``results_path`` (with ``class_id, class_name, confidence`` given a classifier),
-    which is replaced only if the replay ended without error."""
+    which is replaced only if the replay ended without error. The results are
+    numbered from ``first_result_id`` (:func:`recorded_first_result_id`: as the log
+    numbered them); ``belt_speeds_at`` sets the belt speed at those frame counters
+    (:func:`recorded_belt_speeds`: what the PLC set in the run)."""
     config = config or RunnerConfig()
     sinks = [
         jsonl_sink(results_path, config.jsonl_queue_size, Overflow.BLOCK, atomic=True),
         ProgressSink(count_frames(path, Topics()), "replay"),
     ]
     return run_recording(
-        path, cal, ClassifyStage(classifier), sinks, config, pipeline_config, tracker_config
+        path,
+        cal,
+        ClassifyStage(classifier),
+        sinks,
+        config,
+        pipeline_config,
+        tracker_config,
+        ResultIds(first_result_id),
+        belt_speeds_at,
     )
 
 
@@ -53,6 +67,8 @@ def run_recording(
     config: RunnerConfig | None = None,
     pipeline_config: PipelineConfig | None = None,
     tracker_config: TrackerConfig | None = None,
+    result_ids: ResultIds | None = None,
+    belt_speeds_at: dict[int, float | None] | None = None,
 ) -> Stats:
     """The runner (not live) over the recording at ``path``."""
     runner = Runner(
@@ -62,6 +78,8 @@ def run_recording(
         config=config,
         pipeline_config=pipeline_config,
         tracker_config=tracker_config,
+        result_ids=result_ids,
+        belt_speeds_at=belt_speeds_at,
     )
     with open_camera(f"replay://{path}") as cam:
         return runner.run(cam)
@@ -102,6 +120,29 @@ def recorded_calibration(path: Path) -> BeltCalibration:
     except ValueError as e:
         raise CalibrationError(f"{path}: calibration.json is not JSON ({e})") from None
     return from_dict(d, f"{path}: calibration.json")
+
+
+def recorded_first_result_id(path: Path) -> int:
+    """The id of the first result a tofcell log recorded (1 for a recording without
+    results: a camera's, the simulator's, a log of a run that gave none)."""
+    for r in json_messages(path, RESULTS_TOPIC):
+        rid = r.get("result_id") if isinstance(r, dict) else None
+        if isinstance(rid, int) and rid >= 1:
+            return rid
+        break
+    return 1
+
+
+def recorded_belt_speeds(path: Path) -> dict[int, float | None]:
+    """The belt speeds the run was told to use (the PLC's belt_speed_override), by the
+    frame counter they took effect at (m/s; None: the measured one again); empty for
+    a recording that is not a tofcell log or a run the PLC never set it in."""
+    out: dict[int, float | None] = {}
+    for rec in json_messages(path, OBJECTS_TOPIC):
+        if isinstance(rec, dict) and "belt_speed_set_m_s" in rec:
+            v = rec["belt_speed_set_m_s"]
+            out[int(rec["counter"])] = None if v is None else float(v)
+    return out
 
 
 def compare_results(recording: Path, results_path: Path) -> tuple[bool, str]:

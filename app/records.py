@@ -19,7 +19,47 @@ from tofcell.app.vision.pipeline import FrameObjects
 from tofcell.calib.calibration import BeltCalibration, DriftReport
 from tofcell.hw.frame import Frame
 
-__all__ = ["FrameReport", "Reason", "Result", "RunCommands", "RunContext", "Stats", "Status"]
+__all__ = [
+    "MAX_RESULT_ID",
+    "FrameReport",
+    "Reason",
+    "Result",
+    "ResultIds",
+    "RunCommands",
+    "RunContext",
+    "Stats",
+    "Status",
+    "next_result_id",
+]
+
+#: the largest result id (a 32-bit register pair at the PLC); the one after it is 1
+MAX_RESULT_ID = 0xFFFFFFFF
+
+
+def next_result_id(result_id: int) -> int:
+    """The id after ``result_id``: 1, 2, ..., MAX_RESULT_ID, then 1 again (0 is never
+    an id: "none yet")."""
+    return result_id % MAX_RESULT_ID + 1
+
+
+class ResultIds:
+    """The result ids of one process (thread-safe): ``first``, then each the one after
+    the last (:func:`next_result_id`). The PLC interface owns one for as long as it
+    lives and every run of the frame loop takes its ids from it, so that an id is never
+    given twice to the PLC; a replay makes its own."""
+
+    def __init__(self, first: int = 1) -> None:
+        if not 1 <= first <= MAX_RESULT_ID:
+            raise ValueError(f"first result id {first}: need 1..{MAX_RESULT_ID}")
+        self._next = first
+        self._lock = threading.Lock()
+
+    def take(self) -> int:
+        """The next id."""
+        with self._lock:
+            rid = self._next
+            self._next = next_result_id(rid)
+            return rid
 
 
 @dataclass(frozen=True)
@@ -33,11 +73,16 @@ class Result:
     class_name: str | None = None
     #: 0..1 (dimensionless)
     confidence: float | None = None
+    #: the id the runner gave it (1, 2, ...; what the PLC takes and acknowledges, the
+    #: log's /cell/results and /cell/plc name it); 0: none (a result outside a run)
+    result_id: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON record of ``tofcell replay --results`` (keys, order and rounding
-        are a contract with the consumers of the file)."""
-        d = self.track.to_dict()
+        are a contract with the consumers of the file): ``result_id`` first (when it
+        has one), then the track's fields, then the class."""
+        d: dict[str, Any] = {"result_id": self.result_id} if self.result_id else {}
+        d.update(self.track.to_dict())
         if self.class_id is not None:
             d["class_id"] = self.class_id
             d["class_name"] = self.class_name
@@ -56,6 +101,10 @@ class FrameReport:
     #: the tracks seen in this frame (downstream first), and the belt speed in use
     tracks: tuple[LiveTrack, ...] = ()
     belt_speed_m_s: float = 0.0
+    #: the belt speed the loop was told to use from this frame on, as a 1-tuple
+    #: ((None,): the measured one again); None: no change at this frame. The log
+    #: records it, so that a replay repeats it (a PLC's belt_speed_override)
+    belt_speed_set: tuple[float | None] | None = None
 
 
 @dataclass

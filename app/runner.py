@@ -22,8 +22,8 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Annotated, TypeVar
 
 import numpy as np
@@ -34,6 +34,7 @@ from tofcell.app.records import (
     FrameReport,
     Reason,
     Result,
+    ResultIds,
     RunCommands,
     RunContext,
     Stats,
@@ -128,7 +129,10 @@ class Runner:
 
     ``live``: status lines (to the sinks) and drift checks every ``status_every_s``
     seconds; otherwise (replay, benchmarks) no status and drift checks every
-    ``drift_every_frames`` frames.
+    ``drift_every_frames`` frames. ``result_ids``: where each result's id comes from
+    (the PLC interface's, which outlives the run; None: 1, 2, ... for this run).
+    ``belt_speeds_at``: belt speeds to set at these frame counters (m/s; None: the
+    measured one again), as if the PLC had: a replay of a log repeats what it recorded.
     """
 
     def __init__(
@@ -141,6 +145,8 @@ class Runner:
         pipeline_config: PipelineConfig | None = None,
         tracker_config: TrackerConfig | None = None,
         live: bool = False,
+        result_ids: ResultIds | None = None,
+        belt_speeds_at: Mapping[int, float | None] | None = None,
     ) -> None:
         names = [s.name for s in sinks]
         if len(set(names)) != len(names):
@@ -150,6 +156,8 @@ class Runner:
         self.classify = classify or ClassifyStage()
         self.sinks = list(sinks)
         self.live = live
+        self.result_ids = result_ids or ResultIds()
+        self._speeds_at = dict(belt_speeds_at or {})
         self.pipeline = Pipeline(cal, pipeline_config, self.classify.features)
         self.tracker = Tracker(tracker_config)
         self.stats = Stats()
@@ -238,6 +246,8 @@ class Runner:
                 self._fits = frame.intrinsics
             self._count_gap(frame.counter)
             check_now, speed = self.commands.take()
+            if frame.counter in self._speeds_at:
+                speed = (self._speeds_at[frame.counter],)
             if speed is not None:
                 self.tracker.speed_override_m_s = speed[0]
                 log.info(
@@ -260,6 +270,7 @@ class Runner:
                     reason,
                     tuple(self.tracker.in_view()),
                     self.tracker.speed_m_s,
+                    speed,
                 )
                 for s in self._frame_sinks:
                     self._call(s, s.frame, report)
@@ -309,7 +320,7 @@ class Runner:
         self.stats.tracks_dropped, self.stats.tracks_joined = tr.dropped, tr.joined
         self.stats.split_frames, self.stats.merged_frames = tr.split_frames, tr.merged_frames
         for t in tracks:
-            r = self.classify(t)
+            r = replace(self.classify(t), result_id=self.result_ids.take())
             self.stats.results += 1
             self.stats.boxes += t.kind == "box"
             self.stats.truncated += t.truncated

@@ -19,7 +19,9 @@ from tests.modbus_load import plc_beside
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.classify import TrackClassifier
 from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
+from tofcell.app.records import FrameReport, RunCommands, RunContext
 from tofcell.app.runner import RunnerConfig
+from tofcell.app.sinks.base import Sink
 from tofcell.app.sinks.mcaplog import ACTIVE, LogSection
 from tofcell.app.sinks.memory import ListSink
 from tofcell.app.sinks.modbus import registers as rm
@@ -233,6 +235,7 @@ def test_inspect_summarises_a_log_and_exports_its_results(
     rows = list(csv.DictReader(out.open()))
     assert [r["kind"] for r in rows].count("box") == 2 and len(rows) == 3
     assert {"track_id", "length_mm", "class_id"} <= set(rows[0])
+    assert [r["result_id"] for r in rows] == ["1", "2", "3"]  # as the PLC saw them
 
 
 def test_a_run_killed_mid_file_is_recovered_and_replays(tmp_path: Path) -> None:
@@ -380,5 +383,131 @@ def test_the_log_tells_the_plc_side_with_result_ids(tmp_path: Path) -> None:
         r["result_id"] for r in taken
     ]
     assert any(e["event"] == "connect" for e in events)
-    by_track = {d["track_id"]: d for _, d in msgs["/cell/results"]}
-    assert all(by_track[tr]["length_mm"] > 0 for _, tr in queued)
+    # /cell/results names each result by the id the PLC took it under
+    results = [d for _, d in msgs["/cell/results"]]
+    assert [(d["result_id"], d["track_id"]) for d in results] == queued
+    assert [r.result_id for r in out.results] == [d["result_id"] for d in results]
+    assert all(d["length_mm"] > 0 for d in results)
+
+
+class SetsBeltSpeed(Sink):
+    """Tells the loop the belt speed at one frame, as the PLC's command block does;
+    notes the belt speed in use at every frame."""
+
+    name = "belt-speed"
+    wants_frames = True
+
+    def __init__(self, at_counter: int, speed_m_s: float) -> None:
+        self.at_counter, self.speed_m_s = at_counter, speed_m_s
+        self.commands: RunCommands | None = None
+        self.in_use: dict[int, float] = {}
+
+    def open(self, context: RunContext) -> None:
+        self.commands = context.commands
+
+    def frame(self, report: FrameReport) -> None:
+        self.in_use[report.frame.counter] = report.belt_speed_m_s
+        if report.frame.counter == self.at_counter and self.commands is not None:
+            self.commands.set_belt_speed(self.speed_m_s)
+
+
+def test_a_simulator_log_in_32FC1_with_a_plc_belt_speed_replays_exactly(tmp_path: Path) -> None:
+    # the simulator's depth has sub-mm detail and its amplitude is fractional: logged
+    # as 32FC1 both, and the belt speed the PLC set mid-run, the replay is the run
+    from tofcell.app.classify import ClassifyStage
+    from tofcell.app.cli import main
+    from tofcell.app.offline import recorded_belt_speeds, recorded_calibration, run_recording
+
+    told = SetsBeltSpeed(at_counter=60, speed_m_s=0.2)
+    run(RunConfig(cell(LogSection(dir=str(tmp_path), depth_encoding="32FC1"))), [told])
+    log_file = next(tmp_path.glob("*.mcap"))
+    msgs, _, _, _ = read_log(log_file)
+    assert {d.encoding for _, d in msgs["/tof/depth"]} == {"32FC1"}
+    assert {d.encoding for _, d in msgs["/tof/amplitude"]} == {"32FC1"}
+    # taken before the next frame, and recorded there
+    assert recorded_belt_speeds(log_file) == {61: 0.2}
+    assert told.in_use[61] == 0.2 and told.in_use[60] != 0.2
+    out = tmp_path / "replayed.jsonl"
+    code = main(["replay", str(log_file), "--results", str(out), "--compare"])
+    assert code == 0 and len(out.read_text().splitlines()) == 3
+    # the replay ran with the belt speed as the run did, from the same frame on
+    again = SetsBeltSpeed(at_counter=-1, speed_m_s=0.0)
+    run_recording(
+        log_file,
+        recorded_calibration(log_file),
+        ClassifyStage(None),
+        [again],
+        belt_speeds_at=recorded_belt_speeds(log_file),
+    )
+    assert again.in_use == told.in_use
+
+
+def small_frames(n: int) -> list:
+    """``n`` frames of the e2e cell with a box in view, from an 80x60 camera (the
+    log's sizes scale with the pixels; the rules do not)."""
+    import dataclasses
+
+    from tests.conftest import render_frames
+    from tofcell.hw.sim.scenario import load_scenario
+
+    s = load_scenario(str(SCENARIO))
+    cam = dataclasses.replace(s.camera, width=80, height=60, fx=65.6, fy=65.6, cx=39.5, cy=29.5)
+    return render_frames(dataclasses.replace(s, camera=cam), 4, n, start=45)
+
+
+def folder_bytes(d: Path) -> int:
+    return sum(p.stat().st_size for p in d.iterdir() if p.is_file())
+
+
+@pytest.mark.parametrize("cap", ["total", "free disk"])
+def test_an_hour_of_log_files_stays_under_its_caps(tmp_path: Path, cap: str) -> None:
+    # an hour of 10 fps on the writer's own clock: files complete by duration (60 s)
+    # or size, and the folder stays under its cap after every frame; a disk short of
+    # free space keeps only the file being written
+    import dataclasses
+
+    from tofcell.app.sinks.mcaplog import McapLogWriter
+    from tofcell.app.vision.pipeline import FrameObjects
+
+    base = small_frames(10)
+    fps, seconds = 10, 3600
+    cap_mb, chunk_kb = 3.0, 64
+    now_s = [0.0]
+    section = LogSection(
+        dir=str(tmp_path),
+        max_file_s=60.0,
+        max_file_mb=1.0,
+        max_total_mb=cap_mb,
+        min_free_mb=0.0 if cap == "total" else 1e12,  # more than any disk has free
+        chunk_kb=chunk_kb,
+        frame_every=50,  # a raw frame every 5 s: a minute's file is under 1 MB
+    )
+    w = McapLogWriter(section, clock=lambda: now_s[0])
+    w.open(RunContext("an hour"))
+    worst = 0
+    for i in range(fps * seconds):
+        now_s[0] = i / fps
+        t_ns = 1_700_000_000_000_000_000 + i * 1_000_000_000 // fps
+        fr = dataclasses.replace(base[i % len(base)], counter=i, host_ns=t_ns, device_ns=t_ns)
+        w.frame(FrameReport(fr, FrameObjects(fr.counter, fr.device_ns), None))
+        if i % 50 == 0:
+            worst = max(worst, folder_bytes(tmp_path))
+            if cap == "free disk":  # only the active file, and at most the one just completed
+                assert len(list(tmp_path.iterdir())) <= 1
+    w.close()
+    assert w.faults == 0 and w.lost == 0
+    assert seconds / 60 <= len(w.completed) <= seconds / 60 + 1  # by duration
+    assert worst <= cap_mb * 1e6 + 2 * chunk_kb * 1024  # give or take a chunk
+    kept = sorted(tmp_path.glob("*.mcap"))
+    assert not list(tmp_path.glob("*" + ACTIVE))
+    assert kept == sorted(w.completed)[-len(kept) :]  # the newest kept, the oldest gone
+    if cap == "free disk":
+        assert len(kept) == 1
+    # each kept file is complete, its own, and spans a minute of frames (the last:
+    # what was left at the end)
+    for k, p in enumerate(kept):
+        msgs, _, _, _ = read_log(p)
+        times = [t for t, _ in msgs["/cell/objects"]]
+        shortest_s = 0 if k == len(kept) - 1 else 59
+        assert shortest_s * 1_000_000_000 <= times[-1] - times[0] <= 60 * 1_000_000_000
+        assert "/tof/depth" in msgs and "/tof/camera_info" in msgs

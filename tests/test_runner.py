@@ -68,6 +68,29 @@ def test_run_and_replay_write_the_same_results(e2e: dict[str, Path], tmp_path: P
     assert a.read_bytes() == b.read_bytes()
 
 
+def test_result_ids_continue_across_runs_of_one_plc_interface(
+    e2e: dict[str, Path], tmp_path: Path
+) -> None:
+    # the PLC interface outlives a run (a recalibration, a restart of the loop): the
+    # next run must not hand the PLC an id it has seen; a replay numbers as it likes
+    from tofcell.app.sinks.modbus.server import ModbusServer
+
+    cam = CameraSection(f"replay://{e2e['rec']}")
+    config = RunConfig(
+        CellConfig(camera=cam, modbus=ANY_PORT, log=NO_LOG),
+        calibration=load_calibration(e2e["cal"]),
+    )
+    with ModbusServer(ANY_PORT) as srv:
+        first, second = ListSink(), ListSink()
+        run(config, [first], plc_link=srv)
+        run(config, [second], plc_link=srv)
+        waiting = srv.run_on_loop(srv.image.queue.ids)  # no PLC took any
+    ids = [r.result_id for r in first.results + second.results]
+    assert ids == [1, 2, 3, 4, 5, 6]
+    assert waiting == ids
+    assert [r.to_dict()["result_id"] for r in second.results] == [4, 5, 6]
+
+
 class BlockingSink(Sink):
     """Blocks in its first call until ``release`` is set; counts what it receives."""
 

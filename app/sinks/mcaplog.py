@@ -29,10 +29,11 @@ model's metadata (``model.json``) and a metadata record ``tofcell`` (version,
 source, classes), so that one file replays on its own. Files are written as
 ``NAME.mcap.active`` and renamed to ``NAME.mcap`` when complete (rotation by size
 and duration, as rosbag2's max bag size and duration); the oldest complete files are
-deleted while the folder holds more than ``max_total_mb`` or the disk has less than
-``min_free_mb`` free. Chunks are compressed (``compression``; docs/benchmarks.md
+deleted while the folder, with room for the next file at its full size, would hold
+more than ``max_total_mb``, or the disk has less than ``min_free_mb`` free (the file
+just completed is kept). Chunks are compressed (``compression``; docs/benchmarks.md
 says why zstd): after a crash the chunks completed before it are recoverable
-(``mcap recover``).
+(``tofcell recover``, ``mcap recover``).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ import logging
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Annotated, Any, Literal
@@ -79,6 +81,7 @@ JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
                 "device_ns": {"type": "integer"},
                 "reason": {"type": ["string", "null"]},
                 "objects": {"type": "array", "items": {"type": "object"}},
+                "belt_speed_set_m_s": {"type": ["number", "null"]},
             },
         },
     ),
@@ -120,7 +123,8 @@ class LogSection(Checked):
     max_file_mb: Annotated[float, Gt(0.0)] = 1024.0
     #: ... or after this many seconds
     max_file_s: Annotated[float, Gt(0.0)] = 600.0
-    #: the oldest complete files are deleted while the folder holds more than this (MB)
+    #: the oldest complete files are deleted while the folder (with room for the next
+    #: file at max_file_mb) would hold more than this (MB)
     max_total_mb: Annotated[float, Gt(0.0)] = 20480.0
     #: ... or the disk has less than this free (MB)
     min_free_mb: Annotated[float, Ge(0.0)] = 1024.0
@@ -235,10 +239,11 @@ def _amplitude(fr: Frame) -> Any:
 class _File:
     """One open log file: the MCAP writer and its channels."""
 
-    def __init__(self, path: Path, section: LogSection) -> None:
+    def __init__(self, path: Path, section: LogSection, t_open_s: float) -> None:
         self.path = path
         self.active = path.with_name(path.name + ACTIVE)
-        self.t_open = time.monotonic()
+        #: when it was opened (the writer's clock, seconds)
+        self.t_open = t_open_s
         self._f: IO[bytes] = open(self.active, "wb")  # noqa: SIM115 - closed in finish()
         self.w = McapWriter(
             self._f,
@@ -251,6 +256,8 @@ class _File:
         self._json_schemas: dict[str, int] = {}
         self.intrinsics: object = None
         self.tf_written = False
+        #: a belt speed set in an earlier file was repeated in this one
+        self.speed_written = False
 
     def _proto_channel(self, topic: str, msg: Any) -> int:
         ch = self._channels.get(topic)
@@ -317,9 +324,17 @@ class McapLogWriter(Sink):
     name = "mcap"
     wants_frames = True
 
-    def __init__(self, section: LogSection, topics: Topics | None = None) -> None:
+    def __init__(
+        self,
+        section: LogSection,
+        topics: Topics | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.section = section
         self.topics = topics or Topics()
+        #: seconds, for the files' age and the retry after a fault (a test runs an
+        #: hour of files in seconds with a clock of its own)
+        self.clock = clock
         self.dir = Path(section.dir)
         self.file: _File | None = None
         self.context: RunContext | None = None
@@ -331,6 +346,8 @@ class McapLogWriter(Sink):
         self._retry_at = 0.0
         self._frames = 0
         self._seq = 0
+        #: the belt speed the loop was told to use, last (None: never told)
+        self._speed_set: tuple[float | None] | None = None
         #: log time of results and status: the host time of the frame that gave them
         #: (the log's time order is the frames')
         self._t_ns = 0
@@ -349,13 +366,16 @@ class McapLogWriter(Sink):
         """The current file, or a new one; None while faulted (counted)."""
         if self.file is not None:
             return self.file
-        now = time.monotonic()
+        now = self.clock()
         if now < self._retry_at:
             return None
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
-            self._retain(incoming_mb=0.0)
-            f = _File(self._name(), self.section)
+            # room for the new file too: the folder, its active file included, stays
+            # under max_total_mb (give or take a chunk)
+            s = self.section
+            self._retain(incoming_mb=min(s.max_file_mb, s.max_total_mb))
+            f = _File(self._name(), s, now)
             self._header(f)
         except OSError as e:
             self._fault(f"cannot open a log file in {self.dir}: {e}")
@@ -394,7 +414,7 @@ class McapLogWriter(Sink):
 
     def _fault(self, message: str) -> None:
         self.faults += 1
-        self._retry_at = time.monotonic() + self.section.retry_s
+        self._retry_at = self.clock() + self.section.retry_s
         if self.faults <= 10 or self.faults % 100 == 0:
             log.error(
                 "log: %s (%d faults; next try in %.0f s)",
@@ -415,7 +435,7 @@ class McapLogWriter(Sink):
         s = self.section
         if f is None:
             return
-        if f.size >= s.max_file_mb * 1e6 or time.monotonic() - f.t_open >= s.max_file_s:
+        if f.size >= s.max_file_mb * 1e6 or self.clock() - f.t_open >= s.max_file_s:
             self._complete()
 
     def _complete(self) -> None:
@@ -430,7 +450,8 @@ class McapLogWriter(Sink):
             return
         self.completed.append(path)
         log.info("log file complete: %s", path)
-        self._retain(incoming_mb=0.0)
+        # retention runs when the next file opens: the file just completed is kept
+        # (the last of a run is the one a diagnosis wants)
 
     def _retain(self, incoming_mb: float) -> None:
         """Delete the oldest complete files while the folder is over its cap or the
@@ -466,9 +487,18 @@ class McapLogWriter(Sink):
         self.context = context
         self._open()  # a fault here is counted; the run goes on
 
+    def _depth(self, fr: Frame) -> Any:
+        if self.section.depth_encoding == "32FC1":
+            return raw_image(fr.depth_m, "32FC1", fr.device_ns, fr.frame_id)
+        return raw_image(depth_to_u16_mm(fr.depth_m), "16UC1", fr.device_ns, fr.frame_id)
+
     def frame(self, report: FrameReport) -> None:
         fr = report.frame
         self._frames += 1
+        told = report.belt_speed_set
+        if told is not None:
+            self._speed_set = told
+        last_told = self._speed_set
         self._t_ns = max(self._t_ns, fr.host_ns)
         raw = (self._frames - 1) % self.section.frame_every == 0
 
@@ -485,32 +515,24 @@ class McapLogWriter(Sink):
                         t,
                     )
                     f.intrinsics = fr.intrinsics
-                f.proto(
-                    self.topics.depth,
-                    raw_image(depth_to_u16_mm(fr.depth_m), "16UC1", fr.device_ns, fr.frame_id),
-                    t,
-                    seq,
-                )
+                f.proto(self.topics.depth, self._depth(fr), t, seq)
                 if fr.amplitude is not None:
-                    amp = np.clip(np.nan_to_num(fr.amplitude), 0, 65535).astype(np.uint16)
-                    f.proto(
-                        self.topics.amplitude,
-                        raw_image(amp, "16UC1", fr.device_ns, fr.frame_id),
-                        t,
-                        seq,
-                    )
+                    f.proto(self.topics.amplitude, _amplitude(fr), t, seq)
             f.proto("/cell/scene", scene_update(report), t, seq)
-            f.json(
-                "/cell/objects",
-                {
-                    "counter": fr.counter,
-                    "device_ns": fr.device_ns,
-                    "reason": report.reason.value if report.reason else None,
-                    "objects": [m.to_dict() for m in report.found.objects],
-                },
-                t,
-                seq,
-            )
+            rec: dict[str, Any] = {
+                "counter": fr.counter,
+                "device_ns": fr.device_ns,
+                "reason": report.reason.value if report.reason else None,
+                "objects": [m.to_dict() for m in report.found.objects],
+            }
+            # the PLC set the belt speed: a replay repeats it (and a file that starts
+            # while it is set says so in its first frame: each file replays alone)
+            if told is not None or (last_told is not None and not f.speed_written):
+                speed = told if told is not None else last_told
+                assert speed is not None
+                rec["belt_speed_set_m_s"] = speed[0]
+            f.speed_written = True
+            f.json("/cell/objects", rec, t, seq)
 
         self._write(write)
 

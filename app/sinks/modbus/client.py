@@ -31,6 +31,7 @@ from typing import Any
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
+from tofcell.app.records import ResultIds
 from tofcell.app.sinks.base import SinkError
 from tofcell.app.sinks.modbus import registers as rm
 from tofcell.app.sinks.modbus.config import ModbusClientSection
@@ -59,6 +60,8 @@ class PlcClient:
         self.drain_timeout_s = drain_timeout_s
         self.order = WordOrder(order)
         self.queue: ResultQueue[ResultValues] = ResultQueue(queue_depth)
+        #: the result ids of this interface's life (see ModbusServer.result_ids)
+        self.result_ids = ResultIds()
         #: ids lost to a full queue (each is logged)
         self.lost: list[int] = []
         self.connects = 0
@@ -134,8 +137,10 @@ class PlcClient:
         with contextlib.suppress(RuntimeError):
             loop.call_soon_threadsafe(fn, *args)
 
-    def submit_result(self, values: ResultValues) -> None:
-        self._call(self._push, values)
+    def submit_result(self, values: ResultValues, result_id: int | None = None) -> None:
+        """Queue a result with its id (None: the next of :attr:`result_ids`)."""
+        rid = self.result_ids.take() if result_id is None else result_id
+        self._call(self._push, values, rid)
 
     def submit_frame(self, update: FrameUpdate) -> None:
         """Client mode writes results only."""
@@ -179,8 +184,8 @@ class PlcClient:
         except Exception:  # noqa: BLE001 - a loop that no longer answers
             return self.queue.ids()
 
-    def _push(self, values: ResultValues) -> None:
-        _, lost = self.queue.push(values)
+    def _push(self, values: ResultValues, result_id: int) -> None:
+        _, lost = self.queue.push(values, result_id)
         if lost is not None:
             self.lost.append(lost.result_id)
             log.warning(

@@ -2,7 +2,8 @@
 
 The rules, the same in server and client mode:
 
-- every result gets the next id (1, 2, 3, ...; never reused while the queue lives,
+- every result comes with its id (1, 2, 3, ...: :attr:`~tofcell.app.records.Result.result_id`
+  from :class:`~tofcell.app.records.ResultIds`, never reused while the process lives,
   short of 2^32 - 1 results: then the ids start again at 1, after 2.7 years at 50/s);
 - the oldest result not yet acknowledged is presented (the head); it leaves the queue
   only when the PLC acknowledges its id, and then the next is presented;
@@ -23,6 +24,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
+from tofcell.app.records import MAX_RESULT_ID
 from tofcell.hw.errors import ConfigError
 
 T = TypeVar("T")
@@ -31,7 +33,7 @@ T = TypeVar("T")
 MIN_CAPACITY = 2
 
 #: the largest id (a 32-bit register pair); the one after it is 1
-MAX_ID = 0xFFFFFFFF
+MAX_ID = MAX_RESULT_ID
 
 
 class AckRefused(ValueError):
@@ -49,12 +51,11 @@ class Queued(Generic[T]):
 class ResultQueue(Generic[T]):
     """A bounded queue of results with ids, a head and an ack."""
 
-    def __init__(self, capacity: int, first_id: int = 1) -> None:
+    def __init__(self, capacity: int) -> None:
         if capacity < MIN_CAPACITY:
             raise ConfigError(f"result queue capacity {capacity}: need >= {MIN_CAPACITY}")
         self.capacity = capacity
         self._q: deque[Queued[T]] = deque()
-        self._next_id = first_id
         self._last_id = 0
         #: the id acknowledged last (0: none yet)
         self.acked_id = 0
@@ -76,11 +77,15 @@ class ResultQueue(Generic[T]):
     def head(self) -> Queued[T] | None:
         return self._q[0] if self._q else None
 
-    def push(self, item: T) -> tuple[Queued[T], Queued[T] | None]:
-        """Queue ``item`` with the next id; (it, the result lost to a full queue or None)."""
-        q = Queued(self._next_id, item)
-        self._last_id = self._next_id
-        self._next_id = self._next_id % MAX_ID + 1
+    def push(self, item: T, result_id: int) -> tuple[Queued[T], Queued[T] | None]:
+        """Queue ``item`` with its id; (it, the result lost to a full queue or None).
+        ValueError for an id out of range or one already waiting."""
+        if not 1 <= result_id <= MAX_ID:
+            raise ValueError(f"result id {result_id}: need 1..{MAX_ID}")
+        if any(q.result_id == result_id for q in self._q):
+            raise ValueError(f"result id {result_id} is already queued")
+        q = Queued(result_id, item)
+        self._last_id = result_id
         lost = None
         if len(self._q) >= self.capacity:
             lost = self._q[1]  # the oldest behind the head

@@ -246,10 +246,10 @@ class RegisterImage:
             except Exception:
                 log.exception("modbus: event listener failed")
 
-    def add_result(self, values: ResultValues) -> int:
-        """Queue a result; its id."""
+    def add_result(self, values: ResultValues, result_id: int) -> None:
+        """Queue a result with its id."""
         was_empty = self.queue.head is None
-        q, lost = self.queue.push(values)
+        q, lost = self.queue.push(values, result_id)
         self.event("queued", result_id=q.result_id, track_id=values["track_id"])
         if lost is not None:
             self.lost.append(lost.result_id)
@@ -273,7 +273,6 @@ class RegisterImage:
         if was_empty:
             self._write_result()
         self.refresh()
-        return q.result_id
 
     def add_frame(self, f: FrameUpdate) -> None:
         self._frame = f

@@ -28,6 +28,7 @@ from pymodbus.exceptions import NoSuchIdException
 from pymodbus.server import ModbusTcpServer
 from pymodbus.server.requesthandler import ServerRequestHandler
 
+from tofcell.app.records import ResultIds
 from tofcell.app.sinks.base import SinkError
 from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.app.sinks.modbus.image import (
@@ -184,6 +185,9 @@ class ModbusServer:
             section.belt_moving_min_mm_s,
         )
         self.address: tuple[str, int] = (section.bind, section.port)
+        #: the result ids of this interface's life: every run of the frame loop takes
+        #: its ids from here (an id reaches the PLC once)
+        self.result_ids = ResultIds()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._server: _TcpServer | None = None
@@ -344,8 +348,10 @@ class ModbusServer:
     def not_running(self) -> None:
         self._call(self.image.stop)
 
-    def submit_result(self, values: ResultValues) -> None:
-        self._call(self.image.add_result, values)
+    def submit_result(self, values: ResultValues, result_id: int | None = None) -> None:
+        """Queue a result with its id (None: the next of :attr:`result_ids`)."""
+        rid = self.result_ids.take() if result_id is None else result_id
+        self._call(self.image.add_result, values, rid)
 
     def submit_status(self, update: StatusUpdate) -> None:
         self._call(self.image.add_status, update)

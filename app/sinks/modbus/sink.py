@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Protocol
 
-from tofcell.app.records import FrameReport, Result, RunContext, Status
+from tofcell.app.records import FrameReport, Result, ResultIds, RunContext, Status
 from tofcell.app.sinks.base import Sink
 from tofcell.app.sinks.modbus.image import (
     FrameUpdate,
@@ -24,9 +24,11 @@ from tofcell.app.sinks.modbus.image import (
 
 
 class Link(Protocol):
+    result_ids: ResultIds
+
     def running(self, model_loaded: bool) -> None: ...
     def not_running(self) -> None: ...
-    def submit_result(self, values: ResultValues) -> None: ...
+    def submit_result(self, values: ResultValues, result_id: int | None = None) -> None: ...
     def submit_frame(self, update: FrameUpdate) -> None: ...
     def submit_status(self, update: StatusUpdate) -> None: ...
     def set_command_handlers(
@@ -61,7 +63,8 @@ class ModbusSink(Sink):
         self.link.submit_frame(FrameUpdate.of(report, self._frames))
 
     def result(self, result: Result) -> None:
-        self.link.submit_result(result_values(result))
+        # the id the frame loop gave it (from link.result_ids): the log names it too
+        self.link.submit_result(result_values(result), result.result_id or None)
 
     def status(self, status: Status) -> None:
         self.link.submit_status(StatusUpdate.of(status, self.name, self._others))
