@@ -138,7 +138,7 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
     if cell.log.enabled:
         log_sink = LogSink(cell.log, cell.runner.sink_close_timeout_s)
         all_sinks.append(log_sink)
-        if isinstance(link, ModbusServer):
+        if link is not None:
             link.set_event_listener(log_sink.writer.plc_events.append)
     if cell.live.enabled:
         all_sinks.append(LiveViewSink(cell.live, cell.runner.sink_close_timeout_s))
@@ -179,6 +179,6 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
-            if isinstance(link, ModbusServer):
+            if link is not None:
                 link.set_event_listener(None)  # the log of this run is closed
     return stats

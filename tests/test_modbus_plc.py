@@ -251,10 +251,15 @@ def _free_port() -> int:
 
 
 def run_client_mode(
-    ack: str, n: int, memory: FakePlcMemory | None = None, lose_memory: bool = False
+    ack: str,
+    n: int,
+    memory: FakePlcMemory | None = None,
+    lose_memory: bool = False,
+    events: list[dict[str, object]] | None = None,
 ) -> tuple[list[int], list[int], PlcClient]:
     """``n`` results through client mode while the PLC goes away twice (the second
-    time losing its registers if ``lose_memory``: a PLC restart)."""
+    time losing its registers if ``lose_memory``: a PLC restart); the client's events
+    (what the log's /cell/plc gets) into ``events``."""
     port = _free_port()
     memory = memory or FakePlcMemory()
     section = ModbusClientSection(
@@ -266,6 +271,8 @@ def run_client_mode(
     async def main() -> None:
         server = await plc_server(memory, port)
         client = PlcClient(section, queue_depth=n, order=WordOrder.ABCD)
+        if events is not None:
+            client.set_event_listener(events.append)
         client.start()
         program = asyncio.create_task(plc_program(port, ack, n, taken, seen_again))
         try:
@@ -292,10 +299,18 @@ def run_client_mode(
 
 
 def test_client_mode_clear_handshake_survives_the_plc_going_away() -> None:
-    taken, seen_again, client = run_client_mode("clear", 120)
+    events: list[dict[str, object]] = []
+    taken, seen_again, client = run_client_mode("clear", 120, events=events)
     assert taken == list(range(1, 121))
     assert seen_again == []  # no result written again after the PLC took it
     assert client.connects >= 3 and client.queue.overruns_total == 0
+    # what the log's /cell/plc hears: each result queued and taken once, the link's ups
+    # and downs
+    kinds = [e["event"] for e in events]
+    assert [e["result_id"] for e in events if e["event"] == "queued"] == taken
+    assert [e["result_id"] for e in events if e["event"] == "ack"] == taken
+    assert kinds.count("connect") == client.connects >= 3
+    assert kinds.count("disconnect") == client.disconnects >= 2
 
 
 def test_client_mode_echo_handshake_ignores_a_stale_echo() -> None:

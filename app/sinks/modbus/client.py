@@ -36,7 +36,13 @@ from tofcell.app.sinks.base import SinkError
 from tofcell.app.sinks.modbus import registers as rm
 from tofcell.app.sinks.modbus.config import ModbusClientSection
 from tofcell.app.sinks.modbus.handshake import ResultQueue
-from tofcell.app.sinks.modbus.image import FrameUpdate, ResultValues, StatusUpdate
+from tofcell.app.sinks.modbus.image import (
+    EventListener,
+    FrameUpdate,
+    ResultValues,
+    StatusUpdate,
+    plc_event,
+)
 from tofcell.app.sinks.modbus.registers import RegType, WordOrder
 
 log = logging.getLogger("tofcell.modbus")
@@ -66,6 +72,9 @@ class PlcClient:
         self.lost: list[int] = []
         self.connects = 0
         self.disconnects = 0
+        #: hears of results queued, lost and taken, and of the link (the MCAP log);
+        #: called on the client's loop: it must not block
+        self.on_event: EventListener | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._stop: asyncio.Event | None = None
@@ -184,10 +193,19 @@ class PlcClient:
         except Exception:  # noqa: BLE001 - a loop that no longer answers
             return self.queue.ids()
 
+    def set_event_listener(self, fn: EventListener | None) -> None:
+        """``fn`` gets every event at the PLC interface (see :attr:`on_event`)."""
+        self.on_event = fn
+
     def _push(self, values: ResultValues, result_id: int) -> None:
         _, lost = self.queue.push(values, result_id)
+        plc_event(self.on_event, "queued", result_id=result_id, track_id=values["track_id"])
         if lost is not None:
             self.lost.append(lost.result_id)
+            plc_event(
+                self.on_event, "lost", result_id=lost.result_id, track_id=lost.item["track_id"],
+                overruns=self.queue.overruns,
+            )  # fmt: skip
             log.warning(
                 "result queue full (%d): result %d lost (track %d); %d overruns",
                 self.queue.capacity,
@@ -211,6 +229,7 @@ class PlcClient:
                 if await client.connect():
                     self.connects += 1
                     log.info("PLC %s:%d connected", s.host, s.port)
+                    plc_event(self.on_event, "connect", peer=f"{s.host}:{s.port}")
                     delay = s.reconnect_min_s
                     await self._deliver(client)
                 else:
@@ -218,6 +237,7 @@ class PlcClient:
             except (TimeoutError, _LinkDown, ModbusException, OSError) as e:
                 self.disconnects += 1
                 log.warning("PLC %s:%d: link lost (%s); retry in %.1f s", s.host, s.port, e, delay)
+                plc_event(self.on_event, "disconnect", peer=f"{s.host}:{s.port}", reason=str(e))
             finally:
                 client.close()
             if self._stop.is_set():
@@ -251,6 +271,7 @@ class PlcClient:
             if self._written == head.result_id and await self._taken(client, head.result_id):
                 self.queue.ack(head.result_id)
                 self._written = None
+                plc_event(self.on_event, "ack", result_id=head.result_id, taken=True)
                 continue
             if self._written != head.result_id:
                 values = {"result_valid": 1, "result_id": head.result_id, **head.item}

@@ -52,6 +52,20 @@ class RequestError(Exception):
         self.code = code
 
 
+#: who hears of what happens at the PLC interface (the MCAP log's /cell/plc)
+EventListener = Callable[[dict[str, object]], None]
+
+
+def plc_event(listener: EventListener | None, kind: str, **fields: object) -> None:
+    """Tell ``listener`` of an event at the PLC interface (``kind``: queued, lost, ack,
+    command, connect, disconnect), stamped with the host time; its faults are logged."""
+    if listener is not None:
+        try:
+            listener({"event": kind, "t_ns": time.time_ns(), **fields})
+        except Exception:
+            log.exception("modbus: event listener failed")
+
+
 def _sat(block: rm.Block, name: str, value: float, clamped: list[str]) -> int:
     v, c = rm.saturate(block.field(name).type, value)
     if c:
@@ -219,7 +233,7 @@ class RegisterImage:
         self.check_pending = False
         #: where the PLC's side of the story goes (the MCAP log's /cell/plc): called on
         #: the server's loop with one event record, must not block
-        self.on_event: Callable[[dict[str, object]], None] | None = None
+        self.on_event: EventListener | None = None
         #: ids of the results lost to a full queue (the newest LOST_KEPT; each is logged)
         self.lost: deque[int] = deque(maxlen=LOST_KEPT)
         self._write_result()
@@ -240,11 +254,7 @@ class RegisterImage:
 
     def event(self, kind: str, **fields: object) -> None:
         """Tell the listener (the MCAP log) what happened at the PLC interface."""
-        if self.on_event is not None:
-            try:
-                self.on_event({"event": kind, "t_ns": time.time_ns(), **fields})
-            except Exception:
-                log.exception("modbus: event listener failed")
+        plc_event(self.on_event, kind, **fields)
 
     def add_result(self, values: ResultValues, result_id: int) -> None:
         """Queue a result with its id."""
