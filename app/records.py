@@ -180,6 +180,26 @@ class Stats:
             text += ", sink errors " + ", ".join(f"{k} {v}" for k, v in sorted(errors.items()))
         return text
 
+    def counters(self) -> dict[str, Any]:
+        """The counters as a JSON-ready record (the log's ``/cell/status``)."""
+        return {
+            "frames": self.frames,
+            "results": self.results,
+            "boxes": self.boxes,
+            "truncated": self.truncated,
+            "lost_frames": {k.value: v for k, v in sorted(self.reasons.items())},
+            "measurement_faults": self.measurement_faults,
+            "feature_faults": self.feature_faults,
+            "tracks_dropped": self.tracks_dropped,
+            "tracks_joined": self.tracks_joined,
+            "split_frames": self.split_frames,
+            "merged_frames": self.merged_frames,
+            "drift_checks": self.drift_checks,
+            "camera_moved": self.camera_moved,
+            "sink_drops": dict(sorted(self.sink_drops.items())),
+            "sink_errors": dict(sorted(self.sink_errors.items())),
+        }
+
     def reasons_line(self) -> str:
         """``"no_valid_pixels 3, timeout 1"`` (sorted by name; "" when none)."""
         return ", ".join(f"{k.value} {v}" for k, v in sorted(self.reasons.items()))
@@ -202,6 +222,10 @@ class Status:
     #: the drift check found the belt away from where the calibration says
     moved: bool
     stats: Stats
+    #: the loop's time per frame since the previous status (pipeline, tracker and the
+    #: sinks' calls; not the wait for the camera): mean and largest, milliseconds
+    frame_ms_mean: float = 0.0
+    frame_ms_max: float = 0.0
 
 
 class RunCommands:

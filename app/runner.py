@@ -232,6 +232,7 @@ class Runner:
         frames = None if isinstance(source, Camera) else iter(source)
         t_start = time.monotonic()
         t_status, n_status = t_start, 0
+        busy_s, busy_max_s = 0.0, 0.0  # the loop's own time per frame, this interval
         while not self._stop.is_set():
             if duration_s and time.monotonic() - t_start >= duration_s:
                 break
@@ -245,6 +246,7 @@ class Runner:
                 check_calibration(self.cal, frame.intrinsics, name, frame.counter)
                 self._fits = frame.intrinsics
             self._count_gap(frame.counter)
+            t_frame = time.perf_counter()
             check_now, speed = self.commands.take()
             if frame.counter in self._speeds_at:
                 speed = (self._speeds_at[frame.counter],)
@@ -274,12 +276,16 @@ class Runner:
                 )
                 for s in self._frame_sinks:
                     self._call(s, s.frame, report)
+            dt = time.perf_counter() - t_frame
+            busy_s, busy_max_s = busy_s + dt, max(busy_max_s, dt)
             if self.live:
                 now = time.monotonic()
                 if check_now or now - t_status >= cfg.status_every_s:
                     fps = n_status / max(now - t_status, 1e-9)
-                    self._status(frame, fps, len(found.objects))
+                    ms = (1000 * busy_s / max(n_status, 1), 1000 * busy_max_s)
+                    self._status(frame, fps, len(found.objects), ms)
                     t_status, n_status = now, 0
+                    busy_s, busy_max_s = 0.0, 0.0
             elif check_now or (
                 cfg.drift_every_frames and (self.stats.frames - 1) % cfg.drift_every_frames == 0
             ):
@@ -368,7 +374,9 @@ class Runner:
         self._moved = moved
         return d, moved
 
-    def _status(self, frame: Frame, fps: float, in_view: int) -> None:
+    def _status(
+        self, frame: Frame, fps: float, in_view: int, frame_ms: tuple[float, float]
+    ) -> None:
         h = self.cal.height_above_belt(frame.depth_m)[self._region_mask()]
         occupied = float(np.count_nonzero(h > self.config.occupied_height_m)) / max(1, h.size)
         drift, moved = self._drift(frame)
@@ -382,6 +390,8 @@ class Runner:
             drift=drift,
             moved=moved,
             stats=self.stats.snapshot(),
+            frame_ms_mean=frame_ms[0],
+            frame_ms_max=frame_ms[1],
         )
         for s in self.sinks:
             self._call(s, s.status, status)

@@ -67,6 +67,26 @@ def read_log(path: Path) -> tuple[dict[str, list], dict[str, str], list[str], di
     return by_topic, schemas, attachments, metadata
 
 
+def json_records_match_their_schemas(path: Path) -> set[str]:
+    """Every JSON message of the file is strict JSON (no NaN) and valid under the JSON
+    Schema its channel declares in the file (what Foxglove reads); the topics seen."""
+    import jsonschema
+
+    def no_constants(name: str) -> None:
+        raise ValueError(f"{name} is not JSON")
+
+    seen: set[str] = set()
+    with path.open("rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.message_encoding != "json":
+                continue
+            assert schema is not None and schema.encoding == "jsonschema"
+            record = json.loads(message.data, parse_constant=no_constants)
+            jsonschema.validate(record, json.loads(schema.data))
+            seen.add(channel.topic)
+    return seen
+
+
 def test_a_run_logs_every_channel_readable_by_the_plain_reader(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -96,6 +116,13 @@ def test_a_run_logs_every_channel_readable_by_the_plain_reader(
     assert len(msgs["/cell/objects"]) == stats.frames
     assert msgs["/cell/status"], "no status logged"
     assert any("object 1:" in d.message for _, d in msgs["/log"])
+    assert json_records_match_their_schemas(files[0]) >= {
+        "/cell/objects",
+        "/cell/results",
+        "/cell/status",
+    }
+    status = msgs["/cell/status"][-1][1]
+    assert status["counters"]["frames"] > 0 and status["frame_ms_max"] > 0
     # self-contained: the calibration and the model travel with the file
     assert {"calibration.json", "model.json"} <= set(attachments)
     assert json.loads(metadata["tofcell"]["classes"])  # class names by id

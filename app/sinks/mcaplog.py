@@ -42,6 +42,7 @@ import collections
 import contextlib
 import json
 import logging
+import math
 import os
 import shutil
 import time
@@ -85,8 +86,82 @@ JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
             },
         },
     ),
-    "/cell/results": ("tofcell.Result", {"type": "object"}),
-    "/cell/status": ("tofcell.Status", {"type": "object"}),
+    "/cell/results": (
+        "tofcell.Result",
+        {
+            "type": "object",
+            "description": "one finalised object, as the PLC gets it (docs/logging.md)",
+            "properties": {
+                "result_id": {"type": "integer", "minimum": 1},
+                "track_id": {"type": "integer"},
+                "t_first_ns": {"type": "integer"},
+                "t_last_ns": {"type": "integer"},
+                "n_frames": {"type": "integer"},
+                "n_whole": {"type": "integer"},
+                "kind": {"enum": ["box", "object"]},
+                "length_mm": {"type": "number"},
+                "width_mm": {"type": "number"},
+                "height_mm": {"type": "number"},
+                "volume_l": {"type": "number"},
+                "yaw_deg": {"type": "number"},
+                "x_mm": {"type": "number"},
+                "y_mm": {"type": "number"},
+                "speed_mm_s": {"type": "number"},
+                "heading_deg": {"type": "number"},
+                "quality": {"type": "number"},
+                "truncated": {"type": "boolean"},
+                "class_id": {"type": "integer"},
+                "class_name": {"type": "string"},
+                "confidence": {"type": "number"},
+            },
+            "required": ["result_id", "track_id", "t_last_ns", "kind", "length_mm"],
+            "additionalProperties": False,
+        },
+    ),
+    "/cell/status": (
+        "tofcell.Status",
+        {
+            "type": "object",
+            "description": "the status interval's health, timings and counters",
+            "properties": {
+                "counter": {"type": "integer"},
+                "fps": {"type": "number"},
+                "valid_share": {"type": "number"},
+                "occupied_share": {"type": "number"},
+                "in_view": {"type": "integer"},
+                "drift_offset_mm": {"type": ["number", "null"]},
+                "drift_tilt_deg": {"type": ["number", "null"]},
+                "moved": {"type": "boolean"},
+                "frame_ms_mean": {"type": "number"},
+                "frame_ms_max": {"type": "number"},
+                "counters": {
+                    "type": "object",
+                    "properties": {
+                        "frames": {"type": "integer"},
+                        "results": {"type": "integer"},
+                        "lost_frames": {
+                            "type": "object",
+                            "additionalProperties": {"type": "integer"},
+                        },
+                        "sink_drops": {
+                            "type": "object",
+                            "additionalProperties": {"type": "integer"},
+                        },
+                        "sink_errors": {
+                            "type": "object",
+                            "additionalProperties": {"type": "integer"},
+                        },
+                    },
+                    "additionalProperties": {"type": "integer"},
+                },
+                "summary": {"type": "string"},
+                "log_lost": {"type": "integer", "description": "events the log could not write"},
+                "log_faults": {"type": "integer", "description": "the log's write faults"},
+            },
+            "required": ["counter", "fps", "counters", "summary"],
+            "additionalProperties": False,
+        },
+    ),
     "/cell/plc": (
         "tofcell.PlcEvent",
         {
@@ -169,6 +244,10 @@ def belt_transform(cal: BeltCalibration, frame: Frame) -> FrameTransform:
     return tf
 
 
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
 def status_record(status: Status) -> dict[str, Any]:
     """The JSON record of ``/cell/status``."""
     return {
@@ -177,9 +256,13 @@ def status_record(status: Status) -> dict[str, Any]:
         "valid_share": round(status.valid_share, 4),
         "occupied_share": round(status.occupied_share, 4),
         "in_view": status.in_view,
-        "drift_offset_mm": status.drift.offset_mm,
-        "drift_tilt_deg": status.drift.tilt_deg,
+        # null when the check found no free belt to measure (JSON has no NaN)
+        "drift_offset_mm": _finite(status.drift.offset_mm),
+        "drift_tilt_deg": _finite(status.drift.tilt_deg),
         "moved": status.moved,
+        "frame_ms_mean": round(status.frame_ms_mean, 2),
+        "frame_ms_max": round(status.frame_ms_max, 2),
+        "counters": status.stats.counters(),
         "summary": status.stats.summary(),
     }
 
