@@ -795,8 +795,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="measure the objects of a recording or log, one JSON line each",
         description="Run the per-frame pipeline and the tracker over a "
         "recording and write one JSON line per finalised object. A log written by "
-        "tofcell run carries its calibration (used unless --calibration is given) and "
-        "its results (--compare checks the replay against them).",
+        "tofcell run carries its calibration (used unless --calibration is given), the "
+        "belt speed the PLC set (set again at the same frame) and its results, numbered "
+        "by result_id as the PLC got them (--compare checks the replay against them).",
     )
     rp.add_argument("recording", help="recording .mcap, or a log of tofcell run")
     rp.add_argument(

@@ -33,9 +33,22 @@ def replay_all(path: Path) -> list[Frame]:
                 return out
 
 
-def test_sim_recording_round_trips_bit_exactly(empty_recording: Path) -> None:
+def test_sim_recording_round_trips_to_the_mm_and_bit_exactly_in_32FC1(
+    empty_recording: Path, tmp_path: Path
+) -> None:
     frames = render_frames(load_scenario("empty"), 1, 20)
-    back = replay_all(empty_recording)
+    # the default, as a ToF camera delivers depth: whole millimetres (16UC1)
+    mm = [f.depth_m for f in replay_all(empty_recording)]
+    assert len(mm) == 20
+    for a, d in zip(frames, mm, strict=True):
+        assert np.array_equal(np.isnan(a.depth_m), np.isnan(d))
+        ok = ~np.isnan(d)
+        assert np.abs(a.depth_m[ok] - d[ok]).max() <= 0.0005 + 1e-6  # rounded to the mm
+        assert np.array_equal(np.rint(d[ok] * 1000), np.rint(a.depth_m[ok] * 1000))
+    exact = tmp_path / "empty32.mcap"
+    argv = ["sim", "--scenario", "empty", "--seed", "1", "--duration", "0.667"]
+    assert main([*argv, "--depth-encoding", "32FC1", "--out", str(exact)]) == 0
+    back = replay_all(exact)
     assert len(back) == 20
     for a, b in zip(frames, back, strict=True):
         assert a.depth_m.tobytes() == b.depth_m.tobytes()
