@@ -171,6 +171,11 @@ JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
                 "t_ns": {"type": "integer"},
                 "result_id": {"type": "integer"},
                 "track_id": {"type": "integer"},
+                "peer": {"type": "string"},
+                "already": {
+                    "type": "boolean",
+                    "description": "connect: the client was connected before this log began",
+                },
             },
             "required": ["event", "t_ns"],
         },

@@ -222,6 +222,8 @@ class RegisterImage:
         self.heartbeat = 0
         self.clients = 0
         self.ever_connected = False
+        #: the connected clients' addresses ("host:port")
+        self.peers: list[str] = []
         #: the command block as the PLC set it
         self.command = 0
         self.speed_override = 0

@@ -383,11 +383,17 @@ class ModbusServer:
 
         def set_it() -> None:
             self.image.on_event = fn
+            for peer in self.image.peers:  # connected before it listened: it hears so
+                self.image.event("connect", peer=peer, already=True)
 
         self._call(set_it)
 
     def _on_clients(self, delta: int, peer: str) -> None:
         self.image.clients += delta
+        if delta > 0:
+            self.image.peers.append(peer)
+        elif peer in self.image.peers:
+            self.image.peers.remove(peer)
         self.image.ever_connected = self.image.ever_connected or delta > 0
         self.image.event("connect" if delta > 0 else "disconnect", peer=peer)
         log.info(
