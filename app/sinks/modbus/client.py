@@ -43,6 +43,7 @@ from tofcell.app.sinks.modbus.image import (
     StatusUpdate,
     plc_event,
 )
+from tofcell.app.sinks.modbus.loop import LoopThread
 from tofcell.app.sinks.modbus.registers import RegType, WordOrder
 
 log = logging.getLogger("tofcell.modbus")
@@ -52,7 +53,7 @@ class _LinkDown(Exception):
     """The PLC did not answer, or answered with an exception."""
 
 
-class PlcClient:
+class PlcClient(LoopThread):
     """The client thread: start it, hand it results from any thread, stop it."""
 
     def __init__(
@@ -62,6 +63,7 @@ class PlcClient:
         order: WordOrder,
         drain_timeout_s: float = 3.0,
     ) -> None:
+        super().__init__()
         self.section = section
         self.drain_timeout_s = drain_timeout_s
         self.order = WordOrder(order)
@@ -75,8 +77,6 @@ class PlcClient:
         #: hears of results queued, lost and taken, and of the link (the MCAP log);
         #: called on the client's loop: it must not block
         self.on_event: EventListener | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._thread: threading.Thread | None = None
         self._stop: asyncio.Event | None = None
         self._wake: asyncio.Event | None = None
         #: the id written to the PLC and not yet seen acknowledged
@@ -117,13 +117,7 @@ class PlcClient:
         loop, thread, stop = self._loop, self._thread, self._stop
         if loop is None or thread is None or stop is None:
             return
-        left = self.drain()
-        if left:
-            log.warning(
-                "stopping with %d results the PLC did not take, lost: ids %s",
-                len(left),
-                ", ".join(map(str, left)),
-            )
+        self._log_lost(self.drain(), self.connects > 0)
         with contextlib.suppress(RuntimeError):
             loop.call_soon_threadsafe(stop.set)
         thread.join(5.0 + self.section.timeout_s)
@@ -139,13 +133,6 @@ class PlcClient:
         self.stop()
 
     # -- the interface of a link (as the server's) -------------------------------------
-    def _call(self, fn: Callable[..., Any], *args: Any) -> None:
-        loop = self._loop
-        if loop is None or loop.is_closed():
-            return
-        with contextlib.suppress(RuntimeError):
-            loop.call_soon_threadsafe(fn, *args)
-
     def submit_result(self, values: ResultValues, result_id: int | None = None) -> None:
         """Queue a result with its id (None: the next of :attr:`result_ids`)."""
         rid = self.result_ids.take() if result_id is None else result_id
@@ -181,17 +168,11 @@ class PlcClient:
         return self._ids()
 
     def _ids(self) -> list[int]:
-        loop = self._loop
-        if loop is None or loop.is_closed() or not loop.is_running():
-            return self.queue.ids()
-
-        async def ids() -> list[int]:
-            return self.queue.ids()
-
         try:
-            return asyncio.run_coroutine_threadsafe(ids(), loop).result(2.0)
+            ids: list[int] = self.run_on_loop(self.queue.ids, 2.0)
         except Exception:  # noqa: BLE001 - a loop that no longer answers
             return self.queue.ids()
+        return ids
 
     def set_event_listener(self, fn: EventListener | None) -> None:
         """``fn`` gets every event at the PLC interface (see :attr:`on_event`)."""

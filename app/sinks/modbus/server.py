@@ -20,7 +20,6 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
 
 from pymodbus.constants import ExcCodes
 from pymodbus.datastore import ModbusServerContext
@@ -38,6 +37,7 @@ from tofcell.app.sinks.modbus.image import (
     ResultValues,
     StatusUpdate,
 )
+from tofcell.app.sinks.modbus.loop import LoopThread
 from tofcell.app.sinks.modbus.registers import WordOrder
 
 log = logging.getLogger("tofcell.modbus")
@@ -172,11 +172,12 @@ class _TcpServer(ModbusTcpServer):
         return _Handler(self)
 
 
-class ModbusServer:
+class ModbusServer(LoopThread):
     """The server thread: start it, hand it results, frames and status from any
     thread, stop it. ``address`` is where it listens once started."""
 
     def __init__(self, section: ModbusSection) -> None:
+        super().__init__()
         self.section = section
         self.image = RegisterImage(
             section.queue_depth,
@@ -188,15 +189,11 @@ class ModbusServer:
         #: the result ids of this interface's life: every run of the frame loop takes
         #: its ids from here (an id reaches the PLC once)
         self.result_ids = ResultIds()
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._thread: threading.Thread | None = None
         self._server: _TcpServer | None = None
         self._store: _Datastore | None = None
         self._stopped: asyncio.Event | None = None
         self._frame_lock = threading.Lock()
         self._pending_frame: FrameUpdate | None = None
-        #: set the first time the loop hands over a callable that raised (logged)
-        self.callback_errors = 0
 
     # -- life ------------------------------------------------------------------------
     def start(self, timeout_s: float = 10.0) -> None:
@@ -299,16 +296,7 @@ class ModbusServer:
             return
         left = self.drain(drain_s)
         if left:
-            # lost: a WARNING if a PLC was there to take them; with no client ever
-            # connected (a demo, a test) there was no one to lose them to
-            ever = self.run_on_loop(lambda: self.image.ever_connected)
-            log.log(
-                logging.WARNING if ever else logging.INFO,
-                "stopping with %d results the PLC did not take, lost: ids %s%s",
-                len(left),
-                ", ".join(map(str, left)),
-                "" if ever else " (no PLC ever connected)",
-            )
+            self._log_lost(left, self.run_on_loop(lambda: self.image.ever_connected))
         self._call(self.image.stop)
         stopped = self._stopped
         with contextlib.suppress(RuntimeError):  # the loop has ended already
@@ -326,21 +314,6 @@ class ModbusServer:
         self.stop()
 
     # -- hand-over from other threads -------------------------------------------------
-    def _call(self, fn: Callable[..., Any], *args: Any) -> None:
-        loop = self._loop
-        if loop is None or loop.is_closed():
-            return
-
-        def guarded() -> None:
-            try:
-                fn(*args)
-            except Exception:
-                self.callback_errors += 1
-                log.exception("modbus: an update failed")
-
-        with contextlib.suppress(RuntimeError):  # closing
-            loop.call_soon_threadsafe(guarded)
-
     def running(self, model_loaded: bool) -> None:
         """The loop runs (calibrated), with or without a model."""
         self._call(self.image.start, model_loaded)
@@ -408,14 +381,3 @@ class ModbusServer:
     def refused(self) -> dict[int, int]:
         """Requests refused so far, by Modbus exception code."""
         return dict(self._store.refused) if self._store else {}
-
-    def run_on_loop(self, fn: Callable[[], Any], timeout_s: float = 5.0) -> Any:
-        """Call ``fn`` on the server's loop and return its value (for tests and tools)."""
-        loop = self._loop
-        if loop is None:
-            raise SinkError("modbus: the server is not running")
-
-        async def call() -> Any:
-            return fn()
-
-        return asyncio.run_coroutine_threadsafe(call(), loop).result(timeout_s)
