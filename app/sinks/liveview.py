@@ -12,6 +12,16 @@ The channels and encodings are the MCAP log's (:mod:`.mcaplog`): ``/tof/depth``
 (``foxglove.FrameTransform``, again every second for clients that connect later),
 ``/cell/results`` and ``/cell/status`` (JSON). Off by default; bound to loopback
 unless configured (``[live]``).
+
+Every channel is created before the server listens. foxglove-sdk advertises a channel
+created while a client is connected before it records the channel as advertised to
+that client (``ConnectedClient::advertise_channels`` in
+``rust/foxglove/src/websocket/connected_client.rs``: ``send_control_msg`` first, then
+``channels.insert``): a client that subscribes at once can be answered "Unknown
+channel ID" and never gets that channel's messages. The channels a client finds when
+it connects are advertised before its connection starts sending
+(``Server::handle_connection``: ``register_client_and_advertise`` before
+``client.run``), so they cannot meet that race (docs/logging.md).
 """
 
 from __future__ import annotations
@@ -40,6 +50,13 @@ log = logging.getLogger("tofcell.live")
 TF_EVERY_S = 1.0
 #: seconds the end of a run waits for the server to stop
 STOP_WAIT_S = 2.0
+#: the channels in protobuf, by topic, and in JSON (schemas: :data:`.mcaplog.JSON_CHANNELS`)
+PROTO_TOPICS: dict[str, Any] = {
+    "/tf": FrameTransform,
+    "/tof/depth": RawImage,
+    "/cell/scene": SceneUpdate,
+}
+JSON_TOPICS = ("/cell/results", "/cell/status")
 
 
 @dataclass(frozen=True)
@@ -72,6 +89,12 @@ class _Publisher(Sink):
 
         self.section = section
         self.context = foxglove.Context()
+        # all channels before the server listens (see the module's docstring)
+        self._channels: dict[str, Any] = {}
+        for topic, cls in PROTO_TOPICS.items():
+            self._channels[topic] = self._proto_channel(topic, cls)
+        for topic in JSON_TOPICS:
+            self._channels[topic] = self._json_channel(topic)
         try:
             self.server = foxglove.start_server(
                 name="tofcell",
@@ -85,36 +108,27 @@ class _Publisher(Sink):
                 f"live view: cannot listen on {section.host}:{section.port}: {e}"
             ) from None
         self.port = int(self.server.port)
-        self._channels: dict[str, Any] = {}
         self._frames = 0
         self._tf: FrameTransform | None = None
         self._tf_at = 0.0
         self._cal: Any = None
         log.info("live view for Foxglove on ws://%s:%d", section.host, self.port)
 
-    def _proto(self, topic: str, cls: Any) -> Any:
+    def _proto_channel(self, topic: str, cls: Any) -> Any:
         import foxglove
 
-        ch = self._channels.get(topic)
-        if ch is None:
-            fds = build_file_descriptor_set(cls).SerializeToString()
-            schema = foxglove.Schema(name=cls.DESCRIPTOR.full_name, encoding="protobuf", data=fds)
-            ch = self._channels[topic] = foxglove.Channel(
-                topic, schema=schema, message_encoding="protobuf", context=self.context
-            )
-        return ch
+        fds = build_file_descriptor_set(cls).SerializeToString()
+        schema = foxglove.Schema(name=cls.DESCRIPTOR.full_name, encoding="protobuf", data=fds)
+        return foxglove.Channel(
+            topic, schema=schema, message_encoding="protobuf", context=self.context
+        )
 
-    def _json(self, topic: str) -> Any:
+    def _json_channel(self, topic: str) -> Any:
         import foxglove
 
-        ch = self._channels.get(topic)
-        if ch is None:
-            name, schema = JSON_CHANNELS[topic]
-            s = foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
-            ch = self._channels[topic] = foxglove.Channel(
-                topic, schema=s, message_encoding="json", context=self.context
-            )
-        return ch
+        name, schema = JSON_CHANNELS[topic]
+        s = foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+        return foxglove.Channel(topic, schema=s, message_encoding="json", context=self.context)
 
     def open(self, context: RunContext) -> None:
         self._cal = context.calibration
@@ -125,27 +139,27 @@ class _Publisher(Sink):
         t = fr.host_ns
         now = time.monotonic()
         if self._cal is not None and now - self._tf_at >= TF_EVERY_S:
-            self._proto("/tf", FrameTransform).log(
-                belt_transform(self._cal, fr).SerializeToString(), log_time=t
-            )
+            self._channels["/tf"].log(belt_transform(self._cal, fr).SerializeToString(), log_time=t)
             self._tf_at = now
         if (self._frames - 1) % self.section.frame_every == 0:
             img = raw_image(depth_to_u16_mm(fr.depth_m), "16UC1", fr.device_ns, fr.frame_id)
-            self._proto("/tof/depth", RawImage).log(img.SerializeToString(), log_time=t)
-        self._proto("/cell/scene", SceneUpdate).log(
-            scene_update(report).SerializeToString(), log_time=t
-        )
+            self._channels["/tof/depth"].log(img.SerializeToString(), log_time=t)
+        self._channels["/cell/scene"].log(scene_update(report).SerializeToString(), log_time=t)
 
     def result(self, result: Result) -> None:
-        self._json("/cell/results").log(json.dumps(result.to_dict()).encode())
+        self._channels["/cell/results"].log(json.dumps(result.to_dict()).encode())
 
     def status(self, status: Status) -> None:
-        self._json("/cell/status").log(json.dumps(status_record(status)).encode())
+        self._channels["/cell/status"].log(json.dumps(status_record(status)).encode())
 
     def close(self) -> None:
-        # foxglove-sdk's stop waits for every client's connection to close, and a client
-        # that does not read never lets its own close: bounded here, the rest is left to
-        # end with the process
+        # foxglove-sdk's stop (python/foxglove-sdk/src/websocket.rs: stop().wait_blocking())
+        # waits for every client's task, and a client's task ends only after it has sent
+        # what was being written and a Close frame (websocket/connected_client/poller.rs,
+        # ShutdownReason::ServerStopped), with no timeout: a client that does not read
+        # never lets it. The SDK has no option for a send timeout and no call to drop a
+        # client, so the wait is bounded here and the rest is left to end with the
+        # process (or with the client: once it reads or goes, the task ends)
         t = threading.Thread(target=self.server.stop, name="live-stop", daemon=True)
         t.start()
         t.join(STOP_WAIT_S)
