@@ -17,6 +17,7 @@ import pytest
 import websockets
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from websockets.typing import Subprotocol
 
 from tests.conftest import ANY_PORT, NO_LOG
 from tofcell.app.cell import RunConfig, calibrate_from_camera, run
@@ -34,7 +35,7 @@ SCENARIO = Path(__file__).parent / "data" / "e2e.toml"
 #: says which frame it is
 FPS = load_scenario(str(SCENARIO)).fps
 #: the subprotocol of foxglove-sdk 0.30 (Foxglove's WebSocket protocol)
-SUBPROTOCOL = "foxglove.sdk.v1"
+SUBPROTOCOL = Subprotocol("foxglove.sdk.v1")
 TOPICS = {"/tof/depth", "/cell/scene", "/cell/status"}
 #: the stalled client's socket receive buffer: small, so that its share of the
 #: kernel's buffers is full within seconds (with Linux's autotuning a client that
