@@ -72,7 +72,8 @@ class LiveSection(Checked):
     port: Annotated[int, Between(0, 65535)] = 8765
     #: depth images of every Nth frame only (1: all)
     frame_every: Annotated[int, Ge(1)] = 1
-    #: messages the server keeps per client before it drops the oldest
+    #: messages (not bytes) the server keeps per client before it drops the oldest (64:
+    #: at most some 10 MB of 320x240 depth images held for a client that stops reading)
     backlog: Annotated[int, Ge(1)] = 64
     #: frames the sink's queue holds (a busy machine: then frames are dropped, counted)
     queue_size: Annotated[int, Ge(1)] = 4
