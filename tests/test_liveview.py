@@ -24,7 +24,7 @@ from tofcell.app.cell import RunConfig, calibrate_from_camera, run
 from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
 from tofcell.app.records import Stats
 from tofcell.app.runner import RunnerConfig
-from tofcell.app.sinks.liveview import LiveSection
+from tofcell.app.sinks.liveview import JSON_TOPICS, PROTO_TOPICS, LiveSection, LiveViewSink
 from tofcell.app.sinks.memory import ListSink
 from tofcell.calib.calibration import BeltCalibration
 from tofcell.hw.camera import open_camera
@@ -211,6 +211,27 @@ def live_run(
         t.join(60)
     assert seen, "the WebSocket client did not finish"
     return seen[0][0], seen[0][1], stats, out
+
+
+def test_a_client_finds_every_channel_advertised_when_it_connects() -> None:
+    """No channel is created while a client is connected (foxglove-sdk can refuse a
+    subscription to a channel advertised then: docs/logging.md)."""
+    sink = LiveViewSink(LiveSection(enabled=True, port=0))
+
+    async def first_advertise() -> set[str]:
+        ws = await connect(sink.port)
+        try:
+            while True:
+                msg = json.loads(await asyncio.wait_for(ws.recv(), 10.0))
+                if msg.get("op") == "advertise":
+                    return {ch["topic"] for ch in msg["channels"]}
+        finally:
+            await ws.close()
+
+    try:
+        assert asyncio.run(first_advertise()) == {*PROTO_TOPICS, *JSON_TOPICS}
+    finally:
+        sink.close()
 
 
 def test_a_foxglove_client_receives_depth_scene_and_status_while_the_cell_runs(
