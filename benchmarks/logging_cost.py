@@ -29,10 +29,11 @@ times):
    (``foxglove.open_mcap``, its own ``Context``; zstd with its default threads and
    with ``compression_threads=0``, at its default level and at level 1): throughput
    (MB of messages per wall second), CPU ms per frame (all threads), file size;
-4. replay speed: logs written by the loop (16UC1, the default compression) at
+4. replay speed: logs written by the loop (16UC1, zstd and lz4) at
    640x480 and 320x240, replayed with ``tofcell.app.offline.replay`` (what
    ``tofcell replay LOG.mcap --results OUT`` runs, without a model): wall time
-   against the recording's span (x real time).
+   against the recording's span (x real time), beside the loop alone over the same
+   frames in memory (what reading and decoding the file adds).
 """
 
 from __future__ import annotations
@@ -298,30 +299,45 @@ class TimedLogSink(LogSink):
 
 
 class Paced:
-    """The frames at 30 fps, each at its due time (a late loop gets the next frame at
-    once: its latency then includes the wait)."""
+    """The frames as a camera delivers them at 30 fps to a live loop: each at its due
+    time, and a loop that is late gets the newest frame due, the ones it missed are
+    skipped (counted), as the capture queue's "newest frame wins" does."""
 
     def __init__(self, frames: list[Frame], paced: bool) -> None:
         self.frames = frames
         self.paced = paced
+        #: by frame counter: when the frame was due, and when the loop took it
         self.due: dict[int, float] = {}
+        self.taken: dict[int, float] = {}
+        self.missed = 0
 
     def __iter__(self) -> Iterator[Frame]:
         t0 = time.perf_counter() + 0.05
-        for i, f in enumerate(self.frames):
-            due = t0 + i / FPS
+        i = 0
+        while i < len(self.frames):
+            now = time.perf_counter()
             if self.paced:
-                wait = due - time.perf_counter()
-                if wait > 0:
-                    time.sleep(wait)
+                newest = int((now - t0) * FPS)
+                if newest > i:
+                    self.missed += min(newest, len(self.frames)) - i
+                    i = newest
+                    if i >= len(self.frames):
+                        break
+                due = t0 + i / FPS
+                if due > now:
+                    time.sleep(due - now)
             else:
-                due = time.perf_counter()
+                due = now
+            f = self.frames[i]
             self.due[f.counter] = due
+            self.taken[f.counter] = time.perf_counter()
             yield f
+            i += 1
 
 
 class Latency(Sink):
-    """When the loop hands each frame to the sinks (the last sink)."""
+    """When the loop hands each frame to the sinks (the last sink): the time from its
+    due time (latency) and from when the loop took it (processing)."""
 
     name = "latency"
     wants_frames = True
@@ -329,14 +345,20 @@ class Latency(Sink):
     def __init__(self, source: Paced) -> None:
         self.source = source
         self.ms: list[float] = []
+        self.processing_ms: list[float] = []
 
     def frame(self, report: FrameReport) -> None:
-        self.ms.append(1000 * (time.perf_counter() - self.source.due[report.frame.counter]))
+        now = time.perf_counter()
+        c = report.frame.counter
+        self.ms.append(1000 * (now - self.source.due[c]))
+        self.processing_ms.append(1000 * (now - self.source.taken[c]))
 
 
 @dataclasses.dataclass
 class LoopPass:
     latency_ms: list[float]
+    processing_ms: list[float]
+    missed: int
     fps: float
     process_cpu_ms: float
     writer_cpu_ms: float
@@ -365,6 +387,8 @@ def loop_pass(
         p.unlink()
     return LoopPass(
         lat.ms,
+        lat.processing_ms,
+        src.missed,
         n / wall,
         1000 * cpu / n,
         1000 * log_sink.timed.cpu_s / n if log_sink else 0.0,
@@ -392,18 +416,24 @@ def section_loop(cal: BeltCalibration, frames: list[Frame], repeat: int, tmp: Pa
     )
     print()
     print(
-        "| log | latency p50 ms | p90 ms | p99 ms | max ms | added p99 ms (on - off) "
-        "| p99 on / off | writer thread CPU ms/frame (share of a core) | process CPU "
-        "ms/frame (on - off) | dropped | flat out frames/s (min-max) |"
+        "| log | processing p50 ms | p99 ms | added p99 ms (on - off) | p99 on / off "
+        "| p99 ms per pass | latency from due time p50 / p99 ms | frames missed (of "
+        f"{repeat * len(frames)}) | writer thread CPU ms/frame (share of a core) "
+        "| process CPU ms/frame (on - off) | log dropped | flat out frames/s (min-max) |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    off = np.concatenate([p.latency_ms for p in live["off"]])
-    off_p99 = float(np.percentile(off, 99))
+    print("|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
+
+    def pooled(ps: list[LoopPass], attr: str) -> np.ndarray:
+        return np.concatenate([getattr(p, attr) for p in ps])
+
+    off_p99 = float(np.percentile(pooled(live["off"], "processing_ms"), 99))
     off_cpu = statistics.median(p.process_cpu_ms for p in live["off"])
     for name, _ in variants:
         ps = live[name]
-        lat = np.concatenate([p.latency_ms for p in ps])
-        p50, p90, p99 = (float(np.percentile(lat, q)) for q in (50, 90, 99))
+        proc = pooled(ps, "processing_ms")
+        lat = pooled(ps, "latency_ms")
+        p50, p99 = (float(np.percentile(proc, q)) for q in (50, 99))
+        l50, l99 = (float(np.percentile(lat, q)) for q in (50, 99))
         wcpu = statistics.median(p.writer_cpu_ms for p in ps)
         pcpu = statistics.median(p.process_cpu_ms for p in ps)
         fps = [p.fps for p in flat[name]]
@@ -411,17 +441,18 @@ def section_loop(cal: BeltCalibration, frames: list[Frame], repeat: int, tmp: Pa
         ratio = "-" if name == "off" else f"{p99 / off_p99:.2f}"
         share = "-" if name == "off" else f"{wcpu:.2f} ({wcpu * FPS / 1000:.0%})"
         cpu = f"{pcpu:.1f}" if name == "off" else f"{pcpu:.1f} ({pcpu - off_cpu:+.1f})"
+        per_pass = ", ".join(f"{np.percentile(p.processing_ms, 99):.0f}" for p in ps)
         print(
-            f"| {name} | {p50:.1f} | {p90:.1f} | {p99:.1f} | {lat.max():.0f} | {added} | "
-            f"{ratio} | {share} | {cpu} | "
+            f"| {name} | {p50:.1f} | {p99:.1f} | {added} | {ratio} | {per_pass} | "
+            f"{l50:.1f} / {l99:.1f} | {sum(p.missed for p in ps)} | {share} | {cpu} | "
             f"{sum(p.dropped for p in ps)} | {statistics.median(fps):.1f} "
             f"({min(fps):.1f}-{max(fps):.1f}) |"
         )
     print()
     print(
-        f"- per variant: {repeat} passes of {len(frames)} frames, latencies pooled "
-        f"({repeat * len(frames)} frames); the flat-out runs dropped "
-        f"{ {n: sum(p.dropped for p in flat[n]) for n, _ in variants} } frames of the log"
+        f"- per variant: {repeat} passes of {len(frames)} frames, times pooled over the "
+        f"frames processed; the flat-out runs' log dropped "
+        f"{ {n: sum(p.dropped for p in flat[n]) for n, _ in variants} } events"
     )
     print()
 
@@ -627,10 +658,12 @@ def _fox_version() -> str:
 
 
 # -- 4. replay speed -------------------------------------------------------------------
-def record_log(cal: BeltCalibration, frames: list[Frame], d: Path) -> Path:
-    """A log of the frames as a run writes it (the defaults; a queue that holds them
-    all, so that nothing is dropped while the loop runs flat out)."""
-    sink = LogSink(LogSection(dir=str(d), queue_size=len(frames) + 100))
+def record_log(
+    cal: BeltCalibration, frames: list[Frame], d: Path, comp: Compression = "zstd"
+) -> Path:
+    """A log of the frames as a run writes it (the defaults but ``comp``; a queue that
+    holds them all, so that nothing is dropped while the loop runs flat out)."""
+    sink = LogSink(LogSection(dir=str(d), compression=comp, queue_size=len(frames) + 100))
     Runner(cal, sinks=[sink]).run(iter(frames))
     if sink.dropped or sink.errors:
         raise SystemExit(f"log {d}: {sink.dropped} dropped, {sink.errors} errors")
@@ -638,26 +671,42 @@ def record_log(cal: BeltCalibration, frames: list[Frame], d: Path) -> Path:
     return path
 
 
-def section_replay(logs: dict[str, tuple[Path, int]], repeat: int, tmp: Path) -> None:
-    walls: dict[str, list[float]] = {k: [] for k in logs}
-    for path, _ in logs.values():  # warm-up: the first replay compiles nothing new, reads
-        replay(path, recorded_calibration(path), tmp / "warm.jsonl")
+@dataclasses.dataclass
+class Recording:
+    path: Path
+    cal: BeltCalibration
+    frames: list[Frame]
+
+
+def section_replay(recs: dict[str, Recording], repeat: int, tmp: Path) -> None:
+    walls: dict[str, list[float]] = {k: [] for k in recs}
+    loop: dict[str, list[float]] = {k: [] for k in recs}
+    for rec in recs.values():  # warm-up: the first replay of a file reads it from disk
+        replay(rec.path, recorded_calibration(rec.path), tmp / "warm.jsonl")
     for _ in range(repeat):
-        for res, (path, _) in logs.items():
+        for name, rec in recs.items():
             t0 = time.perf_counter()
-            replay(path, recorded_calibration(path), tmp / "replay.jsonl")
-            walls[res].append(time.perf_counter() - t0)
+            replay(rec.path, recorded_calibration(rec.path), tmp / "replay.jsonl")
+            walls[name].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            Runner(rec.cal).run(iter(rec.frames))
+            loop[name].append(time.perf_counter() - t0)
     print("### 4. Replay speed (tofcell.app.offline.replay, no model)")
     print()
-    print("| recording | frames | span s | file MB | replay wall s (min-max) | x real time |")
-    print("|---|---:|---:|---:|---:|---:|")
-    for res, (path, n) in logs.items():
+    print(
+        "| recording | frames | span s | file MB | replay wall s (min-max) | x real time "
+        "| the loop alone on the frames in memory, x real time |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, rec in recs.items():
+        n = len(rec.frames)
         span = n / FPS
-        w = walls[res]
+        w = walls[name]
         m = statistics.median(w)
+        lm = statistics.median(loop[name])
         print(
-            f"| {res}, 30 fps | {n} | {span:.1f} | {path.stat().st_size / 1e6:.0f} | "
-            f"{m:.2f} ({min(w):.2f}-{max(w):.2f}) | {span / m:.1f} |"
+            f"| {name}, 30 fps | {n} | {span:.1f} | {rec.path.stat().st_size / 1e6:.0f} | "
+            f"{m:.2f} ({min(w):.2f}-{max(w):.2f}) | {span / m:.1f} | {span / lm:.1f} |"
         )
     print()
 
@@ -697,10 +746,18 @@ def main() -> None:
         if 3 in sections:
             section_writers(kept, args.repeat, tmp)
         if 4 in sections:
-            logs = {"640x480": (record_log(cal, frames, tmp / "r640"), len(frames))}
+            recs = {
+                f"640x480, {c}": Recording(
+                    record_log(cal, frames, tmp / f"r640{c}", c), cal, frames
+                )
+                for c in ("zstd", "lz4")
+            }
             empty2, frames2 = render(args.frames, factor=2)
-            logs["320x240"] = (record_log(calibrate(empty2), frames2, tmp / "r320"), len(frames2))
-            section_replay(logs, args.repeat, tmp)
+            cal2 = calibrate(empty2)
+            for c in ("zstd", "lz4"):
+                path = record_log(cal2, frames2, tmp / f"r320{c}", c)
+                recs[f"320x240, {c}"] = Recording(path, cal2, frames2)
+            section_replay(recs, args.repeat, tmp)
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
 
