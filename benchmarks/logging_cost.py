@@ -346,18 +346,26 @@ class Latency(Sink):
         self.source = source
         self.ms: list[float] = []
         self.processing_ms: list[float] = []
+        #: the status line's time on the loop (its drift check): from handing the frame
+        #: to the sinks to the status event that follows it
+        self.status_ms: list[float] = []
+        self._handed = 0.0
 
     def frame(self, report: FrameReport) -> None:
-        now = time.perf_counter()
+        now = self._handed = time.perf_counter()
         c = report.frame.counter
         self.ms.append(1000 * (now - self.source.due[c]))
         self.processing_ms.append(1000 * (now - self.source.taken[c]))
+
+    def status(self, status: Status) -> None:
+        self.status_ms.append(1000 * (time.perf_counter() - self._handed))
 
 
 @dataclasses.dataclass
 class LoopPass:
     latency_ms: list[float]
     processing_ms: list[float]
+    status_ms: list[float]
     missed: int
     fps: float
     process_cpu_ms: float
@@ -388,6 +396,7 @@ def loop_pass(
     return LoopPass(
         lat.ms,
         lat.processing_ms,
+        lat.status_ms,
         src.missed,
         n / wall,
         1000 * cpu / n,
@@ -448,7 +457,13 @@ def section_loop(cal: BeltCalibration, frames: list[Frame], repeat: int, tmp: Pa
             f"{sum(p.dropped for p in ps)} | {statistics.median(fps):.1f} "
             f"({min(fps):.1f}-{max(fps):.1f}) |"
         )
+    st = pooled(live["off"], "status_ms")
     print()
+    print(
+        f"- the status line (once a second: occupancy, drift check, counters) held the "
+        f"loop for {np.median(st):.0f} ms median, {st.max():.0f} ms max ({st.size} "
+        f"status lines, log off), more than {int(np.median(st) * FPS / 1000)} frame periods"
+    )
     print(
         f"- per variant: {repeat} passes of {len(frames)} frames, times pooled over the "
         f"frames processed; the flat-out runs' log dropped "
