@@ -31,7 +31,7 @@ source, classes), so that one file replays on its own. Files are written as
 and duration, as rosbag2's max bag size and duration); the oldest complete files are
 deleted while the folder holds more than ``max_total_mb`` or the disk has less than
 ``min_free_mb`` free. Chunks are compressed (``compression``; docs/benchmarks.md
-says why zstd): after a crash the chunks completed before it are recoverable
+says why lz4): after a crash the chunks completed before it are recoverable
 (``mcap recover``).
 """
 
@@ -112,8 +112,10 @@ class LogSection(Checked):
     #: "32FC1" (float metres: lossless for a source with sub-mm depth, the simulator;
     #: only then does a replay of the log reproduce the run's results exactly)
     depth_encoding: Literal["16UC1", "32FC1"] = "16UC1"
-    #: chunk compression: "zstd" (default, docs/benchmarks.md), "lz4" or "none"
-    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    #: chunk compression: "lz4" (default: a quarter of a core at 30 fps 640x480,
+    #: 103 GB/h), "zstd" (two thirds of lz4's size for twice its CPU) or "none"
+    #: (docs/benchmarks.md, "Logging cost")
+    compression: Literal["zstd", "lz4", "none"] = "lz4"
     #: chunk size before compression (kB): what a crash can lose at most
     chunk_kb: Annotated[int, Ge(64)] = 4096
     #: a file is completed and the next one started at this size (MB) ...
