@@ -1,7 +1,7 @@
 """What the MCAP log costs at 640x480, 30 fps, which writer and compression to use,
 and how fast a log replays.
 
-    .venv/bin/python benchmarks/logging_cost.py [--frames 300] [--repeat 3]
+    .venv/bin/python benchmarks/logging_cost.py [--frames 300] [--repeat 3] [--sections 1,2,3,4]
 
 Renders ``--frames`` frames of the default cell with boxes and tools (640x480, its
 30 fps) once, after 20 frames of empty belt to calibrate on, and runs them once
@@ -17,12 +17,14 @@ times):
    ones (amplitude in whole counts). How much of that is building the messages
    (16UC1 conversion, protobuf serialisation) rather than the MCAP writer;
 2. the frame loop as a live run sees it: the runner (``live=True``) fed at 30 fps
-   by a paced source, with the log off and on (``LogSink``, its thread, per
-   compression): per-frame latency (from the frame's due time to the loop handing it
-   to the sinks) p50 and p99 over all passes, the p99 added by the log (on minus
-   off, and as a ratio), the writer thread's CPU per frame (``time.thread_time`` in
-   the writer's thread), the process' CPU per frame, frames the log dropped; and the
-   same loop flat out (no pacing, as a replay runs) in frames per second;
+   by a paced source that skips the frames a late loop missed (newest wins, counted),
+   with the log off and on (``LogSink``, its thread, per compression): per-frame
+   processing time (the loop taking the frame to handing it to the sinks) p50 and
+   p99 pooled over the passes, the p99 added by the log (on minus off, and as a
+   ratio), the latency from the frame's due time, frames missed, the writer thread's
+   CPU per frame (``time.thread_time`` in the writer's thread), the process' CPU
+   per frame, events the log dropped, how long the status line holds the loop; and
+   the same loop flat out (no pacing, as a replay runs) in frames per second;
 3. the writer comparison: the same serialised messages (RawImage depth and
    amplitude, SceneUpdate, the detections' JSON; same compression, same 4 MB
    chunks) through the ``mcap`` package's writer (ours) and through foxglove-sdk's
