@@ -1,7 +1,7 @@
 """What the MCAP log costs at 640x480, 30 fps, which writer and compression to use,
 and how fast a log replays.
 
-    .venv/bin/python benchmarks/logging_cost.py [--frames 300] [--repeat 3] [--sections 1,2,3,4]
+    .venv/bin/python benchmarks/logging_cost.py [--frames 300] [--repeat 3] [--sections 1,2,3,4,5]
 
 Renders ``--frames`` frames of the default cell with boxes and tools (640x480, its
 30 fps) once, after 20 frames of empty belt to calibrate on, and runs them once
@@ -35,12 +35,15 @@ times):
    640x480 and 320x240, replayed with ``tofcell.app.offline.replay`` (what
    ``tofcell replay LOG.mcap --results OUT`` runs, without a model): wall time
    against the recording's span (x real time), beside the loop alone over the same
-   frames in memory (what reading and decoding the file adds).
+   frames in memory (what reading and decoding the file adds);
+5. (printed first) a failed write: each writer in a child process whose files may not grow past
+   200 kB (``RLIMIT_FSIZE``): does the caller learn of it, and when.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -674,6 +677,91 @@ def _fox_version() -> str:
     return version("foxglove-sdk")
 
 
+# -- 5. a failed write ------------------------------------------------------------------
+#: the file size limit of the child process that writes (RLIMIT_FSIZE)
+FAIL_LIMIT_BYTES = 200_000
+
+
+def failing_write(kind: str) -> None:
+    """In a child process whose files may not grow past FAIL_LIMIT_BYTES: write 100
+    messages of 20 kB with the writer ``kind`` and print what it reported."""
+    import resource
+    import signal
+
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit: EFBIG
+    resource.setrlimit(resource.RLIMIT_FSIZE, (FAIL_LIMIT_BYTES, FAIL_LIMIT_BYTES))
+    path = Path(tempfile.mkdtemp()) / "fail.mcap"
+    data = np.random.default_rng(1).bytes(20_000)
+    n = 100
+    if kind == "mcap":
+        from mcap.writer import Writer
+
+        f = path.open("wb")  # closed below: its close fails too (the buffered rest)
+        w = Writer(f, chunk_size=65536)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        cid = w.register_channel("/x", "json", sid)
+        for i in range(n):
+            try:
+                w.add_message(cid, log_time=i, data=data, publish_time=i)
+            except OSError as e:
+                print(f"add_message raised {type(e).__name__} ({e}) at message {i}")
+                break
+        else:
+            print(f"add_message returned for all {n} messages")
+        with contextlib.suppress(OSError):
+            f.close()
+        return
+    import foxglove
+    from foxglove.mcap import MCAPWriteOptions
+
+    ctx = foxglove.Context()
+    fw = foxglove.open_mcap(path, context=ctx, writer_options=MCAPWriteOptions(chunk_size=65536))
+    ch = foxglove.Channel(
+        "/x",
+        schema=foxglove.Schema(name="x", encoding="jsonschema", data=b"{}"),
+        message_encoding="json",
+        context=ctx,
+    )
+    for i in range(n):
+        try:
+            ch.log(data, log_time=i)
+        except Exception as e:  # noqa: BLE001 - what it raises is the question
+            print(f"Channel.log raised {type(e).__name__} ({e}) at message {i}")
+            return
+    try:
+        fw.close()
+        print(f"Channel.log returned for all {n} messages; close() returned")
+    except Exception as e:  # noqa: BLE001
+        print(f"Channel.log returned for all {n} messages; close() raised {type(e).__name__}")
+
+
+def section_failure() -> None:
+    import subprocess
+
+    print(
+        f"### 5. A failed write (a child process, files limited to {FAIL_LIMIT_BYTES:,} "
+        "bytes by RLIMIT_FSIZE; 100 messages of 20 kB)"
+    )
+    print()
+    print("| writer | what the caller saw | lines on stderr |")
+    print("|---|---|---:|")
+    for kind, name in (
+        ("mcap", f"mcap {_mcap_version()}"),
+        ("foxglove", f"foxglove-sdk {_fox_version()}"),
+    ):
+        r = subprocess.run(
+            [sys.executable, __file__, "--failing-write", kind],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        err = [line for line in r.stderr.splitlines() if line.strip()]
+        first = f" (first: `{err[0][:60]}`)" if err else ""
+        print(f"| {name} | {r.stdout.strip()} | {len(err)}{first} |")
+    print()
+
+
 # -- 4. replay speed -------------------------------------------------------------------
 def record_log(
     cal: BeltCalibration, frames: list[Frame], d: Path, comp: Compression = "zstd"
@@ -733,9 +821,13 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument(
-        "--sections", default="1,2,3,4", help="which of the sections to run (default all)"
+        "--sections", default="1,2,3,4,5", help="which of the sections to run (default all)"
     )
+    ap.add_argument("--failing-write", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.failing_write:
+        failing_write(args.failing_write)
+        return
     sections = {int(s) for s in args.sections.split(",")}
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
@@ -744,6 +836,10 @@ def main() -> None:
         f"{os.getloadavg()[0]:.2f} at the start"
     )
     print()
+    if 5 in sections:
+        section_failure()
+    if not sections & {1, 2, 3, 4}:
+        return
     empty, frames = render(args.frames)
     cal = calibrate(empty)
     kept = Keep()
