@@ -27,7 +27,6 @@ from dataclasses import dataclass, field, replace
 from typing import Annotated, TypeVar
 
 import numpy as np
-from numpy.typing import NDArray
 
 from tofcell.app.classify import ClassifyStage
 from tofcell.app.records import (
@@ -44,7 +43,14 @@ from tofcell.app.sinks.base import Sink, SinkError
 from tofcell.app.tracking import Tracker, TrackerConfig, TrackResult
 from tofcell.app.vision.config import PipelineConfig
 from tofcell.app.vision.pipeline import Pipeline
-from tofcell.calib.calibration import BeltCalibration, DriftParams, DriftReport, check_drift
+from tofcell.calib.calibration import (
+    BeltCalibration,
+    BeltSample,
+    BeltSampler,
+    DriftParams,
+    DriftReport,
+    check_drift,
+)
 from tofcell.calib.errors import CalibrationError
 from tofcell.hw.camera import DEFAULT_TIMEOUT_S, Camera
 from tofcell.hw.errors import ConfigError, EndOfStream, FrameError, FrameTimeout
@@ -166,7 +172,7 @@ class Runner:
         self.commands = RunCommands()
         self._frame_sinks = [s for s in self.sinks if s.wants_frames]
         self._errors = {s.name: 0 for s in self.sinks}
-        self._region: NDArray[np.bool_] | None = None
+        self._sampler: BeltSampler | None = None
         self._fits: Intrinsics | None = None
         self._last_counter: int | None = None
         self._bad_since_last = 0
@@ -334,14 +340,16 @@ class Runner:
                 self._call(s, s.result, r)
 
     # -- status and drift ----------------------------------------------------------
-    def _region_mask(self) -> NDArray[np.bool_]:
-        if self._region is None:
-            self._region = self.cal.region_mask(margin_px=self.config.drift.margin_px)
-        return self._region
+    def _sample(self, frame: Frame) -> BeltSample:
+        """The belt region's pixels the drift check and the status line look at."""
+        if self._sampler is None:
+            d = self.config.drift
+            self._sampler = BeltSampler(self.cal, d.margin_px, d.stride_px)
+        return self._sampler(frame.depth_m)
 
-    def _drift(self, frame: Frame) -> tuple[DriftReport, bool]:
+    def _drift(self, frame: Frame, sample: BeltSample | None = None) -> tuple[DriftReport, bool]:
         cfg = self.config
-        d = check_drift(frame, self.cal, cfg.drift)
+        d = check_drift(frame, self.cal, cfg.drift, sample or self._sample(frame))
         self._beyond = self._beyond + 1 if d.moved(cfg.drift) else 0
         moved = self._beyond >= cfg.drift_confirm_checks
         self.stats.drift_checks += 1
@@ -377,9 +385,10 @@ class Runner:
     def _status(
         self, frame: Frame, fps: float, in_view: int, frame_ms: tuple[float, float]
     ) -> None:
-        h = self.cal.height_above_belt(frame.depth_m)[self._region_mask()]
+        sample = self._sample(frame)
+        h = sample.h_m
         occupied = float(np.count_nonzero(h > self.config.occupied_height_m)) / max(1, h.size)
-        drift, moved = self._drift(frame)
+        drift, moved = self._drift(frame, sample)
         self._update_sink_counters()
         status = Status(
             counter=frame.counter,

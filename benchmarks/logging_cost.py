@@ -189,7 +189,10 @@ def section_writer(
             for comp in COMPRESSIONS:
                 out[label][comp].append(writer_pass(cal, kept, reports, comp, tmp / "w"))
             build[label].append(build_ms_per_frame(reports))
-    print("### 1. The writer alone (McapLogWriter, this thread; depth and amplitude 16UC1)")
+    print(
+        "### 1. The writer alone (McapLogWriter, this thread; depth 16UC1, amplitude 16UC1 "
+        "when whole counts, else 32FC1)"
+    )
     print()
     print(
         "| frames | compression | writer CPU ms/frame (min-max) | CPU share of one core "

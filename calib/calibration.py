@@ -698,6 +698,10 @@ class DriftParams(Checked):
     margin_px: Annotated[int, Ge(0)] = 6
     #: fewer belt pixels than this give no figures (NaN)
     min_pixels: Annotated[int, Ge(3)] = 100
+    #: every this many-th pixel of the belt region, across and down, is checked (2: a
+    #: quarter of them; the plane fit needs thousands, not all: a live run checks once
+    #: a second and must not hold the frame loop for frames)
+    stride_px: Annotated[int, Ge(1)] = 2
     #: ... and the camera has moved when less than this share of the belt region lies
     #: near the calibrated surface (dimensionless, 0..1: a belt seen far away from where
     #: the calibration puts it gives no belt pixels at all)
@@ -725,27 +729,77 @@ class DriftReport:
         )
 
 
-def check_drift(frame: Frame, cal: BeltCalibration, params: DriftParams = _DRIFT) -> DriftReport:
+@dataclass(frozen=True)
+class BeltSample:
+    """The belt region's pixels of one frame (every ``stride_px``-th), in the belt frame."""
+
+    #: belt-frame x, y (m) and height above the modelled surface (m; NaN invalid)
+    x_m: NDArray[np.float64]
+    y_m: NDArray[np.float64]
+    h_m: NDArray[np.float64]
+
+
+class BeltSampler:
+    """Takes the belt region's pixels (shrunk by ``margin_px``, every ``stride_px``-th
+    across and down) of a frame into the belt frame; the pixels and their rays are
+    found once, so that a check of every frame or every second costs only the
+    pixels it looks at."""
+
+    def __init__(self, cal: BeltCalibration, margin_px: int, stride_px: int = 1) -> None:
+        if stride_px < 1:
+            raise ConfigError(f"stride_px {stride_px}: need >= 1")
+        self.cal = cal
+        region = cal.region_mask(margin_px)
+        every = np.zeros_like(region)
+        every[::stride_px, ::stride_px] = True
+        self._pixels = np.flatnonzero(region & every)
+        self._rays = cal.camera.normalized_rays().reshape(-1, 2)[self._pixels]
+
+    @property
+    def n_pixels(self) -> int:
+        return int(self._pixels.size)
+
+    def __call__(self, depth_m: NDArray[np.float32]) -> BeltSample:
+        cal = self.cal
+        if depth_m.shape != cal.camera.shape:
+            raise ValueError(
+                f"depth {depth_m.shape}: the calibration's camera is {cal.camera.shape}"
+            )
+        d = depth_m.reshape(-1)[self._pixels].astype(np.float64)
+        cam = np.stack([self._rays[:, 0] * d, self._rays[:, 1] * d, d], axis=1)
+        p = cal.to_belt(cam)
+        return BeltSample(p[:, 0], p[:, 1], p[:, 2] - cal.surface(p[:, 0], p[:, 1]))
+
+
+def check_drift(
+    frame: Frame,
+    cal: BeltCalibration,
+    params: DriftParams = _DRIFT,
+    sample: BeltSample | None = None,
+) -> DriftReport:
     """Compare the free belt in ``frame`` with the calibration (has the camera moved?).
 
-    Belt pixels are those of the belt region shrunk by ``params.margin_px`` within
-    ``params.search_m`` of the modelled surface (objects are higher); a plane
-    ``z = a x + b y + c`` is fitted to their heights by least squares, trimmed three
-    times to the pixels within 3 robust sigmas of the last fit.
+    Belt pixels are those of the belt region shrunk by ``params.margin_px`` (every
+    ``params.stride_px``-th) within ``params.search_m`` of the modelled surface
+    (objects are higher); a plane ``z = a x + b y + c`` is fitted to their heights by
+    least squares, trimmed three times to the pixels within 3 robust sigmas of the
+    last fit. ``sample``: the frame's pixels taken already by a :class:`BeltSampler`
+    with these ``margin_px`` and ``stride_px`` (the frame loop keeps one).
     """
-    region = cal.region_mask(params.margin_px)
-    p = cal.to_belt(depth_to_points(frame.depth_m, cal.camera.normalized_rays()))[region]
-    h = p[:, 2] - cal.surface(p[:, 0], p[:, 1])
+    if sample is None:
+        sample = BeltSampler(cal, params.margin_px, params.stride_px)(frame.depth_m)
+    h = sample.h_m
     ok = np.abs(h) < params.search_m
-    share = float(np.count_nonzero(ok)) / max(1, region.sum())
+    share = float(np.count_nonzero(ok)) / max(1, h.size)
     if np.count_nonzero(ok) < params.min_pixels:
         return DriftReport(float("nan"), float("nan"), share)
-    A = np.stack([p[ok, 0], p[ok, 1], np.ones(np.count_nonzero(ok))], axis=1)
+    A = np.stack([sample.x_m[ok], sample.y_m[ok], np.ones(np.count_nonzero(ok))], axis=1)
     hk = h[ok]
     use = np.ones(hk.shape, dtype=bool)
     for _ in range(3):  # trimmed: the belt read long beside objects (multipath), the
         # low parts of their sides, mixed pixels at their edges do not tilt the fit
-        coef, *_ = np.linalg.lstsq(A[use], hk[use], rcond=None)
+        Au = A[use]  # least squares by the normal equations (3 x 3: well posed here)
+        coef = np.linalg.solve(Au.T @ Au, Au.T @ hk[use])
         r = hk - A @ coef
         sigma = 1.4826 * float(np.median(np.abs(r[use])))
         keep = np.abs(r) < max(3.0 * sigma, 1e-4)

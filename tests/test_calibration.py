@@ -16,6 +16,7 @@ from tofcell.app.cli import main
 from tofcell.app.sources import grab_frames
 from tofcell.calib.calibration import (
     CalibrationParams,
+    DriftParams,
     block_noise,
     calibrate,
     check_drift,
@@ -286,6 +287,13 @@ def test_drift_check_notices_a_moved_camera() -> None:
     lowered = posed((0.0, 0.01, 0.995), s.camera.tilt_deg)
     moved = check_drift(render_frames(lowered, 5, 1)[0], cal)
     assert moved.moved() and moved.offset_mm == pytest.approx(5.0, abs=1.0)
+    # a quarter of the pixels (the default stride) tells what all of them tell
+    frame = render_frames(lowered, 5, 1)[0]
+    every = check_drift(frame, cal, DriftParams(stride_px=1))
+    assert (every.offset_mm, every.tilt_deg) == pytest.approx(
+        (moved.offset_mm, moved.tilt_deg), abs=0.1
+    )
+    assert DriftParams().stride_px == 2
 
 
 def test_cli_calibrate_writes_json_and_report(
