@@ -112,7 +112,8 @@ class _Assembler:
     def _messages(self, f: IO[bytes]) -> Iterator[Any]:
         t = self.topics
         wanted = [t.depth, t.amplitude, t.camera_info]
-        reader: McapReader = make_reader(f)
+        # chunk CRCs checked: a damaged chunk is an error, never garbage pixels
+        reader: McapReader = make_reader(f, validate_crcs=True)
         try:
             summary = reader.get_summary()
         except Exception:  # noqa: BLE001 - no readable summary (a cut file): stream it
@@ -120,7 +121,9 @@ class _Assembler:
         if summary is None:
             # file order; what precedes a cut or a corrupt record is still delivered
             f.seek(0)
-            return NonSeekingReader(f).iter_messages(topics=wanted, log_time_order=False)
+            return NonSeekingReader(f, validate_crcs=True).iter_messages(
+                topics=wanted, log_time_order=False
+            )
         self.amp_channel = t.amplitude in {c.topic for c in summary.channels.values()}
         return reader.iter_messages(topics=wanted, log_time_order=True)
 
@@ -197,8 +200,10 @@ def _describe(e: Exception) -> str:
             "error",
             "EOFError",
             "ZstdError",
+            "CRCValidationError",
         )
         or "truncat" in text.lower()
+        or "decompress" in text.lower()  # lz4's RuntimeError("LZ4F_decompress failed ...")
     ):
         return f"file is truncated or corrupt ({text})"
     if name == "DecodeError":

@@ -208,6 +208,30 @@ def test_bad_recordings_give_one_line_errors(tmp_path: Path, empty_recording: Pa
         open_camera(f"replay://{tmp_path / 'missing.mcap'}").open()
 
 
+@pytest.mark.parametrize("compression", ["lz4", "zstd", "none"])
+def test_a_damaged_chunk_is_an_error_not_pixels(tmp_path: Path, compression: str) -> None:
+    # a log's chunk with a few bytes zeroed (a bad sector): the replay names the file
+    # and says it is corrupt, whatever the compression, rather than decode garbage
+    from tofcell.app.records import FrameReport, RunContext
+    from tofcell.app.sinks.mcaplog import LogSection, McapLogWriter
+    from tofcell.app.vision.pipeline import FrameObjects
+
+    d = tmp_path / compression
+    w = McapLogWriter(LogSection(dir=str(d), compression=compression, chunk_kb=64))
+    w.open(RunContext("test"))
+    for f in render_frames(load_scenario("empty"), 1, 6):
+        w.frame(FrameReport(f, FrameObjects(f.counter, f.device_ns), None))
+    w.close()
+    log_file = next(d.glob("*.mcap"))
+    data = bytearray(log_file.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
+    bad = tmp_path / f"bad-{compression}.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match="truncated or corrupt") as e:
+        list(read_frames(bad))
+    assert str(bad) in str(e.value)
+
+
 def test_cli_reports_bad_recording_in_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
