@@ -470,7 +470,7 @@ def section_loop(cal: BeltCalibration, frames: list[Frame], repeat: int, tmp: Pa
     print(
         f"- the status line (once a second: occupancy, drift check, counters) held the "
         f"loop for {np.median(st):.0f} ms median, {st.max():.0f} ms max ({st.size} "
-        f"status lines, log off), more than {int(np.median(st) * FPS / 1000)} frame periods"
+        f"status lines, log off): {np.median(st) * FPS / 1000:.1f} frame periods"
     )
     print(
         f"- per variant: {repeat} passes of {len(frames)} frames, times pooled over the "
