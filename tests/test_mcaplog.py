@@ -538,3 +538,21 @@ def test_an_hour_of_log_files_stays_under_its_caps(tmp_path: Path, cap: str) -> 
         shortest_s = 0 if k == len(kept) - 1 else 59
         assert shortest_s * 1_000_000_000 <= times[-1] - times[0] <= 60 * 1_000_000_000
         assert "/tof/depth" in msgs and "/tof/camera_info" in msgs
+
+
+def test_a_log_of_raw_frames_with_objects_only_replays_exactly(tmp_path: Path) -> None:
+    # the empty belt before, between and after the objects is left out of the raw
+    # frames; the replay sees every frame that could change a track and gives the
+    # run's results
+    from tofcell.app.cli import main
+
+    log = LogSection(dir=str(tmp_path), depth_encoding="32FC1", raw_frames="with_objects")
+    run(RunConfig(cell(log)))
+    log_file = next(tmp_path.glob("*.mcap"))
+    msgs, _, _, _ = read_log(log_file)
+    kept, frames = len(msgs["/tof/depth"]), len(msgs["/cell/objects"])
+    assert 0 < kept < 0.9 * frames  # the empty belt at least was left out
+    assert len(msgs["/tof/amplitude"]) == kept
+    out = tmp_path / "replayed.jsonl"
+    code = main(["replay", str(log_file), "--results", str(out), "--compare"])
+    assert code == 0 and len(out.read_text().splitlines()) == 3

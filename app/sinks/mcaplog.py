@@ -214,6 +214,14 @@ class LogSection(Checked):
     #: results and status are always logged. A replay of a decimated log runs the
     #: pipeline on the frames kept only: its tracks and results differ from the run's
     frame_every: Annotated[int, Ge(1)] = 1
+    #: raw frames "all" (of every frame_every-th), or only "with_objects": while the
+    #: pipeline finds objects or tracks are in view, and ``raw_margin_frames`` after.
+    #: A replay of such a log gives the run's results (a frame without objects changes
+    #: no track); the empty belt between objects is not kept
+    raw_frames: Literal["all", "with_objects"] = "all"
+    #: frames kept after the last one with objects or tracks (more than the tracker's
+    #: max_missed: the replay must see a track lost as the run did)
+    raw_margin_frames: Annotated[int, Ge(0)] = 15
     #: events the writer's queue holds (a slow disk: then events are dropped, counted)
     queue_size: Annotated[int, Ge(1)] = 256
     #: after a write failure (full disk, unwritable folder) try a new file this often
@@ -436,6 +444,9 @@ class McapLogWriter(Sink):
         self._retry_at = 0.0
         self._frames = 0
         self._seq = 0
+        #: frames in a row without objects or tracks (raw_frames = "with_objects"); the
+        #: start of a run counts as quiet
+        self._quiet_frames = 1 << 30
         #: the belt speed the loop was told to use, last (None: never told)
         self._speed_set: tuple[float | None] | None = None
         #: log time of results and status: the host time of the frame that gave them
@@ -577,6 +588,17 @@ class McapLogWriter(Sink):
         self.context = context
         self._open()  # a fault here is counted; the run goes on
 
+    def _busy(self, report: FrameReport) -> bool:
+        """Are raw frames logged at this frame (``raw_frames``)?"""
+        s = self.section
+        if s.raw_frames == "all":
+            return True
+        if report.found.objects or report.tracks:
+            self._quiet_frames = 0
+        else:
+            self._quiet_frames += 1
+        return self._quiet_frames <= s.raw_margin_frames
+
     def _depth(self, fr: Frame) -> Any:
         if self.section.depth_encoding == "32FC1":
             return raw_image(fr.depth_m, "32FC1", fr.device_ns, fr.frame_id)
@@ -590,7 +612,7 @@ class McapLogWriter(Sink):
             self._speed_set = told
         last_told = self._speed_set
         self._t_ns = max(self._t_ns, fr.host_ns)
-        raw = (self._frames - 1) % self.section.frame_every == 0
+        raw = (self._frames - 1) % self.section.frame_every == 0 and self._busy(report)
 
         def write(f: _File) -> None:
             t = fr.host_ns
