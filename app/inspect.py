@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from tofcell.hw.errors import RecordingError
+from tofcell.hw.recording import describe_read_error
 
 #: the columns of ``tofcell inspect --csv`` (the keys of a result record)
 CSV_COLUMNS = (
@@ -75,7 +76,9 @@ def summarize(path: Path) -> LogSummary:
     last_seq: int | None = None
     try:
         with path.open("rb") as f:
-            for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            for _, channel, message in make_reader(f, validate_crcs=True).iter_messages(
+                log_time_order=True
+            ):
                 topic = channel.topic
                 s.topics[topic] = s.topics.get(topic, 0) + 1
                 if topic == "/tof/depth":
@@ -104,6 +107,8 @@ def summarize(path: Path) -> LogSummary:
                     s.errors += m.level in (Log.ERROR, Log.FATAL)
     except OSError as e:
         raise RecordingError(f"{path}: cannot read ({e.strerror or e})") from None
-    except (ValueError, KeyError) as e:
-        raise RecordingError(f"{path}: not a readable tofcell log ({e})") from None
+    except Exception as e:  # noqa: BLE001 - a damaged chunk, a cut file, not ours: one line
+        raise RecordingError(
+            f"{path}: not a readable tofcell log ({describe_read_error(e)})"
+        ) from None
     return s

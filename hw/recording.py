@@ -343,7 +343,7 @@ def attachment(path: str | os.PathLike[str], name: str) -> bytes | None:
 
     try:
         with open(path, "rb") as f:
-            for att in make_reader(f).iter_attachments():
+            for att in make_reader(f, validate_crcs=True).iter_attachments():
                 if att.name == name:
                     return bytes(att.data)
     except OSError as e:
@@ -351,6 +351,31 @@ def attachment(path: str | os.PathLike[str], name: str) -> bytes | None:
     except Exception:  # noqa: BLE001 - no attachment index (a cut file): none
         return None
     return None
+
+
+def describe_read_error(e: Exception) -> str:
+    """What an error of the mcap reader (or its decompressors, decoders) means, in one
+    phrase: a cut or damaged file says so."""
+    name = type(e).__name__
+    text = str(e) or name
+    if (
+        name
+        in (
+            "EndOfFile",
+            "InvalidMagic",
+            "RecordLengthLimitExceeded",
+            "error",
+            "EOFError",
+            "ZstdError",
+            "CRCValidationError",
+        )
+        or "truncat" in text.lower()
+        or "decompress" in text.lower()  # lz4's RuntimeError("LZ4F_decompress failed ...")
+    ):
+        return f"file is truncated or corrupt ({text})"
+    if name == "DecodeError":
+        return f"message cannot be decoded ({text})"
+    return text
 
 
 def json_messages(path: str | os.PathLike[str], topic: str) -> list[Any]:
@@ -362,7 +387,9 @@ def json_messages(path: str | os.PathLike[str], topic: str) -> list[Any]:
     out: list[Any] = []
     try:
         with open(path, "rb") as f:
-            for i, (_, channel, message) in enumerate(make_reader(f).iter_messages(topics=[topic])):
+            for i, (_, channel, message) in enumerate(
+                make_reader(f, validate_crcs=True).iter_messages(topics=[topic])
+            ):
                 if channel.message_encoding != "json":
                     raise RecordingError(f"{path}: topic {topic} is not JSON")
                 try:
@@ -371,8 +398,12 @@ def json_messages(path: str | os.PathLike[str], topic: str) -> list[Any]:
                     raise RecordingError(
                         f"{path}: topic {topic} message {i}: not JSON ({e})"
                     ) from None
+    except RecordingError:
+        raise
     except OSError as e:
         raise RecordingError(f"{path}: cannot read ({e.strerror or e})") from None
+    except Exception as e:  # noqa: BLE001 - the reader's, its decompressors': one line
+        raise RecordingError(f"{path}: {describe_read_error(e)}") from None
     return out
 
 

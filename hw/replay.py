@@ -32,6 +32,7 @@ from tofcell.hw.recording import (
     decode_calibration,
     decode_image,
     depth_from_image,
+    describe_read_error,
 )
 
 
@@ -99,11 +100,11 @@ class _Assembler:
                 try:
                     out = self._handle(schema, channel, message, topic)
                 except Exception as e:  # noqa: BLE001 - any fault of one message is reported
-                    yield BadMessage(f"{self.path}: {where}: {_describe(e)}")
+                    yield BadMessage(f"{self.path}: {where}: {describe_read_error(e)}")
                     continue
                 yield from out
         except Exception as e:
-            raise RecordingError(f"{self.path}: {where}: {_describe(e)}") from e
+            raise RecordingError(f"{self.path}: {where}: {describe_read_error(e)}") from e
         if self.pending is not None:
             yield self._frame(self.pending, None)
         if self.n_depth == 0:
@@ -186,29 +187,6 @@ def _check_size(amp: NDArray[np.float32], depth: NDArray[np.float32]) -> None:
             f"amplitude image {amp.shape[1]}x{amp.shape[0]} does not match "
             f"depth image {depth.shape[1]}x{depth.shape[0]} (size mismatch)"
         )
-
-
-def _describe(e: Exception) -> str:
-    name = type(e).__name__
-    text = str(e) or name
-    if (
-        name
-        in (
-            "EndOfFile",
-            "InvalidMagic",
-            "RecordLengthLimitExceeded",
-            "error",
-            "EOFError",
-            "ZstdError",
-            "CRCValidationError",
-        )
-        or "truncat" in text.lower()
-        or "decompress" in text.lower()  # lz4's RuntimeError("LZ4F_decompress failed ...")
-    ):
-        return f"file is truncated or corrupt ({text})"
-    if name == "DecodeError":
-        return f"message cannot be decoded ({text})"
-    return text
 
 
 #: the URI parameters of ``replay://``

@@ -230,6 +230,11 @@ def test_a_damaged_chunk_is_an_error_not_pixels(tmp_path: Path, compression: str
     with pytest.raises(RecordingError, match="truncated or corrupt") as e:
         list(read_frames(bad))
     assert str(bad) in str(e.value)
+    from tofcell.app.inspect import summarize
+
+    with pytest.raises(RecordingError, match="not a readable tofcell log") as e:
+        summarize(bad)  # tofcell inspect reads every message: it meets the chunk
+    assert str(bad) in str(e.value)
 
 
 def test_cli_reports_bad_recording_in_one_line(
