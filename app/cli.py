@@ -207,7 +207,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from tofcell.app.offline import (
         compare_results,
-        recorded_belt_speeds,
+        recorded_belt_speed_overrides,
         recorded_calibration,
         recorded_first_result_id,
         replay,
@@ -234,7 +234,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         # numbered as the log numbered them, the belt speed as the PLC set it (a
         # missing file: the replay names it)
         first_result_id=recorded_first_result_id(rec) if rec.is_file() else 1,
-        belt_speeds_at=recorded_belt_speeds(rec) if rec.is_file() else None,
+        belt_speed_overrides_m_s=recorded_belt_speed_overrides(rec) if rec.is_file() else None,
     )
     sys.stdout.write(f"{s.summary()} -> {out_path}\n")
     if s.reasons:

@@ -17,6 +17,7 @@ from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import BeltCalibration, from_dict
 from tofcell.calib.errors import CalibrationError
 from tofcell.hw.camera import open_camera
+from tofcell.hw.errors import RecordingError
 from tofcell.hw.recording import Topics, attachment, json_messages
 
 #: topics of the results and the detections in a tofcell log (app/sinks/mcaplog.py)
@@ -33,14 +34,14 @@ def replay(
     pipeline_config: PipelineConfig | None = None,
     tracker_config: TrackerConfig | None = None,
     first_result_id: int = 1,
-    belt_speeds_at: dict[int, float | None] | None = None,
+    belt_speed_overrides_m_s: dict[int, float | None] | None = None,
 ) -> Stats:
     """Run a recording through the runner; one JSON line per finalised object in
     ``results_path`` (with ``class_id, class_name, confidence`` given a classifier),
     which is replaced only if the replay ended without error. The results are
     numbered from ``first_result_id`` (:func:`recorded_first_result_id`: as the log
-    numbered them); ``belt_speeds_at`` sets the belt speed at those frame counters
-    (:func:`recorded_belt_speeds`: what the PLC set in the run)."""
+    numbered them); ``belt_speed_overrides_m_s``: the PLC's belt speed in force at the
+    frames with those device times (:func:`recorded_belt_speed_overrides`)."""
     config = config or RunnerConfig()
     sinks = [
         jsonl_sink(results_path, config.jsonl_queue_size, Overflow.BLOCK, atomic=True),
@@ -55,7 +56,7 @@ def replay(
         pipeline_config,
         tracker_config,
         ResultIds(first_result_id),
-        belt_speeds_at,
+        belt_speed_overrides_m_s,
     )
 
 
@@ -68,7 +69,7 @@ def run_recording(
     pipeline_config: PipelineConfig | None = None,
     tracker_config: TrackerConfig | None = None,
     result_ids: ResultIds | None = None,
-    belt_speeds_at: dict[int, float | None] | None = None,
+    belt_speed_overrides_m_s: dict[int, float | None] | None = None,
 ) -> Stats:
     """The runner (not live) over the recording at ``path``."""
     runner = Runner(
@@ -79,7 +80,7 @@ def run_recording(
         pipeline_config=pipeline_config,
         tracker_config=tracker_config,
         result_ids=result_ids,
-        belt_speeds_at=belt_speeds_at,
+        belt_speed_overrides_m_s=belt_speed_overrides_m_s,
     )
     with open_camera(f"replay://{path}") as cam:
         return runner.run(cam)
@@ -133,15 +134,22 @@ def recorded_first_result_id(path: Path) -> int:
     return 1
 
 
-def recorded_belt_speeds(path: Path) -> dict[int, float | None]:
-    """The belt speeds the run was told to use (the PLC's belt_speed_override), by the
-    frame counter they took effect at (m/s; None: the measured one again); empty for
-    a recording that is not a tofcell log or a run the PLC never set it in."""
+def recorded_belt_speed_overrides(path: Path) -> dict[int, float | None]:
+    """The PLC's belt speed in force at each frame of a tofcell log, by the frame's
+    device time (ns; m/s, None: the measured one); empty for a recording that is not
+    a tofcell log, or one written before the log carried it. RecordingError for a
+    record that is not what the log writes."""
     out: dict[int, float | None] = {}
     for rec in json_messages(path, OBJECTS_TOPIC):
-        if isinstance(rec, dict) and "belt_speed_set_m_s" in rec:
-            v = rec["belt_speed_set_m_s"]
-            out[int(rec["counter"])] = None if v is None else float(v)
+        if not isinstance(rec, dict) or "belt_speed_override_m_s" not in rec:
+            continue
+        v, t = rec["belt_speed_override_m_s"], rec.get("device_ns")
+        if not isinstance(t, int) or not (v is None or isinstance(v, (int, float))):
+            raise RecordingError(
+                f"{path}: {OBJECTS_TOPIC}: a record without device_ns or "
+                f"with a belt speed that is not a number: {rec}"
+            )
+        out[t] = None if v is None else float(v)
     return out
 
 

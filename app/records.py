@@ -101,10 +101,10 @@ class FrameReport:
     #: the tracks seen in this frame (downstream first), and the belt speed in use
     tracks: tuple[LiveTrack, ...] = ()
     belt_speed_m_s: float = 0.0
-    #: the belt speed the loop was told to use from this frame on, as a 1-tuple
-    #: ((None,): the measured one again); None: no change at this frame. The log
-    #: records it, so that a replay repeats it (a PLC's belt_speed_override)
-    belt_speed_set: tuple[float | None] | None = None
+    #: the belt speed the loop was told to use (the PLC's belt_speed_override), in
+    #: force at this frame; None: the measured one. The log records it with every
+    #: frame, so that a replay uses it at the same frames
+    belt_speed_override_m_s: float | None = None
 
 
 @dataclass

@@ -137,8 +137,9 @@ class Runner:
     seconds; otherwise (replay, benchmarks) no status and drift checks every
     ``drift_every_frames`` frames. ``result_ids``: where each result's id comes from
     (the PLC interface's, which outlives the run; None: 1, 2, ... for this run).
-    ``belt_speeds_at``: belt speeds to set at these frame counters (m/s; None: the
-    measured one again), as if the PLC had: a replay of a log repeats what it recorded.
+    ``belt_speed_overrides_m_s``: the belt speed override in force at the frames with
+    these device times (ns; None: the measured speed), as if the PLC had set it: a
+    replay of a log uses what the run used.
     """
 
     def __init__(
@@ -152,7 +153,7 @@ class Runner:
         tracker_config: TrackerConfig | None = None,
         live: bool = False,
         result_ids: ResultIds | None = None,
-        belt_speeds_at: Mapping[int, float | None] | None = None,
+        belt_speed_overrides_m_s: Mapping[int, float | None] | None = None,
     ) -> None:
         names = [s.name for s in sinks]
         if len(set(names)) != len(names):
@@ -163,7 +164,7 @@ class Runner:
         self.sinks = list(sinks)
         self.live = live
         self.result_ids = result_ids or ResultIds()
-        self._speeds_at = dict(belt_speeds_at or {})
+        self._overrides_m_s = dict(belt_speed_overrides_m_s or {})
         self.pipeline = Pipeline(cal, pipeline_config, self.classify.features)
         self.tracker = Tracker(tracker_config)
         self.stats = Stats()
@@ -254,8 +255,9 @@ class Runner:
             self._count_gap(frame.counter)
             t_frame = time.perf_counter()
             check_now, speed = self.commands.take()
-            if frame.counter in self._speeds_at:
-                speed = (self._speeds_at[frame.counter],)
+            if frame.device_ns in self._overrides_m_s:  # a replay: as the run had it
+                v = self._overrides_m_s[frame.device_ns]
+                speed = None if v == self.tracker.speed_override_m_s else (v,)
             if speed is not None:
                 self.tracker.speed_override_m_s = speed[0]
                 log.info(
@@ -278,7 +280,7 @@ class Runner:
                     reason,
                     tuple(self.tracker.in_view()),
                     self.tracker.speed_m_s,
-                    speed,
+                    self.tracker.speed_override_m_s,
                 )
                 for s in self._frame_sinks:
                     self._call(s, s.frame, report)

@@ -424,7 +424,8 @@ class SetsBeltSpeed(Sink):
     name = "belt-speed"
     wants_frames = True
 
-    def __init__(self, at_counter: int, speed_m_s: float) -> None:
+    def __init__(self, at_counter: int | None, speed_m_s: float) -> None:
+        """``at_counter`` None: at the first frame the sink sees."""
         self.at_counter, self.speed_m_s = at_counter, speed_m_s
         self.commands: RunCommands | None = None
         self.in_use: dict[int, float] = {}
@@ -433,17 +434,38 @@ class SetsBeltSpeed(Sink):
         self.commands = context.commands
 
     def frame(self, report: FrameReport) -> None:
+        first = not self.in_use
         self.in_use[report.frame.counter] = report.belt_speed_m_s
-        if report.frame.counter == self.at_counter and self.commands is not None:
+        at = report.frame.counter == self.at_counter or (self.at_counter is None and first)
+        if at and self.commands is not None:
             self.commands.set_belt_speed(self.speed_m_s)
+
+
+def replayed_belt_speeds(log_file: Path) -> dict[int, float]:
+    """The belt speed in use at each frame of a replay of ``log_file`` by frame counter
+    (the PLC's override as the log recorded it)."""
+    from tofcell.app.classify import ClassifyStage
+    from tofcell.app.offline import (
+        recorded_belt_speed_overrides,
+        recorded_calibration,
+        run_recording,
+    )
+
+    again = SetsBeltSpeed(at_counter=-1, speed_m_s=0.0)
+    run_recording(
+        log_file,
+        recorded_calibration(log_file),
+        ClassifyStage(None),
+        [again],
+        belt_speed_overrides_m_s=recorded_belt_speed_overrides(log_file),
+    )
+    return again.in_use
 
 
 def test_a_simulator_log_in_32FC1_with_a_plc_belt_speed_replays_exactly(tmp_path: Path) -> None:
     # the simulator's depth has sub-mm detail and its amplitude is fractional: logged
     # as 32FC1 both, and the belt speed the PLC set mid-run, the replay is the run
-    from tofcell.app.classify import ClassifyStage
     from tofcell.app.cli import main
-    from tofcell.app.offline import recorded_belt_speeds, recorded_calibration, run_recording
 
     told = SetsBeltSpeed(at_counter=60, speed_m_s=0.2)
     run(RunConfig(cell(LogSection(dir=str(tmp_path), depth_encoding="32FC1"))), [told])
@@ -451,22 +473,16 @@ def test_a_simulator_log_in_32FC1_with_a_plc_belt_speed_replays_exactly(tmp_path
     msgs, _, _, _ = read_log(log_file)
     assert {d.encoding for _, d in msgs["/tof/depth"]} == {"32FC1"}
     assert {d.encoding for _, d in msgs["/tof/amplitude"]} == {"32FC1"}
-    # taken before the next frame, and recorded there
-    assert recorded_belt_speeds(log_file) == {61: 0.2}
+    # taken before the next frame, and recorded with every frame from there on
+    overrides = {d["counter"]: d["belt_speed_override_m_s"] for _, d in msgs["/cell/objects"]}
+    assert {c for c, v in overrides.items() if v is not None} == {c for c in overrides if c > 60}
+    assert {v for v in overrides.values() if v is not None} == {0.2}
     assert told.in_use[61] == 0.2 and told.in_use[60] != 0.2
     out = tmp_path / "replayed.jsonl"
     code = main(["replay", str(log_file), "--results", str(out), "--compare"])
     assert code == 0 and len(out.read_text().splitlines()) == 3
     # the replay ran with the belt speed as the run did, from the same frame on
-    again = SetsBeltSpeed(at_counter=-1, speed_m_s=0.0)
-    run_recording(
-        log_file,
-        recorded_calibration(log_file),
-        ClassifyStage(None),
-        [again],
-        belt_speeds_at=recorded_belt_speeds(log_file),
-    )
-    assert again.in_use == told.in_use
+    assert replayed_belt_speeds(log_file) == told.in_use
 
 
 def small_frames(n: int) -> list:
@@ -547,7 +563,8 @@ def test_a_log_of_raw_frames_with_objects_only_replays_exactly(tmp_path: Path) -
     from tofcell.app.cli import main
 
     log = LogSection(dir=str(tmp_path), depth_encoding="32FC1", raw_frames="with_objects")
-    run(RunConfig(cell(log)))
+    told = SetsBeltSpeed(at_counter=None, speed_m_s=0.2)  # on the empty belt: not kept
+    run(RunConfig(cell(log)), [told])
     log_file = next(tmp_path.glob("*.mcap"))
     msgs, _, _, _ = read_log(log_file)
     kept, frames = len(msgs["/tof/depth"]), len(msgs["/cell/objects"])
@@ -556,3 +573,9 @@ def test_a_log_of_raw_frames_with_objects_only_replays_exactly(tmp_path: Path) -
     out = tmp_path / "replayed.jsonl"
     code = main(["replay", str(log_file), "--results", str(out), "--compare"])
     assert code == 0 and len(out.read_text().splitlines()) == 3
+    # the PLC's belt speed, set on a frame the log left out, in force at every frame
+    # the replay has, as in the run
+    replayed = replayed_belt_speeds(log_file)
+    assert len(replayed) == kept and min(told.in_use) not in replayed
+    assert replayed == {c: told.in_use[c] for c in replayed}
+    assert set(replayed.values()) == {0.2}

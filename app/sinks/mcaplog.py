@@ -82,7 +82,10 @@ JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
                 "device_ns": {"type": "integer"},
                 "reason": {"type": ["string", "null"]},
                 "objects": {"type": "array", "items": {"type": "object"}},
-                "belt_speed_set_m_s": {"type": ["number", "null"]},
+                "belt_speed_override_m_s": {
+                    "type": ["number", "null"],
+                    "description": "the PLC's belt speed in force (null: measured)",
+                },
             },
         },
     ),
@@ -354,8 +357,6 @@ class _File:
         self._json_schemas: dict[str, int] = {}
         self.intrinsics: object = None
         self.tf_written = False
-        #: a belt speed set in an earlier file was repeated in this one
-        self.speed_written = False
 
     def _proto_channel(self, topic: str, msg: Any) -> int:
         ch = self._channels.get(topic)
@@ -447,8 +448,6 @@ class McapLogWriter(Sink):
         #: frames in a row without objects or tracks (raw_frames = "with_objects"); the
         #: start of a run counts as quiet
         self._quiet_frames = 1 << 30
-        #: the belt speed the loop was told to use, last (None: never told)
-        self._speed_set: tuple[float | None] | None = None
         #: log time of results and status: the host time of the frame that gave them
         #: (the log's time order is the frames')
         self._t_ns = 0
@@ -607,10 +606,6 @@ class McapLogWriter(Sink):
     def frame(self, report: FrameReport) -> None:
         fr = report.frame
         self._frames += 1
-        told = report.belt_speed_set
-        if told is not None:
-            self._speed_set = told
-        last_told = self._speed_set
         self._t_ns = max(self._t_ns, fr.host_ns)
         raw = (self._frames - 1) % self.section.frame_every == 0 and self._busy(report)
 
@@ -636,14 +631,9 @@ class McapLogWriter(Sink):
                 "device_ns": fr.device_ns,
                 "reason": report.reason.value if report.reason else None,
                 "objects": [m.to_dict() for m in report.found.objects],
+                # every frame (a replay uses it at the frames it has)
+                "belt_speed_override_m_s": report.belt_speed_override_m_s,
             }
-            # the PLC set the belt speed: a replay repeats it (and a file that starts
-            # while it is set says so in its first frame: each file replays alone)
-            if told is not None or (last_told is not None and not f.speed_written):
-                speed = told if told is not None else last_told
-                assert speed is not None
-                rec["belt_speed_set_m_s"] = speed[0]
-            f.speed_written = True
             f.json("/cell/objects", rec, t, seq)
 
         self._write(write)
