@@ -579,3 +579,25 @@ def test_a_log_of_raw_frames_with_objects_only_replays_exactly(tmp_path: Path) -
     assert len(replayed) == kept and min(told.in_use) not in replayed
     assert replayed == {c: told.in_use[c] for c in replayed}
     assert set(replayed.values()) == {0.2}
+
+
+def test_plc_events_and_log_lines_survive_rotation(tmp_path: Path) -> None:
+    # a file completes after nearly every frame: the PLC events and log records that
+    # wait for the writer go into the next file, none lost between two
+    import dataclasses
+
+    from tofcell.app.sinks.mcaplog import McapLogWriter
+    from tofcell.app.vision.pipeline import FrameObjects
+
+    base = small_frames(1)[0]
+    w = McapLogWriter(LogSection(dir=str(tmp_path), max_file_mb=0.01, chunk_kb=64))
+    w.open(RunContext("rotating"))
+    for i in range(10):
+        w.plc_events.append({"event": "ack", "t_ns": i, "result_id": i + 1, "taken": True})
+        fr = dataclasses.replace(base, counter=i, host_ns=base.host_ns + i, device_ns=i)
+        w.frame(FrameReport(fr, FrameObjects(fr.counter, fr.device_ns), None))
+    w.close()
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) >= 5 and w.lost == 0
+    acks = [d["result_id"] for p in files for _, d in read_log(p)[0].get("/cell/plc", [])]
+    assert acks == list(range(1, 11))

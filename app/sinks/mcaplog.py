@@ -571,10 +571,12 @@ class McapLogWriter(Sink):
 
     # -- events --------------------------------------------------------------------------
     def _write(self, fn: Any) -> None:
-        self._drain_records()
         f = self._open()
         if f is None:
             self.lost += 1
+            self._drain_records(None)
+            return
+        if not self._drain_records(f):
             return
         try:
             fn(f)
@@ -647,20 +649,23 @@ class McapLogWriter(Sink):
         rec = {**status_record(status), "log_lost": self.lost, "log_faults": self.faults}
         self._write(lambda f: f.json("/cell/status", rec, t))
 
-    def _drain_records(self) -> None:
-        f = self.file
+    def _drain_records(self, f: _File | None) -> bool:
+        """Write the PLC events and log records waiting into ``f`` (None: a fault, they
+        are counted as lost); False if a write failed."""
         while self.plc_events:
             ev = self.plc_events.popleft()
             if f is None:
+                self.lost += 1
                 continue
             try:
                 f.json("/cell/plc", ev, max(self._t_ns, 0))
             except OSError as e:
                 self._failed(e)
-                return
+                return False
         while self.records:
             r = self.records.popleft()
             if f is None:
+                self.lost += 1
                 continue
             msg = Log()
             ns = int(r.created * 1e9)
@@ -676,13 +681,16 @@ class McapLogWriter(Sink):
                 f.proto("/log", msg, ns)
             except OSError as e:
                 self._failed(e)
-                return
+                return False
+        return True
 
     def end(self, stats: Stats) -> None:
-        self._drain_records()
+        if self.plc_events or self.records:
+            self._drain_records(self._open())
 
     def close(self) -> None:
-        self._drain_records()
+        if self.plc_events or self.records:
+            self._drain_records(self._open())
         self._complete()
 
 
