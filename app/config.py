@@ -93,6 +93,18 @@ class CellConfig:
     live: LiveSection = field(default_factory=LiveSection)
     teach: TeachConfig = field(default_factory=TeachConfig)
 
+    def __post_init__(self) -> None:
+        # a log of raw frames with objects only replays exactly when each track is
+        # lost within the frames kept after the last sight of it
+        if self.log.raw_frames == "with_objects" and (
+            self.log.raw_margin_frames <= self.tracker.max_missed
+        ):
+            raise ConfigError(
+                f"log.raw_margin_frames {self.log.raw_margin_frames}: with log.raw_frames = "
+                f'"with_objects" it must exceed tracker.max_missed ({self.tracker.max_missed})'
+                ", or a replay of the log loses tracks the run kept"
+            )
+
 
 # -- loading ---------------------------------------------------------------------------
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from tofcell.app.classify import ClassifyStage, TrackClassifier
-from tofcell.app.records import Result, ResultIds, Stats
+from tofcell.app.records import MAX_RESULT_ID, Result, ResultIds, Stats
 from tofcell.app.runner import Runner, RunnerConfig
 from tofcell.app.sinks.base import Overflow, Sink
 from tofcell.app.sinks.jsonl import jsonl_sink
@@ -128,7 +128,7 @@ def recorded_first_result_id(path: Path) -> int:
     results: a camera's, the simulator's, a log of a run that gave none)."""
     for r in json_messages(path, RESULTS_TOPIC):
         rid = r.get("result_id") if isinstance(r, dict) else None
-        if isinstance(rid, int) and rid >= 1:
+        if isinstance(rid, int) and 1 <= rid <= MAX_RESULT_ID:
             return rid
         break
     return 1
@@ -160,6 +160,9 @@ def compare_results(recording: Path, results_path: Path) -> tuple[bool, str]:
 
     recorded = json_messages(recording, RESULTS_TOPIC)
     replayed = [json.loads(line) for line in results_path.read_text().splitlines() if line]
+    if recorded and not any(isinstance(r, dict) and "result_id" in r for r in recorded):
+        # a log written before results carried their id: compare the rest
+        replayed = [{k: v for k, v in r.items() if k != "result_id"} for r in replayed]
     if recorded == replayed:
         return True, f"identical: {len(replayed)} results, as recorded\n"
     lines = [f"different: {len(recorded)} recorded, {len(replayed)} replayed"]

@@ -17,6 +17,7 @@ from tofcell.app.reasons import Reason
 from tofcell.app.tracking import LiveTrack, TrackResult
 from tofcell.app.vision.pipeline import FrameObjects
 from tofcell.calib.calibration import BeltCalibration, DriftReport
+from tofcell.hw.errors import ConfigError
 from tofcell.hw.frame import Frame
 
 __all__ = [
@@ -50,7 +51,7 @@ class ResultIds:
 
     def __init__(self, first: int = 1) -> None:
         if not 1 <= first <= MAX_RESULT_ID:
-            raise ValueError(f"first result id {first}: need 1..{MAX_RESULT_ID}")
+            raise ConfigError(f"first result id {first}: need 1..{MAX_RESULT_ID}")
         self._next = first
         self._lock = threading.Lock()
 

@@ -291,9 +291,12 @@ class Runner:
                 if check_now or now - t_status >= cfg.status_every_s:
                     fps = n_status / max(now - t_status, 1e-9)
                     ms = (1000 * busy_s / max(n_status, 1), 1000 * busy_max_s)
+                    t0 = time.perf_counter()
                     self._status(frame, fps, len(found.objects), ms)
                     t_status, n_status = now, 0
-                    busy_s, busy_max_s = 0.0, 0.0
+                    # the status line's own time: in the next interval's figures (it
+                    # held this frame's successor)
+                    busy_s = busy_max_s = time.perf_counter() - t0
             elif check_now or (
                 cfg.drift_every_frames and (self.stats.frames - 1) % cfg.drift_every_frames == 0
             ):

@@ -798,8 +798,11 @@ def check_drift(
     use = np.ones(hk.shape, dtype=bool)
     for _ in range(3):  # trimmed: the belt read long beside objects (multipath), the
         # low parts of their sides, mixed pixels at their edges do not tilt the fit
-        Au = A[use]  # least squares by the normal equations (3 x 3: well posed here)
-        coef = np.linalg.solve(Au.T @ Au, Au.T @ hk[use])
+        Au = A[use]  # least squares by the normal equations (3 x 3: well posed here) ...
+        try:
+            coef = np.linalg.solve(Au.T @ Au, Au.T @ hk[use])
+        except np.linalg.LinAlgError:  # ... unless the pixels lie on a line
+            coef = np.linalg.lstsq(Au, hk[use], rcond=None)[0]
         r = hk - A @ coef
         sigma = 1.4826 * float(np.median(np.abs(r[use])))
         keep = np.abs(r) < max(3.0 * sigma, 1e-4)

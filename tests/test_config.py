@@ -62,6 +62,10 @@ def test_values_are_set_and_converted(tmp_path: Path) -> None:
         ("[runner.drift]\nmin_belt_share = 2\n", "min_belt_share = 2.0: need in [0, 1]"),
         ("[classify]\naverage_frames = 0\n", "classify: average_frames = 0: need >= 1"),
         ("[pipeline.mask]\nlow_m = 0.01\n", "low_m 0.01 is above high_m 0.005"),
+        (
+            "[log]\nraw_frames = 'with_objects'\nraw_margin_frames = 3\n",
+            "must exceed tracker.max_missed (3)",
+        ),
         ("[pipeline\n", "not valid TOML"),
     ],
 )

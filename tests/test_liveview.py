@@ -229,7 +229,10 @@ def test_a_client_finds_every_channel_advertised_when_it_connects() -> None:
             await ws.close()
 
     try:
-        assert asyncio.run(first_advertise()) == {*PROTO_TOPICS, *JSON_TOPICS}
+        first = asyncio.run(first_advertise())
+        assert first == {*PROTO_TOPICS, *JSON_TOPICS}
+        # what a technician's Foxglove panels open (docs/logging.md), spelled out
+        assert first == {"/tof/depth", "/cell/scene", "/tf", "/cell/results", "/cell/status"}
     finally:
         sink.close()
 

@@ -533,8 +533,8 @@ def test_an_hour_of_log_files_stays_under_its_caps(tmp_path: Path, cap: str) -> 
         t_ns = 1_700_000_000_000_000_000 + i * 1_000_000_000 // fps
         fr = dataclasses.replace(base[i % len(base)], counter=i, host_ns=t_ns, device_ns=t_ns)
         w.frame(FrameReport(fr, FrameObjects(fr.counter, fr.device_ns), None))
+        worst = max(worst, folder_bytes(tmp_path))  # after every frame
         if i % 50 == 0:
-            worst = max(worst, folder_bytes(tmp_path))
             if cap == "free disk":  # only the active file, and at most the one just completed
                 assert len(list(tmp_path.iterdir())) <= 1
     w.close()
@@ -601,3 +601,20 @@ def test_plc_events_and_log_lines_survive_rotation(tmp_path: Path) -> None:
     assert len(files) >= 5 and w.lost == 0
     acks = [d["result_id"] for p in files for _, d in read_log(p)[0].get("/cell/plc", [])]
     assert acks == list(range(1, 11))
+
+
+def test_two_runs_within_a_second_keep_both_files(tmp_path: Path) -> None:
+    # a service restarted at once names its first file in the same second as the last
+    # run's: it must not overwrite it
+    from tofcell.app.sinks.mcaplog import McapLogWriter
+    from tofcell.app.vision.pipeline import FrameObjects
+
+    fr = small_frames(1)[0]
+    for run_name in ("first", "second"):
+        w = McapLogWriter(LogSection(dir=str(tmp_path)))
+        w.open(RunContext(run_name))
+        w.frame(FrameReport(fr, FrameObjects(fr.counter, fr.device_ns), None))
+        w.close()
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) == 2
+    assert [read_log(p)[3]["tofcell"]["source"] for p in files] == ["first", "second"]

@@ -392,7 +392,8 @@ class _File:
         )
 
     def json(self, topic: str, record: dict[str, Any], t_ns: int, seq: int = 0) -> None:
-        data = json.dumps(record, separators=(",", ":")).encode()
+        # strict JSON (Foxglove's reader has no NaN): a record with one is refused
+        data = json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
         self.w.add_message(
             self._json_channel(topic), log_time=t_ns, data=data, publish_time=t_ns, sequence=seq
         )
@@ -458,9 +459,14 @@ class McapLogWriter(Sink):
 
     # -- files -------------------------------------------------------------------------
     def _name(self) -> Path:
+        """A new file's name; never one in the folder already (a run that restarts
+        within the second its last file was named must not overwrite it)."""
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-        self._seq += 1
-        return self.dir / f"tofcell-{stamp}-{self._seq:03d}.mcap"
+        while True:
+            self._seq += 1
+            path = self.dir / f"tofcell-{stamp}-{self._seq:03d}.mcap"
+            if not path.exists() and not path.with_name(path.name + ACTIVE).exists():
+                return path
 
     def _open(self) -> _File | None:
         """The current file, or a new one; None while faulted (counted)."""
@@ -582,6 +588,11 @@ class McapLogWriter(Sink):
             fn(f)
         except OSError as e:
             self._failed(e)
+            return
+        except ValueError as e:  # a record that is not strict JSON: lost, counted
+            self.lost += 1
+            if self.lost <= 10 or self.lost % 100 == 0:
+                log.error("log: a record could not be written (%s; %d lost)", e, self.lost)
             return
         self._rotate_if_due()
 
