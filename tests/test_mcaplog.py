@@ -534,9 +534,8 @@ def test_an_hour_of_log_files_stays_under_its_caps(tmp_path: Path, cap: str) -> 
         fr = dataclasses.replace(base[i % len(base)], counter=i, host_ns=t_ns, device_ns=t_ns)
         w.frame(FrameReport(fr, FrameObjects(fr.counter, fr.device_ns), None))
         worst = max(worst, folder_bytes(tmp_path))  # after every frame
-        if i % 50 == 0:
-            if cap == "free disk":  # only the active file, and at most the one just completed
-                assert len(list(tmp_path.iterdir())) <= 1
+        if cap == "free disk":  # only the active file, or the one just completed
+            assert len(list(tmp_path.iterdir())) <= 1
     w.close()
     assert w.faults == 0 and w.lost == 0
     assert seconds / 60 <= len(w.completed) <= seconds / 60 + 1  # by duration
