@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from tofcell.hw.errors import RecordingError
-from tofcell.hw.recording import describe_read_error
+from tofcell.hw.recording import READ_ERRORS, describe_read_error
 
 #: the columns of ``tofcell inspect --csv`` (the keys of a result record)
 CSV_COLUMNS = (
@@ -107,7 +107,7 @@ def summarize(path: Path) -> LogSummary:
                     s.errors += m.level in (Log.ERROR, Log.FATAL)
     except OSError as e:
         raise RecordingError(f"{path}: cannot read ({e.strerror or e})") from None
-    except Exception as e:  # noqa: BLE001 - a damaged chunk, a cut file, not ours: one line
+    except READ_ERRORS as e:  # a damaged chunk, a cut file, not ours: one line
         raise RecordingError(
             f"{path}: not a readable tofcell log ({describe_read_error(e)})"
         ) from None

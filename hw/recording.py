@@ -21,14 +21,17 @@ from __future__ import annotations
 import base64
 import json
 import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Self
 
 import numpy as np
+import zstandard
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from mcap.exceptions import McapError
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from numpy.typing import NDArray
 
@@ -353,6 +356,20 @@ def attachment(path: str | os.PathLike[str], name: str) -> bytes | None:
     return None
 
 
+#: what reading an MCAP file can raise when the file (not our code) is at fault: the
+#: reader's records and CRCs, a cut file, the decompressors (lz4: RuntimeError), a
+#: message that does not parse
+READ_ERRORS: tuple[type[Exception], ...] = (
+    McapError,
+    ValueError,
+    KeyError,
+    RuntimeError,
+    EOFError,
+    struct.error,
+    zstandard.ZstdError,
+)
+
+
 def describe_read_error(e: Exception) -> str:
     """What an error of the mcap reader (or its decompressors, decoders) means, in one
     phrase: a cut or damaged file says so."""
@@ -402,7 +419,7 @@ def json_messages(path: str | os.PathLike[str], topic: str) -> list[Any]:
         raise
     except OSError as e:
         raise RecordingError(f"{path}: cannot read ({e.strerror or e})") from None
-    except Exception as e:  # noqa: BLE001 - the reader's, its decompressors': one line
+    except READ_ERRORS as e:  # the file's fault: one line (a bug of ours: a traceback)
         raise RecordingError(f"{path}: {describe_read_error(e)}") from None
     return out
 
