@@ -282,12 +282,26 @@ def run_client_mode(
                 if i in (n // 3, 2 * n // 3):  # the PLC goes away and comes back
                     while client.connects < (1 if i == n // 3 else 2):  # linked first
                         await asyncio.sleep(0.01)
+                    down = client.disconnects
                     await server.shutdown()
-                    await asyncio.sleep(0.8)
+                    # away until the cell has noticed (it probes an idle link every
+                    # second), so that each outage really cuts the link
+                    for _ in range(1000):
+                        if client.disconnects > down:
+                            break
+                        await asyncio.sleep(0.01)
+                    assert client.disconnects > down, "the PLC's shutdown did not cut the link"
+                    await asyncio.sleep(0.3)
                     if lose_memory and i == 2 * n // 3:
                         memory.regs[:] = [0] * memory.SIZE
                     server = await plc_server(memory, port)
             await asyncio.wait_for(program, 30.0)
+            # the cell sees the last ack while this loop still serves the PLC (stop()
+            # below blocks it)
+            for _ in range(500):
+                if not len(client.queue):
+                    break
+                await asyncio.sleep(0.01)
         finally:
             client.stop()
             await server.shutdown()
