@@ -17,7 +17,10 @@ CSV_COLUMNS = (
     "result_id", "track_id", "t_first_ns", "t_last_ns", "n_frames", "n_whole", "kind",
     "length_mm", "width_mm", "height_mm", "volume_l", "yaw_deg", "x_mm", "y_mm", "speed_mm_s",
     "heading_deg", "quality", "truncated", "class_id", "class_name", "confidence",
+    "camera_moved", "withheld",
 )  # fmt: skip
+#: columns of flags a result record carries only when true (the CSV writes False)
+FLAG_COLUMNS = ("camera_moved", "withheld")
 
 
 @dataclass
@@ -44,10 +47,18 @@ class LogSummary:
             else 0.0
         )
         boxes = sum(1 for r in self.results if r.get("kind") == "box")
+        doubt = sum(1 for r in self.results if r.get("camera_moved"))
+        withheld = sum(1 for r in self.results if r.get("withheld"))
         lines = [
             f"{self.path}: {span:.1f} s, {self.frames} frames ({self.frame_gaps} missing in the "
             f"frame counter, {self.unusable_frames} unusable), {self.detections} detections, "
-            f"{len(self.results)} results ({boxes} boxes), {self.warnings} warnings, "
+            f"{len(self.results)} results ({boxes} boxes"
+            + (
+                f", {doubt} in doubt: camera moved, {withheld} withheld from the PLC"
+                if doubt
+                else ""
+            )
+            + f"), {self.warnings} warnings, "
             f"{self.errors} errors in the log",
         ]
         s = self.last_status
@@ -64,7 +75,7 @@ class LogSummary:
         w = csv.DictWriter(buf, CSV_COLUMNS, extrasaction="ignore", lineterminator="\n")
         w.writeheader()
         for r in self.results:
-            w.writerow(r)
+            w.writerow({**dict.fromkeys(FLAG_COLUMNS, False), **r})
         return buf.getvalue()
 
 

@@ -130,6 +130,8 @@ def recorded_first_result_id(path: Path) -> int:
         rid = r.get("result_id") if isinstance(r, dict) else None
         if isinstance(rid, int) and 1 <= rid <= MAX_RESULT_ID:
             return rid
+        if isinstance(r, dict) and r.get("withheld") is True:
+            continue  # withheld from the PLC: it took no id
         break
     return 1
 

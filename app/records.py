@@ -75,19 +75,33 @@ class Result:
     #: 0..1 (dimensionless)
     confidence: float | None = None
     #: the id the runner gave it (1, 2, ...; what the PLC takes and acknowledges, the
-    #: log's /cell/results and /cell/plc name it); 0: none (a result outside a run)
+    #: log's /cell/results and /cell/plc name it); 0: none (a result outside a run,
+    #: or one withheld from the PLC)
     result_id: int = 0
+    #: in doubt: the drift check had confirmed that the camera moved (latched until a
+    #: new calibration), or confirmed it at the check after the one that first found
+    #: the belt away, while this result waited for it (docs/pipeline.md, "Results in
+    #: doubt")
+    camera_moved: bool = False
+    #: in doubt and not published to the PLC (``runner.results_in_doubt =
+    #: "withhold"``): it has no result id and is logged only
+    withheld: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON record of ``tofcell replay --results`` (keys, order and rounding
         are a contract with the consumers of the file): ``result_id`` first (when it
-        has one), then the track's fields, then the class."""
+        has one), then the track's fields, then the class, then ``camera_moved`` and
+        ``withheld`` (each only when true: a result without them is not in doubt)."""
         d: dict[str, Any] = {"result_id": self.result_id} if self.result_id else {}
         d.update(self.track.to_dict())
         if self.class_id is not None:
             d["class_id"] = self.class_id
             d["class_name"] = self.class_name
             d["confidence"] = round(float(self.confidence or 0.0), 3)
+        if self.camera_moved:
+            d["camera_moved"] = True
+        if self.withheld:
+            d["withheld"] = True
         return d
 
 
@@ -106,6 +120,8 @@ class FrameReport:
     #: force at this frame; None: the measured one. The log records it with every
     #: frame, so that a replay uses it at the same frames
     belt_speed_override_m_s: float | None = None
+    #: results are in doubt (the camera moved: :attr:`Status.in_doubt`)
+    in_doubt: bool = False
 
 
 @dataclass
@@ -137,6 +153,10 @@ class Stats:
     #: calibration says (has the camera moved?)
     drift_checks: int = 0
     camera_moved: int = 0
+    #: results flagged camera_moved (in doubt), and how many of them were withheld
+    #: from the PLC (runner.results_in_doubt)
+    results_flagged: int = 0
+    results_withheld: int = 0
     #: events each sink dropped (full queue), and its errors, by sink name
     sink_drops: dict[str, int] = field(default_factory=dict)
     sink_errors: dict[str, int] = field(default_factory=dict)
@@ -173,6 +193,11 @@ class Stats:
             f"moved in "
             f"{self.camera_moved} of {self.drift_checks} drift checks"
         )
+        if self.results_flagged:
+            text += (
+                f", {self.results_flagged} results in doubt (camera moved; "
+                f"{self.results_withheld} withheld from the PLC)"
+            )
         drops = {k: v for k, v in self.sink_drops.items() if v}
         errors = {k: v for k, v in self.sink_errors.items() if v}
         if drops:
@@ -197,6 +222,8 @@ class Stats:
             "merged_frames": self.merged_frames,
             "drift_checks": self.drift_checks,
             "camera_moved": self.camera_moved,
+            "results_flagged": self.results_flagged,
+            "results_withheld": self.results_withheld,
             "sink_drops": dict(sorted(self.sink_drops.items())),
             "sink_errors": dict(sorted(self.sink_errors.items())),
         }
@@ -227,6 +254,10 @@ class Status:
     #: sinks' calls; not the wait for the camera): mean and largest, milliseconds
     frame_ms_mean: float = 0.0
     frame_ms_max: float = 0.0
+    #: results are in doubt: a drift check confirmed that the camera moved, at this
+    #: status or before (latched until a new calibration, while ``moved`` follows each
+    #: check)
+    in_doubt: bool = False
 
 
 class RunCommands:

@@ -14,6 +14,15 @@ The runner owns the stats (:class:`~tofcell.app.records.Stats`) and the reason e
 the calibration says (:func:`~tofcell.calib.calibration.check_drift`): in a live run
 at every status line, offline every ``drift_every_frames`` frames; a belt away from
 it logs a WARNING (when that starts and when it ends) and is counted in each check.
+
+Results in doubt (docs/pipeline.md): once a drift check confirms that the camera
+moved (``drift_confirm_checks`` checks in a row beyond the limits), every result of
+the run carries ``camera_moved`` (latched: a moved camera does not come back by
+itself; only a new calibration, which is a new runner, clears it), and
+``runner.results_in_doubt`` decides whether the PLC still gets it. A result
+finalised while that is open (no check made yet, or a check beyond the limits not
+yet confirmed) waits for the next check, so that one seen after the first check
+beyond the limits is flagged too when the next one confirms it.
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Annotated, TypeVar
+from typing import Annotated, Literal, TypeVar
 
 import numpy as np
 
@@ -91,6 +100,13 @@ class RunnerConfig(Checked):
     #: camera stays moved; objects that make one frame's free belt read tilted, through
     #: multipath beside them, pass)
     drift_confirm_checks: Annotated[int, Ge(1)] = 2
+    #: what the PLC gets of a result in doubt (a drift check confirmed that the camera
+    #: moved; every result until a new calibration, docs/pipeline.md): "withhold":
+    #: nothing (the result takes no result id, so the PLC's ids have no gap; counted in
+    #: the status block's results_withheld; still logged and in --results, flagged
+    #: camera_moved and withheld); "publish": the result, its flags word's CAMERA_MOVED
+    #: bit set (for a PLC program that checks it)
+    results_in_doubt: Literal["withhold", "publish"] = "withhold"
     #: a belt-region pixel this high above the belt counts as occupied (status line)
     occupied_height_m: Annotated[float, Gt(0.0)] = 0.010
     #: timeout of one grab from a camera source
@@ -179,6 +195,14 @@ class Runner:
         self._bad_since_last = 0
         self._moved = False
         self._beyond = 0  # drift checks in a row beyond the limits
+        #: results are in doubt (latched): a drift check confirmed that the camera
+        #: moved; only a new calibration (a new runner) clears it
+        self._in_doubt = False
+        #: a drift check has been made in this run
+        self._checked = False
+        #: tracks finalised while it is open whether the camera moved: they wait for
+        #: the next drift check (:meth:`_undecided`)
+        self._held: list[TrackResult] = []
         self._faults_base = 0
         self._feature_faults_base = 0
 
@@ -210,6 +234,7 @@ class Runner:
             self._warm_up()
             self._loop(source, name, duration_s)
             self._emit(self.tracker.flush())
+            self._release()  # no check left to decide them: as the last check had it
             self._update_sink_counters()
             for s in self.sinks:
                 self._call(s, s.end, self.stats.snapshot())
@@ -281,6 +306,7 @@ class Runner:
                     tuple(self.tracker.in_view()),
                     self.tracker.speed_m_s,
                     self.tracker.speed_override_m_s,
+                    self._in_doubt,
                 )
                 for s in self._frame_sinks:
                     self._call(s, s.frame, report)
@@ -300,7 +326,7 @@ class Runner:
             elif check_now or (
                 cfg.drift_every_frames and (self.stats.frames - 1) % cfg.drift_every_frames == 0
             ):
-                self._drift(frame)
+                self._check(frame)
 
     def _next(self, cam: Camera | None) -> Frame | _End | None:
         """The next frame of a camera; None after a timeout or a bad frame (counted)."""
@@ -336,11 +362,37 @@ class Runner:
         tr = self.tracker
         self.stats.tracks_dropped, self.stats.tracks_joined = tr.dropped, tr.joined
         self.stats.split_frames, self.stats.merged_frames = tr.split_frames, tr.merged_frames
+        if self._undecided():
+            self._held += tracks
+        else:
+            self._publish(tracks)
+
+    def _undecided(self) -> bool:
+        """Is it open whether the camera moved? (No drift check made yet, or the last
+        one beyond the limits and not yet confirmed; never once the doubt latched, nor
+        when the loop makes no checks.)"""
+        if self._in_doubt or not (self.live or self.config.drift_every_frames):
+            return False
+        return not self._checked or self._beyond > 0
+
+    def _release(self) -> None:
+        """Publish the tracks that waited for a drift check."""
+        held, self._held = self._held, []
+        self._publish(held)
+
+    def _publish(self, tracks: list[TrackResult]) -> None:
+        """Classify, number and hand to every sink: in doubt once the doubt latched; a
+        result in doubt withheld from the PLC takes no result id."""
+        doubt = self._in_doubt
+        withheld = doubt and self.config.results_in_doubt == "withhold"
         for t in tracks:
-            r = replace(self.classify(t), result_id=self.result_ids.take())
+            rid = 0 if withheld else self.result_ids.take()
+            r = replace(self.classify(t), result_id=rid, camera_moved=doubt, withheld=withheld)
             self.stats.results += 1
             self.stats.boxes += t.kind == "box"
             self.stats.truncated += t.truncated
+            self.stats.results_flagged += doubt
+            self.stats.results_withheld += withheld
             for s in self.sinks:
                 self._call(s, s.result, r)
 
@@ -351,6 +403,25 @@ class Runner:
             d = self.config.drift
             self._sampler = BeltSampler(self.cal, d.margin_px, d.stride_px)
         return self._sampler(frame.depth_m)
+
+    def _check(self, frame: Frame, sample: BeltSample | None = None) -> tuple[DriftReport, bool]:
+        """A drift check (:meth:`_drift`), then the doubt: latched once a check confirms
+        the move; the tracks that waited for this check published (flagged if so)."""
+        d, moved = self._drift(frame, sample)
+        self._checked = True
+        if moved and not self._in_doubt:
+            self._in_doubt = True
+            log.info(
+                "frame %d: results are in doubt from now until the cell is calibrated "
+                "again: flagged camera_moved%s",
+                frame.counter,
+                ", withheld from the PLC (runner.results_in_doubt)"
+                if self.config.results_in_doubt == "withhold"
+                else ", still published to the PLC (runner.results_in_doubt)",
+            )
+        if self._held and not self._undecided():
+            self._release()
+        return d, moved
 
     def _drift(self, frame: Frame, sample: BeltSample | None = None) -> tuple[DriftReport, bool]:
         cfg = self.config
@@ -393,7 +464,7 @@ class Runner:
         sample = self._sample(frame)
         h = sample.h_m
         occupied = float(np.count_nonzero(h > self.config.occupied_height_m)) / max(1, h.size)
-        drift, moved = self._drift(frame, sample)
+        drift, moved = self._check(frame, sample)
         self._update_sink_counters()
         status = Status(
             counter=frame.counter,
@@ -406,6 +477,7 @@ class Runner:
             stats=self.stats.snapshot(),
             frame_ms_mean=frame_ms[0],
             frame_ms_max=frame_ms[1],
+            in_doubt=self._in_doubt,
         )
         for s in self.sinks:
             self._call(s, s.status, status)

@@ -193,42 +193,44 @@ def test_the_doubt_latches_until_a_new_calibration() -> None:
     assert [r.result_id for r in out.results] == [1, 2, 3]
 
 
+class _At(Sink):
+    """Each result with the number of frames the loop had processed when it came."""
+
+    name = "at"
+    wants_frames = True
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.results: list[tuple[int, Result]] = []
+
+    def frame(self, report: FrameReport) -> None:
+        self.n += 1
+
+    def result(self, result: Result) -> None:
+        self.results.append((self.n, result))
+
+
 def test_results_between_the_first_check_beyond_and_the_confirming_one_are_flagged() -> None:
-    # checks every 40 frames; the first result of the e2e cell is finalised between
-    # the check that first finds the belt away and the one that confirms it: it waits
-    # for the confirming check and carries the flag
+    # drift checks every 10 frames (loop frames 1, 11, 21, ...; each after the frame's
+    # results); the camera rises 20 mm at the check before the first result: that
+    # check is the first beyond the limits, the next one confirms it, and the first
+    # result, finalised in between, waits for it and carries the flag
+    every = 10
     s = load_scenario(str(E2E))
-    frames = render_frames(s, SEED, 180)
-    cal = calibrate(frames[:20])
-    plain = ListSink()
-    Runner(cal, sinks=[plain], config=RunnerConfig(drift_every_frames=40)).run(iter(frames[20:]))
-    assert len(plain.results) == 3 and not any(r.camera_moved for r in plain.results)
-    # the loop frame (1-based) at which each result was emitted, in the unmoved run
-    seen: list[int] = []
-
-    class At(Sink):
-        name = "at"
-        wants_frames = True
-
-        def __init__(self) -> None:
-            self.n = 0
-
-        def frame(self, report: FrameReport) -> None:
-            self.n += 1
-
-        def result(self, result: Result) -> None:
-            seen.append(self.n)
-
-    Runner(cal, sinks=[At()], config=RunnerConfig(drift_every_frames=40)).run(iter(frames[20:]))
-    first = seen[0]  # checks at loop frames 1, 41, 81, ... (after the frame's results)
-    assert (first - 1) % 40 != 0
-    k = (first - 1) // 40  # the last check before it: at frame 40 k + 1
-    # the belt away from the check before the first result on: that check is the first
-    # beyond the limits, the next one confirms it
-    start = 40 * k  # index of the frame of that check
-    moved = frames[20 : 20 + start] + [_far(f) for f in frames[20 + start :]]
-    out = ListSink()
-    Runner(cal, sinks=[out], config=RunnerConfig(drift_every_frames=40)).run(iter(moved))
-    assert len(out.results) == 3
-    assert all(r.camera_moved for r in out.results)
-    assert all(r.withheld and r.result_id == 0 for r in out.results)
+    frames = render_frames(s, SEED, 180)[20:]
+    cal = calibrate(render_frames(s, SEED, 20))
+    cfg = RunnerConfig(drift_every_frames=every)
+    plain = _At()
+    Runner(cal, sinks=[plain], config=cfg).run(iter(frames))
+    assert len(plain.results) == 3 and not any(r.camera_moved for _, r in plain.results)
+    first = plain.results[0][0]
+    assert (first - 1) % every != 0  # finalised between two checks
+    check = every * ((first - 1) // every) + 1  # the last check before it (loop frame)
+    moved = frames[: check - 1] + [_far(f) for f in frames[check - 1 :]]
+    out = _At()
+    stats = Runner(cal, sinks=[out], config=cfg).run(iter(moved))
+    assert stats.camera_moved > 0 and out.results
+    # it came at the confirming check, flagged; so did every result after it
+    assert out.results[0][0] == check + every
+    assert all(r.camera_moved and r.withheld and r.result_id == 0 for _, r in out.results)
+    assert stats.results_flagged == stats.results_withheld == len(out.results)

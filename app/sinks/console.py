@@ -24,7 +24,7 @@ class ConsoleSink(Sink):
         r = result.track
         log.info(
             "object %d: %s %.1f x %.1f x %.1f mm, yaw %+.1f deg, at x=%.0f y=%.0f mm, "
-            "%.0f mm/s, %d frames%s%s",
+            "%.0f mm/s, %d frames%s%s%s",
             r.track_id,
             r.kind,
             r.length_m * 1000,
@@ -39,6 +39,7 @@ class ConsoleSink(Sink):
             ""
             if result.class_id is None
             else f", class {result.class_id} {result.class_name} ({result.confidence or 0.0:.2f})",
+            _doubt(result),
         )
 
     def status(self, status: Status) -> None:
@@ -46,7 +47,7 @@ class ConsoleSink(Sink):
         log.info(
             "frame %6d  %5.1f fps  valid %5.1f%%  occupied %5.1f%%  objects %d  "
             "dropped %d  faults %d  fragments %d  split frames %d  belt offset %+5.2f mm  "
-            "tilt %.3f deg%s",
+            "tilt %.3f deg%s%s",
             status.counter,
             status.fps,
             100 * status.valid_share,
@@ -59,4 +60,12 @@ class ConsoleSink(Sink):
             status.drift.offset_mm,
             status.drift.tilt_deg,
             "  CAMERA MOVED?" if status.moved else "",
+            "  RESULTS IN DOUBT (recalibrate)" if status.in_doubt else "",
         )
+
+
+def _doubt(result: Result) -> str:
+    """The line's note of a result in doubt (the camera moved)."""
+    if not result.camera_moved:
+        return ""
+    return " IN DOUBT (camera moved" + (", withheld from the PLC)" if result.withheld else ")")

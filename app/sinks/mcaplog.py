@@ -93,7 +93,8 @@ JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
         "tofcell.Result",
         {
             "type": "object",
-            "description": "one finalised object, as the PLC gets it (docs/logging.md)",
+            "description": "one finalised object, as the PLC gets it (docs/logging.md); "
+            "one withheld from the PLC has no result_id",
             "properties": {
                 "result_id": {"type": "integer", "minimum": 1},
                 "track_id": {"type": "integer"},
@@ -116,8 +117,18 @@ JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
                 "class_id": {"type": "integer"},
                 "class_name": {"type": "string"},
                 "confidence": {"type": "number"},
+                "camera_moved": {
+                    "const": True,
+                    "description": "in doubt: the drift check had confirmed that the camera "
+                    "moved (absent: not in doubt)",
+                },
+                "withheld": {
+                    "const": True,
+                    "description": "in doubt and not published to the PLC "
+                    "(runner.results_in_doubt): no result_id",
+                },
             },
-            "required": ["result_id", "track_id", "t_last_ns", "kind", "length_mm"],
+            "required": ["track_id", "t_last_ns", "kind", "length_mm"],
             "additionalProperties": False,
         },
     ),
@@ -135,6 +146,11 @@ JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
                 "drift_offset_mm": {"type": ["number", "null"]},
                 "drift_tilt_deg": {"type": ["number", "null"]},
                 "moved": {"type": "boolean"},
+                "in_doubt": {
+                    "type": "boolean",
+                    "description": "results are in doubt: the camera moved (latched until "
+                    "a new calibration)",
+                },
                 "frame_ms_mean": {"type": "number"},
                 "frame_ms_max": {"type": "number"},
                 "counters": {
@@ -278,6 +294,7 @@ def status_record(status: Status) -> dict[str, Any]:
         "drift_offset_mm": _finite(status.drift.offset_mm),
         "drift_tilt_deg": _finite(status.drift.tilt_deg),
         "moved": status.moved,
+        "in_doubt": status.in_doubt,
         "frame_ms_mean": round(status.frame_ms_mean, 2),
         "frame_ms_max": round(status.frame_ms_max, 2),
         "counters": status.stats.counters(),
@@ -287,12 +304,15 @@ def status_record(status: Status) -> dict[str, Any]:
 
 #: how long a scene entity stays in Foxglove's 3D panel unless the next frame renews it
 SCENE_LIFETIME_NS = 500_000_000
+#: colour (r, g, b, a) of the objects in view while results are in doubt
+DOUBT_RGBA = (0.9, 0.1, 0.1, 0.6)
 
 
 def scene_update(report: FrameReport) -> SceneUpdate:
     """The objects in view as boxes in the belt frame (``foxglove.SceneUpdate``): one
     cube per track seen in the frame, its size and pose from that view, labelled with
-    the track id and size; green once the track is confirmed, orange before."""
+    the track id and size; green once the track is confirmed, orange before; red, and
+    labelled "CAMERA MOVED", while results are in doubt (the camera moved)."""
     import math
 
     msg = SceneUpdate()
@@ -309,7 +329,11 @@ def scene_update(report: FrameReport) -> SceneUpdate:
         c.pose.orientation.z, c.pose.orientation.w = math.sin(half), math.cos(half)
         c.size.x, c.size.y, c.size.z = t.length_m, t.width_m, max(t.height_m, 0.001)
         c.color.r, c.color.g, c.color.b, c.color.a = (
-            (0.1, 0.8, 0.2, 0.6) if t.confirmed else (1.0, 0.6, 0.1, 0.6)
+            DOUBT_RGBA
+            if report.in_doubt
+            else (0.1, 0.8, 0.2, 0.6)
+            if t.confirmed
+            else (1.0, 0.6, 0.1, 0.6)
         )
         label = e.texts.add()
         label.pose.position.x, label.pose.position.y = t.x_m, t.y_m
@@ -323,7 +347,7 @@ def scene_update(report: FrameReport) -> SceneUpdate:
         label.text = (
             f"{t.track_id} {kind} {t.length_m * 1000:.0f}x{t.width_m * 1000:.0f}x"
             f"{t.height_m * 1000:.0f} mm"
-        )
+        ) + (" CAMERA MOVED" if report.in_doubt else "")
     return msg
 
 

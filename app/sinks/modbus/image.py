@@ -12,6 +12,7 @@ The records that cross from the frame loop are built here too, in register units
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -85,6 +86,8 @@ def result_values(result: Result) -> ResultValues:
         flags |= ResultFlag.TRUNCATED
     if result.class_id is not None:
         flags |= ResultFlag.CLASSIFIED
+    if result.camera_moved:
+        flags |= ResultFlag.CAMERA_MOVED
     v = {
         "track_id": _sat(b, "track_id", t.track_id, clamped),
         "class_id": -1
@@ -171,6 +174,11 @@ class StatusUpdate:
     frames_lost: int
     #: every other sink took every event (no drops, no errors)
     others_ok: bool
+    #: results in doubt (latched until a new calibration), and the run's counts of
+    #: results flagged and withheld
+    in_doubt: bool = False
+    results_flagged: int = 0
+    results_withheld: int = 0
 
     @classmethod
     def of(cls, status: Status, own_name: str, before: dict[str, int]) -> StatusUpdate:
@@ -192,6 +200,9 @@ class StatusUpdate:
             drift_checks=s.drift_checks,
             frames_lost=s.bad_frames + s.timeouts + s.dropped_frames,
             others_ok=others_ok,
+            in_doubt=status.in_doubt,
+            results_flagged=s.results_flagged,
+            results_withheld=s.results_withheld,
         )
 
 
@@ -246,8 +257,14 @@ class RegisterImage:
 
     # -- inputs from the loop ------------------------------------------------------
     def start(self, model_loaded: bool) -> None:
+        """A run starts, with its own calibration: no doubt (RESULTS_IN_DOUBT,
+        CAMERA_MOVED) and no counts of it carry over from a run before."""
         self.running = True
         self.model_loaded = model_loaded
+        if self._status is not None:
+            self._status = dataclasses.replace(
+                self._status, moved=False, in_doubt=False, results_flagged=0, results_withheld=0
+            )
         self.refresh()
 
     def stop(self) -> None:
@@ -330,12 +347,13 @@ class RegisterImage:
         st, f = self._status, self._frame
         camera_ok = self.running and now - self._frame_t <= self.camera_timeout_s
         moved = bool(st and st.moved)
+        in_doubt = bool(st and st.in_doubt)
         fault = FaultCode.NONE
         if not self.running:
             fault = FaultCode.NOT_RUNNING
         elif not camera_ok:
             fault = FaultCode.NO_FRAMES
-        elif moved:
+        elif moved or in_doubt:
             fault = FaultCode.CAMERA_MOVED
         speed = self.belt_speed_mm_s()
         bits = StatusBit(0)
@@ -350,6 +368,7 @@ class RegisterImage:
             (self.queue.overruns > 0, StatusBit.OVERRUN),
             (self.queue.head is not None, StatusBit.RESULT_VALID),
             (bool(self.speed_override), StatusBit.BELT_SPEED_FROM_PLC),
+            (in_doubt, StatusBit.RESULTS_IN_DOUBT),
         ):
             if cond:
                 bits |= bit
@@ -381,6 +400,8 @@ class RegisterImage:
             ),
             "uptime_s": _sat(b, "uptime_s", now - self._t0, c),
             "frames_lost": _sat(b, "frames_lost", st.frames_lost if st else 0, c),
+            "results_flagged": _sat(b, "results_flagged", st.results_flagged if st else 0, c),
+            "results_withheld": _sat(b, "results_withheld", st.results_withheld if st else 0, c),
         }
 
     def refresh(self) -> None:

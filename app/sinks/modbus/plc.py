@@ -126,8 +126,14 @@ def describe_status(s: dict[str, Any]) -> str:
         f"{rm.FaultCode(s['fault_code']).name.lower()}, bits [{', '.join(names)}], belt "
         f"{s['belt_speed_mm_s']} mm/s, in view {s['objects_in_view']}, queue "
         f"{s['queue_depth']}/{s['queue_capacity']}, overruns {s['overrun_count']}, last id "
-        f"{s['last_result_id']}, acked {s['acked_result_id']}, clients {s['clients']}"
+        f"{s['last_result_id']}, acked {s['acked_result_id']}, clients {s['clients']}, "
+        f"results in doubt {s['results_flagged']} ({s['results_withheld']} withheld)"
     )
+
+
+def flag_names(flags: int) -> list[str]:
+    """The names of a result's flags word, lower case (``["box", "camera_moved"]``)."""
+    return [f.name.lower() for f in rm.ResultFlag if f.name and flags & f]
 
 
 async def play_plc(args: Any) -> int:
@@ -171,7 +177,12 @@ async def play_plc(args: Any) -> int:
                         )
                     seen_id = r["result_id"]
                     taken += 1
-                    sys.stdout.write(json.dumps(r) + "\n")
+                    if r["flags"] & rm.ResultFlag.CAMERA_MOVED:
+                        log.warning(
+                            "result %d is in doubt (flag CAMERA_MOVED): the camera moved",
+                            r["result_id"],
+                        )
+                    sys.stdout.write(json.dumps({**r, "flag_names": flag_names(r["flags"])}) + "\n")
                     sys.stdout.flush()
                 if r is not None and not args.no_ack:
                     await plc.ack(r["result_id"])

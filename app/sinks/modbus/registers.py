@@ -27,8 +27,10 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 #: the layout's version (status register ``protocol_version``): changes whenever an
-#: address, type or meaning changes
-PROTOCOL_VERSION = 1
+#: address, type or meaning changes (2: results in doubt: the RESULTS_IN_DOUBT bit,
+#: the CAMERA_MOVED result flag, results_flagged and results_withheld, and fault
+#: CAMERA_MOVED latched until a new calibration)
+PROTOCOL_VERSION = 2
 
 #: registers one read request may ask for (Modbus: 125)
 MAX_READ_COUNT = 125
@@ -79,7 +81,8 @@ class StatusBit(enum.IntFlag):
     LOGGING_OK = 1 << 3
     #: the belt speed in use is at least ``modbus.belt_moving_min_mm_s``
     BELT_MOVING = 1 << 4
-    #: the drift check finds the belt away from the calibration (camera moved?)
+    #: the last drift check found the belt away from the calibration (camera moved?);
+    #: follows each check (RESULTS_IN_DOUBT latches)
     CALIBRATION_DRIFT = 1 << 5
     #: ``fault_code`` is not 0
     FAULT = 1 << 6
@@ -90,6 +93,11 @@ class StatusBit(enum.IntFlag):
     RESULT_VALID = 1 << 8
     #: the belt speed in use is the PLC's (command block), not the measured one
     BELT_SPEED_FROM_PLC = 1 << 9
+    #: the drift check confirmed that the camera moved: every result since is in doubt
+    #: (flag CAMERA_MOVED; withheld unless runner.results_in_doubt = "publish") until
+    #: the cell is calibrated again (latched: a restart of tofcell run with a new
+    #: calibration; no command clears it)
+    RESULTS_IN_DOUBT = 1 << 10
 
 
 class FaultCode(enum.IntEnum):
@@ -98,7 +106,8 @@ class FaultCode(enum.IntEnum):
     NONE = 0
     #: no camera frame for ``modbus.camera_timeout_s``
     NO_FRAMES = 1
-    #: the drift check says the camera moved: recalibrate
+    #: the drift check says the camera moved: recalibrate (latched with
+    #: RESULTS_IN_DOUBT until a new calibration)
     CAMERA_MOVED = 2
     #: the process is starting (no calibration yet) or stopping
     NOT_RUNNING = 3
@@ -115,6 +124,10 @@ class ResultFlag(enum.IntFlag):
     CLASSIFIED = 1 << 2
     #: a value was outside its register's range and was saturated
     CLAMPED = 1 << 3
+    #: in doubt: the drift check had confirmed that the camera moved (status bit
+    #: RESULTS_IN_DOUBT): position and size may be wrong; only published with
+    #: runner.results_in_doubt = "publish"
+    CAMERA_MOVED = 1 << 4
 
 
 class LiveFlag(enum.IntFlag):
@@ -131,7 +144,8 @@ class Command(enum.IntEnum):
 
     #: nothing (accepted, no effect)
     NONE = 0
-    #: clear the overrun counter and the latched OVERRUN bit
+    #: clear the overrun counter and the latched OVERRUN bit (not RESULTS_IN_DOUBT:
+    #: a moved camera needs a new calibration)
     RESET_COUNTERS = 1
     #: check the belt against the calibration on the next frame (result in
     #: ``calibration_checks``, ``drift_offset_0p1mm``, ``drift_tilt_0p01deg``)
@@ -247,6 +261,19 @@ STATUS = Block(
         ("drift_tilt_0p01deg", I16, "0.01 deg", "belt tilt from the calibration at the last check"),
         ("uptime_s", U32, "s", "seconds since the process started"),
         ("frames_lost", U32, "count", "frames bad, timed out or never delivered"),
+        (
+            "results_flagged",
+            U32,
+            "count",
+            "results in doubt (flag CAMERA_MOVED) in this run, withheld or not",
+        ),
+        (
+            "results_withheld",
+            U32,
+            "count",
+            "results in doubt not published to the PLC (runner.results_in_doubt = "
+            '"withhold"): they take no result_id',
+        ),
     ),
     writable=False,
     doc="health and counters; read it every PLC cycle (the heartbeat shows the process lives)",
@@ -278,7 +305,7 @@ RESULT = Block(
         ("speed_mm_s", I16, "mm/s", "the object's speed"),
         ("t_last_ms", U32, "ms", "camera clock when last seen (see camera_time_ms)"),
         ("quality_permille", U16, "0.001", "measurement quality (0-1000)"),
-        ("flags", U16, "bits", "ResultFlag: box, truncated, classified, clamped"),
+        ("flags", U16, "bits", "ResultFlag: box, truncated, classified, clamped, camera moved"),
         ("n_frames", U16, "count", "frames the object was seen in"),
     ),
     writable=False,

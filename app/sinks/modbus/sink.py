@@ -63,6 +63,10 @@ class ModbusSink(Sink):
         self.link.submit_frame(FrameUpdate.of(report, self._frames))
 
     def result(self, result: Result) -> None:
+        if result.withheld:
+            # in doubt and not for the PLC (runner.results_in_doubt): it took no id,
+            # the status block counts it (results_withheld)
+            return
         # the id the frame loop gave it (from link.result_ids): the log names it too
         self.link.submit_result(result_values(result), result.result_id or None)
 
