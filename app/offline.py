@@ -23,6 +23,7 @@ from tofcell.hw.recording import Topics, attachment, json_messages
 #: topics of the results and the detections in a tofcell log (app/sinks/mcaplog.py)
 RESULTS_TOPIC = "/cell/results"
 OBJECTS_TOPIC = "/cell/objects"
+STATUS_TOPIC = "/cell/status"
 
 
 def replay(
@@ -83,6 +84,7 @@ def run_recording(
         belt_speed_overrides_m_s=belt_speed_overrides_m_s,
     )
     with open_camera(f"replay://{path}") as cam:
+        runner.check_drift_at(recorded_drift_checks(path))  # a log: where its run did
         return runner.run(cam)
 
 
@@ -134,6 +136,17 @@ def recorded_first_result_id(path: Path) -> int:
             continue  # withheld from the PLC: it took no id
         break
     return 1
+
+
+def recorded_drift_checks(path: Path) -> set[int]:
+    """The frame counters at which a tofcell log's run checked the drift: every status
+    record (``/cell/status``) is one check. Empty for a recording that is not a tofcell
+    log (a replay then checks every ``runner.drift_every_frames`` frames)."""
+    return {
+        rec["counter"]
+        for rec in json_messages(path, STATUS_TOPIC)
+        if isinstance(rec, dict) and isinstance(rec.get("counter"), int)
+    }
 
 
 def recorded_belt_speed_overrides(path: Path) -> dict[int, float | None]:

@@ -31,7 +31,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Annotated, Literal, TypeVar
 
@@ -155,7 +155,8 @@ class Runner:
     (the PLC interface's, which outlives the run; None: 1, 2, ... for this run).
     ``belt_speed_overrides_m_s``: the belt speed override in force at the frames with
     these device times (ns; None: the measured speed), as if the PLC had set it: a
-    replay of a log uses what the run used.
+    replay of a log uses what the run used. :meth:`check_drift_at`: where a replay
+    checks the drift.
     """
 
     def __init__(
@@ -181,6 +182,7 @@ class Runner:
         self.live = live
         self.result_ids = result_ids or ResultIds()
         self._overrides_m_s = dict(belt_speed_overrides_m_s or {})
+        self._check_at: frozenset[int] | None = None
         self.pipeline = Pipeline(cal, pipeline_config, self.classify.features)
         self.tracker = Tracker(tracker_config)
         self.stats = Stats()
@@ -205,6 +207,13 @@ class Runner:
         self._held: list[TrackResult] = []
         self._faults_base = 0
         self._feature_faults_base = 0
+
+    def check_drift_at(self, counters: Collection[int]) -> None:
+        """Not live: check the drift at the frames with these counters instead of every
+        ``drift_every_frames`` frames (none given: that again). A replay of a log checks
+        where the run did (its status records), so that its results carry the run's
+        doubt."""
+        self._check_at = frozenset(counters) if counters else None
 
     def stop(self) -> None:
         """Ask the loop to stop after the frame in hand (safe from a signal handler or
@@ -324,7 +333,10 @@ class Runner:
                     # held this frame's successor)
                     busy_s = busy_max_s = time.perf_counter() - t0
             elif check_now or (
-                cfg.drift_every_frames and (self.stats.frames - 1) % cfg.drift_every_frames == 0
+                frame.counter in self._check_at
+                if self._check_at is not None
+                else cfg.drift_every_frames
+                and (self.stats.frames - 1) % cfg.drift_every_frames == 0
             ):
                 self._check(frame)
 
@@ -371,7 +383,8 @@ class Runner:
         """Is it open whether the camera moved? (No drift check made yet, or the last
         one beyond the limits and not yet confirmed; never once the doubt latched, nor
         when the loop makes no checks.)"""
-        if self._in_doubt or not (self.live or self.config.drift_every_frames):
+        checks = self.live or self._check_at is not None or self.config.drift_every_frames
+        if self._in_doubt or not checks:
             return False
         return not self._checked or self._beyond > 0
 

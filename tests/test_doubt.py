@@ -21,12 +21,13 @@ from tests.conftest import NO_LOG, render_frames
 from tests.modbus_load import plc_beside
 from tests.test_mcaplog import json_records_match_their_schemas
 from tofcell.app.cell import RunConfig, run
+from tofcell.app.cli import main
 from tofcell.app.config import CameraSection, CellConfig
 from tofcell.app.inspect import summarize
 from tofcell.app.records import FrameReport, Result, Stats
 from tofcell.app.runner import Runner, RunnerConfig
 from tofcell.app.sinks.base import Sink
-from tofcell.app.sinks.mcaplog import LogSection
+from tofcell.app.sinks.mcaplog import LogSection, LogSink
 from tofcell.app.sinks.memory import ListSink
 from tofcell.app.sinks.modbus import registers as rm
 from tofcell.app.sinks.modbus.config import ModbusSection
@@ -234,3 +235,30 @@ def test_results_between_the_first_check_beyond_and_the_confirming_one_are_flagg
     assert out.results[0][0] == check + every
     assert all(r.camera_moved and r.withheld and r.result_id == 0 for _, r in out.results)
     assert stats.results_flagged == stats.results_withheld == len(out.results)
+
+
+def test_a_replay_of_the_log_gives_the_runs_flags(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a live run (a drift check at every frame) whose camera rises 20 mm at loop frame
+    # 110, logged lossless (32FC1: the simulator's float depth); the replay checks the
+    # drift where the run did (its /cell/status records), not every 150 frames (which
+    # would find the move at frame 151, after the results): the same flags
+    s = load_scenario(str(E2E))
+    frames = render_frames(s, SEED, 180)[20:]
+    cal = calibrate(render_frames(s, SEED, 20))
+    cal.save(tmp_path / "cal.json")
+    moved = frames[:109] + [_far(f) for f in frames[109:]]
+    logs = tmp_path / "logs"
+    log_sink = LogSink(LogSection(dir=str(logs), depth_encoding="32FC1"))
+    out = ListSink()
+    cfg = RunnerConfig(status_every_s=0.0)
+    stats = Runner(cal, sinks=[out, log_sink], config=cfg, live=True).run(iter(moved))
+    assert stats.results_flagged == stats.results == 3
+    (log,) = sorted(logs.glob("tofcell-*.mcap"))
+    results = tmp_path / "replay.jsonl"
+    argv = ["replay", str(log), "--calibration", str(tmp_path / "cal.json")]
+    code = main([*argv, "--results", str(results), "--compare"])
+    assert "identical: 3 results" in capsys.readouterr().out and code == 0
+    replayed = [json.loads(x) for x in results.read_text().splitlines()]
+    assert [r["camera_moved"] for r in replayed] == [True] * 3

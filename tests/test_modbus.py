@@ -272,7 +272,8 @@ def test_reads_outside_the_map_and_other_functions_are_refused(server: ModbusSer
     async def plc(p: PlcPoller):
         c = p.client
         out = []
-        for a, n in ((26, 1), (90, 20), (120, 10), (391, 1), (5000, 3)):  # gaps, past the end
+        gaps = ((rm.STATUS.end, 1), (90, 20), (120, 10), (391, 1), (5000, 3))  # and past the end
+        for a, n in gaps:
             rr = await c.read_holding_registers(a, count=n, device_id=1)
             out.append(rr.exception_code if rr.isError() else None)
         for call in (
