@@ -933,7 +933,9 @@ def build_parser() -> argparse.ArgumentParser:
         parents=[verbose],
         help="play the PLC: poll a running cell, take and acknowledge its results",
         description="A commissioning tool: connect to the cell's Modbus server as the PLC "
-        "would, print every result as one JSON line (stdout) after acknowledging it, and "
+        "would, print every result as one JSON line (stdout; its flags also by name in "
+        "flag_names, a result in doubt after a camera move with a WARNING) after "
+        "acknowledging it, and "
         "the status block every --status-every seconds (stderr). Reconnects when the cell "
         "goes away. Ends after --count results or --duration seconds (0: until Ctrl-C).",
     )

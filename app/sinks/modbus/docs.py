@@ -6,11 +6,13 @@ file differs from what this writes.
 
 from __future__ import annotations
 
+from tofcell.app.runner import RunnerConfig
 from tofcell.app.sinks.modbus import registers as rm
 from tofcell.app.sinks.modbus.config import ModbusClientSection, ModbusSection
 
 _S = ModbusSection()
 _C = ModbusClientSection()
+_R = RunnerConfig()
 
 INTRO = f"""\
 # Modbus register map (protocol version {rm.PROTOCOL_VERSION})
@@ -82,6 +84,43 @@ a consistent record:
   age is `camera_time_ms - t_last_ms` (modulo 2^32) and it has moved on by
   `age * belt_speed_mm_s / 1000` mm.
 
+### Results in doubt: a moved camera
+
+Once the drift check confirms that the camera moved ({_R.drift_confirm_checks} checks in
+a row, `runner.drift_confirm_checks`, find the belt away from the calibration), every
+result is **in doubt** until the cell is calibrated again: its size and position may be
+wrong (a camera 30 mm higher makes every object 30 mm lower), and a robot picks by
+them. The doubt latches: a moved camera does not come back by itself, so the
+`RESULTS_IN_DOUBT` status bit and fault `CAMERA_MOVED` stay set, even if a later check
+finds the belt back (`CALIBRATION_DRIFT` follows each check), until tofcell runs with a
+new calibration (a restart of `tofcell run`, which calibrates at start unless given
+`--calibration`; a restart with the old calibration file finds the move again in its
+first checks, and the results it finalised meanwhile wait for them). No command clears
+it; command 1 (reset counters) does not.
+
+`runner.results_in_doubt` decides what the PLC gets (default `"{_R.results_in_doubt}"`):
+
+- `"withhold"` (default): nothing. A result in doubt is not queued and takes **no
+  result_id**, so the ids the PLC sees stay 1, 2, 3, ... without a gap (a gap means
+  lost results, an overrun; a withheld result is not lost). The status block counts it
+  (`results_withheld`), and the cell still logs it, flagged, in the MCAP log and the
+  JSON lines (`"camera_moved": true, "withheld": true`, without a `result_id`). Why the
+  default: a PLC program written before this flag existed, or one that ignores it,
+  would pick at wrong coordinates; withheld, the objects go by unpicked and the fault
+  says why, which a robot cell can recover from (a second pass, a manual station) and a
+  wrong pick may not.
+- `"publish"`: the result is queued as any other, its `flags` word with
+  `CAMERA_MOVED` set, for a PLC program that decides itself (sort to a reject lane,
+  slow down). `results_flagged` counts them.
+
+A result is in doubt when the drift check had confirmed the move before it was
+finalised, or confirms it at the next check while the result waits: a result finalised
+after a check first finds the belt away waits for the next check (at most
+`runner.drift_confirm_checks - 1` status intervals, {_R.status_every_s:g} s by default), and
+so does one finalised before the run's first check. A result finalised before the first
+check that found the belt away is not flagged, even if the camera moved a moment before
+that check: the check runs once per status interval.
+
 ### The PLC side, in structured text (pseudo-code)
 
 ```
@@ -107,6 +146,11 @@ REPEAT                                          (* drain what is waiting *)
         (* on a timeout: write the same id again, it is harmless *)
     END_IF;
 UNTIL Res.result_valid = 0 END_REPEAT;
+
+IF Status.status_bits.RESULTS_IN_DOUBT THEN   (* the camera moved: recalibrate *)
+    RAISE_ALARM('cell camera moved: results withheld or in doubt');
+END_IF;
+(* with runner.results_in_doubt = "publish": IF Res.flags.CAMERA_MOVED THEN reject *)
 
 IF Status.status_bits.OVERRUN THEN
     RAISE_ALARM('cell results lost');
