@@ -26,3 +26,7 @@ class Reason(enum.StrEnum):
     PIPELINE_ERROR = "pipeline_error"
     #: frames the camera never delivered (gaps in the frame counter)
     DROPPED = "dropped"
+    #: frames of the stream from its first (the camera's open) to the loop's first that
+    #: neither the calibration at start nor the loop took: they passed while the process
+    #: was starting (calibrating, opening sinks, compiling the kernels)
+    STARTING = "starting"

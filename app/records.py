@@ -158,6 +158,11 @@ class Stats:
         """Frames the camera never delivered (gaps in the frame counter)."""
         return self.reasons.get(Reason.DROPPED, 0)
 
+    @property
+    def starting_frames(self) -> int:
+        """Frames of the camera that passed while the process was starting."""
+        return self.reasons.get(Reason.STARTING, 0)
+
     def snapshot(self) -> Stats:
         return copy.deepcopy(self)
 
@@ -165,7 +170,9 @@ class Stats:
         """One line: frames, losses, faults, drift and sink drops."""
         text = (
             f"{self.frames} frames ({self.bad_frames} bad, {self.timeouts} timeouts, "
-            f"{self.dropped_frames} dropped), {self.results} objects finalised "
+            f"{self.dropped_frames} dropped"
+            + (f", {self.starting_frames} missed while starting" if self.starting_frames else "")
+            + f"), {self.results} objects finalised "
             f"({self.boxes} boxes, {self.truncated} truncated), "
             f"{self.measurement_faults} measurement faults, {self.tracks_dropped} tracks "
             f"without a result ({self.tracks_joined} joined another track), "

@@ -252,7 +252,7 @@ class Runner:
             if frame.intrinsics is not self._fits:
                 check_calibration(self.cal, frame.intrinsics, name, frame.counter)
                 self._fits = frame.intrinsics
-            self._count_gap(frame.counter)
+            self._count_gap(frame.counter, cam)
             t_frame = time.perf_counter()
             check_now, speed = self.commands.take()
             if frame.device_ns in self._overrides_m_s:  # a replay: as the run had it
@@ -322,13 +322,28 @@ class Runner:
                 log.warning("bad frame skipped (%d so far): %s", n, e)
             return None
 
-    def _count_gap(self, counter: int) -> None:
+    def _count_gap(self, counter: int, cam: Camera | None = None) -> None:
         """Frames the camera never delivered: gaps in the counter not explained by the
-        bad frames in between."""
+        bad frames in between. At the loop's first frame of a camera, the frames of its
+        stream since the first (:attr:`Camera.first_counter`) that nothing took, neither
+        the calibration at start (:attr:`Camera.delivered`) nor the loop: they passed
+        while the process was starting (``Reason.STARTING``)."""
         if self._last_counter is not None:
             gap = counter - self._last_counter - 1 - self._bad_since_last
             if gap > 0:
                 self.stats.count(Reason.DROPPED, gap)
+        elif cam is not None and cam.first_counter is not None:
+            taken = cam.delivered - 1  # before this frame: the calibration's
+            missed = counter - cam.first_counter - taken - self._bad_since_last
+            if missed > 0:
+                self.stats.count(Reason.STARTING, missed)
+                log.info(
+                    "frame %d is the loop's first: %d frames of the camera passed while "
+                    "starting (counted as %s)",
+                    counter,
+                    missed,
+                    Reason.STARTING.value,
+                )
         self._last_counter = counter
         self._bad_since_last = 0
 

@@ -48,6 +48,8 @@ class Camera(ABC):
         self._is_open = False
         self._last_counter: int | None = None
         self._last_device_ns: int | None = None
+        self._first_counter: int | None = None
+        self._delivered = 0
 
     # -- lifecycle -------------------------------------------------------------
     def open(self) -> None:
@@ -55,6 +57,8 @@ class Camera(ABC):
         if not self._is_open:
             self._open_internal()
             self._is_open = True
+            self._first_counter = self._stream_first_counter()
+            self._delivered = 0
 
     def close(self) -> None:
         """Release the device or file. Idempotent."""
@@ -87,9 +91,26 @@ class Camera(ABC):
             raise CameraError(f"{self.uri}: grab() on a camera that is not open")
         frame = self._grab_internal(timeout_s)
         self._check(frame)
+        if self._first_counter is None:
+            self._first_counter = frame.counter
         self._last_counter = frame.counter
         self._last_device_ns = frame.device_ns
+        self._delivered += 1
         return frame
+
+    @property
+    def first_counter(self) -> int | None:
+        """The counter of the stream's first frame since :meth:`open`: where the
+        backend knows it (the simulated cell: 0, its clock runs from the open), else
+        that of the first frame :meth:`grab` handed out; None before it. The frame
+        loop counts the frames from here to its first one that nobody took
+        (``Reason.STARTING``)."""
+        return self._first_counter
+
+    @property
+    def delivered(self) -> int:
+        """Frames :meth:`grab` handed out since :meth:`open`."""
+        return self._delivered
 
     def _check(self, frame: Frame) -> None:
         shape = frame.intrinsics.shape
@@ -116,6 +137,11 @@ class Camera(ABC):
             )
 
     # -- what a backend implements ---------------------------------------------
+    def _stream_first_counter(self) -> int | None:
+        """The counter the stream's first frame carries, if known when it opens (a
+        backend whose frames come whether or not they are grabbed overrides this)."""
+        return None
+
     @abstractmethod
     def _open_internal(self) -> None: ...
 

@@ -19,7 +19,7 @@ from tests.conftest import ANY_PORT, NO_LOG, render_frames
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.cli import main
 from tofcell.app.config import CameraSection, CellConfig
-from tofcell.app.records import FrameReport, Reason, Result, Stats
+from tofcell.app.records import FrameReport, Reason, Result, Stats, Status
 from tofcell.app.runner import Runner, RunnerConfig
 from tofcell.app.sinks.base import Overflow, Sink, ThreadedSink
 from tofcell.app.sinks.console import ConsoleSink
@@ -316,3 +316,67 @@ def test_one_drift_check_beyond_the_limits_is_not_a_moved_camera(
     stats = Runner(cal, config=cfg).run(iter([far(f) for f in frames[24:26]]))
     assert stats.drift_checks == 2 and stats.camera_moved == 1
     assert [r for r in caplog.records if "camera moved?" in r.message]
+
+
+class SlowStart(Sink):
+    """A sink whose open takes ``delay_s`` (a real wait: what a slow disk, a model load
+    or numba compiling on a first start does to the start of the loop), and which
+    keeps the counters of the frames the loop processed."""
+
+    name = "slow-start"
+    wants_frames = True
+
+    def __init__(self, delay_s: float) -> None:
+        self.delay_s = delay_s
+        self.counters: list[int] = []
+        self.statuses: list[Stats] = []
+
+    def open(self, context: object) -> None:
+        import time
+
+        t_end = time.monotonic() + self.delay_s
+        while time.monotonic() < t_end:  # busy, as a compiler is
+            pass
+
+    def frame(self, report: FrameReport) -> None:
+        self.counters.append(report.frame.counter)
+
+    def status(self, status: Status) -> None:
+        self.statuses.append(status.stats)
+
+
+def test_frames_missed_while_starting_are_counted_from_the_first_frame(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # a realtime simulated camera keeps its clock while the process calibrates and the
+    # loop starts: every frame from the stream's first is calibrated on, processed or
+    # counted (the ones that passed while starting as Reason.STARTING)
+    from tofcell.app.config import CalibrationSection
+
+    caplog.set_level(logging.INFO)
+    slow = SlowStart(1.5)
+    stats = run(
+        RunConfig(
+            CellConfig(
+                camera=CameraSection(f"sim://{E2E}?seed=4&realtime=1&frames=150"),
+                calibration=CalibrationSection(frames=20),
+                runner=RunnerConfig(status_every_s=0.5),
+                modbus=ANY_PORT,
+                log=NO_LOG,
+            )
+        ),
+        [slow],
+    )
+    starting = stats.reasons.get(Reason.STARTING, 0)
+    lost = starting + stats.dropped_frames + stats.bad_frames
+    assert slow.counters and stats.frames == len(slow.counters)
+    # the stream's frames 0 .. last: the calibration's 20, the loop's, the lost ones
+    assert 20 + stats.frames + lost == slow.counters[-1] + 1
+    # the 1.5 s of the slow start at 15 fps (at least; the calibration took time too)
+    assert starting >= 22 and slow.counters[0] - 20 == starting
+    assert f"{starting} missed while starting" in caplog.text  # the summary
+    # the status (the log's /cell/status, the PLC's frames_lost, the status line)
+    assert slow.statuses and all(s.starting_frames == starting for s in slow.statuses)
+    line = next(r.message for r in caplog.records if " fps " in r.message)
+    m = re.search(r"dropped (\d+) ", line)
+    assert m is not None and int(m[1]) >= starting

@@ -52,7 +52,7 @@ class ConsoleSink(Sink):
             100 * status.valid_share,
             100 * status.occupied_share,
             status.in_view,
-            s.dropped_frames,
+            s.dropped_frames + s.starting_frames,
             s.measurement_faults,
             s.tracks_dropped,
             s.split_frames,

@@ -92,6 +92,9 @@ class SimCamera(Camera):
     def _close_internal(self) -> None:
         pass
 
+    def _stream_first_counter(self) -> int | None:
+        return 0  # the counter is the frame index, from the open (realtime: its clock)
+
     def _grab_internal(self, timeout_s: float) -> Frame:
         assert self.cell is not None
         i = self._index

@@ -190,7 +190,7 @@ class StatusUpdate:
             drift_offset_mm=status.drift.offset_mm,
             drift_tilt_deg=status.drift.tilt_deg,
             drift_checks=s.drift_checks,
-            frames_lost=s.bad_frames + s.timeouts + s.dropped_frames,
+            frames_lost=s.bad_frames + s.timeouts + s.dropped_frames + s.starting_frames,
             others_ok=others_ok,
         )
 
