@@ -205,6 +205,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    import tempfile
+
     from tofcell.app.offline import (
         compare_results,
         recorded_belt_speed_overrides,
@@ -220,30 +222,61 @@ def cmd_replay(args: argparse.Namespace) -> int:
     else:
         cal = recorded_calibration(rec)
         log.info("calibration: the one recorded in %s", rec)
-    clf = _classifier(args.model, args.average_frames) if args.model else None
-    out_path = Path(args.results)
+    clf = _replay_classifier(args, rec)
     tree = args.tree
-    s = replay(
-        Path(args.recording),
-        cal,
-        out_path,
-        classifier=clf,
-        config=tree.runner,
-        pipeline_config=tree.pipeline,
-        tracker_config=tree.tracker,
-        # numbered as the log numbered them, the belt speed as the PLC set it (a
-        # missing file: the replay names it)
-        first_result_id=recorded_first_result_id(rec) if rec.is_file() else 1,
-        belt_speed_overrides_m_s=recorded_belt_speed_overrides(rec) if rec.is_file() else None,
-    )
-    sys.stdout.write(f"{s.summary()} -> {out_path}\n")
-    if s.reasons:
-        sys.stdout.write(f"lost or unusable frames by reason: {s.reasons_line()}\n")
-    if args.compare:
-        same, text = compare_results(rec, out_path)
-        sys.stdout.write(text)
-        return 0 if same else 1
+    with tempfile.TemporaryDirectory(prefix="tofcell-replay-") as tmp:
+        # --compare alone: the results go to a temporary file, compared, then removed
+        out_path = Path(args.results) if args.results else Path(tmp) / "results.jsonl"
+        s = replay(
+            rec,
+            cal,
+            out_path,
+            classifier=clf,
+            config=tree.runner,
+            pipeline_config=tree.pipeline,
+            tracker_config=tree.tracker,
+            # numbered as the log numbered them, the belt speed as the PLC set it (a
+            # missing file: the replay names it)
+            first_result_id=recorded_first_result_id(rec) if rec.is_file() else 1,
+            belt_speed_overrides_m_s=recorded_belt_speed_overrides(rec) if rec.is_file() else None,
+        )
+        sys.stdout.write(f"{s.summary()}{f' -> {out_path}' if args.results else ''}\n")
+        if s.reasons:
+            sys.stdout.write(f"lost or unusable frames by reason: {s.reasons_line()}\n")
+        if args.compare:
+            same, text = compare_results(rec, out_path)
+            sys.stdout.write(text)
+            return 0 if same else 1
     return 0
+
+
+def _replay_classifier(args: argparse.Namespace, rec: Path) -> TrackClassifier | None:
+    """The classifier of a replay: --model's ("none": none), else the model the log
+    carries, else the configuration's (--config), else none; averaging over
+    --average-frames, else what the log recorded, else the configuration's."""
+    from tofcell.app.classify import TrackClassifier
+    from tofcell.app.offline import recorded_average_frames, recorded_model
+
+    recorded = rec.is_file()  # a missing file: the replay names it
+    average = args.average_frames
+    if average is None:
+        average = (recorded_average_frames(rec) if recorded else None) or (
+            args.tree.classify.average_frames
+        )
+    if args.model is not None:
+        return _classifier(args.model, average)
+    model = recorded_model(rec) if recorded else None
+    if model is not None:
+        log.info("model: the one recorded in %s (average over %d frames)", rec, average)
+        return TrackClassifier(model, average)
+    if args.config:
+        return _classifier(args.tree.classify.model, average)  # as that run did
+    if args.average_frames is not None:
+        raise ConfigError(
+            f"--average-frames {args.average_frames}: no model whose classes it would "
+            f"average ({rec} carries none: give --model)"
+        )
+    return None
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -547,16 +580,27 @@ def _check_calibrate(args: argparse.Namespace) -> None:
 
 
 def _check_replay(args: argparse.Namespace) -> None:
-    check_output_file("--results", args.results)
-    check_not_input(
-        "--results",
-        args.results,
-        {"recording": args.recording, "--calibration": args.calibration or ""},
-    )
+    if args.results is None and not args.compare:
+        raise ConfigError("replay: give --results FILE, --compare, or both")
+    if args.results is not None:
+        check_output_file("--results", args.results)
+        check_not_input(
+            "--results",
+            args.results,
+            {"recording": args.recording, "--calibration": args.calibration or ""},
+        )
     _load_tree(args)
-    if args.model is None and args.config:
-        args.model = args.tree.classify.model  # as the run with that configuration did
-    _check_model_args(args, args.tree.classify.average_frames)
+    # no --model: the log's (cmd_replay); no --average-frames: the log's, else the
+    # configuration's
+    if args.model is not None:
+        check_not_empty("--model", args.model)
+    if args.average_frames is not None:
+        if args.model == "none":
+            raise ConfigError(
+                f"--average-frames {args.average_frames}: no model whose classes it would "
+                "average (--model none)"
+            )
+        check_int_range("--average-frames", args.average_frames, 1)
 
 
 def _check_train(args: argparse.Namespace) -> None:
@@ -795,9 +839,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="measure the objects of a recording or log, one JSON line each",
         description="Run the per-frame pipeline and the tracker over a "
         "recording and write one JSON line per finalised object. A log written by "
-        "tofcell run carries its calibration (used unless --calibration is given), the "
-        "belt speed the PLC set (set again at the same frame) and its results, numbered "
-        "by result_id as the PLC got them (--compare checks the replay against them).",
+        "tofcell run carries its calibration (used unless --calibration is given), its "
+        "model (used unless --model is given), the belt speed the PLC set (set again at "
+        "the same frame) and its results, numbered by result_id as the PLC got them "
+        "(--compare checks the replay against them).",
     )
     rp.add_argument("recording", help="recording .mcap, or a log of tofcell run")
     rp.add_argument(
@@ -808,10 +853,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--compare",
         action="store_true",
         help="compare the results with those the log recorded (/cell/results): exit 0 if "
-        "identical, else print the differences and exit 1",
+        "identical, else print the fields that differ, by result id, and exit 1",
     )
     rp.add_argument(
-        "--results", required=True, help="JSON-lines file to write (its folder must exist)"
+        "--results",
+        help="JSON-lines file to write (its folder must exist; needed unless --compare)",
     )
     rp.add_argument(
         "--config",
@@ -819,7 +865,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="the TOML configuration the recording's run used (its pipeline, tracker and "
         "runner sections; default: the defaults)",
     )
-    _model_args(rp, " (default: none, results without classes)", defaults.classify.average_frames)
+    _model_args(
+        rp,
+        ", 'none' for results without classes (default: the model a tofcell log carries, "
+        "else the one of --config, else none)",
+        defaults.classify.average_frames,
+    )
     rp.set_defaults(func=cmd_replay, check=_check_replay)
     tr = sub.add_parser(
         "train",

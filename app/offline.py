@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Any
 
 from tofcell.app.classify import ClassifyStage, TrackClassifier
 from tofcell.app.records import MAX_RESULT_ID, Result, ResultIds, Stats
@@ -19,6 +21,8 @@ from tofcell.calib.errors import CalibrationError
 from tofcell.hw.camera import open_camera
 from tofcell.hw.errors import RecordingError
 from tofcell.hw.recording import Topics, attachment, json_messages
+from tofcell.models.errors import ModelError
+from tofcell.models.store import ARRAYS, META, Model, default_model_dir, load_model
 
 #: topics of the results and the detections in a tofcell log (app/sinks/mcaplog.py)
 RESULTS_TOPIC = "/cell/results"
@@ -109,7 +113,6 @@ def track_recording(
 
 def recorded_calibration(path: Path) -> BeltCalibration:
     """The calibration a tofcell log carries (attachment ``calibration.json``)."""
-    import json
 
     data = attachment(path, "calibration.json")
     if data is None:
@@ -121,6 +124,64 @@ def recorded_calibration(path: Path) -> BeltCalibration:
     except ValueError as e:
         raise CalibrationError(f"{path}: calibration.json is not JSON ({e})") from None
     return from_dict(d, f"{path}: calibration.json")
+
+
+def recorded_model(path: Path) -> Model | None:
+    """The model a tofcell log carries (attachments ``model.json`` and ``model.npz``,
+    checked as :func:`~tofcell.models.store.load_model` checks a folder); None for a
+    recording without one (a camera's, the simulator's, a run without a model). A log
+    written before it carried the arrays gives the shipped model if its arrays are the
+    ones ``model.json`` names (``arrays_sha256``); else ModelError: give --model."""
+    import shutil
+    import tempfile
+
+    meta = attachment(path, META)
+    if meta is None:
+        return None
+    arrays = attachment(path, ARRAYS)
+    if arrays is None:
+        try:
+            sha = json.loads(meta).get("arrays_sha256")
+        except (ValueError, AttributeError):
+            sha = None
+        shipped = default_model_dir()
+        if sha is not None and sha == json.loads((shipped / META).read_text()).get("arrays_sha256"):
+            return load_model(shipped)
+        raise ModelError(
+            f"{path}: carries {META} but not {ARRAYS} (a log of an older version, of a "
+            "model that is not the shipped one): give --model DIR, or --model none"
+        )
+    tmp = Path(tempfile.mkdtemp(prefix="tofcell-model-"))
+    try:
+        (tmp / META).write_bytes(meta)
+        (tmp / ARRAYS).write_bytes(arrays)
+        try:
+            model = load_model(tmp)
+        except ModelError as e:  # named as the log's, not the temporary folder's
+            raise ModelError(str(e).replace(str(tmp), f"{path}: attachment")) from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    model.path = None
+    return model
+
+
+def recorded_average_frames(path: Path) -> int | None:
+    """The frames the run averaged each track's class over (metadata ``tofcell``,
+    ``average_frames``; None: not recorded)."""
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            meta = next(
+                (dict(m.metadata) for m in make_reader(f).iter_metadata() if m.name == "tofcell"),
+                {},
+            )
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot read ({e.strerror or e})") from None
+    except Exception:  # noqa: BLE001 - no summary to find metadata by (a cut file): none
+        return None
+    v = meta.get("average_frames")
+    return int(v) if v is not None and v.isdigit() and int(v) >= 1 else None
 
 
 def recorded_first_result_id(path: Path) -> int:
@@ -155,29 +216,48 @@ def recorded_belt_speed_overrides(path: Path) -> dict[int, float | None]:
 
 def compare_results(recording: Path, results_path: Path) -> tuple[bool, str]:
     """(identical, a readable report) of a replay's results against those the log
-    recorded on ``/cell/results``."""
-    import json
+    recorded on ``/cell/results``: results are paired by ``result_id`` (by position in
+    a log written before results carried it); per result that differs, one line per
+    field with both values."""
 
-    recorded = json_messages(recording, RESULTS_TOPIC)
+    recorded = [r for r in json_messages(recording, RESULTS_TOPIC) if isinstance(r, dict)]
     replayed = [json.loads(line) for line in results_path.read_text().splitlines() if line]
-    if recorded and not any(isinstance(r, dict) and "result_id" in r for r in recorded):
-        # a log written before results carried their id: compare the rest
+    by_id = bool(recorded) and all("result_id" in r for r in recorded)
+    if recorded and not by_id:
+        # a log written before results carried their id: compare the rest, in order
         replayed = [{k: v for k, v in r.items() if k != "result_id"} for r in replayed]
     if recorded == replayed:
         return True, f"identical: {len(replayed)} results, as recorded\n"
-    lines = [f"different: {len(recorded)} recorded, {len(replayed)} replayed"]
-    for i in range(max(len(recorded), len(replayed))):
-        a = recorded[i] if i < len(recorded) else None
-        b = replayed[i] if i < len(replayed) else None
-        if a == b:
-            continue
+
+    def key(i: int, r: dict[str, Any]) -> Any:
+        return r.get("result_id") if by_id else i
+
+    a_by = {key(i, r): r for i, r in enumerate(recorded)}
+    b_by = {key(i, r): r for i, r in enumerate(replayed)}
+    keys = list(a_by) + [k for k in b_by if k not in a_by]
+    differ = [k for k in keys if a_by.get(k) != b_by.get(k)]
+    lines = [
+        f"different: {len(recorded)} recorded, {len(replayed)} replayed, {len(differ)} not the same"
+    ]
+    for k in differ:
+        a, b = a_by.get(k), b_by.get(k)
+        name = f"result {k}" if by_id else f"result #{k + 1}"
         if a is None or b is None:
-            lines.append(f"  result {i}: only {'replayed' if a is None else 'recorded'}: {a or b}")
+            only, r = ("recorded", a) if b is None else ("replayed", b)
+            assert r is not None
+            lines.append(f"  {name} (track {r.get('track_id')}): only {only}: {json.dumps(r)}")
             continue
-        diff = ", ".join(
-            f"{k} {a.get(k)!r} -> {b.get(k)!r}"
-            for k in sorted(set(a) | set(b))
-            if a.get(k) != b.get(k)
-        )
-        lines.append(f"  result {i} (track {a.get('track_id')}): {diff}")
+        for field in [*a, *(f for f in b if f not in a)]:
+            if a.get(field, _ABSENT) != b.get(field, _ABSENT):
+                lines.append(
+                    f"  {name} (track {a.get('track_id')}): {field}: recorded "
+                    f"{_shown(a, field)}, replayed {_shown(b, field)}"
+                )
     return False, "\n".join(lines) + "\n"
+
+
+_ABSENT = object()
+
+
+def _shown(r: dict[str, Any], field: str) -> str:
+    return json.dumps(r[field]) if field in r else "(absent)"

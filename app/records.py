@@ -277,3 +277,7 @@ class RunContext:
     #: the calibration the loop runs with, and the model's metadata (model.json)
     calibration: BeltCalibration | None = None
     model_meta: dict[str, Any] | None = None
+    #: the model's arrays (model.npz) and the frames its class averages over: with the
+    #: metadata, what a replay needs to classify as the run did
+    model_arrays: bytes | None = None
+    average_frames: int | None = None

@@ -200,6 +200,8 @@ class Runner:
             self.commands,
             calibration=self.cal,
             model_meta=clf.model.meta if clf is not None else None,
+            model_arrays=clf.model.arrays if clf is not None else None,
+            average_frames=clf.average_frames if clf is not None else None,
         )
         opened: list[Sink] = []
         ok = False

@@ -88,6 +88,9 @@ Compression = Literal["none", "lz4", "zstd"]
 COMPRESSIONS: tuple[Compression, ...] = ("none", "lz4", "zstd")
 #: the chunk size of the comparison: the log's default (log.chunk_kb)
 CHUNK_BYTES = LogSection().chunk_kb * 1024
+#: the depth as a camera delivers it, whole mm (log.depth_encoding "auto" would log
+#: the simulator's sub-mm depth as 32FC1: the figures are for a camera's frames)
+DEPTH: Literal["16UC1"] = "16UC1"
 
 
 # -- frames ----------------------------------------------------------------------------
@@ -138,7 +141,7 @@ class WriterPass:
 def writer_pass(
     cal: BeltCalibration, kept: Keep, reports: list[FrameReport], comp: Compression, d: Path
 ) -> WriterPass:
-    w = McapLogWriter(LogSection(dir=str(d), compression=comp))
+    w = McapLogWriter(LogSection(dir=str(d), compression=comp, depth_encoding=DEPTH))
     w.open(RunContext("bench", calibration=cal))
     per_frame = max(1, len(kept.results) // max(1, len(reports)))
     c0, t0 = time.process_time(), time.perf_counter()
@@ -389,7 +392,7 @@ def loop_pass(
     sinks: list[Sink] = []
     log_sink = None
     if comp is not None:
-        log_sink = TimedLogSink(LogSection(dir=str(d), compression=comp))
+        log_sink = TimedLogSink(LogSection(dir=str(d), compression=comp, depth_encoding=DEPTH))
         sinks.append(log_sink)
     lat = Latency(src)
     sinks.append(lat)
@@ -771,7 +774,9 @@ def record_log(
 ) -> Path:
     """A log of the frames as a run writes it (the defaults but ``comp``; a queue that
     holds them all, so that nothing is dropped while the loop runs flat out)."""
-    sink = LogSink(LogSection(dir=str(d), compression=comp, queue_size=len(frames) + 100))
+    sink = LogSink(
+        LogSection(dir=str(d), compression=comp, depth_encoding=DEPTH, queue_size=len(frames) + 100)
+    )
     Runner(cal, sinks=[sink]).run(iter(frames))
     if sink.dropped or sink.errors:
         raise SystemExit(f"log {d}: {sink.dropped} dropped, {sink.errors} errors")

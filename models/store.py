@@ -53,6 +53,9 @@ class Model:
     features: FeatureParams
     meta: dict[str, Any]
     path: Path | None = None
+    #: the bytes of ``model.npz`` as loaded (a run's log carries them: it replays on
+    #: its own)
+    arrays: bytes | None = None
 
     @property
     def class_ids(self) -> dict[str, int]:
@@ -245,7 +248,7 @@ def load_model(model_dir: Path | str) -> Model:
         )
     except ModelError as e:
         raise ModelError(f"{meta_path}: field 'classes': {e}") from None
-    return Model(clf, params, meta, d)
+    return Model(clf, params, meta, d, blob)
 
 
 def _field(d: dict[str, Any], key: str, kind: type, where: Path) -> Any:

@@ -261,7 +261,7 @@ def test_contradictory_options_are_refused(
     assert "--calibration missing.json and --calibration-frames 30 exclude each other" in line
     # frames to average need a model to average for
     for argv in (
-        ["replay", MISSING_REC, "--calibration", "c", "--results", str(tmp_path / "r.jsonl")],
+        ["replay", MISSING_REC, "--results", str(tmp_path / "r.jsonl"), "--model", "none"],
         ["run", "--camera", f"replay://{MISSING_REC}", "--model", "none"],
     ):
         line = one_error(capsys, [*argv, "--average-frames", "3"])

@@ -105,7 +105,8 @@ def test_a_run_logs_every_channel_readable_by_the_plain_reader(
     assert schemas["/cell/results"] == "tofcell.Result"
     depth = msgs["/tof/depth"]
     assert len(depth) == stats.frames
-    assert all(d.encoding == "16UC1" and d.width == 320 and d.height == 240 for _, d in depth)
+    # the simulator's depth has sub-mm detail: kept as it is (log.depth_encoding "auto")
+    assert all(d.encoding == "32FC1" and d.width == 320 and d.height == 240 for _, d in depth)
     times = [t for t, _ in depth]
     assert times == sorted(times)  # time order holds
     # the results, exactly as reported (JSON, the same record as `replay --results`)
@@ -145,7 +146,10 @@ def test_a_run_logs_every_channel_readable_by_the_plain_reader(
 
 def test_rotation_and_retention_keep_the_folder_under_its_cap(tmp_path: Path) -> None:
     # files of about 0.3 MB, at most 1 MB kept: a 12 s run at 15 fps writes several
-    log = LogSection(dir=str(tmp_path), max_file_mb=0.3, max_total_mb=1.0, chunk_kb=64)
+    # (depth in whole mm: the sizes this test was made for)
+    log = LogSection(
+        dir=str(tmp_path), max_file_mb=0.3, max_total_mb=1.0, chunk_kb=64, depth_encoding="16UC1"
+    )
     stats = run(RunConfig(cell(log)))
     files = sorted(tmp_path.glob("*.mcap"))
     assert not list(tmp_path.glob("*" + ACTIVE))
@@ -235,13 +239,16 @@ def test_replay_of_a_log_reproduces_its_results_exactly(tmp_path: Path) -> None:
     argv = ["run", "--camera", f"replay://{rec}", "--calibration", str(cal), "--log-dir", str(logs)]
     assert main([*argv, "--modbus-port", "0"]) == 0
     log_file = next(logs.glob("*.mcap"))
+    msgs, _, _, _ = read_log(log_file)
+    # whole millimetres, as the camera delivered them (log.depth_encoding "auto")
+    assert {d.encoding for _, d in msgs["/tof/depth"]} == {"16UC1"}
     out = tmp_path / "replayed.jsonl"
     # no --calibration: the one the log carries; --compare against /cell/results
     code = main(["replay", str(log_file), "--model", "default", "--results", str(out), "--compare"])
     assert code == 0
     assert len(out.read_text().splitlines()) == 3
-    # a different model gives different results: the comparison says what differs
-    code = main(["replay", str(log_file), "--results", str(out), "--compare"])
+    # no model gives different results: the comparison says what differs
+    code = main(["replay", str(log_file), "--model", "none", "--results", str(out), "--compare"])
     assert code == 1
 
 
@@ -617,3 +624,67 @@ def test_two_runs_within_a_second_keep_both_files(tmp_path: Path) -> None:
     files = sorted(tmp_path.glob("*.mcap"))
     assert len(files) == 2
     assert [read_log(p)[3]["tofcell"]["source"] for p in files] == ["first", "second"]
+
+
+def test_replay_of_a_simulator_run_compares_identical_with_no_options(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the README's `tofcell run` on the simulated cell (calibrated at start, the
+    # default model, the default log), not realtime: the log is self-contained and
+    # keeps every bit the camera delivered, so `tofcell replay LOG --compare` with
+    # nothing else gives what the PLC got
+    from tofcell.app.cli import main
+
+    logs = tmp_path / "logs"
+    argv = ["run", "--camera", f"sim://{SCENARIO}?seed=4", "--log-dir", str(logs)]
+    assert main([*argv, "--modbus-port", "0"]) == 0
+    log_file = next(logs.glob("*.mcap"))
+    msgs, _, attachments, _ = read_log(log_file)
+    assert {"calibration.json", "model.json", "model.npz"} <= set(attachments)
+    recorded = [d for _, d in msgs["/cell/results"]]
+    assert len(recorded) == 3 and all("class_id" in r for r in recorded)
+    capsys.readouterr()
+    assert main(["replay", str(log_file), "--compare"]) == 0
+    assert "identical: 3 results, as recorded" in capsys.readouterr().out
+    assert not list(tmp_path.glob("*.jsonl"))  # no results file asked for, none written
+    # replayed without the model: each result's class fields differ, by result id
+    assert main(["replay", str(log_file), "--compare", "--model", "none"]) == 1
+    out = capsys.readouterr().out
+    first = recorded[0]
+    rid = first["result_id"]
+    assert f"result {rid} (track {first['track_id']}): class_id: recorded " in out
+    assert f"class_id: recorded {first['class_id']}, replayed (absent)" in out
+    assert "length_mm" not in out  # the dimensions are the run's, to the bit
+
+
+def test_the_model_a_log_carries_is_checked_as_a_model_folder_is(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # arrays that are not the ones model.json names: refused, naming the log; a log
+    # of the version before the arrays travelled, of the shipped model: that model
+    from tofcell.app.cli import main
+    from tofcell.app.offline import recorded_model
+    from tofcell.app.sinks.mcaplog import McapLogWriter
+
+    shipped = load_model(model_dir_of("default"))
+    assert shipped.arrays is not None
+    logs = {}
+    for name, arrays in (("tampered", shipped.arrays[:-8] + b"12345678"), ("older", None)):
+        d = tmp_path / name
+        w = McapLogWriter(LogSection(dir=str(d)))
+        w.open(RunContext("test", model_meta=shipped.meta, model_arrays=arrays))
+        w.close()
+        logs[name] = next(d.glob("*.mcap"))
+    from tests.conftest import render_frames
+    from tofcell.calib.calibration import calibrate
+    from tofcell.hw.sim.scenario import load_scenario
+
+    cal = tmp_path / "cal.json"  # (these logs carry none)
+    calibrate(render_frames(load_scenario(str(SCENARIO)), 4, 20)).save(cal)
+    capsys.readouterr()
+    code = main(["replay", str(logs["tampered"]), "--compare", "--calibration", str(cal)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert f"{logs['tampered']}: attachment/model.npz: SHA-256 does not match" in err[0]
+    older = recorded_model(logs["older"])
+    assert older is not None and older.arrays == shipped.arrays

@@ -10,7 +10,8 @@ logged is counted (the sink's ``dropped`` and ``errors``, and so the PLC's
 Channels (protobuf with the standard Foxglove schemas where one exists, JSON with a
 JSON Schema otherwise):
 
-- ``/tof/depth`` ``foxglove.RawImage`` 16UC1 (mm, 0 invalid; ``depth_encoding``);
+- ``/tof/depth`` ``foxglove.RawImage`` 16UC1 (mm, 0 invalid) when that is lossless
+  (a camera's whole mm), else 32FC1 (``depth_encoding``);
   ``/tof/amplitude`` ``foxglove.RawImage`` 16UC1 (whole counts; 32FC1 for a source
   with fractional amplitude); ``/tof/camera_info``
   ``foxglove.CameraCalibration`` (first in every file and on change);
@@ -194,10 +195,12 @@ class LogSection(Checked):
     enabled: bool = True
     #: folder of the log files (created); relative to the working directory
     dir: str = "logs"
-    #: depth as "16UC1" (whole mm, as ToF cameras deliver it: lossless for them) or
-    #: "32FC1" (float metres: lossless for a source with sub-mm depth, the simulator;
-    #: only then does a replay of the log reproduce the run's results exactly)
-    depth_encoding: Literal["16UC1", "32FC1"] = "16UC1"
+    #: depth as the camera delivered it: "auto" (default) writes each frame in
+    #: "16UC1" (whole mm, 0 invalid) when that holds every bit of its depth (a ToF
+    #: camera's), else in "32FC1" (float metres: the simulator's sub-mm depth), so that
+    #: a replay of the log reproduces the run's results exactly; "16UC1" always (whole
+    #: mm: lossy for a sub-mm source, half the size) or "32FC1" always
+    depth_encoding: Literal["auto", "16UC1", "32FC1"] = "auto"
     #: chunk compression: "lz4" (default: a quarter of a core at 30 fps 640x480,
     #: 103 GB/h), "zstd" (two thirds of lz4's size for twice its CPU) or "none"
     #: (docs/benchmarks.md, "Logging cost")
@@ -325,6 +328,19 @@ def scene_update(report: FrameReport) -> SceneUpdate:
             f"{t.height_m * 1000:.0f} mm"
         )
     return msg
+
+
+def whole_mm(depth_m: np.ndarray, mm: np.ndarray) -> bool:
+    """Does ``mm`` (:func:`depth_to_u16_mm` of ``depth_m``) hold every bit of the depth:
+    is the depth read back from it (:func:`~tofcell.hw.recording.depth_from_image`'s
+    conversion) ``depth_m`` itself, NaN where it is NaN? True for a camera that
+    delivers whole millimetres (a Z16 sensor, a ``16UC1`` recording), False for the
+    simulator's sub-mm depth."""
+    back = mm.astype(np.float32) * np.float32(0.001)
+    valid = mm != 0
+    if not np.array_equal(valid, ~np.isnan(depth_m)):
+        return False
+    return bool(np.array_equal(back[valid], depth_m[valid]))
 
 
 def _amplitude(fr: Frame) -> Any:
@@ -497,6 +513,8 @@ class McapLogWriter(Sink):
             "source": ctx.source if ctx else "",
             "classes": json.dumps(ctx.classes if ctx and ctx.classes else {}),
         }
+        if ctx is not None and ctx.average_frames is not None:
+            meta["average_frames"] = str(ctx.average_frames)
         f.w.add_metadata("tofcell", meta)
         if ctx is not None and ctx.calibration is not None:
             f.w.add_attachment(
@@ -510,6 +528,10 @@ class McapLogWriter(Sink):
             f.w.add_attachment(
                 0, 0, "model.json", "application/json", json.dumps(ctx.model_meta).encode()
             )
+        if ctx is not None and ctx.model_arrays is not None:
+            # the arrays too (43 kB for the shipped model): replay loads the model from
+            # the log (checked against model.json's arrays_sha256, as from a folder)
+            f.w.add_attachment(0, 0, "model.npz", "application/octet-stream", ctx.model_arrays)
 
     def _tf(self, f: _File, frame: Frame) -> None:
         """The belt frame from the calibration, once per file (before its first frame)."""
@@ -612,9 +634,13 @@ class McapLogWriter(Sink):
         return self._quiet_frames <= s.raw_margin_frames
 
     def _depth(self, fr: Frame) -> Any:
-        if self.section.depth_encoding == "32FC1":
+        enc = self.section.depth_encoding
+        if enc == "32FC1":
             return raw_image(fr.depth_m, "32FC1", fr.device_ns, fr.frame_id)
-        return raw_image(depth_to_u16_mm(fr.depth_m), "16UC1", fr.device_ns, fr.frame_id)
+        mm = depth_to_u16_mm(fr.depth_m)
+        if enc == "auto" and not whole_mm(fr.depth_m, mm):
+            return raw_image(fr.depth_m, "32FC1", fr.device_ns, fr.frame_id)
+        return raw_image(mm, "16UC1", fr.device_ns, fr.frame_id)
 
     def frame(self, report: FrameReport) -> None:
         fr = report.frame
