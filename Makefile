@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test typecheck-tree bench model clean
+.PHONY: run run-config test typecheck-tree bench model clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -12,9 +12,20 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-## run: the main job on the simulated cell (calibrate, then stream) for 20 s
-run: $(STAMP)
-	$(BIN)/tofcell run --camera 'sim://default?realtime=1' --live --duration $(or $(DURATION),20)
+## run: the main job on the simulated cell (calibrate, then stream) for 20 s, its log
+## in logs/ kept under LOG_MAX_MB (a 20 s run writes about 1.5 GB: docs/logging.md)
+LOG_MAX_MB ?= 2000
+RUN_CONFIG ?= build/make-run.toml
+run: $(STAMP) run-config
+	$(BIN)/tofcell run --config $(RUN_CONFIG) --camera 'sim://default?realtime=1' --live \
+	  --duration $(or $(DURATION),20)
+
+## run-config: the configuration make run passes: the log's cap (log.max_total_mb) and
+## files of a quarter of it (log.max_file_mb), so that the cap holds more than one
+run-config:
+	mkdir -p $(dir $(RUN_CONFIG))
+	printf '# written by make run: logs/ under LOG_MAX_MB\n[log]\nmax_total_mb = %s\nmax_file_mb = %s\n' \
+	  $(LOG_MAX_MB) $$(( $(LOG_MAX_MB) / 4 )) > $(RUN_CONFIG)
 
 ## test: lint (ruff), types (mypy) and the whole test suite
 test: $(STAMP) typecheck-tree

@@ -688,3 +688,90 @@ def test_the_model_a_log_carries_is_checked_as_a_model_folder_is(
     assert f"{logs['tampered']}: attachment/model.npz: SHA-256 does not match" in err[0]
     older = recorded_model(logs["older"])
     assert older is not None and older.arrays == shipped.arrays
+
+
+def retry_on_a_full_disk(log_dir: str, limit: int) -> None:
+    """In a child process: a log writer whose files may not grow past ``limit`` bytes
+    (RLIMIT_FSIZE: EFBIG, what a full disk is to the writer), fed 80x60 frames for two
+    minutes on its own clock (a retry every 10 s); prints its faults and losses."""
+    import resource
+    import signal
+
+    import numpy as np
+
+    from tofcell.app.sinks.mcaplog import McapLogWriter
+    from tofcell.app.vision.pipeline import FrameObjects
+    from tofcell.hw.frame import Frame
+    from tofcell.hw.intrinsics import Intrinsics
+
+    intr = Intrinsics(80, 60, 65.6, 65.6, 39.5, 29.5)
+    rng = np.random.default_rng(0)  # incompressible depth: a chunk every few frames
+    now_s = [0.0]
+    w = McapLogWriter(LogSection(dir=log_dir, chunk_kb=64, retry_s=10.0), clock=lambda: now_s[0])
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a failed write, not a killed process
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    w.open(RunContext("a full disk"))
+    for i in range(240):
+        now_s[0] = i * 0.5
+        depth = rng.uniform(0.5, 1.5, (60, 80)).astype(np.float32)
+        fr = Frame(depth, None, i * 50_000_000, 1_700_000_000_000_000_000 + i * 50_000_000, i, intr)
+        w.frame(FrameReport(fr, FrameObjects(fr.counter, fr.device_ns), None))
+    w.close()
+    print(json.dumps({"faults": w.faults, "lost": w.lost}))
+
+
+@pytest.mark.parametrize("limit", [0, 4096, 200_000])
+def test_retries_on_a_full_disk_leave_no_file_without_data(tmp_path: Path, limit: int) -> None:
+    # a file whose open or first chunk failed holds nothing a recovery could use: it is
+    # removed (today's 0-byte .active every retry_s: 8,600 a day); a file that got
+    # whole chunks before the disk filled stays, and recovers
+    import subprocess
+    import sys
+
+    from tofcell.app.cli import main
+
+    logs = tmp_path / "logs"
+    code = f"from tests.test_mcaplog import retry_on_a_full_disk as f; f({str(logs)!r}, {limit})"
+    repo = Path(__file__).resolve().parents[1]
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    counts = json.loads(done.stdout.strip().splitlines()[-1])
+    assert counts["faults"] >= 6  # the disk was full at every retry of the two minutes
+    left = sorted(logs.iterdir())
+    assert not [p for p in left if p.stat().st_size == 0]
+    if limit < 100_000:  # not one chunk fits: nothing is left
+        assert left == []
+        return
+    assert len(left) == counts["faults"]  # each try got chunks on disk: all kept
+    for p in left:
+        assert p.name.endswith(".mcap" + ACTIVE)
+        out = tmp_path / p.name.replace(ACTIVE, "")
+        assert main(["recover", str(p), "--out", str(out)]) == 0
+        assert read_log(out)[0]["/tof/depth"]
+
+
+def test_make_run_keeps_its_logs_under_the_cap_the_readme_states(tmp_path: Path) -> None:
+    # the README's first command passes the log's cap through the configuration that
+    # `make run-config` writes; the writer keeps a folder under max_total_mb (the hour
+    # test above), with files of a quarter of it
+    import re
+    import subprocess
+
+    from tofcell.app.config import load_config
+
+    repo = Path(__file__).resolve().parents[1]
+    cap = re.search(r"^LOG_MAX_MB \?= (\d+)$", (repo / "Makefile").read_text(), re.M)
+    assert cap is not None
+    first_lines = (repo / "README.md").read_text().split("\n\n")[1]
+    assert f"logs/ kept under {int(cap[1]) // 1000} GB" in first_lines
+    for mb, config in ((int(cap[1]), tmp_path / "default.toml"), (12, tmp_path / "12.toml")):
+        argv = ["make", "-s", "-C", str(repo), "run-config", f"RUN_CONFIG={config}"]
+        subprocess.run([*argv, f"LOG_MAX_MB={mb}"], check=True, timeout=60)
+        log = load_config(config).log
+        assert log.max_total_mb == mb and log.max_file_mb == mb // 4
+    dry = subprocess.run(
+        ["make", "-n", "-C", str(repo), "run"], capture_output=True, text=True, check=True
+    ).stdout
+    assert "tofcell run --config build/make-run.toml " in dry

@@ -362,12 +362,17 @@ class _File:
         #: when it was opened (the writer's clock, seconds)
         self.t_open = t_open_s
         self._f: IO[bytes] = open(self.active, "wb")  # noqa: SIM115 - closed in finish()
-        self.w = McapWriter(
-            self._f,
-            chunk_size=section.chunk_kb * 1024,
-            compression=_compression(section.compression),
-        )
-        self.w.start(profile="", library="tofcell")
+        try:
+            self.w = McapWriter(
+                self._f,
+                chunk_size=section.chunk_kb * 1024,
+                compression=_compression(section.compression),
+            )
+            self.w.start(profile="", library="tofcell")
+        except BaseException:
+            self.abandon()
+            self.discard_if_empty()
+            raise
         self._channels: dict[str, int] = {}
         self._proto_schemas: dict[str, int] = {}
         self._json_schemas: dict[str, int] = {}
@@ -429,9 +434,36 @@ class _File:
 
     def abandon(self) -> None:
         """Close after a write failure: what reached the disk stays (``.active``,
-        recoverable)."""
+        recoverable), unless :meth:`discard_if_empty` removes it."""
         with contextlib.suppress(OSError):
             self._f.close()
+
+    def discard_if_empty(self) -> bool:
+        """Remove the closed ``.active`` file if it holds no complete chunk, so nothing
+        a recovery could give back (a failed open, header or first chunk: on a full
+        disk, every retry's file); True if it was removed. A file with a chunk stays
+        for ``tofcell recover``; a completed file is never here."""
+        if _holds_a_chunk(self.active):
+            return False
+        with contextlib.suppress(FileNotFoundError):
+            self.active.unlink()
+        return True
+
+
+def _holds_a_chunk(path: Path) -> bool:
+    """Does the MCAP file at ``path`` begin with records up to one complete chunk (read
+    with the mcap library's streaming reader, which stops at a cut record)?"""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    try:
+        with path.open("rb") as f:
+            for record in StreamReader(f, emit_chunks=True).records:
+                if isinstance(record, Chunk):
+                    return True
+    except Exception:  # noqa: BLE001 - a cut, empty or unreadable file: no chunk
+        return False
+    return False
 
 
 class McapLogWriter(Sink):
@@ -491,6 +523,7 @@ class McapLogWriter(Sink):
         now = self.clock()
         if now < self._retry_at:
             return None
+        f: _File | None = None
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
             # room for the new file too: the folder, its active file included, stays
@@ -500,6 +533,9 @@ class McapLogWriter(Sink):
             f = _File(self._name(), s, now)
             self._header(f)
         except OSError as e:
+            if f is not None:  # what it created goes (a full disk: every retry_s)
+                f.abandon()
+                f.discard_if_empty()
             self._fault(f"cannot open a log file in {self.dir}: {e}")
             return None
         self.file = f
@@ -553,10 +589,15 @@ class McapLogWriter(Sink):
 
     def _failed(self, e: OSError) -> None:
         f, self.file = self.file, None
+        what = "?"
         if f is not None:
             f.abandon()
+            if f.discard_if_empty():
+                what = f"{f.active} removed (it held no complete chunk)"
+            else:
+                what = f"{f.active} left as it is (tofcell recover)"
         self.lost += 1
-        self._fault(f"write failed ({e}): file {f.active if f else '?'} left as it is")
+        self._fault(f"write failed ({e}): file {what}")
 
     def _rotate_if_due(self) -> None:
         f = self.file
@@ -573,6 +614,8 @@ class McapLogWriter(Sink):
         try:
             path = f.finish()
         except OSError as e:
+            f.abandon()
+            f.discard_if_empty()
             self.lost += 1
             self._fault(f"cannot complete {f.active}: {e}")
             return
