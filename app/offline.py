@@ -113,7 +113,6 @@ def track_recording(
 
 def recorded_calibration(path: Path) -> BeltCalibration:
     """The calibration a tofcell log carries (attachment ``calibration.json``)."""
-
     data = attachment(path, "calibration.json")
     if data is None:
         raise CalibrationError(
@@ -219,7 +218,6 @@ def compare_results(recording: Path, results_path: Path) -> tuple[bool, str]:
     recorded on ``/cell/results``: results are paired by ``result_id`` (by position in
     a log written before results carried it); per result that differs, one line per
     field with both values."""
-
     recorded = [r for r in json_messages(recording, RESULTS_TOPIC) if isinstance(r, dict)]
     replayed = [json.loads(line) for line in results_path.read_text().splitlines() if line]
     by_id = bool(recorded) and all("result_id" in r for r in recorded)

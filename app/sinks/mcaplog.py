@@ -361,6 +361,8 @@ class _File:
         self.active = path.with_name(path.name + ACTIVE)
         #: when it was opened (the writer's clock, seconds)
         self.t_open = t_open_s
+        #: written to its end (summary, footer): never removed, whatever follows
+        self.complete = False
         self._f: IO[bytes] = open(self.active, "wb")  # noqa: SIM115 - closed in finish()
         try:
             self.w = McapWriter(
@@ -429,6 +431,7 @@ class _File:
             self.w.finish()
         finally:
             self._f.close()
+        self.complete = True  # (a failed rename leaves a complete file, never removed)
         os.replace(self.active, self.path)
         return self.path
 
@@ -443,7 +446,7 @@ class _File:
         a recovery could give back (a failed open, header or first chunk: on a full
         disk, every retry's file); True if it was removed. A file with a chunk stays
         for ``tofcell recover``; a completed file is never here."""
-        if _holds_a_chunk(self.active):
+        if self.complete or _holds_a_chunk(self.active):
             return False
         with contextlib.suppress(FileNotFoundError):
             self.active.unlink()
