@@ -358,12 +358,14 @@ def test_frames_missed_while_starting_are_counted_from_the_first_frame(
     stats = run(
         RunConfig(
             CellConfig(
-                camera=CameraSection(f"sim://{E2E}?seed=4&realtime=1&frames=150"),
+                # an endless stream: the loop runs 4 s, however long the start took
+                camera=CameraSection(f"sim://{E2E}?seed=4&realtime=1&frames=0"),
                 calibration=CalibrationSection(frames=20),
                 runner=RunnerConfig(status_every_s=0.5),
                 modbus=ANY_PORT,
                 log=NO_LOG,
-            )
+            ),
+            duration_s=4.0,
         ),
         [slow],
     )
@@ -372,8 +374,10 @@ def test_frames_missed_while_starting_are_counted_from_the_first_frame(
     assert slow.counters and stats.frames == len(slow.counters)
     # the stream's frames 0 .. last: the calibration's 20, the loop's, the lost ones
     assert 20 + stats.frames + lost == slow.counters[-1] + 1
-    # the 1.5 s of the slow start at 15 fps (at least; the calibration took time too)
-    assert starting >= 22 and slow.counters[0] - 20 == starting
+    # at least the frames of the 1.5 s slow start at 15 fps (the camera's clock runs on
+    # from the calibration's last frame, 22.5 frame periods, whole ones counted: 21 at
+    # the least; the calibration's fit and the warm-up add more)
+    assert starting >= 21 and slow.counters[0] - 20 == starting
     assert f"{starting} missed while starting" in caplog.text  # the summary
     # the status (the log's /cell/status, the PLC's frames_lost, the status line)
     assert slow.statuses and all(s.starting_frames == starting for s in slow.statuses)
