@@ -384,3 +384,27 @@ def test_frames_missed_while_starting_are_counted_from_the_first_frame(
     line = next(r.message for r in caplog.records if " fps " in r.message)
     m = re.search(r"dropped (\d+) ", line)
     assert m is not None and int(m[1]) >= starting
+
+
+def test_frames_before_the_loop_of_a_calibrated_run_are_counted(e2e: dict[str, Path]) -> None:
+    # `tofcell run --calibration FILE`: the camera opens, nothing grabs until the loop
+    # is ready; the frames its clock passed meanwhile are counted as starting
+    import time
+
+    from tofcell.hw.camera import open_camera
+
+    keep = SlowStart(0.0)
+    runner = Runner(
+        load_calibration(e2e["cal"]),
+        sinks=[keep],
+        config=RunnerConfig(status_every_s=0.5),
+        live=True,
+    )
+    with open_camera(f"sim://{E2E}?seed=4&realtime=1&frames=0") as cam:
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:  # a slow start: busy, as a compiler is
+            pass
+        stats = runner.run(cam, duration_s=2.0)
+    starting = stats.starting_frames
+    assert starting == keep.counters[0] >= 15  # frames 0 .. first-1, 1 s at 15 fps
+    assert stats.frames + starting + stats.dropped_frames == keep.counters[-1] + 1
