@@ -178,6 +178,11 @@ class Stats:
         """Frames the camera never delivered (gaps in the frame counter)."""
         return self.reasons.get(Reason.DROPPED, 0)
 
+    @property
+    def starting_frames(self) -> int:
+        """Frames of the camera that passed while the process was starting."""
+        return self.reasons.get(Reason.STARTING, 0)
+
     def snapshot(self) -> Stats:
         return copy.deepcopy(self)
 
@@ -185,7 +190,9 @@ class Stats:
         """One line: frames, losses, faults, drift and sink drops."""
         text = (
             f"{self.frames} frames ({self.bad_frames} bad, {self.timeouts} timeouts, "
-            f"{self.dropped_frames} dropped), {self.results} objects finalised "
+            f"{self.dropped_frames} dropped"
+            + (f", {self.starting_frames} missed while starting" if self.starting_frames else "")
+            + f"), {self.results} objects finalised "
             f"({self.boxes} boxes, {self.truncated} truncated), "
             f"{self.measurement_faults} measurement faults, {self.tracks_dropped} tracks "
             f"without a result ({self.tracks_joined} joined another track), "
@@ -301,3 +308,7 @@ class RunContext:
     #: the calibration the loop runs with, and the model's metadata (model.json)
     calibration: BeltCalibration | None = None
     model_meta: dict[str, Any] | None = None
+    #: the model's arrays (model.npz) and the frames its class averages over: with the
+    #: metadata, what a replay needs to classify as the run did
+    model_arrays: bytes | None = None
+    average_frames: int | None = None

@@ -10,7 +10,8 @@ logged is counted (the sink's ``dropped`` and ``errors``, and so the PLC's
 Channels (protobuf with the standard Foxglove schemas where one exists, JSON with a
 JSON Schema otherwise):
 
-- ``/tof/depth`` ``foxglove.RawImage`` 16UC1 (mm, 0 invalid; ``depth_encoding``);
+- ``/tof/depth`` ``foxglove.RawImage`` 16UC1 (mm, 0 invalid) when that is lossless
+  (a camera's whole mm), else 32FC1 (``depth_encoding``);
   ``/tof/amplitude`` ``foxglove.RawImage`` 16UC1 (whole counts; 32FC1 for a source
   with fractional amplitude); ``/tof/camera_info``
   ``foxglove.CameraCalibration`` (first in every file and on change);
@@ -210,10 +211,12 @@ class LogSection(Checked):
     enabled: bool = True
     #: folder of the log files (created); relative to the working directory
     dir: str = "logs"
-    #: depth as "16UC1" (whole mm, as ToF cameras deliver it: lossless for them) or
-    #: "32FC1" (float metres: lossless for a source with sub-mm depth, the simulator;
-    #: only then does a replay of the log reproduce the run's results exactly)
-    depth_encoding: Literal["16UC1", "32FC1"] = "16UC1"
+    #: depth as the camera delivered it: "auto" (default) writes each frame in
+    #: "16UC1" (whole mm, 0 invalid) when that holds every bit of its depth (a ToF
+    #: camera's), else in "32FC1" (float metres: the simulator's sub-mm depth), so that
+    #: a replay of the log reproduces the run's results exactly; "16UC1" always (whole
+    #: mm: lossy for a sub-mm source, half the size) or "32FC1" always
+    depth_encoding: Literal["auto", "16UC1", "32FC1"] = "auto"
     #: chunk compression: "lz4" (default: a quarter of a core at 30 fps 640x480,
     #: 103 GB/h), "zstd" (two thirds of lz4's size for twice its CPU) or "none"
     #: (docs/benchmarks.md, "Logging cost")
@@ -351,6 +354,19 @@ def scene_update(report: FrameReport) -> SceneUpdate:
     return msg
 
 
+def whole_mm(depth_m: np.ndarray, mm: np.ndarray) -> bool:
+    """Does ``mm`` (:func:`depth_to_u16_mm` of ``depth_m``) hold every bit of the depth:
+    is the depth read back from it (:func:`~tofcell.hw.recording.depth_from_image`'s
+    conversion) ``depth_m`` itself, NaN where it is NaN? True for a camera that
+    delivers whole millimetres (a Z16 sensor, a ``16UC1`` recording), False for the
+    simulator's sub-mm depth."""
+    back = mm.astype(np.float32) * np.float32(0.001)
+    valid = mm != 0
+    if not np.array_equal(valid, ~np.isnan(depth_m)):
+        return False
+    return bool(np.array_equal(back[valid], depth_m[valid]))
+
+
 def _amplitude(fr: Frame) -> Any:
     """The amplitude image: 16UC1 when its values are whole counts (a camera's),
     32FC1 otherwise (the simulator's), so that it is logged without loss."""
@@ -369,13 +385,20 @@ class _File:
         self.active = path.with_name(path.name + ACTIVE)
         #: when it was opened (the writer's clock, seconds)
         self.t_open = t_open_s
+        #: written to its end (summary, footer): never removed, whatever follows
+        self.complete = False
         self._f: IO[bytes] = open(self.active, "wb")  # noqa: SIM115 - closed in finish()
-        self.w = McapWriter(
-            self._f,
-            chunk_size=section.chunk_kb * 1024,
-            compression=_compression(section.compression),
-        )
-        self.w.start(profile="", library="tofcell")
+        try:
+            self.w = McapWriter(
+                self._f,
+                chunk_size=section.chunk_kb * 1024,
+                compression=_compression(section.compression),
+            )
+            self.w.start(profile="", library="tofcell")
+        except BaseException:
+            self.abandon()
+            self.discard_if_empty()
+            raise
         self._channels: dict[str, int] = {}
         self._proto_schemas: dict[str, int] = {}
         self._json_schemas: dict[str, int] = {}
@@ -432,14 +455,42 @@ class _File:
             self.w.finish()
         finally:
             self._f.close()
+        self.complete = True  # (a failed rename leaves a complete file, never removed)
         os.replace(self.active, self.path)
         return self.path
 
     def abandon(self) -> None:
         """Close after a write failure: what reached the disk stays (``.active``,
-        recoverable)."""
+        recoverable), unless :meth:`discard_if_empty` removes it."""
         with contextlib.suppress(OSError):
             self._f.close()
+
+    def discard_if_empty(self) -> bool:
+        """Remove the closed ``.active`` file if it holds no complete chunk, so nothing
+        a recovery could give back (a failed open, header or first chunk: on a full
+        disk, every retry's file); True if it was removed. A file with a chunk stays
+        for ``tofcell recover``; a completed file is never here."""
+        if self.complete or _holds_a_chunk(self.active):
+            return False
+        with contextlib.suppress(FileNotFoundError):
+            self.active.unlink()
+        return True
+
+
+def _holds_a_chunk(path: Path) -> bool:
+    """Does the MCAP file at ``path`` begin with records up to one complete chunk (read
+    with the mcap library's streaming reader, which stops at a cut record)?"""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    try:
+        with path.open("rb") as f:
+            for record in StreamReader(f, emit_chunks=True).records:
+                if isinstance(record, Chunk):
+                    return True
+    except Exception:  # noqa: BLE001 - a cut, empty or unreadable file: no chunk
+        return False
+    return False
 
 
 class McapLogWriter(Sink):
@@ -499,6 +550,7 @@ class McapLogWriter(Sink):
         now = self.clock()
         if now < self._retry_at:
             return None
+        f: _File | None = None
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
             # room for the new file too: the folder, its active file included, stays
@@ -508,6 +560,9 @@ class McapLogWriter(Sink):
             f = _File(self._name(), s, now)
             self._header(f)
         except OSError as e:
+            if f is not None:  # what it created goes (a full disk: every retry_s)
+                f.abandon()
+                f.discard_if_empty()
             self._fault(f"cannot open a log file in {self.dir}: {e}")
             return None
         self.file = f
@@ -521,6 +576,8 @@ class McapLogWriter(Sink):
             "source": ctx.source if ctx else "",
             "classes": json.dumps(ctx.classes if ctx and ctx.classes else {}),
         }
+        if ctx is not None and ctx.average_frames is not None:
+            meta["average_frames"] = str(ctx.average_frames)
         f.w.add_metadata("tofcell", meta)
         if ctx is not None and ctx.calibration is not None:
             f.w.add_attachment(
@@ -534,6 +591,10 @@ class McapLogWriter(Sink):
             f.w.add_attachment(
                 0, 0, "model.json", "application/json", json.dumps(ctx.model_meta).encode()
             )
+        if ctx is not None and ctx.model_arrays is not None:
+            # the arrays too (43 kB for the shipped model): replay loads the model from
+            # the log (checked against model.json's arrays_sha256, as from a folder)
+            f.w.add_attachment(0, 0, "model.npz", "application/octet-stream", ctx.model_arrays)
 
     def _tf(self, f: _File, frame: Frame) -> None:
         """The belt frame from the calibration, once per file (before its first frame)."""
@@ -555,10 +616,15 @@ class McapLogWriter(Sink):
 
     def _failed(self, e: OSError) -> None:
         f, self.file = self.file, None
+        what = "?"
         if f is not None:
             f.abandon()
+            if f.discard_if_empty():
+                what = f"{f.active} removed (it held no complete chunk)"
+            else:
+                what = f"{f.active} left as it is (tofcell recover)"
         self.lost += 1
-        self._fault(f"write failed ({e}): file {f.active if f else '?'} left as it is")
+        self._fault(f"write failed ({e}): file {what}")
 
     def _rotate_if_due(self) -> None:
         f = self.file
@@ -575,6 +641,8 @@ class McapLogWriter(Sink):
         try:
             path = f.finish()
         except OSError as e:
+            f.abandon()
+            f.discard_if_empty()
             self.lost += 1
             self._fault(f"cannot complete {f.active}: {e}")
             return
@@ -636,9 +704,13 @@ class McapLogWriter(Sink):
         return self._quiet_frames <= s.raw_margin_frames
 
     def _depth(self, fr: Frame) -> Any:
-        if self.section.depth_encoding == "32FC1":
+        enc = self.section.depth_encoding
+        if enc == "32FC1":
             return raw_image(fr.depth_m, "32FC1", fr.device_ns, fr.frame_id)
-        return raw_image(depth_to_u16_mm(fr.depth_m), "16UC1", fr.device_ns, fr.frame_id)
+        mm = depth_to_u16_mm(fr.depth_m)
+        if enc == "auto" and not whole_mm(fr.depth_m, mm):
+            return raw_image(fr.depth_m, "32FC1", fr.device_ns, fr.frame_id)
+        return raw_image(mm, "16UC1", fr.device_ns, fr.frame_id)
 
     def frame(self, report: FrameReport) -> None:
         fr = report.frame
