@@ -29,9 +29,12 @@ from tofcell.app.cli_checks import (
     check_not_input,
     check_output_dir,
     check_output_file,
+    check_text_file,
     env_default,
+    uri_input_path,
 )
 from tofcell.hw.errors import ConfigError, TofcellError
+from tofcell.hw.files import write_text
 
 if TYPE_CHECKING:
     from tofcell.app.classify import TrackClassifier
@@ -99,7 +102,18 @@ def cmd_run(args: argparse.Namespace) -> int:
             results_path=Path(args.results) if args.results else None,
         )
     )
-    return 0 if stats.frames > 0 else 1
+    if stats.frames > 0:
+        return 0
+    why = f" ({stats.reasons_line()})" if stats.reasons else ""
+    sys.stderr.write(
+        f"tofcell: error: no frame processed after the calibration{why}: {args.camera} "
+        "ended or delivered nothing usable (a recording needs more frames than "
+        f"--calibration-frames {args.calibration_frames}, or give --calibration)\n"
+        if cal is None
+        else f"tofcell: error: no frame processed{why}: {args.camera} ended or delivered "
+        "nothing usable\n"
+    )
+    return 1
 
 
 def _classifier(model_dir: str, average_frames: int) -> TrackClassifier | None:
@@ -259,6 +273,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         train_from_tracks,
     )
     from tofcell.calib.calibration import load_calibration
+    from tofcell.models.errors import ModelError
     from tofcell.models.laplacian import FeatureParams
     from tofcell.models.store import save_model
 
@@ -293,6 +308,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     digest = hashlib.sha256(
         json.dumps(sorted(sources, key=lambda s: (s["class"], s["sha256"]))).encode()
     ).hexdigest()
+    cv = float(clf.info["cv_success"])
+    floor = tree.teach.min_cv_success
+    if not cv >= floor:
+        raise ModelError(
+            f"the model's cross-validation success is {cv:.1%}, below teach.min_cv_success "
+            f"{floor:.0%}: not written to {args.out} (classes the features cannot tell "
+            "apart, or too few objects; see the lines above)"
+        )
     out = save_model(
         Path(args.out),
         clf,
@@ -374,7 +397,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     s = summarize(Path(args.log))
     sys.stdout.write(s.text())
     if args.csv:
-        Path(args.csv).write_text(s.csv(), encoding="utf-8")
+        sys.stdout.flush()  # the summary first, should --csv be /dev/stdout
+        write_text(args.csv, s.csv())
         sys.stdout.write(f"{len(s.results)} results -> {args.csv}\n")
     return 0
 
@@ -464,8 +488,19 @@ def _check_run(args: argparse.Namespace) -> None:
         args.calibration_frames = tree.calibration.frames
     check_int_range("--calibration-frames", args.calibration_frames, 1)
     check_min_float("--duration", args.duration, 0.0)
+    if args.calibration:
+        check_text_file("--calibration", args.calibration)
     if args.results is not None:
         check_output_file("--results", args.results)
+        check_not_input(
+            "--results",
+            args.results,
+            {
+                "--camera": uri_input_path(args.camera),
+                "--calibration": args.calibration,
+                "--config": args.config,
+            },
+        )
     if args.model is None:
         args.model = env_default(ENV_MODEL, tree.classify.model)
     _check_model_args(args, tree.classify.average_frames)
@@ -517,8 +552,13 @@ def _check_plc(args: argparse.Namespace) -> None:
 
 
 def _check_sim(args: argparse.Namespace) -> None:
+    from tofcell.hw.sim.cell import MAX_SEED
+
     check_output_file("--out", args.out)
-    check_int_range("--seed", args.seed, 0)
+    check_not_input("--out", args.out, {"--scenario": args.scenario})
+    check_int_range("--seed", args.seed, 0, MAX_SEED)
+    if args.kinds is not None and not [k for k in args.kinds.split(",") if k.strip()]:
+        raise ConfigError(f"--kinds {args.kinds!r}: names no shape (comma-separated names)")
     if args.duration is not None:
         check_min_float("--duration", args.duration, 0.0, inclusive=False)
     if args.count is not None:
@@ -537,7 +577,7 @@ def _check_calibrate(args: argparse.Namespace) -> None:
     if args.surface_degree is None:
         args.surface_degree = fit.surface_degree
     check_int_range("--surface-degree", args.surface_degree, 0, MAX_SURFACE_DEGREE)
-    inputs = {"--input": args.input}
+    inputs = {"--input": uri_input_path(args.input) or args.input, "--config": args.config}
     check_output_file("--out", args.out)
     check_not_input("--out", args.out, inputs)
     if args.report is not None:
@@ -551,23 +591,77 @@ def _check_replay(args: argparse.Namespace) -> None:
     check_not_input(
         "--results",
         args.results,
-        {"recording": args.recording, "--calibration": args.calibration or ""},
+        {"recording": args.recording, "--calibration": args.calibration, "--config": args.config},
     )
+    if args.calibration:
+        check_text_file("--calibration", args.calibration)
     _load_tree(args)
     if args.model is None and args.config:
         args.model = args.tree.classify.model  # as the run with that configuration did
     _check_model_args(args, args.tree.classify.average_frames)
+    if args.model not in (None, "none"):
+        check_not_input("--results", args.results, _model_files(args.model))
+
+
+def _model_files(model: str) -> dict[str, str]:
+    """The files of a model directory (``--model`` ``default`` or a path), as inputs."""
+    from tofcell.models.errors import ModelError
+    from tofcell.models.store import ARRAYS, META, model_dir_of
+
+    try:
+        d = model_dir_of(model)
+    except ModelError:
+        return {}  # loading it names the problem
+    return {"--model": str(d / META), "--model ": str(d / ARRAYS)}
+
+
+def _class_inputs(args: argparse.Namespace) -> dict[str, str | None]:
+    """The inputs of train and evaluate: the recordings of --class, the calibration and
+    the configuration."""
+    inputs: dict[str, str | None] = {"--calibration": args.calibration, "--config": args.config}
+    for item in args.cls:
+        inputs[f"--class {item}"] = item.partition("=")[2] or None
+    return inputs
 
 
 def _check_train(args: argparse.Namespace) -> None:
+    from tofcell.models.errors import ModelError
+    from tofcell.models.store import ARRAYS, META, default_model_dir
+
     check_output_dir("--out", args.out)
+    out = Path(args.out)
+    try:
+        shipped = default_model_dir()
+    except ModelError:
+        shipped = None  # not installed: nothing to protect
+    if not args.overwrite:
+        if shipped is not None and out.exists() and os.path.samefile(out, shipped):
+            raise ConfigError(
+                f"--out {args.out}: is the folder of the model shipped in the package "
+                f"({shipped}): write the new model elsewhere, or give --overwrite"
+            )
+        there = [n for n in (META, ARRAYS) if (out / n).exists() or (out / n).is_symlink()]
+        if there:
+            raise ConfigError(
+                f"--out {args.out}: holds a model ({', '.join(there)}): give --overwrite "
+                "to replace it, or another folder"
+            )
+    for name in (META, ARRAYS):
+        if out.is_dir():
+            check_output_file("--out", str(out / name))
+        check_not_input("--out", str(out / name), _class_inputs(args))
     check_int_range("--seed", args.seed, 0)
     check_int_range("--frame-step", args.frame_step, 1)
+    check_text_file("--calibration", args.calibration)
     _load_tree(args)
 
 
 def _check_evaluate(args: argparse.Namespace) -> None:
     check_output_dir("--out-dir", args.out_dir)
+    inputs = {**_class_inputs(args), **_model_files(args.model)}
+    for name in ("confusion.png", "eigenvalues.png"):
+        check_not_input("--out-dir", str(Path(args.out_dir) / name), inputs)
+    check_text_file("--calibration", args.calibration)
     _load_tree(args)
 
 
@@ -834,8 +928,15 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--out",
         required=True,
-        help="model directory to write, created with missing parents; the model files "
-        "of an existing directory are replaced (an existing file is refused)",
+        help="model directory to write, created with missing parents; a folder that "
+        "holds a model, or the shipped model's folder, is refused unless --overwrite (an "
+        "existing file is refused); a model whose cross-validation success is below "
+        "teach.min_cv_success is not written",
+    )
+    tr.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the model in --out (each file by a complete new one)",
     )
     tr.add_argument("--seed", type=int, default=0, help="cross-validation seed, >= 0 (default 0)")
     tr.add_argument(

@@ -15,9 +15,12 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 
+from tofcell.hw import files
 from tofcell.hw.errors import ConfigError
+from tofcell.hw.files import check_output
 
 
 def _check_folder_writable(option: str, value: str, folder: Path) -> None:
@@ -37,24 +40,10 @@ def check_not_empty(option: str, value: str) -> None:
 
 
 def check_output_file(option: str, value: str) -> None:
-    """A file that the command will create or replace: its folder exists and is
-    writable, and the path is not a folder nor a file that cannot be written."""
-    check_not_empty(option, value)
-    path = Path(value)
-    if path.is_dir():
-        raise ConfigError(f"{option} {value}: is a folder, not a file")
-    folder = path.parent
-    if not folder.exists():
-        raise ConfigError(f"{option} {value}: folder {folder} does not exist")
-    if not folder.is_dir():
-        raise ConfigError(f"{option} {value}: {folder} is not a folder")
-    if path.exists():
-        try:
-            with path.open("ab"):  # append mode: the content stays as it is
-                pass
-        except OSError as e:
-            raise ConfigError(f"{option} {value}: not writable ({e.strerror})") from None
-    _check_folder_writable(option, value, folder)
+    """A file that the command will create or replace (see :mod:`tofcell.hw.files`):
+    its folder exists and is writable, and the path is not a folder nor a file that
+    cannot be written; a special file (a device, a FIFO) is written in place."""
+    check_output(option, value)
 
 
 def check_output_dir(option: str, value: str) -> None:
@@ -72,16 +61,43 @@ def check_output_dir(option: str, value: str) -> None:
     _check_folder_writable(option, value, existing)
 
 
-def check_not_input(option: str, value: str, inputs: dict[str, str]) -> None:
-    """Refuse an output that is one of the command's inputs (``inputs``: option -> path),
-    which writing the output would destroy."""
-    for other, path in inputs.items():
-        try:
-            same = os.path.samefile(value, path)
-        except OSError:  # one of them does not exist (yet): not the same file
-            same = False
-        if same:
-            raise ConfigError(f"{option} {value}: is the same file as {other} {path}")
+def check_not_input(
+    option: str, value: str, inputs: Mapping[str, str | os.PathLike[str] | None]
+) -> None:
+    """Refuse an output that is one of the command's inputs (``inputs``: option -> path,
+    None or empty skipped), compared by resolved path and by (device, inode)."""
+    files.check_not_input(option, value, inputs)
+
+
+def check_text_file(option: str, value: str) -> None:
+    """An input read as UTF-8 text (a calibration JSON) is UTF-8: a binary file given
+    by mistake is one line, not a traceback deep in the loader (which names a file it
+    cannot read itself)."""
+    try:
+        data = Path(value).read_bytes()
+    except OSError:
+        return  # the loader names a file it cannot read
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(
+            f"{option} {value}: not UTF-8 text (byte {e.start}: {data[e.start]:#04x}): "
+            "not a calibration file"
+        ) from None
+
+
+def uri_input_path(uri: str) -> str | None:
+    """The file a camera URI reads: the recording of ``replay://PATH``, the scenario
+    TOML of ``sim://PATH.toml``; None for anything else (a shipped scenario, a device)."""
+    from tofcell.hw.camera import parse_uri
+
+    try:
+        scheme, target, _ = parse_uri(uri)
+    except ConfigError:
+        return None  # not a URI: opening the camera names the problem
+    if scheme == "replay" or (scheme == "sim" and os.path.exists(target)):
+        return target
+    return None
 
 
 def check_int_range(option: str, value: int, lo: int, hi: int | None = None) -> None:

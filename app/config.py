@@ -40,6 +40,7 @@ from tofcell.app.tracking import TrackerConfig
 from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import CalibrationParams
 from tofcell.hw.errors import ConfigError
+from tofcell.hw.files import read_text
 from tofcell.hw.settings import Checked, Ge, Gt, field_ranges, from_mapping, type_hints
 from tofcell.models.store import DEFAULT_MODEL
 
@@ -112,10 +113,7 @@ class CellConfig:
 def load_config(path: str | Path) -> CellConfig:
     """Read a TOML file into the tree; keys left out keep their defaults."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ConfigError(f"{p}: cannot read the configuration ({e.strerror or e})") from None
+    text = read_text(p, "the configuration")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

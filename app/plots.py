@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tofcell.hw.errors import ConfigError
+from tofcell.hw.files import write_bytes
 
 #: BGR colours for the classes of a plot (cycled)
 PALETTE = (
@@ -137,9 +138,11 @@ def eigenvalue_png(features: dict[str, list[NDArray[np.float64]]], k: int) -> ND
 
 
 def write_png(path: Path, img: NDArray[np.uint8]) -> None:
+    """Encode ``img`` as PNG and write it through :mod:`tofcell.hw.files`."""
     try:
-        ok = cv2.imwrite(str(path), img)
+        ok, buf = cv2.imencode(".png", img)
     except cv2.error as e:
-        raise ConfigError(f"{path}: cannot write the PNG ({e})") from None
+        raise ConfigError(f"{path}: cannot encode the PNG ({e})") from None
     if not ok:
-        raise ConfigError(f"{path}: cannot write the PNG")
+        raise ConfigError(f"{path}: cannot encode the PNG")
+    write_bytes(path, buf.tobytes())

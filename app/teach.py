@@ -98,6 +98,11 @@ class TeachConfig(Checked):
     #: ... as is one with fewer whole tracks than this (one-vs-rest cross-validation
     #: holds tracks out: a class needs more than one)
     min_whole_tracks: Annotated[int, Ge(1)] = 2
+    #: a model whose cross-validated success (held-out tracks named right) is below
+    #: this share is not written. 0.8: below the paper's own held-out success (86.3 %)
+    #: by a margin, and far above what classes the features cannot tell apart reach
+    #: (about chance: 1/n for n classes, 50 % for two); the shipped model reaches 99.6 %
+    min_cv_success: Annotated[float, SHARE] = 0.8
 
 
 @dataclass

@@ -170,7 +170,11 @@ class BeltCalibration:
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
+        """Write the calibration file through :mod:`tofcell.hw.files`: an existing file
+        is replaced only by the complete new one (a full disk leaves it as it was)."""
+        from tofcell.hw.files import write_text
+
+        write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
 
 def load_calibration(path: str | os.PathLike[str]) -> BeltCalibration:

@@ -64,5 +64,14 @@ def render_report(
 
 
 def write_report(path: str | os.PathLike[str], image: NDArray[np.uint8]) -> None:
-    if not cv2.imwrite(os.fspath(path), image):
+    """Encode the image by the file name's extension and write it through
+    :mod:`tofcell.hw.files` (an existing file is replaced only by the complete new one)."""
+    from tofcell.hw.files import write_bytes
+
+    try:
+        ok, buf = cv2.imencode(os.path.splitext(os.fspath(path))[1] or ".png", image)
+    except cv2.error:
+        ok = False
+    if not ok:
         raise CalibrationError(f"{path}: cannot write the report image (use a .png name)")
+    write_bytes(path, buf.tobytes())

@@ -182,9 +182,15 @@ def bool_param(params: dict[str, str], name: str, default: bool, uri: str) -> bo
 
 
 def int_param(
-    params: dict[str, str], name: str, default: int, uri: str, minimum: int | None = None
+    params: dict[str, str],
+    name: str,
+    default: int,
+    uri: str,
+    minimum: int | None = None,
+    maximum: int | None = None,
 ) -> int:
-    """Read an integer URI parameter, at least ``minimum`` if given."""
+    """Read an integer URI parameter, at least ``minimum`` and at most ``maximum`` if
+    given."""
     value = params.get(name)
     if value is None:
         return default
@@ -196,4 +202,6 @@ def int_param(
         ) from None
     if minimum is not None and number < minimum:
         raise ConfigError(f"camera URI {uri!r}: parameter {name}={value!r}: need >= {minimum}")
+    if maximum is not None and number > maximum:
+        raise ConfigError(f"camera URI {uri!r}: parameter {name}={value!r}: need <= {maximum}")
     return number

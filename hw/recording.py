@@ -36,6 +36,7 @@ from mcap_protobuf.writer import Writer as ProtobufWriter
 from numpy.typing import NDArray
 
 from tofcell.hw.errors import ConfigError, RecordingError
+from tofcell.hw.files import open_output
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import DISTORTION_MODEL, Intrinsics
 
@@ -93,6 +94,11 @@ class RecordingWriter:
 
     ``depth_encoding`` ``32FC1`` (default) keeps every bit of the float32 depth;
     ``16UC1`` stores whole millimetres, as most ToF cameras deliver.
+
+    The file is written through :mod:`tofcell.hw.files`: :meth:`close` completes it
+    (an existing file is replaced only then, by the complete recording), :meth:`abort`
+    drops it (the old file stays as it was); leaving a ``with`` block by an exception
+    aborts. A write error (a full disk) is an :class:`~tofcell.hw.files.OutputError`.
     """
 
     def __init__(
@@ -106,12 +112,19 @@ class RecordingWriter:
         self.path = Path(path)
         self.topics = topics or Topics()
         self.depth_encoding = depth_encoding
-        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._out = open_output(self.path)
+        self._file: IO[bytes] = self._out.file
         self._writer = ProtobufWriter(self._file)
         self._last_intrinsics: Intrinsics | None = None
         self.n_frames = 0
 
     def write(self, frame: Frame) -> None:
+        try:
+            self._write(frame)
+        except OSError as e:
+            raise self._out.error(e) from None
+
+    def _write(self, frame: Frame) -> None:
         t = frame.host_ns
         if frame.intrinsics != self._last_intrinsics:
             self._writer.write_message(
@@ -141,12 +154,24 @@ class RecordingWriter:
     def attach(
         self, name: str, data: bytes, media_type: str = "application/json", log_time_ns: int = 0
     ) -> None:
-        self._writer.add_attachment(0, log_time_ns, name, media_type, data)
+        try:
+            self._writer.add_attachment(0, log_time_ns, name, media_type, data)
+        except OSError as e:
+            raise self._out.error(e) from None
 
     def close(self) -> None:
-        if not self._file.closed:
+        """Complete the recording and put it in place."""
+        if self._out.done:
+            return
+        try:
             self._writer.finish()
-            self._file.close()
+        except OSError as e:
+            raise self._out.error(e) from None
+        self._out.commit()
+
+    def abort(self) -> None:
+        """Drop what was written: an existing file at the path stays as it was."""
+        self._out.discard()
 
     def __enter__(self) -> Self:
         return self
@@ -157,7 +182,10 @@ class RecordingWriter:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        self.close()
+        if exc is None:
+            self.close()
+        else:
+            self.abort()
 
 
 # ----------------------------------------------------------------------------------------

@@ -11,8 +11,10 @@ A model directory holds
 
 :func:`load_model` checks all of it and refuses, with one line naming the file and
 field, a model whose arrays do not match their digest (tampered or damaged), whose
-format or feature version this software does not compute, or whose arrays do not
-fit together.
+format or feature version this software does not compute, whose arrays hold a NaN or
+an infinity, or whose arrays do not fit together. :func:`save_model` writes each
+file through :mod:`tofcell.hw.files` (an existing file replaced only by a complete
+new one).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from tofcell.hw.files import write_bytes, write_text
 from tofcell.models.classifier import (
     BOX_ID,
     DIMS_TOLERANCE,
@@ -100,7 +103,7 @@ def save_model(
     buf = io.BytesIO()
     np.savez(buf, allow_pickle=False, **arrays)
     blob = buf.getvalue()
-    (out_dir / ARRAYS).write_bytes(blob)
+    write_bytes(out_dir / ARRAYS, blob)
     meta = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -128,7 +131,7 @@ def save_model(
         ),
         "arrays_sha256": hashlib.sha256(blob).hexdigest(),
     }
-    (out_dir / META).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    write_text(out_dir / META, json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return out_dir
 
 
@@ -203,6 +206,9 @@ def load_model(model_dir: Path | str) -> Model:
             arrays = {k: np.asarray(z[k], dtype=np.float64) for k in z.files}
     except (ValueError, OSError) as e:
         raise ModelError(f"{arr_path}: not readable ({e})") from None
+    for name, a in arrays.items():  # a NaN would reach every result's confidence
+        if not np.all(np.isfinite(a)):
+            raise ModelError(f"{arr_path}: array {name} holds values that are not finite")
     try:
         svms = [
             BinarySvm(

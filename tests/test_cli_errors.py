@@ -162,7 +162,8 @@ def test_train_help_says_what_happens_to_an_existing_model(
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert "of an existing directory are replaced" in text and "existing file is refused" in text
+    assert "holds a model, or the shipped model's folder, is refused unless --overwrite" in text
+    assert "existing file is refused" in text
 
 
 def test_evaluate_out_dir_below_a_file_is_refused(
@@ -206,7 +207,7 @@ def test_surface_degree_range(capsys: pytest.CaptureFixture[str], tmp_path: Path
         (["sim", "--duration", "-1"], "--duration -1: need a finite number > 0"),
         (["sim", "--duration", "0"], "--duration 0: need a finite number > 0"),
         (["sim", "--scenario", "tools", "--count", "-1"], "--count -1: need >= 0"),
-        (["sim", "--seed", "-1"], "--seed -1: need >= 0"),
+        (["sim", "--seed", "-1"], "--seed -1: need 0 to 18446744073709551615"),
         (["sim", "--duration", "0.001"], "--duration 0.001: shorter than one frame"),
     ],
 )

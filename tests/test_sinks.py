@@ -15,6 +15,7 @@ from tofcell.app.records import Result, RunContext, Stats
 from tofcell.app.sinks.base import Overflow, Sink, SinkError, ThreadedSink
 from tofcell.app.sinks.jsonl import JsonLinesSink, jsonl_sink
 from tofcell.app.tracking import TrackResult
+from tofcell.hw import files
 
 GUARD_S = 60.0
 CONTEXT = RunContext("test")
@@ -77,15 +78,31 @@ def test_atomic_file_replaces_the_old_one_when_complete(tmp_path: Path) -> None:
 
 
 def test_live_file_has_every_line_as_it_is_reported(tmp_path: Path) -> None:
-    """A live run's results are on disk as they happen, not only at a clean end."""
+    """A live run's results are on disk as they happen (in the temporary file beside
+    the target, one of tofcell.hw.files), not only at a clean end; the old file is
+    replaced once the run ends, also when it failed after reporting results."""
     path = tmp_path / "live.jsonl"
+    path.write_text("yesterday\n")
     sink = JsonLinesSink(path, atomic=False)
     sink.open(CONTEXT)
     sink.result(result(1))
     sink.result(result(2))
-    assert [json.loads(x)["track_id"] for x in path.read_text().splitlines()] == [1, 2]
+    (tmp,) = files.temporary_files(tmp_path, path.name)
+    assert [json.loads(x)["track_id"] for x in tmp.read_text().splitlines()] == [1, 2]
+    assert path.read_text() == "yesterday\n"
     sink.close()  # no end(): the run failed, the lines reported so far stay
     assert len(path.read_text().splitlines()) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["live.jsonl"]
+
+
+def test_live_file_that_reported_nothing_leaves_the_old_one(tmp_path: Path) -> None:
+    path = tmp_path / "live.jsonl"
+    path.write_text("yesterday\n")
+    sink = JsonLinesSink(path, atomic=False)
+    sink.open(CONTEXT)
+    sink.close()  # the run failed before any result
+    assert path.read_text() == "yesterday\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["live.jsonl"]
 
 
 class StuckSink(Sink):

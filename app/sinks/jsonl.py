@@ -1,76 +1,86 @@
 """JSON lines: one line per result (``replay --results``, ``run --results``).
 
-Two ways to write, for the two uses:
+The file is written through :mod:`tofcell.hw.files` (the one output discipline): a
+temporary file beside the target, renamed over it when complete, so that an existing
+file is only ever replaced by a complete new one; a special file (``/dev/stdout``, a
+FIFO) is written in place. Two ways to complete it, for the two uses:
 
-- ``atomic`` (a replay): to a temporary file beside the target, synced to disk and
-  renamed over it only when the run ended without error and every result was
-  written, so that a failed replay leaves an existing file untouched;
-- not atomic (a live run, which may last for days): straight into the target, one
-  flushed line per result, so that what was reported is on disk as it happens and a
-  crash loses no more than the line in hand.
+- ``atomic`` (a replay): renamed only when the run ended without error and every
+  result was written, so that a failed replay leaves an existing file untouched;
+- not atomic (a live run, which may last for days): every line flushed as it is
+  reported (a crash loses no more than the line in hand; the lines are then in the
+  temporary file ``.NAME.XXXXXXXX.tmp``), and the file is completed at the end of the
+  run whether it ended cleanly or not, once it holds a result: what was reported
+  (to the PLC too) stays. A run that reported nothing leaves an old file as it was.
+
+A result with a non-finite number (NaN, infinity: not JSON) is not written: it is
+counted (``non_finite``) and logged, and the rest of the file is kept.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import os
-import secrets
 from pathlib import Path
-from typing import IO
 
 from tofcell.app.records import Result, RunContext, Stats
 from tofcell.app.sinks.base import Overflow, Sink, SinkError, ThreadedSink
+from tofcell.hw.files import Output, OutputError, open_output
 
 log = logging.getLogger("tofcell.sinks")
 
 
 class JsonLinesSink(Sink):
-    """``json.dumps(result.to_dict())`` per line, UTF-8, into ``path`` at the end."""
+    """``json.dumps(result.to_dict())`` per line, UTF-8, into ``path``."""
 
     name = "jsonl"
 
     def __init__(self, path: Path, atomic: bool = True) -> None:
         self.path = Path(path)
         self.atomic = atomic
-        self._tmp: Path | None = None
-        self._f: IO[str] | None = None
+        self._out: Output | None = None
         self._ok = False
         self._failed = 0
         #: lines written
         self.written = 0
+        #: results not written because a number in them was not finite (not JSON)
+        self.non_finite = 0
 
     def open(self, context: RunContext) -> None:
-        folder = self.path.parent
-        if not folder.is_dir():
-            raise SinkError(f"{self.path}: the folder {folder} does not exist")
-        if self.path.is_dir():
-            raise SinkError(f"{self.path}: is a folder")
         self._ok = False
         self._failed = 0
-        if not self.atomic:
-            try:
-                self._f = self.path.open("w", encoding="utf-8")
-            except OSError as e:
-                raise SinkError(f"{self.path}: cannot write: {e.strerror}") from None
-            return
-        tmp = folder / f".{self.path.name}.{secrets.token_hex(4)}.tmp"
+        self.non_finite = 0
         try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        except OSError as e:
-            raise SinkError(f"{self.path}: cannot write in {folder}: {e.strerror}") from None
-        self._tmp = tmp
-        self._f = os.fdopen(fd, "w", encoding="utf-8")
+            self._out = open_output(self.path)
+        except OutputError as e:
+            raise SinkError(str(e)) from None
 
     def result(self, result: Result) -> None:
-        assert self._f is not None
+        out = self._out
+        assert out is not None
         try:
-            self._f.write(json.dumps(result.to_dict()) + "\n")
-            if not self.atomic:
-                self._f.flush()
+            line = json.dumps(result.to_dict(), allow_nan=False) + "\n"
+        except ValueError as e:
+            if "JSON compliant" not in str(e):  # not a NaN: a bug of ours
+                self._failed += 1
+                raise
+            self.non_finite += 1
+            log.warning(
+                "%s: result %s not written: a number in it is not finite (%s)",
+                self.path,
+                result.to_dict().get("result_id"),
+                e,
+            )
+            return
         except Exception:
             self._failed += 1  # whatever the cause: the file is not complete
+            raise
+        try:
+            out.text.write(line)
+            if not self.atomic:
+                out.flush()
+        except (OSError, OutputError):
+            self._failed += 1
             raise
         self.written += 1
 
@@ -78,50 +88,29 @@ class JsonLinesSink(Sink):
         self._ok = True
 
     def close(self) -> None:
-        if self._f is None:
+        out, self._out = self._out, None
+        if out is None:
             return
-        if self._tmp is None:  # not atomic: the lines are where they belong
-            f, self._f = self._f, None
-            try:
-                f.close()
-            except OSError as e:
-                raise SinkError(f"{self.path}: cannot complete the results: {e.strerror}") from None
+        if self.non_finite:
+            log.warning(
+                "%s: %d results with a non-finite number not written", self.path, self.non_finite
+            )
+        keep = (self._ok or (not self.atomic and self.written > 0)) and not (
+            self.atomic and self._failed
+        )
+        if not keep:
+            out.discard()
             if self._failed:
-                raise SinkError(f"{self.path}: {self._failed} results could not be written")
+                raise SinkError(
+                    f"{self.path}: {self._failed} results could not be written: not kept"
+                )
             return
-        tmp, self._tmp = self._tmp, None
-        f, self._f = self._f, None
         try:
-            if self._ok and not self._failed:
-                f.flush()
-                os.fsync(f.fileno())  # the data on disk before the name points at it
-                f.close()
-                os.replace(tmp, self.path)
-                _fsync_folder(self.path.parent)
-                return
-            f.close()
-        except OSError as e:
-            with contextlib.suppress(OSError):
-                f.close()
-            tmp.unlink(missing_ok=True)
-            raise SinkError(f"{self.path}: cannot complete the results: {e.strerror}") from None
-        tmp.unlink(missing_ok=True)
+            out.commit()
+        except OutputError as e:
+            raise SinkError(f"cannot complete the results: {e}") from None
         if self._failed:
-            raise SinkError(f"{self.path}: {self._failed} results could not be written: not kept")
-
-
-def _fsync_folder(folder: Path) -> None:
-    """Make a rename in ``folder`` durable (where the platform allows it)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+            raise SinkError(f"{self.path}: {self._failed} results could not be written")
 
 
 def jsonl_sink(

@@ -22,7 +22,7 @@ from typing import Any
 from tofcell.hw.camera import Camera, bool_param, check_params, int_param
 from tofcell.hw.errors import ConfigError, EndOfStream
 from tofcell.hw.frame import Frame
-from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.cell import MAX_SEED, SimCell
 from tofcell.hw.sim.scenario import Scenario, load_scenario, validate
 
 #: the URI parameters of ``sim://``
@@ -36,7 +36,9 @@ def _restream(s: Scenario, params: dict[str, str], uri: str) -> Scenario:
             f"camera URI {uri!r}: kinds/count need a scenario with a random stream "
             f"({s.name} has none)"
         )
-    kinds = tuple(k for k in params.get("kinds", ",".join(r.kinds)).split(",") if k)
+    kinds = tuple(k.strip() for k in params.get("kinds", ",".join(r.kinds)).split(",") if k.strip())
+    if not kinds:
+        raise ConfigError(f"camera URI {uri!r}: parameter kinds names no shape")
     r = dataclasses.replace(
         r, kinds=kinds, count=int_param(params, "count", r.count, uri, minimum=0)
     )
@@ -78,7 +80,7 @@ class SimCamera(Camera):
         return cls(
             uri,
             scenario,
-            seed=int_param(params, "seed", 0, uri, minimum=0),
+            seed=int_param(params, "seed", 0, uri, minimum=0, maximum=MAX_SEED),
             realtime=bool_param(params, "realtime", False, uri),
             frames=None if frames is None else int_param(params, "frames", 0, uri, minimum=0),
         )

@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.hw.errors import ConfigError
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
 from tofcell.hw.sim import _render
@@ -15,6 +16,9 @@ from tofcell.hw.sim.shapes import BOX
 
 #: host clock of simulated frames starts at 2026-01-01T00:00:00Z
 EPOCH_NS = 1_767_225_600_000_000_000
+#: the largest seed: the ray caster mixes it as an unsigned 64-bit integer (numpy's
+#: generators take any, numba's kernels no more than this)
+MAX_SEED = 2**64 - 1
 _EDGE_SAMPLES = 12
 _CUBE = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
 
@@ -28,6 +32,8 @@ class SimCell:
     """
 
     def __init__(self, scenario: Scenario, seed: int = 0) -> None:
+        if not 0 <= int(seed) <= MAX_SEED:
+            raise ConfigError(f"seed {seed}: need 0 to {MAX_SEED}")
         self.scenario = scenario
         self.seed = int(seed)
         self.intrinsics: Intrinsics = scenario.camera.intrinsics()

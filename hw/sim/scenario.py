@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tofcell.hw.errors import ConfigError
+from tofcell.hw.files import read_text
 from tofcell.hw.intrinsics import Intrinsics
 from tofcell.hw.settings import from_mapping
 from tofcell.hw.sim.shapes import (
@@ -219,7 +220,7 @@ def load_scenario(name_or_path: str) -> Scenario:
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
             raise ConfigError(f"scenario file {path} does not exist")
-        text, source = path.read_text(encoding="utf-8"), str(path)
+        text, source = read_text(path, "the scenario"), str(path)
     else:
         res = resources.files("tofcell.hw.sim") / "scenarios" / f"{name_or_path}.toml"
         if not res.is_file():

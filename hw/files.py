@@ -1,0 +1,384 @@
+"""How every command and sink writes a file the user named: the one output discipline.
+
+Nothing else in tofcell opens an output path by hand (the MCAP log's own rotation in
+``app/sinks/mcaplog.py`` keeps its files itself). The rules:
+
+1. **An output is never one of the command's inputs.** :func:`check_not_input`
+   compares the resolved paths and the (device, inode) pairs, so that a symlink, a
+   hard link, ``./x`` or ``replay://x`` cannot smuggle an input in as the output.
+2. **A regular file is replaced only by a complete new one.** :func:`open_output`
+   writes into a temporary file in the same folder (``.NAME.XXXXXXXX.tmp``); on
+   :meth:`Output.commit` it is flushed, synced to disk (``fsync``), renamed over the
+   target and the folder is synced too. On any error, and on
+   :meth:`Output.discard`, the temporary file is removed and an existing file stays
+   exactly as it was (a full disk included).
+3. **A symlink stays a symlink.** Its final target is replaced as in 2 (the temporary
+   file in the target's folder); a dangling link gets its target created.
+4. **A special file is written in place, never renamed over.** A character device
+   (``/dev/null``, ``/dev/full``, a terminal), a FIFO (which must have a reader: it is
+   opened without blocking) and anything under ``/dev`` or ``/proc`` (``/dev/stdout``
+   may name a pipe, a terminal or the file the shell redirected to) is opened for
+   writing as it is: what the user asked for. A block device, a socket or a folder is
+   refused.
+5. **Every failure is one line.** :class:`OutputError` (a :class:`TofcellError`)
+   names the file and the cause (``strerror``), and says when an existing file was
+   left as it was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import io
+import os
+import secrets
+import stat
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, Self
+
+from tofcell.hw.errors import ConfigError, TofcellError
+
+#: paths under these folders are never renamed over: their files are not ours to
+#: replace (``/dev/stdout`` -> ``/proc/self/fd/1`` -> whatever stdout is)
+IN_PLACE_ROOTS = ("/dev", "/proc")
+#: the suffix of the temporary files of rule 2
+TMP_SUFFIX = ".tmp"
+
+
+class OutputError(TofcellError):
+    """An output file could not be written. The message names the file and the cause."""
+
+
+def _why(e: OSError) -> str:
+    return e.strerror or str(e)
+
+
+def same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
+    """Whether ``a`` and ``b`` name one file: the same resolved path, or (for two
+    existing files) the same (device, inode): a symlink or a hard link included."""
+    try:
+        if os.path.realpath(a) == os.path.realpath(b):
+            return True
+    except (OSError, ValueError):  # a symlink loop, a NUL byte: no file, not the same
+        return False
+    try:
+        sa, sb = os.stat(a), os.stat(b)
+    except (OSError, ValueError):  # one of them does not exist (yet)
+        return False
+    return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
+
+
+def check_not_input(
+    option: str, value: str, inputs: Mapping[str, str | os.PathLike[str] | None]
+) -> None:
+    """Refuse an output that is one of the command's inputs (``inputs``: option ->
+    path; ``None`` or an empty path is skipped), which writing it would destroy.
+
+    Raises:
+        ConfigError: naming the output option and the input it is the same file as.
+    """
+    for other, path in inputs.items():
+        if path is None or not os.fspath(path):
+            continue
+        if same_file(value, path):
+            raise ConfigError(f"{option} {value}: is the same file as {other} {path}")
+
+
+def _in_place_root(path: Path) -> bool:
+    a = os.path.abspath(path)
+    return any(a == r or a.startswith(r + "/") for r in IN_PLACE_ROOTS)
+
+
+def classify_output(path: str | os.PathLike[str]) -> tuple[Path, bool]:
+    """Where the bytes for ``path`` go and how: ``(target, in_place)``.
+
+    ``target`` is the path itself, or for a symlink its final target; ``in_place``
+    says it is written as it is (rule 4), else replaced atomically (rules 2, 3).
+
+    Raises:
+        OutputError: a folder, a block device, a socket, a symlink loop, a path that
+            cannot be looked at.
+    """
+    p = Path(path)
+    try:
+        st = os.stat(p)  # follows symlinks
+    except FileNotFoundError:
+        if p.is_symlink():  # dangling: create its target, the link stays
+            return Path(os.path.realpath(p)), False
+        return p, False
+    except OSError as e:  # a symlink loop (ELOOP), a path through a file (ENOTDIR)
+        raise OutputError(f"{p}: cannot write: {_why(e)}") from None
+    mode = st.st_mode
+    if stat.S_ISDIR(mode):
+        raise OutputError(f"{p}: is a folder, not a file")
+    if stat.S_ISCHR(mode) or stat.S_ISFIFO(mode):
+        return p, True
+    if stat.S_ISREG(mode):
+        if _in_place_root(p):  # /dev/stdout redirected to a file: written as stdout
+            return p, True
+        return Path(os.path.realpath(p)), False
+    kind = "a block device" if stat.S_ISBLK(mode) else "a socket or other special file"
+    raise OutputError(f"{p}: is {kind}: tofcell writes no output there")
+
+
+def check_output(option: str, value: str) -> None:
+    """Before any work: ``value`` can be written as an output (see the module
+    docstring): an existing folder holds it and a temporary file can be created
+    there (atomic replace), or it is a special file written in place (a character
+    device is opened and closed again; a FIFO is not, which would end its reader's
+    input).
+
+    Raises:
+        ConfigError: naming the option and the value, and why not.
+    """
+    if not value.strip():
+        raise ConfigError(f"{option} {value!r}: empty")
+    try:
+        target, in_place = classify_output(value)
+    except OutputError as e:
+        raise ConfigError(f"{option} {e}") from None
+    if in_place:
+        if stat.S_ISFIFO(os.stat(target).st_mode):
+            return
+        try:
+            fd = os.open(target, os.O_WRONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+        except OSError as e:
+            raise ConfigError(f"{option} {value}: not writable ({_why(e)})") from None
+        os.close(fd)
+        return
+    folder = target.parent
+    if not folder.exists():
+        raise ConfigError(f"{option} {value}: folder {folder} does not exist")
+    if not folder.is_dir():
+        raise ConfigError(f"{option} {value}: {folder} is not a folder")
+    if target.exists():
+        try:
+            with target.open("ab"):  # append mode: the content stays as it is
+                pass
+        except OSError as e:
+            raise ConfigError(f"{option} {value}: not writable ({_why(e)})") from None
+    # writability by trying, not os.access (root on a read-only mount, ACLs)
+    try:
+        out = open_output(target)
+    except OutputError as e:
+        raise ConfigError(f"{option} {value}: folder {folder} is not writable ({e})") from None
+    out.discard()
+
+
+class Output:
+    """One output being written; made by :func:`open_output`.
+
+    Write to :attr:`file` (binary; :attr:`text` for UTF-8 text), then
+    :meth:`commit` (the file is complete: it replaces the old one) or
+    :meth:`discard` (the old file stays). As a context manager: commit on a normal
+    exit, discard on an exception, and an ``OSError`` raised inside turns into an
+    :class:`OutputError` naming the file.
+    """
+
+    def __init__(self, path: Path, target: Path, in_place: bool, raw: IO[bytes], tmp: Path | None):
+        #: the path as the user named it, the file the bytes go to
+        self.path, self.target = path, target
+        self.in_place = in_place
+        self.file = raw
+        self._tmp = tmp
+        self._text: io.TextIOWrapper | None = None
+        self._existed = tmp is not None and target.exists()
+        self.done = False
+
+    @property
+    def text(self) -> io.TextIOWrapper:
+        """A UTF-8 text view of :attr:`file` (flushed into it on commit)."""
+        if self._text is None:
+            self._text = io.TextIOWrapper(self.file, encoding="utf-8", newline="\n")
+        return self._text
+
+    def error(self, e: OSError, doing: str = "cannot write") -> OutputError:
+        """The one-line error for ``e``, after discarding what was written."""
+        self.discard()
+        kept = ": the existing file is as it was" if self._existed else ""
+        return OutputError(f"{self.path}: {doing}: {_why(e)}{kept}")
+
+    def write(self, data: bytes) -> None:
+        """Write ``data``; an ``OSError`` becomes an :class:`OutputError` (discarded)."""
+        try:
+            self.file.write(data)
+        except OSError as e:
+            raise self.error(e) from None
+
+    def flush(self) -> None:
+        """Push what was written to the file (an in-place output's reader sees it)."""
+        try:
+            if self._text is not None:
+                self._text.flush()
+            self.file.flush()
+        except OSError as e:
+            raise self.error(e) from None
+
+    def commit(self) -> None:
+        """Complete the output: flush, fsync, rename over the target, fsync the folder
+        (in place: flush). On failure :class:`OutputError`, the old file unchanged."""
+        if self.done:
+            return
+        try:
+            if self._text is not None:
+                self._text.flush()
+            self.file.flush()
+            if self._tmp is not None:
+                os.fsync(self.file.fileno())  # the data on disk before the name points at it
+            self.file.close()
+            if self._tmp is not None:
+                os.replace(self._tmp, self.target)
+                self._tmp = None
+                fsync_folder(self.target.parent)
+        except OSError as e:
+            raise self.error(e, "cannot complete") from None
+        self.done = True
+
+    def discard(self) -> None:
+        """Drop what was written: the temporary file goes, an old file stays as it was."""
+        if self.done:
+            return
+        self.done = True
+        with contextlib.suppress(OSError, ValueError):
+            self.file.close()  # may flush the rest of a buffer into a special file
+        if self._tmp is not None:
+            with contextlib.suppress(OSError):
+                self._tmp.unlink()
+            self._tmp = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc is None:
+            self.commit()
+            return
+        self.discard()
+        if isinstance(exc, OSError) and not isinstance(exc, TofcellError):
+            raise self.error(exc) from None
+
+
+def open_output(path: str | os.PathLike[str]) -> Output:
+    """Open ``path`` for writing under the rules of the module docstring.
+
+    Raises:
+        OutputError: the path cannot be written (a folder, no folder, no room for the
+            temporary file, a FIFO without a reader, ...).
+    """
+    p = Path(path)
+    target, in_place = classify_output(p)
+    if in_place:
+        try:
+            fd = os.open(p, os.O_WRONLY | os.O_NONBLOCK | os.O_CLOEXEC | _append_if_regular(p))
+        except OSError as e:
+            why = "no process reads the FIFO" if e.errno == errno.ENXIO else _why(e)
+            raise OutputError(f"{p}: cannot write: {why}") from None
+        flags = fcntl.fcntl(fd, fcntl.F_GETFL)
+        fcntl.fcntl(fd, fcntl.F_SETFL, flags & ~os.O_NONBLOCK)  # block as a file does
+        return Output(p, target, True, io.BufferedWriter(_InPlace(fd)), None)
+    folder = target.parent
+    tmp = folder / f".{target.name}.{secrets.token_hex(4)}{TMP_SUFFIX}"
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+    except OSError as e:
+        raise OutputError(f"{p}: cannot write in {folder}: {_why(e)}") from None
+    with contextlib.suppress(OSError):  # the new file keeps the old one's permissions
+        os.fchmod(fd, os.stat(target).st_mode & 0o7777)
+    return Output(p, target, False, os.fdopen(fd, "wb"), tmp)
+
+
+class _InPlace(io.RawIOBase):
+    """A special file's descriptor as a stream whose :meth:`tell` counts the bytes
+    written (a FIFO or a pipe cannot tell, and writers such as MCAP's ask)."""
+
+    def __init__(self, fd: int) -> None:
+        self._fd = fd
+        self._pos = 0
+
+    def writable(self) -> bool:
+        return True
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def write(self, b: Any) -> int:
+        n = os.write(self._fd, b)
+        self._pos += n
+        return n
+
+    def tell(self) -> int:
+        return self._pos
+
+    def close(self) -> None:
+        if not self.closed:
+            try:
+                os.close(self._fd)
+            finally:
+                super().close()
+
+
+def _append_if_regular(p: Path) -> int:
+    """``O_APPEND`` for a regular file reached through ``/dev`` (``/dev/stdout`` to a
+    file: after what was written there), else nothing (a device, a FIFO)."""
+    try:
+        return os.O_APPEND if stat.S_ISREG(os.stat(p).st_mode) else 0
+    except OSError:
+        return 0
+
+
+def write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` as the whole of ``path`` (see :func:`open_output`)."""
+    with open_output(path) as out:
+        out.write(data)
+
+
+def write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` (UTF-8) as the whole of ``path``."""
+    write_bytes(path, text.encode("utf-8"))
+
+
+def read_text(path: str | os.PathLike[str], what: str) -> str:
+    """A text file the user named (a configuration, a scenario), as UTF-8; a file that
+    cannot be read or is not UTF-8 text (a binary file) is one line naming it.
+
+    Raises:
+        ConfigError: ``"{path}: cannot read {what} (...)"`` or ``"...: not UTF-8 text"``.
+    """
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read {what} ({_why(e)})") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(
+            f"{path}: {what} is not UTF-8 text (byte {e.start}: {data[e.start]:#04x})"
+        ) from None
+
+
+def fsync_folder(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (where the platform allows it)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def temporary_files(folder: Path, name: str) -> Iterator[Path]:
+    """The temporary files :func:`open_output` left for ``name`` in ``folder`` (only
+    a killed process leaves one)."""
+    return folder.glob(f".{name}.*{TMP_SUFFIX}")
