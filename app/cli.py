@@ -182,7 +182,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from tofcell.app.sources import grab_frames, parse_range, to_uri
     from tofcell.calib.calibration import calibrate
     from tofcell.calib.region import parse_roi
-    from tofcell.calib.report import render_report, write_report
+    from tofcell.calib.report import encode_report, render_report
 
     start, stop = parse_range(args.frames)
     roi = parse_roi(args.roi) if args.roi else None
@@ -197,7 +197,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         params=params,
         source={"input": to_uri(args.input), "range": [start, stop]},
     )
-    cal.save(args.out)
+    also: list[tuple[str, bytes]] = []
+    if args.report:  # rendered first: the two files are put in place together
+        from tofcell.calib.calibration import average_depth
+
+        depth = average_depth(frames, params.min_pixel_valid_share)
+        image = render_report(cal, depth, frames[-1].amplitude)
+        also.append((args.report, encode_report(args.report, image)))
+    cal.save(args.out, also=tuple(also))
     q = cal.quality
     n = cal.plane.normal
     sys.stdout.write(
@@ -210,10 +217,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"{q['surface_rms_mm']:.2f} mm\n"
     )
     if args.report:
-        from tofcell.calib.calibration import average_depth
-
-        depth = average_depth(frames, params.min_pixel_valid_share)
-        write_report(args.report, render_report(cal, depth, frames[-1].amplitude))
         sys.stdout.write(f"  report image {args.report}\n")
     return 0
 

@@ -73,10 +73,12 @@ def check_text_file(option: str, value: str) -> None:
     """An input read as UTF-8 text (a calibration JSON) is UTF-8: a binary file given
     by mistake is one line, not a traceback deep in the loader (which names a file it
     cannot read itself)."""
-    try:
-        data = Path(value).read_bytes()
-    except OSError:
+    if not os.path.exists(value):
         return  # the loader names a file it cannot read
+    try:
+        data = files.read_input(value, "the file")
+    except ConfigError as e:
+        raise ConfigError(f"{option} {e}") from None
     try:
         data.decode("utf-8")
     except UnicodeDecodeError as e:

@@ -169,12 +169,18 @@ class BeltCalibration:
             **({"static_scene": self.static.to_dict()} if self.static is not None else {}),
         }
 
-    def save(self, path: str | os.PathLike[str]) -> None:
+    def save(
+        self,
+        path: str | os.PathLike[str],
+        also: tuple[tuple[str | os.PathLike[str], bytes], ...] = (),
+    ) -> None:
         """Write the calibration file through :mod:`tofcell.hw.files`: an existing file
-        is replaced only by the complete new one (a full disk leaves it as it was)."""
-        from tofcell.hw.files import write_text
+        is replaced only by the complete new one (a full disk leaves it as it was).
+        ``also``: further outputs (path, bytes; the report image) written with it, none
+        put in place before all are written."""
+        from tofcell.hw.files import write_all
 
-        write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+        write_all([(path, (json.dumps(self.to_dict(), indent=2) + "\n").encode()), *also])
 
 
 def load_calibration(path: str | os.PathLike[str]) -> BeltCalibration:

@@ -63,15 +63,20 @@ def render_report(
     return np.vstack([img, panel])
 
 
-def write_report(path: str | os.PathLike[str], image: NDArray[np.uint8]) -> None:
-    """Encode the image by the file name's extension and write it through
-    :mod:`tofcell.hw.files` (an existing file is replaced only by the complete new one)."""
-    from tofcell.hw.files import write_bytes
-
+def encode_report(path: str | os.PathLike[str], image: NDArray[np.uint8]) -> bytes:
+    """The image encoded by the file name's extension (``.png``)."""
     try:
         ok, buf = cv2.imencode(os.path.splitext(os.fspath(path))[1] or ".png", image)
     except cv2.error:
         ok = False
     if not ok:
         raise CalibrationError(f"{path}: cannot write the report image (use a .png name)")
-    write_bytes(path, buf.tobytes())
+    return bytes(buf.tobytes())
+
+
+def write_report(path: str | os.PathLike[str], image: NDArray[np.uint8]) -> None:
+    """Write the image through :mod:`tofcell.hw.files` (an existing file is replaced
+    only by the complete new one)."""
+    from tofcell.hw.files import write_bytes
+
+    write_bytes(path, encode_report(path, image))

@@ -34,7 +34,7 @@ import io
 import os
 import secrets
 import stat
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Self
@@ -340,9 +340,53 @@ def write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
         out.write(data)
 
 
+def write_all(items: Sequence[tuple[str | os.PathLike[str], bytes]]) -> None:
+    """Write several outputs of one command as one: every one is opened and written
+    (and flushed) before any is put in place, so that one that cannot be written (a
+    FIFO without a reader, a full disk) leaves all of them as they were; only a
+    failing rename between two commits could still part them."""
+    outs: list[Output] = []
+    try:
+        for path, _ in items:
+            outs.append(open_output(path))
+        for out, (_, data) in zip(outs, items, strict=True):
+            out.write(data)
+            out.flush()
+        for out in outs:
+            out.commit()
+    finally:
+        for out in outs:
+            out.discard()  # nothing for those committed
+
+
 def write_text(path: str | os.PathLike[str], text: str) -> None:
     """Write ``text`` (UTF-8) as the whole of ``path``."""
     write_bytes(path, text.encode("utf-8"))
+
+
+#: the most a text input (a configuration, a calibration, a scenario) may hold: a
+#: device that never ends (``/dev/zero``, ``/dev/full``) must not fill the memory
+MAX_TEXT_INPUT_BYTES = 256 * 2**20
+
+
+def read_input(path: str | os.PathLike[str], what: str) -> bytes:
+    """The bytes of a small input file the user named, at most
+    :data:`MAX_TEXT_INPUT_BYTES` (a FIFO blocks until its writer comes, as any
+    reader does).
+
+    Raises:
+        ConfigError: it cannot be read, or it is larger (or a device without end).
+    """
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_TEXT_INPUT_BYTES + 1)
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read {what} ({_why(e)})") from None
+    if len(data) > MAX_TEXT_INPUT_BYTES:
+        raise ConfigError(
+            f"{path}: {what} is larger than {MAX_TEXT_INPUT_BYTES // 2**20} MiB (a device?)"
+        )
+    return data
 
 
 def read_text(path: str | os.PathLike[str], what: str) -> str:
@@ -352,10 +396,7 @@ def read_text(path: str | os.PathLike[str], what: str) -> str:
     Raises:
         ConfigError: ``"{path}: cannot read {what} (...)"`` or ``"...: not UTF-8 text"``.
     """
-    try:
-        data = Path(path).read_bytes()
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read {what} ({_why(e)})") from None
+    data = read_input(path, what)
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as e:

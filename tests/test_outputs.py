@@ -485,3 +485,26 @@ def test_a_non_finite_result_is_a_counted_fault_and_the_file_stays_json(tmp_path
     ]
     assert [r["track_id"] for r in rows] == [1, 3]
     assert sink.non_finite == 1
+
+
+def test_train_refuses_a_model_below_the_cross_validation_floor(
+    small: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Two classes of one shape: the features cannot tell them apart, cross-validation
+    lands near chance (about 50 %), and the model is not written."""
+    from tests.test_teach import record
+
+    recs = [record(tmp_path, "plate", seed) for seed in (1, 2)]
+    out = tmp_path / "model"
+    args = ["train", "--class", f"plate={recs[0]}", "--class", f"other_plate={recs[1]}"]
+    line = one_error(capsys, [*args, "--calibration", str(small["cal"]), "--out", str(out)])
+    assert "cross-validation success" in line and "teach.min_cv_success 80%" in line
+    assert not (out / META).exists() and not (out / ARRAYS).exists()
+    config = tmp_path / "low-floor.toml"
+    config.write_text("[teach]\nmin_cv_success = 0.3\n")
+    code, err = run_cli(
+        capsys,
+        [*args, "--calibration", str(small["cal"]), "--out", str(out), "--config", str(config)],
+    )
+    assert code == 0, err
+    assert load_model(out).classifier.info["cv_success"] < 0.8
