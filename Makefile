@@ -59,7 +59,7 @@ model: $(STAMP)
 	    --out $(TEACH)/$$k.mcap || exit 1; \
 	done
 	$(BIN)/tofcell train $(foreach k,$(MODEL_CLASSES),--class $(k)=$(TEACH)/$(k).mcap) \
-	  --calibration $(TEACH)/calibration.json --with-dimensions --out models/default
+	  --calibration $(TEACH)/calibration.json --with-dimensions --overwrite --out models/default
 
 ## clean: the venv, tool caches and numba's kernel caches (an index written under an
 ## old module name fails to load after a move: 'No module named ...')
