@@ -13,7 +13,7 @@ import json
 import logging
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -21,6 +21,14 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.calib.edges import (
+    EdgeReference,
+    EdgeSampler,
+    compare_edges,
+    lines_direction,
+    reference_from,
+    sample_positions,
+)
 from tofcell.calib.errors import CalibrationError
 from tofcell.calib.plane import Plane, ransac_plane
 from tofcell.calib.region import (
@@ -39,7 +47,11 @@ from tofcell.hw.intrinsics import Intrinsics, depth_to_points, undistort_normali
 from tofcell.hw.settings import SHARE, Between, Checked, Ge, Gt, Range
 
 FORMAT = "tofcell.calibration"
-VERSION = 1
+#: the file's version: 2 added ``drift_reference`` (the belt edges the drift check
+#: compares); a version 1 file still loads (its drift check derives what it can)
+VERSION = 2
+#: the versions this code reads
+READS_VERSIONS = (1, 2)
 SOFTWARE_VERSION = "0.1.0"
 #: the highest degree of the belt surface polynomial: 6 (28 coefficients) is far more
 #: than a belt's sag and the multipath bias need
@@ -104,6 +116,13 @@ class CalibrationParams(Checked):
     min_roi_pixels: Annotated[int, Ge(3)] = 1000
     #: refused when the belt region holds fewer pixels
     min_region_pixels: Annotated[int, Ge(3)] = 1000
+    #: the drift check finds the belt edges again on this many lines of pixels across
+    #: the belt (image columns or rows, every pixel of each), spread along it
+    drift_edge_lines: Annotated[int, Ge(8)] = 40
+    #: ... where a pixel within this height of the free belt's plane is belt, or within
+    #: ``drift_edge_band_sigmas`` of one frame's noise measured on the belt, if more
+    drift_edge_band_m: Annotated[float, Gt(0.0)] = 0.010
+    drift_edge_band_sigmas: Annotated[float, Gt(0.0)] = 4.0
 
 
 @dataclass(frozen=True)
@@ -123,6 +142,9 @@ class BeltCalibration:
     #: what each pixel saw of the empty cell (None: a calibration file from before it
     #: was kept; then nothing beside the belt polygon is watched)
     static: StaticScene | None = None
+    #: the belt edges as the drift check sees them in the calibration's frames (None: a
+    #: version 1 file; the drift check then derives them from the static scene)
+    edges: EdgeReference | None = None
 
     # -- geometry ------------------------------------------------------------------------
     def to_belt(self, points_cam: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -167,6 +189,7 @@ class BeltCalibration:
             "quality": self.quality,
             "source": self.source,
             **({"static_scene": self.static.to_dict()} if self.static is not None else {}),
+            **({"drift_reference": self.edges.to_dict()} if self.edges is not None else {}),
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -209,8 +232,11 @@ def from_dict(d: Any, where: str) -> BeltCalibration:
     if _get(d, "format", where) != FORMAT:
         raise CalibrationError(f"{where}: field 'format' is {d['format']!r}, not {FORMAT!r}")
     version = _get(d, "version", where)
-    if version != VERSION:
-        raise CalibrationError(f"{where}: version {version!r} is not supported (this is {VERSION})")
+    if version not in READS_VERSIONS:
+        raise CalibrationError(
+            f"{where}: version {version!r} is not supported (this reads "
+            f"{', '.join(map(str, READS_VERSIONS))})"
+        )
     try:
         camera = Intrinsics.from_dict(_get(d, "camera", where), f"{where}: camera")
     except ConfigError as e:
@@ -259,6 +285,11 @@ def from_dict(d: Any, where: str) -> BeltCalibration:
         quality=quality,
         source=d.get("source", {}),
         static=_static_of(d, camera, where),
+        edges=(
+            EdgeReference.from_dict(d["drift_reference"], f"{where}: drift_reference", camera.shape)
+            if version >= 2 and d.get("drift_reference") is not None
+            else None
+        ),
     )
 
 
@@ -370,7 +401,8 @@ def calibrate(
     belt = _belt_region(fit, cam, roi_uv, p)
     inlier_share = _check_empty(frames, avg, fit, belt, rays, p)
     frame = _belt_frame(fit, belt, cam, p)
-    return _surface_and_quality(frames, cam, avg, fit, belt, frame, inlier_share, roi_uv, source, p)
+    cal = _surface_and_quality(frames, cam, avg, fit, belt, frame, inlier_share, roi_uv, source, p)
+    return replace(cal, edges=_edge_reference(frames, cal, p))
 
 
 def _one_camera(frames: list[Frame]) -> Intrinsics:
@@ -648,6 +680,7 @@ def _surface_and_quality(
     T, edges = frame.T_belt_from_camera, frame.edges
     R = T[:3, :3]
     belt_pts = fit.points[belt.region] @ R.T + T[:3, 3]
+    _check_width(belt_pts, edges.width_m, belt, p)
     hull_xy = cv2.convexHull(belt_pts[:, :2].astype(np.float32)).reshape(-1, 2).astype(np.float64)
     rect = mbr(belt_pts[:, :2])
     sx = max(0.5 * max(rect["size_m"]), 1e-3)
@@ -684,6 +717,51 @@ def _surface_and_quality(
     )
 
 
+def _check_width(
+    belt_pts: NDArray[np.float64], width_m: float, belt: _BeltRegion, p: CalibrationParams
+) -> None:
+    """Refuse a belt width that the region cannot hold: a belt runs along its longer
+    extent, so the width between the fitted edges is at most the region's extent along
+    the belt (x). When it is more, the edges were fitted across the belt, where the
+    image's borders, not the belt's edges, bound it: ``downstream`` names an image
+    direction across the belt. The message names the region's long image axis."""
+    along_m = float(np.ptp(belt_pts[:, 0]))
+    if width_m <= along_m:
+        return
+    v, u = np.nonzero(belt.region)
+    q = np.stack([u, v], axis=1).astype(np.float64)
+    q -= q.mean(axis=0)
+    _, vecs = np.linalg.eigh(q.T @ q)
+    axis = "u" if abs(vecs[0, 1]) >= abs(vecs[1, 1]) else "v"  # the largest eigenvector
+    raise CalibrationError(
+        f"belt width {width_m * 1000:.1f} mm measured between the fitted edges, but the "
+        f"belt region extends only {along_m * 1000:.1f} mm along the belt (downstream "
+        f"{p.downstream}): a belt runs along its longer extent, which here is the image's "
+        f"{axis} axis; is --downstream right (+{axis} or -{axis})?"
+    )
+
+
+def _edge_reference(
+    frames: list[Frame], cal: BeltCalibration, p: CalibrationParams
+) -> EdgeReference:
+    """Step 8: the belt edges as the drift check finds them (:mod:`tofcell.calib.edges`)
+    in every calibration frame, their median and spread. The band of belt heights is
+    the larger of ``drift_edge_band_m`` and ``drift_edge_band_sigmas`` times the median
+    noise of one frame measured over the belt region."""
+    along = lines_direction(cal.camera, cal.T_belt_from_camera)
+    pos = sample_positions(cal.pixel_polygon, along, p.drift_edge_lines)
+    noise = np.nan
+    if cal.static is not None:
+        n = cal.static.noise_m[cal.region_mask()]
+        n = n[np.isfinite(n) & (n > 0)]
+        noise = float(np.median(n)) if n.size else np.nan
+    band = max(p.drift_edge_band_m, p.drift_edge_band_sigmas * float(np.nan_to_num(noise)))
+    edges = EdgeSampler(cal.camera, cal.T_belt_from_camera, cal.surface, along, pos, band)
+    belt = BeltSampler(cal, _DRIFT.margin_px, _DRIFT.stride_px, with_edges=False)
+    fits = [edges(f.depth_m, _free_belt(belt(f.depth_m), _DRIFT)[0]) for f in frames]
+    return reference_from(fits, along, pos, band, len(frames))
+
+
 @dataclass(frozen=True)
 class DriftParams(Checked):
     """Settings of :func:`check_drift`: when has the camera moved?"""
@@ -692,8 +770,19 @@ class DriftParams(Checked):
     offset_limit_mm: Annotated[float, Gt(0.0)] = 3.0
     #: ... or is tilted more than this against it
     tilt_limit_deg: Annotated[float, Gt(0.0)] = 0.3
+    #: ... or its edges are seen shifted across the belt by more than this, or more
+    #: than ``edge_sigmas`` times the spread the calibration measured, if more
+    lateral_limit_mm: Annotated[float, Gt(0.0)] = 4.0
+    #: ... or turned about the belt's normal by more than this (or ``edge_sigmas``
+    #: times the spread measured, if more)
+    yaw_limit_deg: Annotated[float, Gt(0.0)] = 0.3
+    #: see ``lateral_limit_mm`` (dimensionless)
+    edge_sigmas: Annotated[float, Gt(0.0)] = 6.0
     #: belt pixels are those within this height of the modelled surface (objects are higher)
     search_m: Annotated[float, Gt(0.0)] = 0.03
+    #: when fewer are, the belt is looked for up to this far from the surface (the
+    #: most common height there) to give a larger move its size
+    far_search_m: Annotated[float, Gt(0.0)] = 0.20
     #: the belt region shrunk by this many pixels (mixed pixels at the rails)
     margin_px: Annotated[int, Ge(0)] = 6
     #: fewer belt pixels than this give no figures (NaN)
@@ -709,24 +798,86 @@ class DriftParams(Checked):
 
 
 _DRIFT = DriftParams()
+#: what the check cannot see along the belt (the calibration keeps no reference there)
+ALONG_NOT_OBSERVABLE = (
+    "along the belt: not observable (a uniform belt between straight guides looks the "
+    "same from anywhere along it; the calibration keeps no reference with structure along it)"
+)
 
 
 @dataclass(frozen=True)
 class DriftReport:
-    """How far the belt seen in one frame is from the calibration."""
+    """How far the belt seen in one frame is from the calibration.
+
+    Sizes are those of the camera's move as the belt shows it: ``offset_mm`` the belt's
+    height above the model (a camera moved up by 5 mm sees it at -5 mm), ``tilt_deg``
+    the free belt's tilt, ``lateral_mm`` the camera's move across the belt (+y, to the
+    left looking downstream) and ``yaw_deg`` its turn about the belt's normal
+    (counter-clockwise seen from above), both from the belt edges (NaN: no edge seen
+    both now and in the calibration); ``along_mm`` is NaN: not observable.
+    """
 
     offset_mm: float  # median height of belt pixels above the surface model
     tilt_deg: float  # tilt of the plane fitted to them in the belt frame
     belt_share: float  # share of belt-region pixels that look like belt
+    lateral_mm: float = math.nan
+    yaw_deg: float = math.nan
+    #: the spread of the edge fit the calibration measured (NaN: not measured)
+    lateral_sigma_mm: float = math.nan
+    yaw_sigma_deg: float = math.nan
+    #: belt edges compared (0, 1 or 2)
+    edges_compared: int = 0
+    along_mm: float = math.nan
+    #: what this check could not compare, if anything besides the move along the belt
+    note: str = ""
+
+    def limits(self, params: DriftParams = _DRIFT) -> tuple[float, float]:
+        """The lateral (mm) and yaw (deg) limits: the floors of ``params`` or
+        ``edge_sigmas`` times the spread the calibration measured, if more."""
+        lat, yaw = params.lateral_limit_mm, params.yaw_limit_deg
+        if math.isfinite(self.lateral_sigma_mm):
+            lat = max(lat, params.edge_sigmas * self.lateral_sigma_mm)
+        if math.isfinite(self.yaw_sigma_deg):
+            yaw = max(yaw, params.edge_sigmas * self.yaw_sigma_deg)
+        return lat, yaw
+
+    def beyond(self, params: DriftParams = _DRIFT) -> list[str]:
+        """The components beyond their limits, each with its size and limit."""
+        lat_lim, yaw_lim = self.limits(params)
+        out = []
+        if self.belt_share < params.min_belt_share:
+            out.append(
+                f"only {100 * self.belt_share:.0f}% of the belt region near the calibrated "
+                f"surface (limit {100 * params.min_belt_share:.0f}%)"
+            )
+        if abs(self.offset_mm) > params.offset_limit_mm:
+            out.append(f"height {self.offset_mm:+.1f} mm (limit {params.offset_limit_mm:.1f})")
+        if self.tilt_deg > params.tilt_limit_deg:
+            out.append(f"tilt {self.tilt_deg:.2f} deg (limit {params.tilt_limit_deg:.2f})")
+        if abs(self.lateral_mm) > lat_lim:
+            out.append(f"across the belt {self.lateral_mm:+.1f} mm (limit {lat_lim:.1f})")
+        if abs(self.yaw_deg) > yaw_lim:
+            out.append(f"yaw {self.yaw_deg:+.2f} deg (limit {yaw_lim:.2f})")
+        return out
 
     def moved(self, params: DriftParams = _DRIFT) -> bool:
         """Has the camera moved, by ``params``' limits? (Too little belt where the
         calibration puts it counts as moved: the offset is then unknown.)"""
-        return (
-            self.belt_share < params.min_belt_share
-            or abs(self.offset_mm) > params.offset_limit_mm
-            or self.tilt_deg > params.tilt_limit_deg
+        return bool(self.beyond(params))
+
+    def describe(self) -> str:
+        """Every component with its size: ``height +0.1 mm, tilt 0.02 deg, across
+        +0.3 mm, yaw -0.01 deg, along: not observable``."""
+
+        def f(x: float, fmt: str) -> str:
+            return "not seen" if math.isnan(x) else format(x, fmt)
+
+        text = (
+            f"height {f(self.offset_mm, '+.1f')} mm, tilt {f(self.tilt_deg, '.2f')} deg, "
+            f"across {f(self.lateral_mm, '+.1f')} mm, yaw {f(self.yaw_deg, '+.2f')} deg, "
+            "along: not observable"
         )
+        return f"{text} ({self.note})" if self.note else text
 
 
 @dataclass(frozen=True)
@@ -737,15 +888,63 @@ class BeltSample:
     x_m: NDArray[np.float64]
     y_m: NDArray[np.float64]
     h_m: NDArray[np.float64]
+    #: the frame's depth and the sampler's edge lines (the drift check's lateral and
+    #: yaw; None: a sampler without them)
+    depth_m: NDArray[np.float32] | None = None
+    edges: _Edges | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class _Edges:
+    """The edge lines of a calibration and their reference (None: none, ``note`` why)."""
+
+    sampler: EdgeSampler | None
+    reference: EdgeReference | None
+    note: str
+
+
+def _edges_of(cal: BeltCalibration) -> _Edges:
+    """The calibration's edge reference; a version 1 file's is derived from its static
+    scene's mean depth (no spread measured: the fixed limits apply), said once."""
+    ref = cal.edges
+    note = ""
+    if ref is None:
+        if cal.static is None:
+            note = "no belt edges in the calibration file: across and yaw not checked"
+            _log.warning(
+                "the calibration keeps neither the belt edges nor the static scene (a file "
+                "from before them): the drift check sees height and tilt only; recalibrate"
+            )
+            return _Edges(None, None, note)
+        along = lines_direction(cal.camera, cal.T_belt_from_camera)
+        pos = sample_positions(cal.pixel_polygon, along, CalibrationParams().drift_edge_lines)
+        band = CalibrationParams().drift_edge_band_m
+        es = EdgeSampler(cal.camera, cal.T_belt_from_camera, cal.surface, along, pos, band)
+        mean = np.nan_to_num(cal.static.mean_m, nan=0.0).astype(np.float32)
+        mean = np.where(mean > 0, mean, np.nan).astype(np.float32)
+        sample = BeltSampler(cal, _DRIFT.margin_px, _DRIFT.stride_px, with_edges=False)(mean)
+        ref = reference_from([es(mean, _free_belt(sample, _DRIFT)[0])], along, pos, band, 0)
+        note = "edges from the mean depth of a version 1 file: fixed limits"
+        _log.warning(
+            "calibration file version 1: the drift check takes the belt edges from its "
+            "static scene's mean depth (their noise was not measured: fixed limits); "
+            "recalibrate to keep them"
+        )
+        return _Edges(es, ref, note)
+    T, along, pos = cal.T_belt_from_camera, ref.lines_along, ref.positions_px
+    return _Edges(EdgeSampler(cal.camera, T, cal.surface, along, pos, ref.band_m), ref, note)
 
 
 class BeltSampler:
     """Takes the belt region's pixels (shrunk by ``margin_px``, every ``stride_px``-th
     across and down) of a frame into the belt frame; the pixels and their rays are
     found once, so that a check of every frame or every second costs only the
-    pixels it looks at."""
+    pixels it looks at. ``with_edges``: also the drift check's edge lines
+    (:mod:`tofcell.calib.edges`)."""
 
-    def __init__(self, cal: BeltCalibration, margin_px: int, stride_px: int = 1) -> None:
+    def __init__(
+        self, cal: BeltCalibration, margin_px: int, stride_px: int = 1, with_edges: bool = True
+    ) -> None:
         if stride_px < 1:
             raise ConfigError(f"stride_px {stride_px}: need >= 1")
         self.cal = cal
@@ -754,6 +953,7 @@ class BeltSampler:
         every[::stride_px, ::stride_px] = True
         self._pixels = np.flatnonzero(region & every)
         self._rays = cal.camera.normalized_rays().reshape(-1, 2)[self._pixels]
+        self._edges = _edges_of(cal) if with_edges else None
 
     @property
     def n_pixels(self) -> int:
@@ -768,31 +968,49 @@ class BeltSampler:
         d = depth_m.reshape(-1)[self._pixels].astype(np.float64)
         cam = np.stack([self._rays[:, 0] * d, self._rays[:, 1] * d, d], axis=1)
         p = cal.to_belt(cam)
-        return BeltSample(p[:, 0], p[:, 1], p[:, 2] - cal.surface(p[:, 0], p[:, 1]))
+        return BeltSample(
+            p[:, 0], p[:, 1], p[:, 2] - cal.surface(p[:, 0], p[:, 1]), depth_m, self._edges
+        )
 
 
-def check_drift(
-    frame: Frame,
-    cal: BeltCalibration,
-    params: DriftParams = _DRIFT,
-    sample: BeltSample | None = None,
-) -> DriftReport:
-    """Compare the free belt in ``frame`` with the calibration (has the camera moved?).
-
-    Belt pixels are those of the belt region shrunk by ``params.margin_px`` (every
-    ``params.stride_px``-th) within ``params.search_m`` of the modelled surface
-    (objects are higher); a plane ``z = a x + b y + c`` is fitted to their heights by
-    least squares, trimmed three times to the pixels within 3 robust sigmas of the
-    last fit. ``sample``: the frame's pixels taken already by a :class:`BeltSampler`
-    with these ``margin_px`` and ``stride_px`` (the frame loop keeps one).
-    """
-    if sample is None:
-        sample = BeltSampler(cal, params.margin_px, params.stride_px)(frame.depth_m)
+def _free_belt(
+    sample: BeltSample, params: DriftParams
+) -> tuple[tuple[float, float, float], float, float, float]:
+    """The plane ``h = a x + b y + c`` of the free belt's heights above the model:
+    ``((a, b, c), offset_m, tilt_deg, share)`` (NaN offset and tilt, a zero plane, when
+    too few belt pixels are found). Belt pixels are those within ``search_m`` of the
+    surface; when fewer than ``min_belt_share`` of the region are, those within
+    ``search_m`` of the most common height within ``far_search_m`` (2 mm bins); the
+    window is moved to the median of the pixels in it while that lies more than a
+    quarter of ``search_m`` from its centre (at most 3 times). The fit is least squares, trimmed three times to the pixels within 3 robust sigmas."""
     h = sample.h_m
-    ok = np.abs(h) < params.search_m
-    share = float(np.count_nonzero(ok)) / max(1, h.size)
+    with np.errstate(invalid="ignore"):
+        ok = np.abs(h) < params.search_m
+    n_ok = int(np.count_nonzero(ok))
+    share = float(n_ok) / max(1, h.size)
+    if share < params.min_belt_share or n_ok < params.min_pixels:
+        with np.errstate(invalid="ignore"):
+            far = h[np.abs(h) < params.far_search_m]
+        if far.size >= params.min_pixels:
+            nb = max(1, round(2 * params.far_search_m / 0.002))
+            hist, bins = np.histogram(far, nb, (-params.far_search_m, params.far_search_m))
+            k = int(np.argmax(hist))
+            with np.errstate(invalid="ignore"):
+                ok = np.abs(h - 0.5 * (bins[k] + bins[k + 1])) < params.search_m
     if np.count_nonzero(ok) < params.min_pixels:
-        return DriftReport(float("nan"), float("nan"), share)
+        return (0.0, 0.0, 0.0), math.nan, math.nan, share
+    centre = 0.0
+    for _ in range(3):  # a belt further than half the window: the window cuts it,
+        # centre it on the belt seen (a camera moved up 30 mm sees it at -30 mm)
+        med = float(np.median(h[ok]))
+        if abs(med - centre) < 0.25 * params.search_m:
+            break
+        centre = med
+        with np.errstate(invalid="ignore"):
+            new = np.abs(h - centre) < params.search_m
+        if np.count_nonzero(new) < params.min_pixels:
+            break
+        ok = new
     A = np.stack([sample.x_m[ok], sample.y_m[ok], np.ones(np.count_nonzero(ok))], axis=1)
     hk = h[ok]
     use = np.ones(hk.shape, dtype=bool)
@@ -810,4 +1028,44 @@ def check_drift(
             break
         use = keep
     tilt = math.degrees(math.atan(math.hypot(coef[0], coef[1])))
-    return DriftReport(float(np.median(hk[use])) * 1000, tilt, share)
+    plane = (float(coef[0]), float(coef[1]), float(coef[2]))
+    return plane, float(np.median(hk[use])), tilt, share
+
+
+def check_drift(
+    frame: Frame,
+    cal: BeltCalibration,
+    params: DriftParams = _DRIFT,
+    sample: BeltSample | None = None,
+) -> DriftReport:
+    """Compare the free belt in ``frame`` with the calibration (has the camera moved?).
+
+    Height and tilt: belt pixels are those of the belt region shrunk by
+    ``params.margin_px`` (every ``params.stride_px``-th) within ``params.search_m`` of
+    the modelled surface (objects are higher; see :func:`_free_belt` for a belt
+    further away); a plane ``z = a x + b y + c`` is fitted to their heights by least
+    squares, trimmed three times to the pixels within 3 robust sigmas of the last fit.
+    Across and yaw: the belt edges found again on the calibration's lines across the
+    belt, as pixels within its band of that plane (:mod:`tofcell.calib.edges`),
+    against the calibration's edges. Along the belt: not observable. ``sample``: the
+    frame's pixels taken already by a :class:`BeltSampler` with these ``margin_px``
+    and ``stride_px`` (the frame loop keeps one).
+    """
+    if sample is None:
+        sample = BeltSampler(cal, params.margin_px, params.stride_px)(frame.depth_m)
+    plane, offset_m, tilt, share = _free_belt(sample, params)
+    edges = sample.edges
+    lateral = yaw = s_lat = s_yaw = math.nan
+    n_sides, note = 0, ""
+    if edges is not None:
+        note = edges.note
+        if edges.sampler is not None and edges.reference is not None and math.isfinite(offset_m):
+            depth = sample.depth_m if sample.depth_m is not None else frame.depth_m
+            d = compare_edges(edges.sampler(depth, plane), edges.reference)
+            lateral, yaw = d.lateral_m * 1000, d.yaw_deg
+            s_lat, s_yaw, n_sides = d.sigma_lateral_m * 1000, d.sigma_yaw_deg, d.sides
+            if n_sides == 0 and not note:
+                note = "no belt edge seen both now and in the calibration"
+    return DriftReport(
+        offset_m * 1000, tilt, share, lateral, yaw, s_lat, s_yaw, n_sides, math.nan, note
+    )

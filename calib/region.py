@@ -84,24 +84,29 @@ def fit_edges(a: NDArray[np.float64], b: NDArray[np.float64], bins: int = 24) ->
     if len(centres) < 4:
         raise CalibrationError("too few points along the belt to find its edges")
     ac = np.asarray(centres)
-
-    def line(y: NDArray[np.float64]) -> tuple[float, float]:
-        keep = np.ones(ac.size, dtype=bool)
-        m, c = 0.0, float(np.median(y))
-        for _ in range(3):
-            m, c = np.polyfit(ac[keep], y[keep], 1)
-            r = y - (m * ac + c)
-            s = 1.4826 * float(np.median(np.abs(r[keep]))) + 1e-5
-            keep = np.abs(r) < 3 * s
-            if keep.sum() < 3:
-                break
-        return float(m), float(c)
-
-    m_lo, c_lo = line(np.asarray(low))
-    m_hi, c_hi = line(np.asarray(high))
+    m_lo, c_lo, _ = fit_line(ac, np.asarray(low))
+    m_hi, c_hi, _ = fit_line(ac, np.asarray(high))
     m = 0.5 * (m_lo + m_hi)
     width = (c_hi - c_lo) / np.sqrt(1 + m * m)
     return BeltEdges(m, c_hi, c_lo, float(width))
+
+
+def fit_line(
+    a: NDArray[np.float64], y: NDArray[np.float64]
+) -> tuple[float, float, NDArray[np.bool_]]:
+    """Line ``y = m a + c`` by least squares, refitted twice without the points more
+    than 3 robust sigmas off (the belt edges' fit); returns m, c and the points kept."""
+    keep = np.ones(a.size, dtype=bool)
+    m, c = 0.0, float(np.median(y))
+    for _ in range(3):
+        m, c = np.polyfit(a[keep], y[keep], 1)
+        r = y - (m * a + c)
+        s = 1.4826 * float(np.median(np.abs(r[keep]))) + 1e-5
+        new = np.abs(r) < 3 * s
+        if new.sum() < 3:
+            break
+        keep = new
+    return float(m), float(c), keep
 
 
 def mbr(points_xy: NDArray[np.float64]) -> dict[str, Any]:
