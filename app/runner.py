@@ -361,28 +361,24 @@ class Runner:
         if moved:
             self.stats.camera_moved += 1
             if not self._moved:
+                what = d.beyond(cfg.drift)
                 if math.isnan(d.offset_mm):
-                    where = "no free belt within the drift check's reach of the calibrated surface"
-                else:
-                    where = f"offset {d.offset_mm:+.1f} mm, tilt {d.tilt_deg:.2f} deg"
+                    what.append(
+                        "no free belt within the drift check's reach of the calibrated surface"
+                    )
                 log.warning(
-                    "frame %d: the belt is not where the calibration says (camera moved?): "
-                    "%s, %.0f%% of the belt region near the calibrated surface (limits "
-                    "%.1f mm, %.2f deg, %.0f%%): recalibrate",
+                    "frame %d: the belt is not where the calibration says (camera moved?): %s "
+                    "[%s; %.0f%% of the belt region near the calibrated surface]: recalibrate",
                     frame.counter,
-                    where,
+                    "; ".join(what),
+                    d.describe(),
                     100 * d.belt_share,
-                    cfg.drift.offset_limit_mm,
-                    cfg.drift.tilt_limit_deg,
-                    100 * cfg.drift.min_belt_share,
                 )
         elif self._moved:
             log.info(
-                "frame %d: the belt is back where the calibration says (offset %+.1f mm, "
-                "tilt %.2f deg)",
+                "frame %d: the belt is back where the calibration says (%s)",
                 frame.counter,
-                d.offset_mm,
-                d.tilt_deg,
+                d.describe(),
             )
         self._moved = moved
         return d, moved

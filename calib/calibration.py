@@ -851,7 +851,9 @@ class DriftReport:
                 f"surface (limit {100 * params.min_belt_share:.0f}%)"
             )
         if abs(self.offset_mm) > params.offset_limit_mm:
-            out.append(f"height {self.offset_mm:+.1f} mm (limit {params.offset_limit_mm:.1f})")
+            out.append(
+                f"height offset {self.offset_mm:+.1f} mm (limit {params.offset_limit_mm:.1f})"
+            )
         if self.tilt_deg > params.tilt_limit_deg:
             out.append(f"tilt {self.tilt_deg:.2f} deg (limit {params.tilt_limit_deg:.2f})")
         if abs(self.lateral_mm) > lat_lim:
@@ -982,7 +984,8 @@ def _free_belt(
     surface; when fewer than ``min_belt_share`` of the region are, those within
     ``search_m`` of the most common height within ``far_search_m`` (2 mm bins); the
     window is moved to the median of the pixels in it while that lies more than a
-    quarter of ``search_m`` from its centre (at most 3 times). The fit is least squares, trimmed three times to the pixels within 3 robust sigmas."""
+    quarter of ``search_m`` from its centre (at most 3 times). The fit is least
+    squares, trimmed three times to the pixels within 3 robust sigmas."""
     h = sample.h_m
     with np.errstate(invalid="ignore"):
         ok = np.abs(h) < params.search_m

@@ -134,6 +134,9 @@ JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
                 "in_view": {"type": "integer"},
                 "drift_offset_mm": {"type": ["number", "null"]},
                 "drift_tilt_deg": {"type": ["number", "null"]},
+                "drift_lateral_mm": {"type": ["number", "null"]},
+                "drift_yaw_deg": {"type": ["number", "null"]},
+                "drift_along_mm": {"type": ["number", "null"]},
                 "moved": {"type": "boolean"},
                 "frame_ms_mean": {"type": "number"},
                 "frame_ms_max": {"type": "number"},
@@ -277,6 +280,10 @@ def status_record(status: Status) -> dict[str, Any]:
         # null when the check found no free belt to measure (JSON has no NaN)
         "drift_offset_mm": _finite(status.drift.offset_mm),
         "drift_tilt_deg": _finite(status.drift.tilt_deg),
+        # across and yaw from the belt edges (null: not seen); along: not observable
+        "drift_lateral_mm": _finite(status.drift.lateral_mm),
+        "drift_yaw_deg": _finite(status.drift.yaw_deg),
+        "drift_along_mm": _finite(status.drift.along_mm),
         "moved": status.moved,
         "frame_ms_mean": round(status.frame_ms_mean, 2),
         "frame_ms_max": round(status.frame_ms_max, 2),
