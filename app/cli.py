@@ -35,7 +35,8 @@ from tofcell.hw.errors import ConfigError, TofcellError
 
 if TYPE_CHECKING:
     from tofcell.app.classify import TrackClassifier
-    from tofcell.app.config import CellConfig
+    from tofcell.app.config import CalibrationSection, CellConfig
+    from tofcell.calib.calibration import BeltCalibration
 
 # one BLAS thread (set before numpy loads): the eigen-solves of the shape features are
 # small, and a fixed thread count keeps replays byte-identical
@@ -183,6 +184,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         params=params,
         source={"input": to_uri(args.input), "range": [start, stop]},
     )
+    motion = _check_downstream(to_uri(args.input), cal, stop, args.downstream, section)
     cal.save(args.out)
     q = cal.quality
     n = cal.plane.normal
@@ -194,6 +196,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"  belt width {cal.belt_width_m * 1000:.1f} mm, inliers {q['inlier_share']:.1%}\n"
         f"  residual rms: plane {q['plane_rms_mm']:.2f} mm, after surface model "
         f"{q['surface_rms_mm']:.2f} mm\n"
+        f"  {motion}\n"
     )
     if args.report:
         from tofcell.calib.calibration import average_depth
@@ -202,6 +205,45 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         write_report(args.report, render_report(cal, depth, frames[-1].amplitude))
         sys.stdout.write(f"  report image {args.report}\n")
     return 0
+
+
+def _check_downstream(
+    uri: str,
+    cal: BeltCalibration,
+    stop: int,
+    downstream: str,
+    section: CalibrationSection,
+    max_frames: int = 450,
+) -> str:
+    """Refuse a ``--downstream`` that disagrees with the objects' motion in the frames
+    of a recording after the calibration's (at most ``max_frames``: the pipeline and
+    the tracker with the new calibration, :mod:`tofcell.app.motion`): they must move
+    within 45 deg of the belt frame's +x. A live camera or a recording without moving
+    objects is not checked; the line returned says so, or what was measured."""
+    if not uri.startswith("replay://"):
+        return (
+            f"direction of motion: not checked against --downstream {downstream} (not a recording)"
+        )
+    from tofcell.app.motion import measure_motion
+    from tofcell.calib.errors import CalibrationError
+
+    m = measure_motion(uri, cal, stop, max_frames, section.grab_timeout_s)
+    if m.tracks == 0:
+        return (
+            f"direction of motion: not checked against --downstream {downstream} (no object "
+            f"moves in the {m.frames} frames of the recording after the calibration's)"
+        )
+    seen = (
+        f"{m.tracks} objects in frames {stop}-{stop + m.frames - 1} moved toward "
+        f"{m.image_direction} ({m.angle_deg:+.0f} deg from the belt's x axis, median "
+        f"{m.speed_m_s * 1000:.0f} mm/s)"
+    )
+    if abs(m.angle_deg) > 45.0:
+        raise CalibrationError(
+            f"--downstream {downstream} disagrees with the belt's motion: {seen}; "
+            f"calibrate with --downstream {m.image_direction}"
+        )
+    return f"direction of motion: {seen}, as --downstream {downstream} says"
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
