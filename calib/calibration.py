@@ -122,6 +122,7 @@ class CalibrationParams(Checked):
     #: ... where a pixel within this height of the free belt's plane is belt, or within
     #: ``drift_edge_band_sigmas`` of one frame's noise measured on the belt, if more
     drift_edge_band_m: Annotated[float, Gt(0.0)] = 0.010
+    #: see ``drift_edge_band_m`` (dimensionless)
     drift_edge_band_sigmas: Annotated[float, Gt(0.0)] = 4.0
 
 
