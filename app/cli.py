@@ -1007,9 +1007,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _join_minus_values(argv: Sequence[str]) -> list[str]:
+    """``--downstream -u`` as ``--downstream=-u``: argparse takes a value that starts
+    with '-' for an option ("expected one argument")."""
+    out: list[str] = []
+    for a in argv:
+        if out and out[-1] == "--downstream" and a in ("-u", "-v"):
+            out[-1] = f"--downstream={a}"
+        else:
+            out.append(a)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_join_minus_values(sys.argv[1:] if argv is None else argv))
     _setup_logging(args.verbose)
     try:
         check = getattr(args, "check", None)

@@ -9,13 +9,16 @@ calibration; each track seen in at least ``min_track_frames`` frames that moved 
 least ``min_travel_m`` gives its displacement from its first to its last frame in
 the belt frame. Their sum is the belt's direction of motion; it is projected into
 the image (the camera's pinhole model at the belt region's centre) to say which
-image direction it points to.
+image direction it points to. The frame loop's own INFO lines (its summary) are
+DEBUG here: calibrate says what it found in its own words.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,6 +80,27 @@ def _frames(cam: Camera, start: int, max_frames: int, timeout_s: float) -> Itera
         i += 1
 
 
+class _AsDebug(logging.Filter):
+    """Passes a logger's INFO records on as DEBUG."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno == logging.INFO:
+            record.levelno, record.levelname = logging.DEBUG, "DEBUG"
+        return True
+
+
+@contextmanager
+def _as_debug(logger: logging.Logger) -> Iterator[None]:
+    """While inside: ``logger``'s INFO is DEBUG (the frame loop's "stopped after N
+    frames" is not calibrate's to say; ``-v`` still shows it)."""
+    f = _AsDebug()
+    logger.addFilter(f)
+    try:
+        yield
+    finally:
+        logger.removeFilter(f)
+
+
 def measure_motion(
     uri: str,
     cal: BeltCalibration,
@@ -92,7 +116,7 @@ def measure_motion(
     runner = Runner(
         cal, classify=ClassifyStage(None), sinks=[paths], config=RunnerConfig(drift_every_frames=0)
     )
-    with open_camera(uri) as cam:
+    with open_camera(uri) as cam, _as_debug(logging.getLogger("tofcell.runner")):
         runner.run(_frames(cam, start, max_frames, timeout_s))
     disp, speeds = [], []
     for p in paths.paths.values():

@@ -13,15 +13,17 @@ import json
 import logging
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, NamedTuple
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from tofcell.calib.edges import (
+    LINE_WIDTH_PX,
     EdgeReference,
     EdgeSampler,
     compare_edges,
@@ -756,9 +758,20 @@ def _edge_reference(
         n = cal.static.noise_m[cal.region_mask()]
         n = n[np.isfinite(n) & (n > 0)]
         noise = float(np.median(n)) if n.size else np.nan
+    noise = noise / math.sqrt(LINE_WIDTH_PX)  # a line's pixel averages that many
     band = max(p.drift_edge_band_m, p.drift_edge_band_sigmas * float(np.nan_to_num(noise)))
     edges = EdgeSampler(cal.camera, cal.T_belt_from_camera, cal.surface, along, pos, band)
     belt = BeltSampler(cal, _DRIFT.margin_px, _DRIFT.stride_px, with_edges=False)
+    if cal.static is not None:
+        # a guide lower than twice the band reads as belt on its top: the band is
+        # then half its height over the belt (the mean depth shows it), but at least
+        # 2.5 sigmas of a line's noise (a pixel of the belt read above is passed over)
+        mean = np.where(cal.static.mean_m > 0, cal.static.mean_m, np.nan).astype(np.float32)
+        step = edges.step_beyond_m(mean, _free_belt(belt(mean), _DRIFT)[0])
+        if math.isfinite(step) and 0 < step < 2 * band:
+            floor = 2.5 * float(np.nan_to_num(noise))
+            band = max(0.5 * step, floor, 0.002)
+            edges = EdgeSampler(cal.camera, cal.T_belt_from_camera, cal.surface, along, pos, band)
     fits = [edges(f.depth_m, _free_belt(belt(f.depth_m), _DRIFT)[0]) for f in frames]
     return reference_from(fits, along, pos, band, len(frames))
 
@@ -779,6 +792,9 @@ class DriftParams(Checked):
     yaw_limit_deg: Annotated[float, Gt(0.0)] = 0.3
     #: see ``lateral_limit_mm`` (dimensionless)
     edge_sigmas: Annotated[float, Gt(0.0)] = 6.0
+    #: the offset and tilt limits are at least this many standard errors of the
+    #: frame's plane fit (its block jackknife: objects passing, a noisy sensor) (dimensionless)
+    fit_sigmas: Annotated[float, Gt(0.0)] = 4.0
     #: belt pixels are those within this height of the modelled surface (objects are higher)
     search_m: Annotated[float, Gt(0.0)] = 0.03
     #: when fewer are, the belt is looked for up to this far from the surface (the
@@ -786,6 +802,12 @@ class DriftParams(Checked):
     far_search_m: Annotated[float, Gt(0.0)] = 0.20
     #: the belt region shrunk by this many pixels (mixed pixels at the rails)
     margin_px: Annotated[int, Ge(0)] = 6
+    #: the plane is fitted to the belt away from objects: pixels higher than this (or
+    #: 4 sigmas of the noise the calibration measured there, if more) are an object's
+    object_min_m: Annotated[float, Gt(0.0)] = 0.010
+    #: ... and the belt within this of them is left out (the belt beside an object
+    #: reads long by multipath; a flat object's edge reads as belt) (0: not left out)
+    object_margin_m: Annotated[float, Ge(0.0)] = 0.05
     #: fewer belt pixels than this give no figures (NaN)
     min_pixels: Annotated[int, Ge(3)] = 100
     #: every this many-th pixel of the belt region, across and down, is checked (2: a
@@ -804,6 +826,15 @@ ALONG_NOT_OBSERVABLE = (
     "along the belt: not observable (a uniform belt between straight guides looks the "
     "same from anywhere along it; the calibration keeps no reference with structure along it)"
 )
+
+
+class DriftLimits(NamedTuple):
+    """The limits a :class:`DriftReport` is held to (see :meth:`DriftReport.limits`)."""
+
+    lateral_mm: float
+    yaw_deg: float
+    tilt_deg: float
+    offset_mm: float
 
 
 @dataclass(frozen=True)
@@ -831,32 +862,39 @@ class DriftReport:
     along_mm: float = math.nan
     #: what this check could not compare, if anything besides the move along the belt
     note: str = ""
+    #: the standard errors of this frame's plane fit (block jackknife; NaN: not measured)
+    tilt_sigma_deg: float = math.nan
+    offset_sigma_mm: float = math.nan
 
-    def limits(self, params: DriftParams = _DRIFT) -> tuple[float, float]:
-        """The lateral (mm) and yaw (deg) limits: the floors of ``params`` or
-        ``edge_sigmas`` times the spread the calibration measured, if more."""
+    def limits(self, params: DriftParams = _DRIFT) -> DriftLimits:
+        """The limits of each component: the floors of ``params`` or, if more,
+        ``edge_sigmas`` times the edges' spread the calibration measured (lateral,
+        yaw) and ``fit_sigmas`` times this frame's plane fit error (tilt, offset)."""
         lat, yaw = params.lateral_limit_mm, params.yaw_limit_deg
+        tilt, off = params.tilt_limit_deg, params.offset_limit_mm
         if math.isfinite(self.lateral_sigma_mm):
             lat = max(lat, params.edge_sigmas * self.lateral_sigma_mm)
         if math.isfinite(self.yaw_sigma_deg):
             yaw = max(yaw, params.edge_sigmas * self.yaw_sigma_deg)
-        return lat, yaw
+        if math.isfinite(self.tilt_sigma_deg):
+            tilt = max(tilt, params.fit_sigmas * self.tilt_sigma_deg)
+        if math.isfinite(self.offset_sigma_mm):
+            off = max(off, params.fit_sigmas * self.offset_sigma_mm)
+        return DriftLimits(lat, yaw, tilt, off)
 
     def beyond(self, params: DriftParams = _DRIFT) -> list[str]:
         """The components beyond their limits, each with its size and limit."""
-        lat_lim, yaw_lim = self.limits(params)
+        lat_lim, yaw_lim, tilt_lim, off_lim = self.limits(params)
         out = []
         if self.belt_share < params.min_belt_share:
             out.append(
                 f"only {100 * self.belt_share:.0f}% of the belt region near the calibrated "
                 f"surface (limit {100 * params.min_belt_share:.0f}%)"
             )
-        if abs(self.offset_mm) > params.offset_limit_mm:
-            out.append(
-                f"height offset {self.offset_mm:+.1f} mm (limit {params.offset_limit_mm:.1f})"
-            )
-        if self.tilt_deg > params.tilt_limit_deg:
-            out.append(f"tilt {self.tilt_deg:.2f} deg (limit {params.tilt_limit_deg:.2f})")
+        if abs(self.offset_mm) > off_lim:
+            out.append(f"height offset {self.offset_mm:+.1f} mm (limit {off_lim:.1f})")
+        if self.tilt_deg > tilt_lim:
+            out.append(f"tilt {self.tilt_deg:.2f} deg (limit {tilt_lim:.2f})")
         if abs(self.lateral_mm) > lat_lim:
             out.append(f"across the belt {self.lateral_mm:+.1f} mm (limit {lat_lim:.1f})")
         if abs(self.yaw_deg) > yaw_lim:
@@ -895,6 +933,10 @@ class BeltSample:
     #: yaw; None: a sampler without them)
     depth_m: NDArray[np.float32] | None = None
     edges: _Edges | None = None
+    #: the pixels near an object, given their heights above the belt's plane, the
+    #: object height and the margin (m) (:meth:`BeltSampler.near_objects`; None: not
+    #: looked for); the plane is fitted again without them
+    near_objects: Callable[[NDArray[np.float64], float, float], NDArray[np.bool_]] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -957,6 +999,20 @@ class BeltSampler:
         self._pixels = np.flatnonzero(region & every)
         self._rays = cal.camera.normalized_rays().reshape(-1, 2)[self._pixels]
         self._edges = _edges_of(cal) if with_edges else None
+        # the sampled pixels on their own grid (every stride_px-th), for the objects'
+        # surroundings (:meth:`near_objects`): the noise there and a cell's size
+        h, w = region.shape
+        self._grid_rc = (self._pixels // w // stride_px, self._pixels % w // stride_px)
+        self._grid_shape = ((h - 1) // stride_px + 1, (w - 1) // stride_px + 1)
+        self._noise_m = np.zeros(self._pixels.size)
+        depth = 1.0
+        if cal.static is not None:
+            n = cal.static.noise_m.reshape(-1)[self._pixels].astype(np.float64)
+            self._noise_m = np.nan_to_num(n, nan=0.0)
+            m = cal.static.mean_m.reshape(-1)[self._pixels]
+            m = m[np.isfinite(m) & (m > 0)]
+            depth = float(np.median(m)) if m.size else 1.0
+        self._cell_m = depth / cal.camera.fx * stride_px
 
     @property
     def n_pixels(self) -> int:
@@ -971,16 +1027,34 @@ class BeltSampler:
         d = depth_m.reshape(-1)[self._pixels].astype(np.float64)
         cam = np.stack([self._rays[:, 0] * d, self._rays[:, 1] * d, d], axis=1)
         p = cal.to_belt(cam)
-        return BeltSample(
-            p[:, 0], p[:, 1], p[:, 2] - cal.surface(p[:, 0], p[:, 1]), depth_m, self._edges
-        )
+        h = p[:, 2] - cal.surface(p[:, 0], p[:, 1])
+        return BeltSample(p[:, 0], p[:, 1], h, depth_m, self._edges, self.near_objects)
+
+    def near_objects(
+        self, h: NDArray[np.float64], object_min_m: float, margin_m: float
+    ) -> NDArray[np.bool_]:
+        """The sampled pixels within ``margin_m`` of an object's: a pixel higher above
+        the belt's plane (``h``) than ``object_min_m`` or 4 sigmas of the noise the
+        calibration measured there (the belt beside an object reads long by
+        multipath; a flat object's edge reads as belt)."""
+        with np.errstate(invalid="ignore"):
+            obj = h > np.maximum(object_min_m, 4 * self._noise_m)
+        r = math.ceil(margin_m / self._cell_m) if margin_m > 0 else 0
+        if r == 0 or not obj.any():
+            return obj
+        grid = np.zeros(self._grid_shape, dtype=np.uint8)
+        grid[self._grid_rc] = obj
+        k = 2 * r + 1
+        near = cv2.dilate(grid, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        return near[self._grid_rc].astype(bool)
 
 
 def _free_belt(
     sample: BeltSample, params: DriftParams
-) -> tuple[tuple[float, float, float], float, float, float]:
+) -> tuple[tuple[float, float, float], float, float, float, float, float]:
     """The plane ``h = a x + b y + c`` of the free belt's heights above the model:
-    ``((a, b, c), offset_m, tilt_deg, share)`` (NaN offset and tilt, a zero plane, when
+    ``((a, b, c), offset_m, tilt_deg, share, sigma_tilt_deg, sigma_offset_m)`` (the
+    last two: :func:`_jackknife`; NaN offset and tilt, a zero plane, when
     too few belt pixels are found). Belt pixels are those within ``search_m`` of the
     surface; when fewer than ``min_belt_share`` of the region are, those within
     ``search_m`` of the most common height within ``far_search_m`` (2 mm bins); the
@@ -1002,7 +1076,7 @@ def _free_belt(
             with np.errstate(invalid="ignore"):
                 ok = np.abs(h - 0.5 * (bins[k] + bins[k + 1])) < params.search_m
     if np.count_nonzero(ok) < params.min_pixels:
-        return (0.0, 0.0, 0.0), math.nan, math.nan, share
+        return (0.0, 0.0, 0.0), math.nan, math.nan, share, math.nan, math.nan
     centre = 0.0
     for _ in range(3):  # a belt further than half the window: the window cuts it,
         # centre it on the belt seen (a camera moved up 30 mm sees it at -30 mm)
@@ -1015,25 +1089,90 @@ def _free_belt(
         if np.count_nonzero(new) < params.min_pixels:
             break
         ok = new
+    coef, A, hk = _trimmed_plane(sample, ok, params)
+    if sample.near_objects is not None:
+        # again on the belt away from objects (higher than the plane), if enough is
+        with np.errstate(invalid="ignore"):
+            above = h - (coef[0] * sample.x_m + coef[1] * sample.y_m + coef[2])
+            near = sample.near_objects(above, params.object_min_m, params.object_margin_m)
+        away = ok & ~near
+        n_away = np.count_nonzero(away)
+        if n_away < np.count_nonzero(ok) and n_away >= max(
+            params.min_pixels, 0.25 * np.count_nonzero(ok)
+        ):
+            coef, A, hk = _trimmed_plane(sample, away, params)
+    tilt = math.degrees(math.atan(math.hypot(coef[0], coef[1])))
+    plane = (float(coef[0]), float(coef[1]), float(coef[2]))
+    s_tilt, s_off = _jackknife(A, hk)
+    return plane, float(np.median(hk)), tilt, share, s_tilt, s_off
+
+
+def _trimmed_plane(
+    sample: BeltSample, ok: NDArray[np.bool_], params: DriftParams
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Least squares plane of the ``ok`` pixels' heights, trimmed three times to those
+    within 3 robust sigmas; returns its coefficients and the rows and heights kept."""
+    h = sample.h_m
     A = np.stack([sample.x_m[ok], sample.y_m[ok], np.ones(np.count_nonzero(ok))], axis=1)
     hk = h[ok]
     use = np.ones(hk.shape, dtype=bool)
+    coef: NDArray[np.float64] = np.zeros(3)
     for _ in range(3):  # trimmed: the belt read long beside objects (multipath), the
         # low parts of their sides, mixed pixels at their edges do not tilt the fit
         Au = A[use]  # least squares by the normal equations (3 x 3: well posed here) ...
         try:
             coef = np.linalg.solve(Au.T @ Au, Au.T @ hk[use])
         except np.linalg.LinAlgError:  # ... unless the pixels lie on a line
-            coef = np.linalg.lstsq(Au, hk[use], rcond=None)[0]
+            coef = np.asarray(np.linalg.lstsq(Au, hk[use], rcond=None)[0], dtype=np.float64)
         r = hk - A @ coef
         sigma = 1.4826 * float(np.median(np.abs(r[use])))
         keep = np.abs(r) < max(3.0 * sigma, 1e-4)
         if np.count_nonzero(keep) < params.min_pixels:
             break
         use = keep
-    tilt = math.degrees(math.atan(math.hypot(coef[0], coef[1])))
-    plane = (float(coef[0]), float(coef[1]), float(coef[2]))
-    return plane, float(np.median(hk[use])), tilt, share
+    return coef, A[use], hk[use]
+
+
+#: the block jackknife of the plane fit: blocks along and across the belt
+_JACK_ALONG, _JACK_ACROSS = 4, 3
+
+
+def _jackknife(A: NDArray[np.float64], h: NDArray[np.float64]) -> tuple[float, float]:
+    """The standard errors of the plane fit's tilt (deg) and height (m, the plane at
+    the pixels' centroid) by a block jackknife: the pixels cut into
+    ``_JACK_ALONG`` x ``_JACK_ACROSS`` blocks at the quantiles of x and y, the plane
+    fitted again without each block (the normal equations less the block's share),
+    ``var = (G - 1) / G * sum((theta_i - mean)^2)`` over the G fits; the tilt's
+    error is that of the slope vector ``(a, b)``, ``sqrt(var_a + var_b)``. Unlike
+    the error from the residuals, it grows with what is not noise but lies in one
+    place: a flat object read as belt, the belt beside an object read long
+    (multipath), a patch the surface model does not fit. NaN when too few pixels."""
+    x, y = A[:, 0], A[:, 1]
+    if h.size < 10 * _JACK_ALONG * _JACK_ACROSS:
+        return math.nan, math.nan
+    bx = np.searchsorted(np.quantile(x, np.linspace(0, 1, _JACK_ALONG + 1)[1:-1]), x)
+    by = np.searchsorted(np.quantile(y, np.linspace(0, 1, _JACK_ACROSS + 1)[1:-1]), y)
+    block = bx * _JACK_ACROSS + by
+    G = _JACK_ALONG * _JACK_ACROSS
+    S = np.zeros((G, 3, 3))
+    t = np.zeros((G, 3))
+    order = np.argsort(block, kind="stable")
+    bounds = np.searchsorted(block[order], np.arange(G + 1))
+    for g in range(G):
+        rows = order[bounds[g] : bounds[g + 1]]
+        S[g] = A[rows].T @ A[rows]
+        t[g] = A[rows].T @ h[rows]
+    S_all, t_all = S.sum(axis=0), t.sum(axis=0)
+    try:
+        coefs = np.linalg.solve(S_all[None] - S, (t_all[None] - t)[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return math.nan, math.nan
+    xm, ym = float(x.mean()), float(y.mean())
+    level = coefs[:, 0] * xm + coefs[:, 1] * ym + coefs[:, 2]
+    k = (G - 1) / G
+    var_ab = k * float(np.sum((coefs[:, :2] - coefs[:, :2].mean(axis=0)) ** 2))
+    var_c = k * float(np.sum((level - level.mean()) ** 2))
+    return math.degrees(math.atan(math.sqrt(var_ab))), math.sqrt(var_c)
 
 
 def check_drift(
@@ -1057,7 +1196,7 @@ def check_drift(
     """
     if sample is None:
         sample = BeltSampler(cal, params.margin_px, params.stride_px)(frame.depth_m)
-    plane, offset_m, tilt, share = _free_belt(sample, params)
+    plane, offset_m, tilt, share, s_tilt, s_off = _free_belt(sample, params)
     edges = sample.edges
     lateral = yaw = s_lat = s_yaw = math.nan
     n_sides, note = 0, ""
@@ -1070,6 +1209,33 @@ def check_drift(
             s_lat, s_yaw, n_sides = d.sigma_lateral_m * 1000, d.sigma_yaw_deg, d.sides
             if n_sides == 0 and not note:
                 note = "no belt edge seen both now and in the calibration"
+            # the sides may differ by as much as one side may move unseen
+            lim = DriftReport(
+                0.0,
+                0.0,
+                1.0,
+                lateral_sigma_mm=d.sigma_disagree_m * 1000,
+                yaw_sigma_deg=d.sigma_disagree_deg,
+            ).limits(params)
+            if d.disagree_m * 1000 > lim.lateral_mm or d.disagree_deg > lim.yaw_deg:
+                # a camera's move shifts and turns both edges alike: an object along one
+                note = (
+                    f"the two belt edges disagree by {d.disagree_m * 1000:.1f} mm and "
+                    f"{d.disagree_deg:.2f} deg (an object along one?): across and yaw not compared"
+                )
+                lateral = yaw = math.nan
+                n_sides = 0
     return DriftReport(
-        offset_m * 1000, tilt, share, lateral, yaw, s_lat, s_yaw, n_sides, math.nan, note
+        offset_m * 1000,
+        tilt,
+        share,
+        lateral,
+        yaw,
+        s_lat,
+        s_yaw,
+        n_sides,
+        math.nan,
+        note,
+        s_tilt,
+        s_off * 1000,
     )

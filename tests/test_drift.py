@@ -22,7 +22,8 @@ from tofcell.calib.calibration import (
     check_drift,
     from_dict,
 )
-from tofcell.hw.sim.scenario import Scenario, load_scenario, scaled
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import Scenario, StreamConfig, load_scenario, scaled
 
 E2E = Path(__file__).parent / "data" / "e2e.toml"
 
@@ -191,3 +192,93 @@ def test_calibrate_on_a_recording_without_objects_says_it_did_not_check(
     argv = ["calibrate", "--input", str(empty_recording), "--frames", "0:10", "--out", str(out)]
     assert main(argv) == 0
     assert "direction of motion: not checked" in capsys.readouterr().out
+
+
+def test_calibrate_takes_a_downstream_that_starts_with_a_minus(
+    e2e_rec: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # argparse takes "-u" for an option: the plain form must reach the calibration
+    # (which refuses it here: the objects move toward +u), not fail in argparse
+    out = tmp_path / "c.json"
+    argv = ["calibrate", "--input", str(e2e_rec), "--frames", "0:20", "--downstream", "-u"]
+    assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "expected one argument" not in err
+    assert "--downstream -u disagrees with the belt's motion" in err
+
+
+def test_calibrate_does_not_print_the_runner_summary_of_its_motion_check(
+    e2e_rec: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    caplog.set_level(logging.DEBUG)
+    out = tmp_path / "c.json"
+    argv = ["calibrate", "--input", str(e2e_rec), "--frames", "0:20", "--out", str(out)]
+    assert main(argv) == 0
+    assert "moved toward +u" in capsys.readouterr().out
+    said = [r for r in caplog.records if "stopped after" in r.getMessage()]
+    assert said, "the runner's summary is still logged (at DEBUG)"
+    assert all(r.levelno == logging.DEBUG for r in said), [r.levelname for r in said]
+
+
+def _empty(s: Scenario) -> Scenario:
+    return dataclasses.replace(s, stream=StreamConfig())
+
+
+@pytest.mark.parametrize(
+    ("cell", "why"),
+    [
+        (2, "a guide 22 mm high behind an 18 mm gap: its face at the belt's height"),
+        (40, "a guide 18 mm high behind a 12 mm gap of mixed pixels: its top read as belt"),
+    ],
+)
+def test_a_sideways_move_and_a_yaw_are_seen_beside_a_low_guide(cell: int, why: str) -> None:
+    # development cells (seeds < 1000) where the outermost belt pixels of a line lay,
+    # now and then, on the guide: the edges' spread at calibration was 4-8 mm and a
+    # 50 mm move went unseen (cell 2) or needed 50 mm (cell 40)
+    s = load_scenario(f"random-{cell}-320")
+    cal = calibrate(render_frames(_empty(s), 1, 10))
+    for move, field, size in (
+        ({"side": 0.010}, "lateral_mm", 10.0),
+        ({"yaw": 1.0}, "yaw_deg", -1.0),
+    ):
+        d = check_drift(render_frames(_empty(moved(s, **move)), 5, 1, start=3)[0], cal)
+        assert d.moved(), (why, d.describe())
+        assert getattr(d, field) == pytest.approx(size, abs=0.3 * abs(size)), (why, d.describe())
+    d = check_drift(render_frames(_empty(s), 5, 1, start=3)[0], cal)
+    assert not d.moved(), (why, d.describe())
+    assert d.limits().lateral_mm < 8.0 and d.limits().yaw_deg < 0.8, d.limits()
+
+
+@pytest.mark.parametrize(
+    ("cell", "frames"),
+    [
+        # tilt 0.31-0.44 deg and height -3.3 mm with flat objects and their multipath
+        (7, (14, 37, 39, 40, 42, 43, 53)),
+        # an object along one edge: "across +156 mm, yaw -3.2 deg"
+        (13, (27, 34, 36)),
+    ],
+)
+def test_objects_passing_do_not_move_the_camera(cell: int, frames: tuple[int, ...]) -> None:
+    # the checks (one a second, frame 30 k + 15) of development cells that were beyond
+    # a limit with the camera unmoved
+    s = load_scenario(f"random-{cell}-320")
+    cal = calibrate(render_frames(_empty(s), 1, 10))
+    sampler = BeltSampler(cal, 6, 2)
+    busy = SimCell(s, 7)
+    for k in frames:
+        f = busy.frame(30 * k + 15)
+        d = check_drift(f, cal, sample=sampler(f.depth_m))
+        assert not d.moved(), (k, d.describe(), d.beyond())
+    # ... while the camera turned by 1 deg or raised by 5 mm is still seen in most
+    # of these busy frames (in the others the fit's error is as large: the runner's
+    # next checks see it)
+    for move in ({"pitch": 1.0}, {"up": 0.005}):
+        cell_moved = SimCell(moved(s, **move), 7)
+        hits = 0
+        for k in frames:
+            f = cell_moved.frame(30 * k + 15)
+            hits += check_drift(f, cal, sample=sampler(f.depth_m)).moved()
+        assert hits > len(frames) // 2, (move, hits)
