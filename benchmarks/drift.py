@@ -14,7 +14,7 @@ each ``moved/*.mcap`` checked, and every 30th frame of ``unmoved.mcap`` and
 ``boxes.mcap`` for false alarms. Also the time per check at 640x480 and 320x240.
 
 Usage: ``python benchmarks/drift.py [--cells 1000,1001,...] [--seconds 120]``
-(constants were chosen on the default cell and development seeds < 1000; the
+(constants and mechanisms were chosen on the default cell and development seeds 0-39; the
 held-out seeds from 1000 on are reported).
 """
 
