@@ -1060,7 +1060,9 @@ def _free_belt(
     ``search_m`` of the most common height within ``far_search_m`` (2 mm bins); the
     window is moved to the median of the pixels in it while that lies more than a
     quarter of ``search_m`` from its centre (at most 3 times). The fit is least
-    squares, trimmed three times to the pixels within 3 robust sigmas."""
+    squares, trimmed three times to the pixels within 3 robust sigmas
+    (:func:`_trimmed_plane`), then again without the pixels near an object above
+    that plane (``object_min_m``, ``object_margin_m``), when enough belt is left."""
     h = sample.h_m
     with np.errstate(invalid="ignore"):
         ok = np.abs(h) < params.search_m
@@ -1187,12 +1189,16 @@ def check_drift(
     ``params.margin_px`` (every ``params.stride_px``-th) within ``params.search_m`` of
     the modelled surface (objects are higher; see :func:`_free_belt` for a belt
     further away); a plane ``z = a x + b y + c`` is fitted to their heights by least
-    squares, trimmed three times to the pixels within 3 robust sigmas of the last fit.
-    Across and yaw: the belt edges found again on the calibration's lines across the
-    belt, as pixels within its band of that plane (:mod:`tofcell.calib.edges`),
-    against the calibration's edges. Along the belt: not observable. ``sample``: the
-    frame's pixels taken already by a :class:`BeltSampler` with these ``margin_px``
-    and ``stride_px`` (the frame loop keeps one).
+    squares, trimmed three times to the pixels within 3 robust sigmas of the last fit,
+    and fitted again away from objects; its standard errors by a block jackknife
+    (:func:`_jackknife`) raise the tilt and height limits above their floors (see
+    :meth:`DriftReport.limits`). Across and yaw: the belt edges found again on the
+    calibration's lines across the belt, as points within its band of that plane
+    (:mod:`tofcell.calib.edges`), against the calibration's edges; when the two sides
+    disagree by more than a move may make them, not compared (an object along one).
+    Along the belt: not observable. ``sample``: the frame's pixels taken already by a
+    :class:`BeltSampler` with these ``margin_px`` and ``stride_px`` (the frame loop
+    keeps one).
     """
     if sample is None:
         sample = BeltSampler(cal, params.margin_px, params.stride_px)(frame.depth_m)

@@ -3,18 +3,20 @@ about the belt's normal (the drift check's lateral shift and yaw).
 
 A plane fit to the free belt sees a height change and a tilt, but not a camera moved
 sideways or turned about the belt's normal: the belt looks the same to it. The belt's
-edges do not. :class:`EdgeSampler` takes a few lines of pixels across the belt (image
-columns when the belt runs along ``u``, rows when along ``v``; every pixel of each
-line) into the calibrated belt frame; :func:`measure_edges` finds on each line the
-outermost pair of neighbouring belt pixels at either end (a belt pixel lies within
-``band_m`` of the free belt's plane: a guide's top, the floor beyond, an object are
-not belt; a single stray pixel, a flying pixel between a guide and the floor, is not a
-pair), puts the edge half a pixel beyond it, and fits a straight line ``y = m x + c``
-to each side's edge points with :func:`~tofcell.calib.region.fit_line`, the line fit
-of the calibration's belt frame (a line whose belt reaches the image border there,
-or an object that covers the edge, is an outlier it drops). The calibration keeps
-the lines' median over its frames and their spread (:class:`EdgeReference`); the
-drift check compares a frame's lines with it.
+edges do not. :class:`EdgeSampler` takes a few lines across the belt (image columns
+when the belt runs along ``u``, rows when along ``v``; each :data:`LINE_WIDTH_PX`
+pixels wide, their points averaged) into the calibrated belt frame and finds on each
+line where the belt seen from its middle ends (:func:`_belt_run`: a point within
+``band_m`` of the free belt's plane is belt; the run goes on over points above it or
+invalid, objects and guides standing on the edge, and stops at the first two points
+below it, the gap to a guide or the floor; what lies beyond, a guide's face or a low
+guide's top at the belt's height, is never the edge), puts the edge half a pixel beyond
+it, and fits a straight line ``y = m x + c`` to each side's edge points by least median
+of squares (:func:`robust_line`: an object along up to half the edge is dropped; a
+side no line goes through half the points of is not seen). The calibration keeps the
+lines' median over its frames and their spread (:class:`EdgeReference`,
+:func:`reference_from`); the drift check compares a frame's lines with it
+(:func:`compare_edges`).
 
 What it cannot see: a move along the belt (a uniform belt between straight guides
 looks the same from anywhere along it), an edge outside the image (that side is not
