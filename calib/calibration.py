@@ -13,14 +13,24 @@ import json
 import logging
 import math
 import os
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, NamedTuple
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.calib.edges import (
+    LINE_WIDTH_PX,
+    EdgeReference,
+    EdgeSampler,
+    compare_edges,
+    lines_direction,
+    reference_from,
+    sample_positions,
+)
 from tofcell.calib.errors import CalibrationError
 from tofcell.calib.plane import Plane, ransac_plane
 from tofcell.calib.region import (
@@ -39,7 +49,11 @@ from tofcell.hw.intrinsics import Intrinsics, depth_to_points, undistort_normali
 from tofcell.hw.settings import SHARE, Between, Checked, Ge, Gt, Range
 
 FORMAT = "tofcell.calibration"
-VERSION = 1
+#: the file's version: 2 added ``drift_reference`` (the belt edges the drift check
+#: compares); a version 1 file still loads (its drift check derives what it can)
+VERSION = 2
+#: the versions this code reads
+READS_VERSIONS = (1, 2)
 SOFTWARE_VERSION = "0.1.0"
 #: the highest degree of the belt surface polynomial: 6 (28 coefficients) is far more
 #: than a belt's sag and the multipath bias need
@@ -104,6 +118,14 @@ class CalibrationParams(Checked):
     min_roi_pixels: Annotated[int, Ge(3)] = 1000
     #: refused when the belt region holds fewer pixels
     min_region_pixels: Annotated[int, Ge(3)] = 1000
+    #: the drift check finds the belt edges again on this many lines of pixels across
+    #: the belt (image columns or rows, every pixel of each), spread along it
+    drift_edge_lines: Annotated[int, Ge(8)] = 40
+    #: ... where a pixel within this height of the free belt's plane is belt, or within
+    #: ``drift_edge_band_sigmas`` of one frame's noise measured on the belt, if more
+    drift_edge_band_m: Annotated[float, Gt(0.0)] = 0.010
+    #: see ``drift_edge_band_m`` (dimensionless)
+    drift_edge_band_sigmas: Annotated[float, Gt(0.0)] = 4.0
 
 
 @dataclass(frozen=True)
@@ -123,6 +145,9 @@ class BeltCalibration:
     #: what each pixel saw of the empty cell (None: a calibration file from before it
     #: was kept; then nothing beside the belt polygon is watched)
     static: StaticScene | None = None
+    #: the belt edges as the drift check sees them in the calibration's frames (None: a
+    #: version 1 file; the drift check then derives them from the static scene)
+    edges: EdgeReference | None = None
 
     # -- geometry ------------------------------------------------------------------------
     def to_belt(self, points_cam: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -167,6 +192,7 @@ class BeltCalibration:
             "quality": self.quality,
             "source": self.source,
             **({"static_scene": self.static.to_dict()} if self.static is not None else {}),
+            **({"drift_reference": self.edges.to_dict()} if self.edges is not None else {}),
         }
 
     def save(
@@ -219,8 +245,11 @@ def from_dict(d: Any, where: str) -> BeltCalibration:
     if _get(d, "format", where) != FORMAT:
         raise CalibrationError(f"{where}: field 'format' is {d['format']!r}, not {FORMAT!r}")
     version = _get(d, "version", where)
-    if version != VERSION:
-        raise CalibrationError(f"{where}: version {version!r} is not supported (this is {VERSION})")
+    if version not in READS_VERSIONS:
+        raise CalibrationError(
+            f"{where}: version {version!r} is not supported (this reads "
+            f"{', '.join(map(str, READS_VERSIONS))})"
+        )
     try:
         camera = Intrinsics.from_dict(_get(d, "camera", where), f"{where}: camera")
     except ConfigError as e:
@@ -269,6 +298,11 @@ def from_dict(d: Any, where: str) -> BeltCalibration:
         quality=quality,
         source=d.get("source", {}),
         static=_static_of(d, camera, where),
+        edges=(
+            EdgeReference.from_dict(d["drift_reference"], f"{where}: drift_reference", camera.shape)
+            if version >= 2 and d.get("drift_reference") is not None
+            else None
+        ),
     )
 
 
@@ -380,7 +414,8 @@ def calibrate(
     belt = _belt_region(fit, cam, roi_uv, p)
     inlier_share = _check_empty(frames, avg, fit, belt, rays, p)
     frame = _belt_frame(fit, belt, cam, p)
-    return _surface_and_quality(frames, cam, avg, fit, belt, frame, inlier_share, roi_uv, source, p)
+    cal = _surface_and_quality(frames, cam, avg, fit, belt, frame, inlier_share, roi_uv, source, p)
+    return replace(cal, edges=_edge_reference(frames, cal, p))
 
 
 def _one_camera(frames: list[Frame]) -> Intrinsics:
@@ -658,6 +693,7 @@ def _surface_and_quality(
     T, edges = frame.T_belt_from_camera, frame.edges
     R = T[:3, :3]
     belt_pts = fit.points[belt.region] @ R.T + T[:3, 3]
+    _check_width(belt_pts, edges.width_m, belt, p)
     hull_xy = cv2.convexHull(belt_pts[:, :2].astype(np.float32)).reshape(-1, 2).astype(np.float64)
     rect = mbr(belt_pts[:, :2])
     sx = max(0.5 * max(rect["size_m"]), 1e-3)
@@ -694,6 +730,62 @@ def _surface_and_quality(
     )
 
 
+def _check_width(
+    belt_pts: NDArray[np.float64], width_m: float, belt: _BeltRegion, p: CalibrationParams
+) -> None:
+    """Refuse a belt width that the region cannot hold: a belt runs along its longer
+    extent, so the width between the fitted edges is at most the region's extent along
+    the belt (x). When it is more, the edges were fitted across the belt, where the
+    image's borders, not the belt's edges, bound it: ``downstream`` names an image
+    direction across the belt. The message names the region's long image axis."""
+    along_m = float(np.ptp(belt_pts[:, 0]))
+    if width_m <= along_m:
+        return
+    v, u = np.nonzero(belt.region)
+    q = np.stack([u, v], axis=1).astype(np.float64)
+    q -= q.mean(axis=0)
+    _, vecs = np.linalg.eigh(q.T @ q)
+    axis = "u" if abs(vecs[0, 1]) >= abs(vecs[1, 1]) else "v"  # the largest eigenvector
+    raise CalibrationError(
+        f"belt width {width_m * 1000:.1f} mm measured between the fitted edges, but the "
+        f"belt region extends only {along_m * 1000:.1f} mm along the belt (downstream "
+        f"{p.downstream}): a belt runs along its longer extent, which here is the image's "
+        f"{axis} axis; is --downstream right (+{axis} or -{axis})?"
+    )
+
+
+def _edge_reference(
+    frames: list[Frame], cal: BeltCalibration, p: CalibrationParams
+) -> EdgeReference:
+    """Step 8: the belt edges as the drift check finds them (:mod:`tofcell.calib.edges`)
+    in every calibration frame, their median and spread. The band of belt heights is
+    the larger of ``drift_edge_band_m`` and ``drift_edge_band_sigmas`` times the median
+    noise of one frame measured over the belt region."""
+    along = lines_direction(cal.camera, cal.T_belt_from_camera)
+    pos = sample_positions(cal.pixel_polygon, along, p.drift_edge_lines)
+    noise = np.nan
+    if cal.static is not None:
+        n = cal.static.noise_m[cal.region_mask()]
+        n = n[np.isfinite(n) & (n > 0)]
+        noise = float(np.median(n)) if n.size else np.nan
+    noise = noise / math.sqrt(LINE_WIDTH_PX)  # a line's pixel averages that many
+    band = max(p.drift_edge_band_m, p.drift_edge_band_sigmas * float(np.nan_to_num(noise)))
+    edges = EdgeSampler(cal.camera, cal.T_belt_from_camera, cal.surface, along, pos, band)
+    belt = BeltSampler(cal, _DRIFT.margin_px, _DRIFT.stride_px, with_edges=False)
+    if cal.static is not None:
+        # a guide lower than twice the band reads as belt on its top: the band is
+        # then half its height over the belt (the mean depth shows it), but at least
+        # 2.5 sigmas of a line's noise (a pixel of the belt read above is passed over)
+        mean = np.where(cal.static.mean_m > 0, cal.static.mean_m, np.nan).astype(np.float32)
+        step = edges.step_beyond_m(mean, _free_belt(belt(mean), _DRIFT)[0])
+        if math.isfinite(step) and 0 < step < 2 * band:
+            floor = 2.5 * float(np.nan_to_num(noise))
+            band = max(0.5 * step, floor, 0.002)
+            edges = EdgeSampler(cal.camera, cal.T_belt_from_camera, cal.surface, along, pos, band)
+    fits = [edges(f.depth_m, _free_belt(belt(f.depth_m), _DRIFT)[0]) for f in frames]
+    return reference_from(fits, along, pos, band, len(frames))
+
+
 @dataclass(frozen=True)
 class DriftParams(Checked):
     """Settings of :func:`check_drift`: when has the camera moved?"""
@@ -702,10 +794,30 @@ class DriftParams(Checked):
     offset_limit_mm: Annotated[float, Gt(0.0)] = 3.0
     #: ... or is tilted more than this against it
     tilt_limit_deg: Annotated[float, Gt(0.0)] = 0.3
+    #: ... or its edges are seen shifted across the belt by more than this, or more
+    #: than ``edge_sigmas`` times the spread the calibration measured, if more
+    lateral_limit_mm: Annotated[float, Gt(0.0)] = 4.0
+    #: ... or turned about the belt's normal by more than this (or ``edge_sigmas``
+    #: times the spread measured, if more)
+    yaw_limit_deg: Annotated[float, Gt(0.0)] = 0.3
+    #: see ``lateral_limit_mm`` (dimensionless)
+    edge_sigmas: Annotated[float, Gt(0.0)] = 6.0
+    #: the offset and tilt limits are at least this many standard errors of the
+    #: frame's plane fit (its block jackknife: objects passing, a noisy sensor) (dimensionless)
+    fit_sigmas: Annotated[float, Gt(0.0)] = 4.0
     #: belt pixels are those within this height of the modelled surface (objects are higher)
     search_m: Annotated[float, Gt(0.0)] = 0.03
+    #: when fewer are, the belt is looked for up to this far from the surface (the
+    #: most common height there) to give a larger move its size
+    far_search_m: Annotated[float, Gt(0.0)] = 0.20
     #: the belt region shrunk by this many pixels (mixed pixels at the rails)
     margin_px: Annotated[int, Ge(0)] = 6
+    #: the plane is fitted to the belt away from objects: pixels higher than this (or
+    #: 4 sigmas of the noise the calibration measured there, if more) are an object's
+    object_min_m: Annotated[float, Gt(0.0)] = 0.010
+    #: ... and the belt within this of them is left out (the belt beside an object
+    #: reads long by multipath; a flat object's edge reads as belt) (0: not left out)
+    object_margin_m: Annotated[float, Ge(0.0)] = 0.05
     #: fewer belt pixels than this give no figures (NaN)
     min_pixels: Annotated[int, Ge(3)] = 100
     #: every this many-th pixel of the belt region, across and down, is checked (2: a
@@ -719,24 +831,104 @@ class DriftParams(Checked):
 
 
 _DRIFT = DriftParams()
+#: what the check cannot see along the belt (the calibration keeps no reference there)
+ALONG_NOT_OBSERVABLE = (
+    "along the belt: not observable (a uniform belt between straight guides looks the "
+    "same from anywhere along it; the calibration keeps no reference with structure along it)"
+)
+
+
+class DriftLimits(NamedTuple):
+    """The limits a :class:`DriftReport` is held to (see :meth:`DriftReport.limits`)."""
+
+    lateral_mm: float
+    yaw_deg: float
+    tilt_deg: float
+    offset_mm: float
 
 
 @dataclass(frozen=True)
 class DriftReport:
-    """How far the belt seen in one frame is from the calibration."""
+    """How far the belt seen in one frame is from the calibration.
+
+    Sizes are those of the camera's move as the belt shows it: ``offset_mm`` the belt's
+    height above the model (a camera moved up by 5 mm sees it at -5 mm), ``tilt_deg``
+    the free belt's tilt, ``lateral_mm`` the camera's move across the belt (+y, to the
+    left looking downstream) and ``yaw_deg`` its turn about the belt's normal
+    (counter-clockwise seen from above), both from the belt edges (NaN: no edge seen
+    both now and in the calibration); ``along_mm`` is NaN: not observable.
+    """
 
     offset_mm: float  # median height of belt pixels above the surface model
     tilt_deg: float  # tilt of the plane fitted to them in the belt frame
     belt_share: float  # share of belt-region pixels that look like belt
+    lateral_mm: float = math.nan
+    yaw_deg: float = math.nan
+    #: the spread of the edge fit the calibration measured (NaN: not measured)
+    lateral_sigma_mm: float = math.nan
+    yaw_sigma_deg: float = math.nan
+    #: belt edges compared (0, 1 or 2)
+    edges_compared: int = 0
+    along_mm: float = math.nan
+    #: what this check could not compare, if anything besides the move along the belt
+    note: str = ""
+    #: the standard errors of this frame's plane fit (block jackknife; NaN: not measured)
+    tilt_sigma_deg: float = math.nan
+    offset_sigma_mm: float = math.nan
+
+    def limits(self, params: DriftParams = _DRIFT) -> DriftLimits:
+        """The limits of each component: the floors of ``params`` or, if more,
+        ``edge_sigmas`` times the edges' spread the calibration measured (lateral,
+        yaw) and ``fit_sigmas`` times this frame's plane fit error (tilt, offset)."""
+        lat, yaw = params.lateral_limit_mm, params.yaw_limit_deg
+        tilt, off = params.tilt_limit_deg, params.offset_limit_mm
+        if math.isfinite(self.lateral_sigma_mm):
+            lat = max(lat, params.edge_sigmas * self.lateral_sigma_mm)
+        if math.isfinite(self.yaw_sigma_deg):
+            yaw = max(yaw, params.edge_sigmas * self.yaw_sigma_deg)
+        if math.isfinite(self.tilt_sigma_deg):
+            tilt = max(tilt, params.fit_sigmas * self.tilt_sigma_deg)
+        if math.isfinite(self.offset_sigma_mm):
+            off = max(off, params.fit_sigmas * self.offset_sigma_mm)
+        return DriftLimits(lat, yaw, tilt, off)
+
+    def beyond(self, params: DriftParams = _DRIFT) -> list[str]:
+        """The components beyond their limits, each with its size and limit."""
+        lat_lim, yaw_lim, tilt_lim, off_lim = self.limits(params)
+        out = []
+        if self.belt_share < params.min_belt_share:
+            out.append(
+                f"only {100 * self.belt_share:.0f}% of the belt region near the calibrated "
+                f"surface (limit {100 * params.min_belt_share:.0f}%)"
+            )
+        if abs(self.offset_mm) > off_lim:
+            out.append(f"height offset {self.offset_mm:+.1f} mm (limit {off_lim:.1f})")
+        if self.tilt_deg > tilt_lim:
+            out.append(f"tilt {self.tilt_deg:.2f} deg (limit {tilt_lim:.2f})")
+        if abs(self.lateral_mm) > lat_lim:
+            out.append(f"across the belt {self.lateral_mm:+.1f} mm (limit {lat_lim:.1f})")
+        if abs(self.yaw_deg) > yaw_lim:
+            out.append(f"yaw {self.yaw_deg:+.2f} deg (limit {yaw_lim:.2f})")
+        return out
 
     def moved(self, params: DriftParams = _DRIFT) -> bool:
         """Has the camera moved, by ``params``' limits? (Too little belt where the
         calibration puts it counts as moved: the offset is then unknown.)"""
-        return (
-            self.belt_share < params.min_belt_share
-            or abs(self.offset_mm) > params.offset_limit_mm
-            or self.tilt_deg > params.tilt_limit_deg
+        return bool(self.beyond(params))
+
+    def describe(self) -> str:
+        """Every component with its size: ``height +0.1 mm, tilt 0.02 deg, across
+        +0.3 mm, yaw -0.01 deg, along: not observable``."""
+
+        def f(x: float, fmt: str) -> str:
+            return "not seen" if math.isnan(x) else format(x, fmt)
+
+        text = (
+            f"height {f(self.offset_mm, '+.1f')} mm, tilt {f(self.tilt_deg, '.2f')} deg, "
+            f"across {f(self.lateral_mm, '+.1f')} mm, yaw {f(self.yaw_deg, '+.2f')} deg, "
+            "along: not observable"
         )
+        return f"{text} ({self.note})" if self.note else text
 
 
 @dataclass(frozen=True)
@@ -747,15 +939,67 @@ class BeltSample:
     x_m: NDArray[np.float64]
     y_m: NDArray[np.float64]
     h_m: NDArray[np.float64]
+    #: the frame's depth and the sampler's edge lines (the drift check's lateral and
+    #: yaw; None: a sampler without them)
+    depth_m: NDArray[np.float32] | None = None
+    edges: _Edges | None = None
+    #: the pixels near an object, given their heights above the belt's plane, the
+    #: object height and the margin (m) (:meth:`BeltSampler.near_objects`; None: not
+    #: looked for); the plane is fitted again without them
+    near_objects: Callable[[NDArray[np.float64], float, float], NDArray[np.bool_]] | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class _Edges:
+    """The edge lines of a calibration and their reference (None: none, ``note`` why)."""
+
+    sampler: EdgeSampler | None
+    reference: EdgeReference | None
+    note: str
+
+
+def _edges_of(cal: BeltCalibration) -> _Edges:
+    """The calibration's edge reference; a version 1 file's is derived from its static
+    scene's mean depth (no spread measured: the fixed limits apply), said once."""
+    ref = cal.edges
+    note = ""
+    if ref is None:
+        if cal.static is None:
+            note = "no belt edges in the calibration file: across and yaw not checked"
+            _log.warning(
+                "the calibration keeps neither the belt edges nor the static scene (a file "
+                "from before them): the drift check sees height and tilt only; recalibrate"
+            )
+            return _Edges(None, None, note)
+        along = lines_direction(cal.camera, cal.T_belt_from_camera)
+        pos = sample_positions(cal.pixel_polygon, along, CalibrationParams().drift_edge_lines)
+        band = CalibrationParams().drift_edge_band_m
+        es = EdgeSampler(cal.camera, cal.T_belt_from_camera, cal.surface, along, pos, band)
+        mean = np.nan_to_num(cal.static.mean_m, nan=0.0).astype(np.float32)
+        mean = np.where(mean > 0, mean, np.nan).astype(np.float32)
+        sample = BeltSampler(cal, _DRIFT.margin_px, _DRIFT.stride_px, with_edges=False)(mean)
+        ref = reference_from([es(mean, _free_belt(sample, _DRIFT)[0])], along, pos, band, 0)
+        note = "edges from the mean depth of a version 1 file: fixed limits"
+        _log.warning(
+            "calibration file version 1: the drift check takes the belt edges from its "
+            "static scene's mean depth (their noise was not measured: fixed limits); "
+            "recalibrate to keep them"
+        )
+        return _Edges(es, ref, note)
+    T, along, pos = cal.T_belt_from_camera, ref.lines_along, ref.positions_px
+    return _Edges(EdgeSampler(cal.camera, T, cal.surface, along, pos, ref.band_m), ref, note)
 
 
 class BeltSampler:
     """Takes the belt region's pixels (shrunk by ``margin_px``, every ``stride_px``-th
     across and down) of a frame into the belt frame; the pixels and their rays are
     found once, so that a check of every frame or every second costs only the
-    pixels it looks at."""
+    pixels it looks at. ``with_edges``: also the drift check's edge lines
+    (:mod:`tofcell.calib.edges`)."""
 
-    def __init__(self, cal: BeltCalibration, margin_px: int, stride_px: int = 1) -> None:
+    def __init__(
+        self, cal: BeltCalibration, margin_px: int, stride_px: int = 1, with_edges: bool = True
+    ) -> None:
         if stride_px < 1:
             raise ConfigError(f"stride_px {stride_px}: need >= 1")
         self.cal = cal
@@ -764,6 +1008,21 @@ class BeltSampler:
         every[::stride_px, ::stride_px] = True
         self._pixels = np.flatnonzero(region & every)
         self._rays = cal.camera.normalized_rays().reshape(-1, 2)[self._pixels]
+        self._edges = _edges_of(cal) if with_edges else None
+        # the sampled pixels on their own grid (every stride_px-th), for the objects'
+        # surroundings (:meth:`near_objects`): the noise there and a cell's size
+        h, w = region.shape
+        self._grid_rc = (self._pixels // w // stride_px, self._pixels % w // stride_px)
+        self._grid_shape = ((h - 1) // stride_px + 1, (w - 1) // stride_px + 1)
+        self._noise_m = np.zeros(self._pixels.size)
+        depth = 1.0
+        if cal.static is not None:
+            n = cal.static.noise_m.reshape(-1)[self._pixels].astype(np.float64)
+            self._noise_m = np.nan_to_num(n, nan=0.0)
+            m = cal.static.mean_m.reshape(-1)[self._pixels]
+            m = m[np.isfinite(m) & (m > 0)]
+            depth = float(np.median(m)) if m.size else 1.0
+        self._cell_m = depth / cal.camera.fx * stride_px
 
     @property
     def n_pixels(self) -> int:
@@ -778,7 +1037,154 @@ class BeltSampler:
         d = depth_m.reshape(-1)[self._pixels].astype(np.float64)
         cam = np.stack([self._rays[:, 0] * d, self._rays[:, 1] * d, d], axis=1)
         p = cal.to_belt(cam)
-        return BeltSample(p[:, 0], p[:, 1], p[:, 2] - cal.surface(p[:, 0], p[:, 1]))
+        h = p[:, 2] - cal.surface(p[:, 0], p[:, 1])
+        return BeltSample(p[:, 0], p[:, 1], h, depth_m, self._edges, self.near_objects)
+
+    def near_objects(
+        self, h: NDArray[np.float64], object_min_m: float, margin_m: float
+    ) -> NDArray[np.bool_]:
+        """The sampled pixels within ``margin_m`` of an object's: a pixel higher above
+        the belt's plane (``h``) than ``object_min_m`` or 4 sigmas of the noise the
+        calibration measured there (the belt beside an object reads long by
+        multipath; a flat object's edge reads as belt)."""
+        with np.errstate(invalid="ignore"):
+            obj = h > np.maximum(object_min_m, 4 * self._noise_m)
+        r = math.ceil(margin_m / self._cell_m) if margin_m > 0 else 0
+        if r == 0 or not obj.any():
+            return obj
+        grid = np.zeros(self._grid_shape, dtype=np.uint8)
+        grid[self._grid_rc] = obj
+        k = 2 * r + 1
+        near = cv2.dilate(grid, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        return near[self._grid_rc].astype(bool)
+
+
+def _free_belt(
+    sample: BeltSample, params: DriftParams
+) -> tuple[tuple[float, float, float], float, float, float, float, float]:
+    """The plane ``h = a x + b y + c`` of the free belt's heights above the model:
+    ``((a, b, c), offset_m, tilt_deg, share, sigma_tilt_deg, sigma_offset_m)`` (the
+    last two: :func:`_jackknife`; NaN offset and tilt, a zero plane, when
+    too few belt pixels are found). Belt pixels are those within ``search_m`` of the
+    surface; when fewer than ``min_belt_share`` of the region are, those within
+    ``search_m`` of the most common height within ``far_search_m`` (2 mm bins); the
+    window is moved to the median of the pixels in it while that lies more than a
+    quarter of ``search_m`` from its centre (at most 3 times). The fit is least
+    squares, trimmed three times to the pixels within 3 robust sigmas
+    (:func:`_trimmed_plane`), then again without the pixels near an object above
+    that plane (``object_min_m``, ``object_margin_m``), when enough belt is left."""
+    h = sample.h_m
+    with np.errstate(invalid="ignore"):
+        ok = np.abs(h) < params.search_m
+    n_ok = int(np.count_nonzero(ok))
+    share = float(n_ok) / max(1, h.size)
+    if share < params.min_belt_share or n_ok < params.min_pixels:
+        with np.errstate(invalid="ignore"):
+            far = h[np.abs(h) < params.far_search_m]
+        if far.size >= params.min_pixels:
+            nb = max(1, round(2 * params.far_search_m / 0.002))
+            hist, bins = np.histogram(far, nb, (-params.far_search_m, params.far_search_m))
+            k = int(np.argmax(hist))
+            with np.errstate(invalid="ignore"):
+                ok = np.abs(h - 0.5 * (bins[k] + bins[k + 1])) < params.search_m
+    if np.count_nonzero(ok) < params.min_pixels:
+        return (0.0, 0.0, 0.0), math.nan, math.nan, share, math.nan, math.nan
+    centre = 0.0
+    for _ in range(3):  # a belt further than half the window: the window cuts it,
+        # centre it on the belt seen (a camera moved up 30 mm sees it at -30 mm)
+        med = float(np.median(h[ok]))
+        if abs(med - centre) < 0.25 * params.search_m:
+            break
+        centre = med
+        with np.errstate(invalid="ignore"):
+            new = np.abs(h - centre) < params.search_m
+        if np.count_nonzero(new) < params.min_pixels:
+            break
+        ok = new
+    coef, A, hk = _trimmed_plane(sample, ok, params)
+    if sample.near_objects is not None:
+        # again on the belt away from objects (higher than the plane), if enough is
+        with np.errstate(invalid="ignore"):
+            above = h - (coef[0] * sample.x_m + coef[1] * sample.y_m + coef[2])
+            near = sample.near_objects(above, params.object_min_m, params.object_margin_m)
+        away = ok & ~near
+        n_away = np.count_nonzero(away)
+        if n_away < np.count_nonzero(ok) and n_away >= max(
+            params.min_pixels, 0.25 * np.count_nonzero(ok)
+        ):
+            coef, A, hk = _trimmed_plane(sample, away, params)
+    tilt = math.degrees(math.atan(math.hypot(coef[0], coef[1])))
+    plane = (float(coef[0]), float(coef[1]), float(coef[2]))
+    s_tilt, s_off = _jackknife(A, hk)
+    return plane, float(np.median(hk)), tilt, share, s_tilt, s_off
+
+
+def _trimmed_plane(
+    sample: BeltSample, ok: NDArray[np.bool_], params: DriftParams
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Least squares plane of the ``ok`` pixels' heights, trimmed three times to those
+    within 3 robust sigmas; returns its coefficients and the rows and heights kept."""
+    h = sample.h_m
+    A = np.stack([sample.x_m[ok], sample.y_m[ok], np.ones(np.count_nonzero(ok))], axis=1)
+    hk = h[ok]
+    use = np.ones(hk.shape, dtype=bool)
+    coef: NDArray[np.float64] = np.zeros(3)
+    for _ in range(3):  # trimmed: the belt read long beside objects (multipath), the
+        # low parts of their sides, mixed pixels at their edges do not tilt the fit
+        Au = A[use]  # least squares by the normal equations (3 x 3: well posed here) ...
+        try:
+            coef = np.linalg.solve(Au.T @ Au, Au.T @ hk[use])
+        except np.linalg.LinAlgError:  # ... unless the pixels lie on a line
+            coef = np.asarray(np.linalg.lstsq(Au, hk[use], rcond=None)[0], dtype=np.float64)
+        r = hk - A @ coef
+        sigma = 1.4826 * float(np.median(np.abs(r[use])))
+        keep = np.abs(r) < max(3.0 * sigma, 1e-4)
+        if np.count_nonzero(keep) < params.min_pixels:
+            break
+        use = keep
+    return coef, A[use], hk[use]
+
+
+#: the block jackknife of the plane fit: blocks along and across the belt
+_JACK_ALONG, _JACK_ACROSS = 4, 3
+
+
+def _jackknife(A: NDArray[np.float64], h: NDArray[np.float64]) -> tuple[float, float]:
+    """The standard errors of the plane fit's tilt (deg) and height (m, the plane at
+    the pixels' centroid) by a block jackknife: the pixels cut into
+    ``_JACK_ALONG`` x ``_JACK_ACROSS`` blocks at the quantiles of x and y, the plane
+    fitted again without each block (the normal equations less the block's share),
+    ``var = (G - 1) / G * sum((theta_i - mean)^2)`` over the G fits; the tilt's
+    error is that of the slope vector ``(a, b)``, ``sqrt(var_a + var_b)``. Unlike
+    the error from the residuals, it grows with what is not noise but lies in one
+    place: a flat object read as belt, the belt beside an object read long
+    (multipath), a patch the surface model does not fit. NaN when too few pixels."""
+    x, y = A[:, 0], A[:, 1]
+    if h.size < 10 * _JACK_ALONG * _JACK_ACROSS:
+        return math.nan, math.nan
+    bx = np.searchsorted(np.quantile(x, np.linspace(0, 1, _JACK_ALONG + 1)[1:-1]), x)
+    by = np.searchsorted(np.quantile(y, np.linspace(0, 1, _JACK_ACROSS + 1)[1:-1]), y)
+    block = bx * _JACK_ACROSS + by
+    G = _JACK_ALONG * _JACK_ACROSS
+    S = np.zeros((G, 3, 3))
+    t = np.zeros((G, 3))
+    order = np.argsort(block, kind="stable")
+    bounds = np.searchsorted(block[order], np.arange(G + 1))
+    for g in range(G):
+        rows = order[bounds[g] : bounds[g + 1]]
+        S[g] = A[rows].T @ A[rows]
+        t[g] = A[rows].T @ h[rows]
+    S_all, t_all = S.sum(axis=0), t.sum(axis=0)
+    try:
+        coefs = np.linalg.solve(S_all[None] - S, (t_all[None] - t)[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return math.nan, math.nan
+    xm, ym = float(x.mean()), float(y.mean())
+    level = coefs[:, 0] * xm + coefs[:, 1] * ym + coefs[:, 2]
+    k = (G - 1) / G
+    var_ab = k * float(np.sum((coefs[:, :2] - coefs[:, :2].mean(axis=0)) ** 2))
+    var_c = k * float(np.sum((level - level.mean()) ** 2))
+    return math.degrees(math.atan(math.sqrt(var_ab))), math.sqrt(var_c)
 
 
 def check_drift(
@@ -789,35 +1195,63 @@ def check_drift(
 ) -> DriftReport:
     """Compare the free belt in ``frame`` with the calibration (has the camera moved?).
 
-    Belt pixels are those of the belt region shrunk by ``params.margin_px`` (every
-    ``params.stride_px``-th) within ``params.search_m`` of the modelled surface
-    (objects are higher); a plane ``z = a x + b y + c`` is fitted to their heights by
-    least squares, trimmed three times to the pixels within 3 robust sigmas of the
-    last fit. ``sample``: the frame's pixels taken already by a :class:`BeltSampler`
-    with these ``margin_px`` and ``stride_px`` (the frame loop keeps one).
+    Height and tilt: belt pixels are those of the belt region shrunk by
+    ``params.margin_px`` (every ``params.stride_px``-th) within ``params.search_m`` of
+    the modelled surface (objects are higher; see :func:`_free_belt` for a belt
+    further away); a plane ``z = a x + b y + c`` is fitted to their heights by least
+    squares, trimmed three times to the pixels within 3 robust sigmas of the last fit,
+    and fitted again away from objects; its standard errors by a block jackknife
+    (:func:`_jackknife`) raise the tilt and height limits above their floors (see
+    :meth:`DriftReport.limits`). Across and yaw: the belt edges found again on the
+    calibration's lines across the belt, as points within its band of that plane
+    (:mod:`tofcell.calib.edges`), against the calibration's edges; when the two sides
+    disagree by more than a move may make them, not compared (an object along one).
+    Along the belt: not observable. ``sample``: the frame's pixels taken already by a
+    :class:`BeltSampler` with these ``margin_px`` and ``stride_px`` (the frame loop
+    keeps one).
     """
     if sample is None:
         sample = BeltSampler(cal, params.margin_px, params.stride_px)(frame.depth_m)
-    h = sample.h_m
-    ok = np.abs(h) < params.search_m
-    share = float(np.count_nonzero(ok)) / max(1, h.size)
-    if np.count_nonzero(ok) < params.min_pixels:
-        return DriftReport(float("nan"), float("nan"), share)
-    A = np.stack([sample.x_m[ok], sample.y_m[ok], np.ones(np.count_nonzero(ok))], axis=1)
-    hk = h[ok]
-    use = np.ones(hk.shape, dtype=bool)
-    for _ in range(3):  # trimmed: the belt read long beside objects (multipath), the
-        # low parts of their sides, mixed pixels at their edges do not tilt the fit
-        Au = A[use]  # least squares by the normal equations (3 x 3: well posed here) ...
-        try:
-            coef = np.linalg.solve(Au.T @ Au, Au.T @ hk[use])
-        except np.linalg.LinAlgError:  # ... unless the pixels lie on a line
-            coef = np.linalg.lstsq(Au, hk[use], rcond=None)[0]
-        r = hk - A @ coef
-        sigma = 1.4826 * float(np.median(np.abs(r[use])))
-        keep = np.abs(r) < max(3.0 * sigma, 1e-4)
-        if np.count_nonzero(keep) < params.min_pixels:
-            break
-        use = keep
-    tilt = math.degrees(math.atan(math.hypot(coef[0], coef[1])))
-    return DriftReport(float(np.median(hk[use])) * 1000, tilt, share)
+    plane, offset_m, tilt, share, s_tilt, s_off = _free_belt(sample, params)
+    edges = sample.edges
+    lateral = yaw = s_lat = s_yaw = math.nan
+    n_sides, note = 0, ""
+    if edges is not None:
+        note = edges.note
+        if edges.sampler is not None and edges.reference is not None and math.isfinite(offset_m):
+            depth = sample.depth_m if sample.depth_m is not None else frame.depth_m
+            d = compare_edges(edges.sampler(depth, plane), edges.reference)
+            lateral, yaw = d.lateral_m * 1000, d.yaw_deg
+            s_lat, s_yaw, n_sides = d.sigma_lateral_m * 1000, d.sigma_yaw_deg, d.sides
+            if n_sides == 0 and not note:
+                note = "no belt edge seen both now and in the calibration"
+            # the sides may differ by as much as one side may move unseen
+            lim = DriftReport(
+                0.0,
+                0.0,
+                1.0,
+                lateral_sigma_mm=d.sigma_disagree_m * 1000,
+                yaw_sigma_deg=d.sigma_disagree_deg,
+            ).limits(params)
+            if d.disagree_m * 1000 > lim.lateral_mm or d.disagree_deg > lim.yaw_deg:
+                # a camera's move shifts and turns both edges alike: an object along one
+                note = (
+                    f"the two belt edges disagree by {d.disagree_m * 1000:.1f} mm and "
+                    f"{d.disagree_deg:.2f} deg (an object along one?): across and yaw not compared"
+                )
+                lateral = yaw = math.nan
+                n_sides = 0
+    return DriftReport(
+        offset_m * 1000,
+        tilt,
+        share,
+        lateral,
+        yaw,
+        s_lat,
+        s_yaw,
+        n_sides,
+        math.nan,
+        note,
+        s_tilt,
+        s_off * 1000,
+    )
