@@ -761,7 +761,7 @@ def _check_evaluate(args: argparse.Namespace) -> None:
 # -- the parser ------------------------------------------------------------------------
 
 
-def _model_args(p: argparse.ArgumentParser, model_help: str, average_default: int) -> None:
+def _model_args(p: argparse.ArgumentParser, model_help: str, average_default: str) -> None:
     p.add_argument(
         "--model",
         help="tool classifier model directory, 'default' for the model shipped in the "
@@ -862,7 +862,7 @@ def build_parser() -> argparse.ArgumentParser:
         r,
         f" (default ${ENV_MODEL}, else the configuration's classify.model, "
         f"{defaults.classify.model!r}; 'none' for no classes)",
-        defaults.classify.average_frames,
+        str(defaults.classify.average_frames),
     )
     mb = defaults.modbus
     r.add_argument(
@@ -1012,7 +1012,8 @@ def build_parser() -> argparse.ArgumentParser:
         rp,
         ", 'none' for results without classes (default: the model a tofcell log carries, "
         "else the one of --config, else none)",
-        defaults.classify.average_frames,
+        "the run's, as its log records it, else the configuration's "
+        f"classify.average_frames, {defaults.classify.average_frames}",
     )
     rp.set_defaults(func=cmd_replay, check=_check_replay)
     tr = sub.add_parser(

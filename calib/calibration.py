@@ -44,6 +44,7 @@ from tofcell.calib.region import (
 from tofcell.calib.static_scene import StaticScene, static_scene
 from tofcell.calib.surface import SurfaceModel, fit_surface
 from tofcell.hw.errors import ConfigError
+from tofcell.hw.files import read_text
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics, depth_to_points, undistort_normalized
 from tofcell.hw.settings import SHARE, Between, Checked, Ge, Gt, Range
@@ -213,9 +214,9 @@ def load_calibration(path: str | os.PathLike[str]) -> BeltCalibration:
     """Read and check a calibration file; every error names the file and field."""
     p = Path(path)
     try:
-        d = json.loads(p.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise CalibrationError(f"{p}: cannot read ({e.strerror})") from None
+        d = json.loads(read_text(p, "the calibration"))
+    except ConfigError as e:  # cannot be read, too large or not text: a calibration's fault
+        raise CalibrationError(str(e)) from None
     except json.JSONDecodeError as e:
         raise CalibrationError(f"{p}: not JSON ({e.msg} at line {e.lineno})") from None
     return from_dict(d, str(p))

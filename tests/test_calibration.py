@@ -360,3 +360,15 @@ def test_a_noisy_random_cell_is_not_refused_for_its_noise(cell: int) -> None:
     assert angle_deg(cal.plane.normal, np.asarray(truth["normal_cam"])) < 0.25
     assert abs(cal.plane.offset - truth["distance_m"]) < 3e-3
     assert cal.quality["inlier_share"] > 0.95
+
+
+def test_a_binary_or_unreadable_calibration_file_is_a_calibration_error(tmp_path: Path) -> None:
+    """The loader itself (not only the CLI's check before work) names the file: a
+    daemon that loads the file it was configured with gets a CalibrationError, never a
+    UnicodeDecodeError."""
+    binary = tmp_path / "calib.json"
+    binary.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(CalibrationError, match=r"calib\.json: the calibration is not UTF-8"):
+        load_calibration(binary)
+    with pytest.raises(CalibrationError, match=r"missing\.json: cannot read the calibration"):
+        load_calibration(tmp_path / "missing.json")
