@@ -25,7 +25,7 @@ run: $(STAMP) run-config
 run-config:
 	mkdir -p $(dir $(RUN_CONFIG))
 	printf '# written by make run: logs/ under LOG_MAX_MB\n[log]\nmax_total_mb = %s\nmax_file_mb = %s\n' \
-	  $(LOG_MAX_MB) $$(( $(LOG_MAX_MB) / 4 )) > $(RUN_CONFIG)
+	  $(LOG_MAX_MB) $$(( $(LOG_MAX_MB) / 4 > 0 ? $(LOG_MAX_MB) / 4 : 1 )) > $(RUN_CONFIG)
 
 ## test: lint (ruff), types (mypy) and the whole test suite
 test: $(STAMP) typecheck-tree

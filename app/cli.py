@@ -582,6 +582,8 @@ def _check_run(args: argparse.Namespace) -> None:
     if args.model is None:
         args.model = env_default(ENV_MODEL, tree.classify.model)
     _check_model_args(args, tree.classify.average_frames)
+    if args.results is not None and args.model != "none":
+        check_not_input("--results", args.results, _model_files(args.model))
     modbus = tree.modbus
     if args.modbus_port is not None:
         check_int_range("--modbus-port", args.modbus_port, 0, 65535)
@@ -669,6 +671,12 @@ def _check_replay(args: argparse.Namespace) -> None:
         raise ConfigError("replay: give --results FILE, --compare, or both")
     if args.results is not None:
         check_output_file("--results", args.results)
+        if args.compare and _written_in_place(args.results):
+            raise ConfigError(
+                f"--results {args.results} with --compare: compare reads the results "
+                "back, which a device, FIFO or stdout cannot give; name a file, or leave "
+                "--results out"
+            )
         check_not_input(
             "--results",
             args.results,
@@ -694,6 +702,13 @@ def _check_replay(args: argparse.Namespace) -> None:
         check_int_range("--average-frames", args.average_frames, 1)
     if args.results is not None and args.model not in (None, "none"):
         check_not_input("--results", args.results, _model_files(args.model))
+
+
+def _written_in_place(path: str) -> bool:
+    """Is ``path`` a device, a FIFO or a descriptor (written in place, not a file)?"""
+    from tofcell.hw.files import classify_output
+
+    return classify_output(path)[1]
 
 
 def _model_files(model: str) -> dict[str, str]:
@@ -934,8 +949,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--depth-encoding",
         choices=("16UC1", "32FC1"),
         default="16UC1",
-        help="16UC1 whole millimetres, as ToF cameras deliver and as the cell's log writes "
-        "(default), or 32FC1 float metres, every bit of the simulator's sub-mm depth (larger)",
+        help="16UC1 whole millimetres, as ToF cameras deliver (default), or 32FC1 float "
+        "metres, every bit of the simulator's sub-mm depth (larger; what the cell's log "
+        "keeps of a simulated camera)",
     )
     s.set_defaults(func=cmd_sim, check=_check_sim)
 

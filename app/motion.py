@@ -81,19 +81,24 @@ def _frames(cam: Camera, start: int, max_frames: int, timeout_s: float) -> Itera
 
 
 class _AsDebug(logging.Filter):
-    """Passes a logger's INFO records on as DEBUG."""
+    """Passes a logger's INFO records on as DEBUG, and only when DEBUG is enabled (the
+    logger checked the INFO level before the filter saw the record)."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        super().__init__()
+        self._logger = logger
 
     def filter(self, record: logging.LogRecord) -> bool:
         if record.levelno == logging.INFO:
             record.levelno, record.levelname = logging.DEBUG, "DEBUG"
-        return True
+        return record.levelno > logging.DEBUG or self._logger.isEnabledFor(logging.DEBUG)
 
 
 @contextmanager
 def _as_debug(logger: logging.Logger) -> Iterator[None]:
     """While inside: ``logger``'s INFO is DEBUG (the frame loop's "stopped after N
     frames" is not calibrate's to say; ``-v`` still shows it)."""
-    f = _AsDebug()
+    f = _AsDebug(logger)
     logger.addFilter(f)
     try:
         yield

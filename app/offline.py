@@ -230,15 +230,19 @@ def recorded_belt_speed_overrides(path: Path) -> dict[int, float | None]:
 
 def compare_results(recording: Path, results_path: Path) -> tuple[bool, str]:
     """(identical, a readable report) of a replay's results against those the log
-    recorded on ``/cell/results``: results are paired by ``result_id`` (by position in
-    a log written before results carried it); per result that differs, one line per
-    field with both values."""
+    recorded on ``/cell/results``: results are paired by ``result_id``, by position
+    where not every result has an id of its own (a log written before results carried
+    it, results withheld from the PLC, which take none); per result that differs, one
+    line per field with both values."""
     recorded = [r for r in json_messages(recording, RESULTS_TOPIC) if isinstance(r, dict)]
     replayed = [json.loads(line) for line in results_path.read_text().splitlines() if line]
-    by_id = bool(recorded) and all("result_id" in r for r in recorded)
-    if recorded and not by_id:
+    ids = [r["result_id"] for r in recorded if "result_id" in r]
+    if recorded and not ids:
         # a log written before results carried their id: compare the rest, in order
         replayed = [{k: v for k, v in r.items() if k != "result_id"} for r in replayed]
+    # by id where every result has its own; in order where some have none (results
+    # withheld from the PLC take no id) or an id repeats
+    by_id = bool(recorded) and len(ids) == len(recorded) and len(set(ids)) == len(ids)
     if recorded == replayed:
         return True, f"identical: {len(replayed)} results, as recorded\n"
 

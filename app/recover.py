@@ -44,7 +44,8 @@ class Recovered:
 def recover(src: Path, dst: Path) -> Recovered:
     """Copy what is intact in ``src`` into a new complete file ``dst``.
 
-    ``src`` must start with the MCAP magic (checked before ``dst`` is touched);
+    ``src`` must start with the MCAP magic (checked before ``dst`` is touched) and hold
+    at least one complete message or attachment (else ``dst`` is not written);
     ``dst`` is written through :mod:`tofcell.hw.files`, so an existing file there is
     replaced only by the complete recovered one (a full disk leaves it as it was)."""
     try:
@@ -65,6 +66,12 @@ def recover(src: Path, dst: Path) -> Recovered:
                 n_msg, n_att, stopped = _copy(f_in, sink)
             except _WriteFailed as e:
                 raise out.error(e.cause) from None
+            if n_msg == 0 and n_att == 0:  # discarded: an existing --out stays as it was
+                why = f" ({stopped})" if stopped else ""
+                raise RecordingError(
+                    f"{src}: nothing to recover: no complete chunk, message or attachment"
+                    f"{why}; {dst} not written"
+                )
     log.info("%s: %d messages, %d attachments recovered -> %s", src, n_msg, n_att, dst)
     return Recovered(n_msg, n_att, stopped)
 

@@ -15,11 +15,18 @@ Nothing else in tofcell opens an output path by hand (the MCAP log's own rotatio
 3. **A symlink stays a symlink.** Its final target is replaced as in 2 (the temporary
    file in the target's folder); a dangling link gets its target created.
 4. **A special file is written in place, never renamed over.** A character device
-   (``/dev/null``, ``/dev/full``, a terminal), a FIFO (which must have a reader: it is
-   opened without blocking) and anything under ``/dev`` or ``/proc`` (``/dev/stdout``
-   may name a pipe, a terminal or the file the shell redirected to) is opened for
-   writing as it is: what the user asked for. A block device, a socket or a folder is
-   refused.
+   (``/dev/null``, ``/dev/full``, a terminal) and a FIFO (which must have a reader: it
+   is opened without blocking) are opened for writing as they are: what the user asked
+   for. A descriptor's name (``/dev/stdout``, ``/dev/stderr``, ``/dev/fd/N``,
+   ``/proc/self/fd/N``), which may name a pipe, a terminal or the file the shell
+   redirected to, is written through a duplicate of that descriptor, so that its
+   bytes and the process' own writes to it stay in order. A regular file anywhere
+   else (``/dev/shm`` included) follows rule 2. A block device, a socket or a folder
+   is refused.
+6. **A stream that never completes is appended to.** :func:`open_append` (a live
+   run's results, which may last for months) writes each line into the file at once;
+   an existing file keeps everything it held (a cut last line is ended first), so
+   nothing of an earlier run is lost and nothing is hidden in a temporary file.
 5. **Every failure is one line.** :class:`OutputError` (a :class:`TofcellError`)
    names the file and the cause (``strerror``), and says when an existing file was
    left as it was.
@@ -41,9 +48,11 @@ from typing import IO, Any, Self
 
 from tofcell.hw.errors import ConfigError, TofcellError
 
-#: paths under these folders are never renamed over: their files are not ours to
-#: replace (``/dev/stdout`` -> ``/proc/self/fd/1`` -> whatever stdout is)
-IN_PLACE_ROOTS = ("/dev", "/proc")
+#: names of this process' open descriptors: written through a duplicate of the
+#: descriptor, never renamed over (``/dev/stdout`` -> ``/proc/self/fd/1`` -> whatever
+#: stdout is)
+_FD_NAMES = {"/dev/stdin": 0, "/dev/stdout": 1, "/dev/stderr": 2}
+_FD_FOLDERS = ("/dev/fd/", "/proc/self/fd/")
 #: the suffix of the temporary files of rule 2
 TMP_SUFFIX = ".tmp"
 
@@ -87,9 +96,15 @@ def check_not_input(
             raise ConfigError(f"{option} {value}: is the same file as {other} {path}")
 
 
-def _in_place_root(path: Path) -> bool:
+def descriptor_of(path: str | os.PathLike[str]) -> int | None:
+    """The descriptor ``path`` names (``/dev/stdout`` 1, ``/dev/fd/5`` 5, ...), or None."""
     a = os.path.abspath(path)
-    return any(a == r or a.startswith(r + "/") for r in IN_PLACE_ROOTS)
+    if a in _FD_NAMES:
+        return _FD_NAMES[a]
+    for folder in (*_FD_FOLDERS, f"/proc/{os.getpid()}/fd/"):
+        if a.startswith(folder) and a[len(folder) :].isdigit():
+            return int(a[len(folder) :])
+    return None
 
 
 def classify_output(path: str | os.PathLike[str]) -> tuple[Path, bool]:
@@ -117,7 +132,7 @@ def classify_output(path: str | os.PathLike[str]) -> tuple[Path, bool]:
     if stat.S_ISCHR(mode) or stat.S_ISFIFO(mode):
         return p, True
     if stat.S_ISREG(mode):
-        if _in_place_root(p):  # /dev/stdout redirected to a file: written as stdout
+        if descriptor_of(p) is not None:  # /dev/stdout redirected to a file: as stdout
             return p, True
         return Path(os.path.realpath(p)), False
     kind = "a block device" if stat.S_ISBLK(mode) else "a socket or other special file"
@@ -277,7 +292,7 @@ def open_output(path: str | os.PathLike[str]) -> Output:
     target, in_place = classify_output(p)
     if in_place:
         try:
-            fd = os.open(p, os.O_WRONLY | os.O_NONBLOCK | os.O_CLOEXEC | _append_if_regular(p))
+            fd = _open_in_place(p)
         except OSError as e:
             why = "no process reads the FIFO" if e.errno == errno.ENXIO else _why(e)
             raise OutputError(f"{p}: cannot write: {why}") from None
@@ -325,13 +340,43 @@ class _InPlace(io.RawIOBase):
                 super().close()
 
 
-def _append_if_regular(p: Path) -> int:
-    """``O_APPEND`` for a regular file reached through ``/dev`` (``/dev/stdout`` to a
-    file: after what was written there), else nothing (a device, a FIFO)."""
+def _open_in_place(p: Path) -> int:
+    """A descriptor to write ``p`` in place: a duplicate of the descriptor it names
+    (``/dev/stdout``: the same open file, so its offset is shared with the process'
+    own writes to stdout), else ``p`` opened without blocking (a FIFO without a reader
+    fails at once, ``ENXIO``)."""
+    fd = descriptor_of(p)
+    if fd is not None:
+        return os.dup(fd)
+    return os.open(p, os.O_WRONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+
+
+def open_append(path: str | os.PathLike[str]) -> Output:
+    """Open ``path`` to append to (rule 6): a stream of lines that never completes (a
+    live run's results). A regular file (or a symlink's target) is created or opened
+    with ``O_APPEND``; when it ends in a cut line, a newline is written first, so that
+    every line after it is whole. A special file is written in place as by
+    :func:`open_output`. :meth:`Output.commit` flushes and syncs; nothing is renamed.
+
+    Raises:
+        OutputError: the path cannot be written.
+    """
+    p = Path(path)
+    target, in_place = classify_output(p)
+    if in_place:
+        return open_output(p)
     try:
-        return os.O_APPEND if stat.S_ISREG(os.stat(p).st_mode) else 0
-    except OSError:
-        return 0
+        fd = os.open(target, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o666)
+    except OSError as e:
+        raise OutputError(f"{p}: cannot write: {_why(e)}") from None
+    try:
+        size = os.fstat(fd).st_size
+        if size > 0 and os.pread(fd, 1, size - 1) != b"\n":
+            os.write(fd, b"\n")  # an earlier run's cut last line stays, ended
+    except OSError as e:
+        os.close(fd)
+        raise OutputError(f"{p}: cannot write: {_why(e)}") from None
+    return Output(p, target, True, io.BufferedWriter(_InPlace(fd)), None)
 
 
 def write_bytes(path: str | os.PathLike[str], data: bytes) -> None:

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from tofcell.hw.files import write_bytes, write_text
+from tofcell.hw.files import write_all
 from tofcell.models.classifier import (
     BOX_ID,
     DIMS_TOLERANCE,
@@ -106,7 +106,6 @@ def save_model(
     buf = io.BytesIO()
     np.savez(buf, allow_pickle=False, **arrays)
     blob = buf.getvalue()
-    write_bytes(out_dir / ARRAYS, blob)
     meta = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -134,7 +133,10 @@ def save_model(
         ),
         "arrays_sha256": hashlib.sha256(blob).hexdigest(),
     }
-    write_text(out_dir / META, json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    # both written before either is put in place: a full disk leaves the old model
+    # whole, never new arrays beside an old model.json (whose checksum they fail)
+    text = json.dumps(meta, indent=2, sort_keys=True) + "\n"
+    write_all([(out_dir / ARRAYS, blob), (out_dir / META, text.encode("utf-8"))])
     return out_dir
 
 

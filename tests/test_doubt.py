@@ -262,3 +262,40 @@ def test_a_replay_of_the_log_gives_the_runs_flags(
     assert "identical: 3 results" in capsys.readouterr().out and code == 0
     replayed = [json.loads(x) for x in results.read_text().splitlines()]
     assert [r["camera_moved"] for r in replayed] == [True] * 3
+
+
+def _results_log(path: Path, records: list[dict[str, object]]) -> None:
+    """A log holding just these ``/cell/results`` records (JSON, as the log writes them)."""
+    from mcap.writer import Writer
+
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        schema = w.register_schema("tofcell.Result", "jsonschema", b"{}")
+        channel = w.register_channel("/cell/results", "json", schema)
+        for i, r in enumerate(records):
+            w.add_message(channel, i, json.dumps(r).encode(), i)
+        w.finish()
+
+
+def test_compare_pairs_withheld_results_that_have_no_id_by_position(tmp_path: Path) -> None:
+    """A log of a camera moved mid-run holds results with ids and withheld ones
+    without: the same results replayed are identical, and a difference in a withheld
+    one is named by its place."""
+    from tofcell.app.offline import compare_results
+
+    published = {"result_id": 7, "track_id": 1, "length_mm": 300.0}
+    withheld = [
+        {"track_id": t, "length_mm": 200.0, "camera_moved": True, "withheld": True} for t in (2, 3)
+    ]
+    log_path = tmp_path / "run.mcap"
+    _results_log(log_path, [published, *withheld])
+    replayed = tmp_path / "replayed.jsonl"
+    replayed.write_text("".join(json.dumps(r) + "\n" for r in [published, *withheld]))
+    same, text = compare_results(log_path, replayed)
+    assert same, text
+    changed = [published, withheld[0], {**withheld[1], "length_mm": 201.0}]
+    replayed.write_text("".join(json.dumps(r) + "\n" for r in changed))
+    same, text = compare_results(log_path, replayed)
+    assert not same
+    assert "result #3 (track 3): length_mm: recorded 200.0, replayed 201.0" in text

@@ -350,6 +350,85 @@ def test_recover_refuses_a_file_that_is_not_mcap(
     assert sha(good) == before
 
 
+def test_recover_of_a_file_with_nothing_complete_keeps_the_old_output(
+    empty_recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A cut log whose first chunk never completed: nothing to recover, and a good
+    file named as --out is not replaced by an empty log (exit 0 before)."""
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(empty_recording.read_bytes()[:5000])
+    good = tmp_path / "good.mcap"
+    good.write_bytes(empty_recording.read_bytes())
+    before = sha(good)
+    line = one_error(capsys, ["recover", str(cut), "--out", str(good)])
+    assert str(cut) in line and "nothing to recover" in line
+    assert sha(good) == before
+
+
+def test_run_results_onto_the_model_it_uses_is_refused(
+    empty_recording: Path, calib: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    model = tmp_path / "model"
+    model.mkdir()
+    for name in (META, ARRAYS):
+        (model / name).write_bytes((default_model_dir() / name).read_bytes())
+    before = sha(model / META)
+    line = one_error(
+        capsys,
+        [
+            "run",
+            "--camera",
+            f"replay://{empty_recording}?realtime=0",
+            "--calibration",
+            str(calib),
+            "--no-modbus",
+            "--no-log",
+            "--model",
+            str(model),
+            "--results",
+            str(model / META),
+        ],
+    )
+    assert "--results" in line and "is the same file as --model" in line
+    assert sha(model / META) == before
+
+
+def test_replay_compare_with_results_to_a_device_is_refused(
+    small: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--compare reads the results back: from /dev/null it found none ("different"),
+    from /dev/stdout it read the terminal or a pipe and hung."""
+    null = mknod(tmp_path / "null", NULL_DEV)
+    line = one_error(
+        capsys,
+        [
+            "replay",
+            str(small["rec"]),
+            "--calibration",
+            str(small["cal"]),
+            "--compare",
+            "--results",
+            str(null),
+        ],
+    )
+    assert "--compare" in line and str(null) in line
+
+
+def test_a_regular_file_under_dev_shm_is_replaced_not_appended_to() -> None:
+    """Only descriptors' names (/dev/stdout, /dev/fd/N) are written in place among the
+    regular files: /dev/shm is a file system like any other."""
+    shm = Path("/dev/shm")
+    if not shm.is_dir() or not os.access(shm, os.W_OK):
+        pytest.skip("no writable /dev/shm")
+    path = shm / f"tofcell-test-{os.getpid()}.jsonl"
+    try:
+        path.write_text("stale\n")
+        write_bytes(path, b"new\n")
+        assert path.read_bytes() == b"new\n"
+    finally:
+        path.unlink(missing_ok=True)
+
+
 def test_train_refuses_the_shipped_model_and_an_existing_one(
     calib: Path, empty_recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

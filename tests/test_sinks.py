@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -15,7 +17,6 @@ from tofcell.app.records import Result, RunContext, Stats
 from tofcell.app.sinks.base import Overflow, Sink, SinkError, ThreadedSink
 from tofcell.app.sinks.jsonl import JsonLinesSink, jsonl_sink
 from tofcell.app.tracking import TrackResult
-from tofcell.hw import files
 
 GUARD_S = 60.0
 CONTEXT = RunContext("test")
@@ -78,20 +79,21 @@ def test_atomic_file_replaces_the_old_one_when_complete(tmp_path: Path) -> None:
 
 
 def test_live_file_has_every_line_as_it_is_reported(tmp_path: Path) -> None:
-    """A live run's results are on disk as they happen (in the temporary file beside
-    the target, one of tofcell.hw.files), not only at a clean end; the old file is
-    replaced once the run ends, also when it failed after reporting results."""
+    """A live run's results are in the file as they happen (``tail -f`` sees them; a
+    run killed by SIGKILL leaves every line it reported there, none hidden in a
+    temporary file), appended after what the file held: nothing of an earlier run is
+    lost, and an earlier run's cut last line is ended before this run's lines."""
     path = tmp_path / "live.jsonl"
-    path.write_text("yesterday\n")
+    path.write_text('yesterday\n{"cut')
     sink = JsonLinesSink(path, atomic=False)
     sink.open(CONTEXT)
     sink.result(result(1))
     sink.result(result(2))
-    (tmp,) = files.temporary_files(tmp_path, path.name)
-    assert [json.loads(x)["track_id"] for x in tmp.read_text().splitlines()] == [1, 2]
-    assert path.read_text() == "yesterday\n"
+    lines = path.read_text().splitlines()  # before close: on disk already
+    assert lines[:2] == ["yesterday", '{"cut']
+    assert [json.loads(x)["track_id"] for x in lines[2:]] == [1, 2]
     sink.close()  # no end(): the run failed, the lines reported so far stay
-    assert len(path.read_text().splitlines()) == 2
+    assert len(path.read_text().splitlines()) == 4
     assert sorted(p.name for p in tmp_path.iterdir()) == ["live.jsonl"]
 
 
@@ -103,6 +105,25 @@ def test_live_file_that_reported_nothing_leaves_the_old_one(tmp_path: Path) -> N
     sink.close()  # the run failed before any result
     assert path.read_text() == "yesterday\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["live.jsonl"]
+
+
+def test_results_through_dev_stdout_keep_their_order_with_the_process_output(
+    tmp_path: Path,
+) -> None:
+    """``replay --results /dev/stdout > out.jsonl``: the results go through stdout's own
+    descriptor, so that what the command writes to stdout after them (its summary)
+    follows them; a reopened /dev/stdout has an offset of its own, and the summary
+    landed on top of the first result."""
+    code = (
+        "import sys\n"
+        "from tofcell.hw.files import write_text\n"
+        "write_text('/dev/stdout', 'result 1\\nresult 2\\n')\n"
+        "sys.stdout.write('summary\\n')\n"
+    )
+    out = tmp_path / "out.jsonl"
+    with out.open("wb") as f:
+        subprocess.run([sys.executable, "-c", code], stdout=f, check=True)
+    assert out.read_text() == "result 1\nresult 2\nsummary\n"
 
 
 class StuckSink(Sink):

@@ -7,11 +7,10 @@ FIFO) is written in place. Two ways to complete it, for the two uses:
 
 - ``atomic`` (a replay): renamed only when the run ended without error and every
   result was written, so that a failed replay leaves an existing file untouched;
-- not atomic (a live run, which may last for days): every line flushed as it is
-  reported (a crash loses no more than the line in hand; the lines are then in the
-  temporary file ``.NAME.XXXXXXXX.tmp``), and the file is completed at the end of the
-  run whether it ended cleanly or not, once it holds a result: what was reported
-  (to the PLC too) stays. A run that reported nothing leaves an old file as it was.
+- not atomic (a live run, which may last for months): appended to
+  (:func:`~tofcell.hw.files.open_append`), every line flushed into the file as it is
+  reported: ``tail -f`` sees it, a crash loses no more than the line in hand, and an
+  existing file keeps what it held (an earlier run's lines stay before this run's).
 
 A result with a non-finite number (NaN, infinity: not JSON) is not written: it is
 counted (``non_finite``) and logged, and the rest of the file is kept.
@@ -25,7 +24,7 @@ from pathlib import Path
 
 from tofcell.app.records import Result, RunContext, Stats
 from tofcell.app.sinks.base import Overflow, Sink, SinkError, ThreadedSink
-from tofcell.hw.files import Output, OutputError, open_output
+from tofcell.hw.files import Output, OutputError, open_append, open_output
 
 log = logging.getLogger("tofcell.sinks")
 
@@ -51,7 +50,7 @@ class JsonLinesSink(Sink):
         self._failed = 0
         self.non_finite = 0
         try:
-            self._out = open_output(self.path)
+            self._out = open_output(self.path) if self.atomic else open_append(self.path)
         except OutputError as e:
             raise SinkError(str(e)) from None
 
