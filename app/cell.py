@@ -29,6 +29,7 @@ from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.app.sinks.modbus.registers import WordOrder
 from tofcell.app.sinks.modbus.server import ModbusServer
 from tofcell.app.sinks.modbus.sink import ModbusSink
+from tofcell.app.sinks.statuspage import StatusPageSink
 from tofcell.app.sources import grab_range
 from tofcell.calib.calibration import BeltCalibration, calibrate
 from tofcell.hw.camera import Camera, open_camera
@@ -142,6 +143,8 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
             link.set_event_listener(log_sink.writer.plc_events.append)
     if cell.live.enabled:
         all_sinks.append(LiveViewSink(cell.live, cell.runner.sink_close_timeout_s))
+    if cell.status_page.enabled:
+        all_sinks.append(StatusPageSink(cell.status_page))
     all_sinks += sinks
     with open_camera(cell.camera.uri) as cam:
         log.info("camera %s open", cam.uri)

@@ -93,6 +93,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         modbus=args.modbus,
         log=args.log,
         live=args.live_section,
+        status_page=args.status_page_section,
     )
     stats = run(
         RunConfig(
@@ -606,6 +607,13 @@ def _check_run(args: argparse.Namespace) -> None:
         check_int_range("--live-port", args.live_port, 0, 65535)
         live = dataclasses.replace(live, port=args.live_port)
     args.live_section = live
+    page = tree.status_page
+    if args.status_page or args.status_port is not None:
+        page = dataclasses.replace(page, enabled=True)
+    if args.status_port is not None:
+        check_int_range("--status-port", args.status_port, 0, 65535)
+        page = dataclasses.replace(page, port=args.status_port)
+    args.status_page_section = page
 
 
 def _check_recover(args: argparse.Namespace) -> None:
@@ -900,6 +908,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="port of the live view, 0 for any free one (implies --live; default "
         f"{defaults.live.port})",
+    )
+    r.add_argument(
+        "--status-page",
+        action="store_true",
+        help="serve the technician's status page (HTTP, default "
+        f"http://{defaults.status_page.bind}:{defaults.status_page.port}/; as "
+        "status_page.enabled = true)",
+    )
+    r.add_argument(
+        "--status-port",
+        type=int,
+        metavar="N",
+        help="port of the status page, 0 for any free one (implies --status-page; default "
+        f"{defaults.status_page.port})",
     )
     r.set_defaults(func=cmd_run, check=_check_run)
 

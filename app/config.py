@@ -35,6 +35,7 @@ from tofcell.app.runner import RunnerConfig
 from tofcell.app.sinks.liveview import LiveSection
 from tofcell.app.sinks.mcaplog import LogSection
 from tofcell.app.sinks.modbus.config import ModbusSection
+from tofcell.app.sinks.statuspage import StatusPageSection
 from tofcell.app.teach import TeachConfig
 from tofcell.app.tracking import TrackerConfig
 from tofcell.app.vision.config import PipelineConfig
@@ -92,6 +93,7 @@ class CellConfig:
     modbus: ModbusSection = field(default_factory=ModbusSection)
     log: LogSection = field(default_factory=LogSection)
     live: LiveSection = field(default_factory=LiveSection)
+    status_page: StatusPageSection = field(default_factory=StatusPageSection)
     teach: TeachConfig = field(default_factory=TeachConfig)
 
     def __post_init__(self) -> None:
