@@ -157,6 +157,11 @@ def test_the_page_loads_updates_and_shows_the_objects_in_headless_chromium(
 def browse(cell: Cell, tmp_path: Path) -> None:
     wait_for(lambda: port_open(cell.port))
     wait_for(lambda: cell.state()["frames"] > 0)
+    # without a token the page is read-only: no endpoint changes anything
+    assert cell.state()["commands"] is False
+    with pytest.raises(urllib.error.HTTPError) as e:
+        get(cell.url + "/api/check-calibration", b"", {"X-Tofcell-Token": ""})
+    assert e.value.code == 404
     # the page in Chromium: its script polled and filled in the frame counter
     budget = "--virtual-time-budget=3000"
     f1, u1 = dom_counts(chromium(str(tmp_path / "p1"), budget, "--dump-dom", cell.url))
@@ -200,3 +205,51 @@ def port_open(port: int) -> bool:
             return True
     except OSError:
         return False
+
+
+def test_a_client_that_never_reads_does_not_stall_the_loop_and_the_button_needs_the_token(
+    calibration: BeltCalibration,
+) -> None:
+    cell = realtime_cell(calibration, token="s3cret", client_timeout_s=60.0)
+    stalled: list[socket.socket] = []
+    answered: list[int] = []
+
+    def client(c: Cell) -> None:
+        wait_for(lambda: port_open(c.port))
+        wait_for(lambda: c.state()["frames"] > 0)
+        for i in range(8):
+            s = socket.socket()
+            # a small window: the server's writes to it block within the first image
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            s.connect(("127.0.0.1", c.port))
+            if i % 2:  # asks for images and never reads the answer
+                s.sendall(b"GET /image.png HTTP/1.1\r\nHost: x\r\n\r\n" * 50)
+            # else: connects and never sends a request at all
+            stalled.append(s)
+        # meanwhile the page still answers others, and the cell goes on
+        first = c.state()["frames"]
+        wait_for(lambda: c.state()["frames"] > first + 15)
+        answered.append(c.state()["frames"])
+        # the one button: refused without the right token, taken with it
+        for token, code in (("", 403), ("wrong", 403)):
+            with pytest.raises(urllib.error.HTTPError) as e:
+                get(c.url + "/api/check-calibration", b"", {"X-Tofcell-Token": token})
+            assert e.value.code == code
+        with urllib.request.urlopen(
+            urllib.request.Request(
+                c.url + "/api/check-calibration", b"", {"X-Tofcell-Token": "s3cret"}
+            ),
+            timeout=10,
+        ) as r:
+            assert r.status == 202
+        assert c.state()["commands"] is True
+
+    try:
+        stats = cell.run_with(client)
+    finally:
+        for s in stalled:
+            s.close()
+    assert answered and len(stalled) == 8
+    # the run ended with all its results, none dropped by the page
+    assert stats.results == len(cell.out.results) == 3, stats.summary()
+    assert stats.sink_drops.get("status_page", 0) == 0

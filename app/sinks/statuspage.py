@@ -278,6 +278,12 @@ class _Server(ThreadingHTTPServer):
     #: server_close() does not wait for the threads of clients that hang
     block_on_close = False
 
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A client that went away or timed out: logged (socketserver prints it)."""
+        import sys
+
+        log.debug("status page: client %s: %s", client_address, sys.exc_info()[1])
+
 
 class _Handler(BaseHTTPRequestHandler):
     page: StatusPage
