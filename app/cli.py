@@ -82,6 +82,7 @@ def _setup_logging(verbose: bool) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from tofcell.app.cell import RunConfig, run
+    from tofcell.app.sinks.terminal import TerminalView, wanted
     from tofcell.calib.calibration import load_calibration
 
     cal = load_calibration(args.calibration) if args.calibration else None
@@ -102,7 +103,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             classifier=_classifier(args.model, args.average_frames),
             results_path=Path(args.results) if args.results else None,
-        )
+        ),
+        # the terminal view when stderr is a terminal; plain log lines otherwise
+        [TerminalView(sys.stderr)] if not args.plain and wanted(sys.stderr) else [],
     )
     if stats.frames > 0:
         return 0
@@ -922,6 +925,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="port of the status page, 0 for any free one (implies --status-page; default "
         f"{defaults.status_page.port})",
+    )
+    r.add_argument(
+        "--plain",
+        action="store_true",
+        help="plain log lines on stderr even when it is a terminal (without it a terminal "
+        "shows the terminal view: frame rate, latency, objects in view, last results, log)",
     )
     r.set_defaults(func=cmd_run, check=_check_run)
 
