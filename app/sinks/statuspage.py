@@ -76,7 +76,7 @@ class StatusPageSection(Checked):
     token: str = ""
     #: at most one height image rendered per this many seconds (clients that ask more
     #: often get the last one again)
-    image_every_s: Annotated[float, Gt(0.0)] = 0.25
+    image_every_s: Annotated[float, Gt(0.0)] = 0.5
     #: the last results shown
     results_shown: Annotated[int, Ge(1)] = 20
     #: seconds a client's connection may stay silent (or not read) before it is closed
