@@ -82,6 +82,7 @@ def _setup_logging(verbose: bool) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from tofcell.app.cell import RunConfig, run
+    from tofcell.app.sinks.terminal import TerminalView, wanted
     from tofcell.calib.calibration import load_calibration
 
     cal = load_calibration(args.calibration) if args.calibration else None
@@ -93,6 +94,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         modbus=args.modbus,
         log=args.log,
         live=args.live_section,
+        status_page=args.status_page_section,
     )
     stats = run(
         RunConfig(
@@ -101,7 +103,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             classifier=_classifier(args.model, args.average_frames),
             results_path=Path(args.results) if args.results else None,
-        )
+        ),
+        # the terminal view when stderr is a terminal; plain log lines otherwise
+        [TerminalView(sys.stderr)] if not args.plain and wanted(sys.stderr) else [],
     )
     if stats.frames > 0:
         return 0
@@ -608,6 +612,13 @@ def _check_run(args: argparse.Namespace) -> None:
         check_int_range("--live-port", args.live_port, 0, 65535)
         live = dataclasses.replace(live, port=args.live_port)
     args.live_section = live
+    page = tree.status_page
+    if args.status_page or args.status_port is not None:
+        page = dataclasses.replace(page, enabled=True)
+    if args.status_port is not None:
+        check_int_range("--status-port", args.status_port, 0, 65535)
+        page = dataclasses.replace(page, port=args.status_port)
+    args.status_page_section = page
 
 
 def _check_recover(args: argparse.Namespace) -> None:
@@ -915,6 +926,26 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="port of the live view, 0 for any free one (implies --live; default "
         f"{defaults.live.port})",
+    )
+    r.add_argument(
+        "--status-page",
+        action="store_true",
+        help="serve the technician's status page (HTTP, default "
+        f"http://{defaults.status_page.bind}:{defaults.status_page.port}/; as "
+        "status_page.enabled = true)",
+    )
+    r.add_argument(
+        "--status-port",
+        type=int,
+        metavar="N",
+        help="port of the status page, 0 for any free one (implies --status-page; default "
+        f"{defaults.status_page.port})",
+    )
+    r.add_argument(
+        "--plain",
+        action="store_true",
+        help="plain log lines on stderr even when it is a terminal (without it a terminal "
+        "shows the terminal view: frame rate, latency, objects in view, last results, log)",
     )
     r.set_defaults(func=cmd_run, check=_check_run)
 
