@@ -12,13 +12,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-## run: the main job on the simulated cell (calibrate, then stream) for 20 s, its log
-## in logs/ kept under LOG_MAX_MB (a 20 s run writes about 1.5 GB: docs/logging.md)
+## run: the main job on the simulated cell (calibrate, then stream) for 20 s
+## (DURATION=0: until Ctrl-C), its log in logs/ kept under LOG_MAX_MB (a 20 s run
+## writes about 1.5 GB: docs/logging.md); the Modbus server on MODBUS_PORT and the
+## live view on LIVE_PORT (another checkout, or a busy port: other numbers)
 LOG_MAX_MB ?= 2000
+MODBUS_PORT ?= 5020
+LIVE_PORT ?= 8765
 RUN_CONFIG ?= build/make-run.toml
 run: $(STAMP) run-config
 	$(BIN)/tofcell run --config $(RUN_CONFIG) --camera 'sim://default?realtime=1' --live \
-	  --duration $(or $(DURATION),20)
+	  --modbus-port $(MODBUS_PORT) --live-port $(LIVE_PORT) --duration $(or $(DURATION),20)
 
 ## run-config: the configuration make run passes: the log's cap (log.max_total_mb) and
 ## files of a quarter of it (log.max_file_mb), so that the cap holds more than one

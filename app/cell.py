@@ -4,19 +4,38 @@ This is what the systemd service runs. It logs through :mod:`logging` (no prints
 the loop itself (:class:`~tofcell.app.runner.Runner`) survives bad frames, timeouts
 and a camera that drops out: each is counted and logged, and the loop goes on until
 the duration ends, the stream ends, or SIGTERM/SIGINT asks it to stop.
+
+Start-up, in this order (each step reported to ``RunConfig.on_progress``): the
+configuration, calibration file and model come loaded (the CLI); the numba kernels
+are compiled or loaded from their cache ("warm-up", when a calibration file is
+given: the pipeline needs one); the PLC interface starts (heartbeat, CALIBRATED
+clear); the camera opens ("camera"; a live camera that is absent is retried with
+back-off, "camera-absent"); without a calibration file the belt is calibrated from
+the camera's next frames ("calibrating"; objects on the belt: "waiting for an empty
+belt", and again after ``calibration.retry_s``), then the kernels warm up; the
+capture thread starts; ``RunConfig.on_ready`` is called as the loop takes its first
+frame ("ready": where the daemon sends ``READY=1``).
+
+Threads: the capture thread reads the camera into a bounded queue
+(:class:`~tofcell.app.capture.Capture`: newest frame wins for a live camera, drops
+counted as ``Reason.OVERRUN``); the processing loop runs in the calling thread
+(the main thread: signals are handled there); each sink with I/O has its own queue
+and thread; the Modbus server its event loop.
 """
 
 from __future__ import annotations
 
 import logging
 import signal
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
 
+from tofcell.app.capture import Capture
 from tofcell.app.classify import ClassifyStage, TrackClassifier
-from tofcell.app.config import CalibrationSection, CellConfig
+from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
 from tofcell.app.records import Stats
 from tofcell.app.runner import Runner
 from tofcell.app.sinks.base import Overflow, Sink
@@ -30,8 +49,11 @@ from tofcell.app.sinks.modbus.registers import WordOrder
 from tofcell.app.sinks.modbus.server import ModbusServer
 from tofcell.app.sinks.modbus.sink import ModbusSink
 from tofcell.app.sources import grab_range
+from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import BeltCalibration, calibrate
+from tofcell.calib.errors import BeltNotEmpty
 from tofcell.hw.camera import Camera, open_camera
+from tofcell.hw.errors import CameraError, RecordingError
 
 log = logging.getLogger("tofcell.cell")
 
@@ -52,12 +74,98 @@ class RunConfig:
     classifier: TrackClassifier | None = None
     #: JSON-lines results file (None: results only logged)
     results_path: Path | None = None
+    #: called at each step of the start-up with the step's name and a line for the
+    #: operator (the daemon's ``STATUS=``): "warm-up", "plc", "camera", "camera-absent",
+    #: "calibrating", "waiting-empty-belt", "ready"; from the thread that called
+    #: :func:`run`, and it must return quickly (None: nothing)
+    on_progress: Callable[[str, str], None] | None = field(default=None, compare=False)
+    #: called once, when the loop takes its first frame: the cell is ready (the
+    #: daemon's ``READY=1``; None: nothing)
+    on_ready: Callable[[], None] | None = field(default=None, compare=False)
 
 
 def calibrate_from_camera(cam: Camera, section: CalibrationSection) -> BeltCalibration:
-    """Calibrate from the camera's first ``section.frames`` frames (an empty belt)."""
+    """Calibrate from the camera's next ``section.frames`` frames (an empty belt)."""
     frames = grab_range(cam, 0, section.frames, section.grab_timeout_s)
     return calibrate(frames, params=section.fit, source={"camera": cam.uri})
+
+
+class _Start:
+    """The start-up's progress and its stop: set by the first SIGTERM/SIGINT (or
+    :meth:`stop`), which also stops the runner once there is one."""
+
+    def __init__(self, config: RunConfig) -> None:
+        self.config = config
+        self.stopped = threading.Event()
+        self.runner: Runner | None = None
+
+    def progress(self, step: str, line: str) -> None:
+        log.info("%s", line)
+        if self.config.on_progress is not None:
+            self.config.on_progress(step, line)
+
+    def stop(self) -> None:
+        self.stopped.set()
+        if self.runner is not None:
+            self.runner.stop()
+
+    def wait(self, seconds: float) -> bool:
+        """Wait ``seconds`` unless stopped first; True if stopped."""
+        return self.stopped.wait(seconds)
+
+
+def open_with_retry(uri: str, section: CameraSection, start: _Start) -> Camera | None:
+    """The camera of ``uri``, open. A live camera (:attr:`Camera.paced`) that does not
+    open is a fault: logged, reported ("camera-absent") and tried again after
+    ``retry_s``, doubling to ``retry_max_s``, until it opens or the start is stopped
+    (None). A source read as fast as possible (a recording, the simulator not in real
+    time) is an input: its error ends the run."""
+    cam = open_camera(uri)  # a bad URI is a configuration error, never retried
+    cam.stream_until_stopped()  # the simulated cell runs until stopped
+    wait_s, tries = section.retry_s, 0
+    while True:
+        try:
+            cam.open()
+            if tries:
+                log.info("camera %s open after %d failed tries", uri, tries)
+            return cam
+        except (CameraError, RecordingError) as e:
+            if not cam.paced:
+                raise
+            tries += 1
+            start.progress(
+                "camera-absent", f"camera absent: {e} (try {tries}; next in {wait_s:.1f} s)"
+            )
+        if start.wait(wait_s):
+            return None
+        wait_s = min(2 * wait_s, section.retry_max_s)
+
+
+def calibrate_when_empty(
+    cam: Camera, section: CalibrationSection, start: _Start
+) -> BeltCalibration | None:
+    """Calibrate from the camera's next ``section.frames`` frames; while they show
+    objects on the belt (:class:`BeltNotEmpty`), report "waiting-empty-belt", wait
+    ``section.retry_s`` and calibrate again from new frames. None if stopped first.
+    Any other refusal is raised (a camera that cannot see a belt does not get one by
+    waiting)."""
+    tries = 0
+    while True:
+        tries += 1
+        start.progress(
+            "calibrating",
+            f"calibrating from the next {section.frames} frames (keep the belt empty)"
+            + (f": try {tries}" if tries > 1 else ""),
+        )
+        try:
+            return calibrate_from_camera(cam, section)
+        except BeltNotEmpty as e:
+            start.progress(
+                "waiting-empty-belt",
+                f"waiting for an empty belt to calibrate (try {tries}): {e}",
+            )
+        if start.wait(section.retry_s):
+            return None
 
 
 def log_calibration(cal: BeltCalibration) -> None:
@@ -103,22 +211,60 @@ def run(
 ) -> Stats:
     """Run the cell until the duration ends, the stream ends or a signal stops it.
     Results go to the log, to ``config.results_path``, to the PLC (``cell.modbus``) and
-    to ``sinks``. The PLC interface starts first (the PLC sees the heartbeat while the
-    cell calibrates) and stops last. The first SIGTERM/SIGINT stops the loop after the
+    to ``sinks``. Start-up in the order of the module's docstring: the kernels first
+    (with a calibration file), then the PLC interface (the PLC sees the heartbeat while
+    the cell opens the camera and calibrates; it stops last), the camera, the
+    calibration. The first SIGTERM/SIGINT stops the start-up or the loop after the
     frame in hand and lets the sinks finish; a second one acts as if tofcell had no
     handler (SIGINT: KeyboardInterrupt). ``plc_link``: a started PLC interface to use
-    instead of the configuration's (it outlives the run: the caller stops it)."""
-    if plc_link is not None:
-        return _run(config, sinks, plc_link)
-    link = open_plc_link(config.cell.modbus)
+    instead of the configuration's (it outlives the run: the caller stops it). A run
+    stopped before the loop began returns empty stats."""
+    start = _Start(config)
+    signals = (signal.SIGTERM, signal.SIGINT)
+    old = {s: signal.getsignal(s) for s in signals}
+
+    def stop(signum: int, frame: FrameType | None) -> None:
+        start.stop()
+        for s, h in old.items():  # a second signal is not caught again
+            signal.signal(s, h)
+
+    for s in signals:
+        signal.signal(s, stop)
     try:
-        return _run(config, sinks, link)
+        if config.calibration is not None:
+            _warm_up(config, config.calibration, start)
+        if plc_link is not None:
+            return _run(config, sinks, plc_link, start)
+        start.progress("plc", "starting the PLC interface")
+        link = open_plc_link(config.cell.modbus)
+        try:
+            return _run(config, sinks, link, start)
+        finally:
+            if link is not None:
+                link.stop()
     finally:
-        if link is not None:
-            link.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
-def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClient | None) -> Stats:
+def _warm_up(config: RunConfig, cal: BeltCalibration, start: _Start) -> None:
+    """Compile (or load from the cache) every kernel of the pipeline, before the camera
+    opens: no frame of a live camera waits for the compiler."""
+    start.progress(
+        "warm-up",
+        "warm-up: the pipeline's kernels before the camera streams (compiled once after an "
+        "install, then loaded from numba's cache)",
+    )
+    features = ClassifyStage(config.classifier).features
+    Pipeline(cal, config.cell.pipeline, features).warm_up()
+
+
+def _run(
+    config: RunConfig,
+    sinks: Sequence[Sink],
+    link: ModbusServer | PlcClient | None,
+    start: _Start,
+) -> Stats:
     cell = config.cell
     all_sinks: list[Sink] = [ConsoleSink()]
     if config.results_path is not None:
@@ -143,42 +289,48 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
     if cell.live.enabled:
         all_sinks.append(LiveViewSink(cell.live, cell.runner.sink_close_timeout_s))
     all_sinks += sinks
-    with open_camera(cell.camera.uri) as cam:
-        log.info("camera %s open", cam.uri)
-        cal = config.calibration
-        if cal is None:
-            log.info(
-                "calibrating from the first %d frames (keep the belt empty)",
-                cell.calibration.frames,
+    try:
+        start.progress("camera", f"opening the camera {cell.camera.uri}")
+        cam = open_with_retry(cell.camera.uri, cell.camera, start)
+        if cam is None:
+            return Stats()
+        with cam:
+            log.info("camera %s open", cam.uri)
+            cal = config.calibration
+            if cal is None:
+                cal = calibrate_when_empty(cam, cell.calibration, start)
+                if cal is None:
+                    return Stats()
+                log_calibration(cal)
+                _warm_up(config, cal, start)
+            else:
+                log_calibration(cal)
+            runner = Runner(
+                cal,
+                classify=ClassifyStage(config.classifier),
+                sinks=all_sinks,
+                config=cell.runner,
+                pipeline_config=cell.pipeline,
+                tracker_config=cell.tracker,
+                live=True,
+                # the PLC interface outlives the run: its ids are never given twice
+                result_ids=link.result_ids if link is not None else None,
             )
-            cal = calibrate_from_camera(cam, cell.calibration)
-        log_calibration(cal)
-        runner = Runner(
-            cal,
-            classify=ClassifyStage(config.classifier),
-            sinks=all_sinks,
-            config=cell.runner,
-            pipeline_config=cell.pipeline,
-            tracker_config=cell.tracker,
-            live=True,
-            # the PLC interface outlives the run: its ids are never given twice
-            result_ids=link.result_ids if link is not None else None,
-        )
-        signals = (signal.SIGTERM, signal.SIGINT)
-        old = {s: signal.getsignal(s) for s in signals}
+            start.runner = runner
+            if start.stopped.is_set():
+                return Stats()
+            capture = Capture(cam, cell.camera.queue_frames, cell.runner.grab_timeout_s)
 
-        def stop(signum: int, frame: FrameType | None) -> None:
-            runner.stop()
-            for s, h in old.items():  # a second signal is not caught again
-                signal.signal(s, h)
+            def ready() -> None:
+                capture.start()  # now: the loop's first frame is a fresh one
+                start.progress("ready", f"ready: {cam.uri}")
+                if config.on_ready is not None:
+                    config.on_ready()
 
-        for s in signals:
-            signal.signal(s, stop)
-        try:
-            stats = runner.run(cam, config.duration_s)
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
-            if link is not None:
-                link.set_event_listener(None)  # the log of this run is closed
-    return stats
+            try:
+                return runner.run(capture, config.duration_s, on_started=ready)
+            finally:
+                capture.stop()
+    finally:
+        if link is not None:
+            link.set_event_listener(None)  # the log of this run is closed

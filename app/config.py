@@ -46,11 +46,22 @@ from tofcell.models.store import DEFAULT_MODEL
 
 
 @dataclass(frozen=True)
-class CameraSection:
+class CameraSection(Checked):
     """Where frames come from."""
 
     #: camera URI: sim://SCENARIO?seed=N (simulated cell), replay://PATH.mcap (a recording)
     uri: str = "sim://default?realtime=1"
+    #: frames the capture thread holds for the processing loop; when full, the oldest
+    #: goes (newest frame wins; counted as overrun) for a camera that streams at its own
+    #: rate, while a recording or the simulator not in real time waits for room instead
+    queue_frames: Annotated[int, Ge(1)] = 2
+    #: a live camera (one that streams at its own rate) that does not open at start is
+    #: retried, first after this many seconds, each time after twice as long as before
+    #: up to retry_max_s (a recording read as fast as possible is not: the error ends
+    #: the run)
+    retry_s: Annotated[float, Gt(0.0)] = 0.5
+    #: the longest wait between two tries to open the camera
+    retry_max_s: Annotated[float, Gt(0.0)] = 10.0
 
 
 @dataclass(frozen=True)
@@ -65,6 +76,9 @@ class CalibrationSection(Checked):
     frames: Annotated[int, Ge(1)] = 20
     #: seconds to wait for each of those frames (a camera may take a while to start)
     grab_timeout_s: Annotated[float, Gt(0.0)] = 5.0
+    #: the calibration at start saw objects on the belt: wait this long, then calibrate
+    #: again from new frames (until the belt is empty or the run is stopped)
+    retry_s: Annotated[float, Ge(0.0)] = 1.0
     #: how the belt is fitted (`tofcell calibrate` and the calibration at start)
     fit: CalibrationParams = field(default_factory=CalibrationParams)
 

@@ -30,3 +30,7 @@ class Reason(enum.StrEnum):
     #: neither the calibration at start nor the loop took: they passed while the process
     #: was starting (calibrating, opening sinks, compiling the kernels)
     STARTING = "starting"
+    #: frames the camera delivered that the processing loop never took: the capture
+    #: queue was full and a newer frame replaced them (newest frame wins; the loop was
+    #: slower than the camera)
+    OVERRUN = "overrun"

@@ -183,6 +183,11 @@ class Stats:
         """Frames of the camera that passed while the process was starting."""
         return self.reasons.get(Reason.STARTING, 0)
 
+    @property
+    def overrun_frames(self) -> int:
+        """Frames the capture queue dropped for newer ones (the loop was too slow)."""
+        return self.reasons.get(Reason.OVERRUN, 0)
+
     def snapshot(self) -> Stats:
         return copy.deepcopy(self)
 
@@ -192,6 +197,7 @@ class Stats:
             f"{self.frames} frames ({self.bad_frames} bad, {self.timeouts} timeouts, "
             f"{self.dropped_frames} dropped"
             + (f", {self.starting_frames} missed while starting" if self.starting_frames else "")
+            + (f", {self.overrun_frames} overrun" if self.overrun_frames else "")
             + f"), {self.results} objects finalised "
             f"({self.boxes} boxes, {self.truncated} truncated), "
             f"{self.measurement_faults} measurement faults, {self.tracks_dropped} tracks "

@@ -37,6 +37,7 @@ from typing import Annotated, Literal, TypeVar
 
 import numpy as np
 
+from tofcell.app.capture import Capture
 from tofcell.app.classify import ClassifyStage
 from tofcell.app.records import (
     FrameReport,
@@ -195,6 +196,7 @@ class Runner:
         self._fits: Intrinsics | None = None
         self._last_counter: int | None = None
         self._bad_since_last = 0
+        self._overrun_since_last = 0
         self._moved = False
         self._beyond = 0  # drift checks in a row beyond the limits
         #: results are in doubt (latched): a drift check confirmed that the camera
@@ -221,11 +223,20 @@ class Runner:
         self._stop.set()
 
     # -- the loop ----------------------------------------------------------------
-    def run(self, source: Camera | Iterable[Frame], duration_s: float = 0.0) -> Stats:
+    def run(
+        self,
+        source: Camera | Capture | Iterable[Frame],
+        duration_s: float = 0.0,
+        on_started: Callable[[], None] | None = None,
+    ) -> Stats:
         """Run until the source ends, ``duration_s`` has passed (0: no limit) or
         :meth:`stop`; the stats. Sinks are opened first and closed last; they see
-        :meth:`Sink.end` only if the loop ended without error."""
-        name = source.uri if isinstance(source, Camera) else type(source).__name__
+        :meth:`Sink.end` only if the loop ended without error. A :class:`Capture`
+        (the camera read in its own thread) is taken from as a camera is grabbed from;
+        the frames its queue dropped count as ``Reason.OVERRUN``. ``on_started``: called
+        once the sinks are open and the kernels ready, just before the loop takes its
+        first frame (the main job starts its capture thread there and reports ready)."""
+        name = source.uri if isinstance(source, Camera | Capture) else type(source).__name__
         clf = self.classify.classifier
         context = RunContext(
             name,
@@ -243,6 +254,8 @@ class Runner:
                 s.open(context)
                 opened.append(s)
             self._warm_up()
+            if on_started is not None:
+                on_started()
             self._loop(source, name, duration_s)
             self._emit(self.tracker.flush())
             self._release()  # no check left to decide them: as the last check had it
@@ -269,10 +282,12 @@ class Runner:
         self._feature_faults_base = self.pipeline.feature_errors
         log.info("kernels ready in %.1f s", time.monotonic() - t0)
 
-    def _loop(self, source: Camera | Iterable[Frame], name: str, duration_s: float) -> None:
+    def _loop(
+        self, source: Camera | Capture | Iterable[Frame], name: str, duration_s: float
+    ) -> None:
         cfg = self.config
-        cam = source if isinstance(source, Camera) else None
-        frames = None if isinstance(source, Camera) else iter(source)
+        cam = source if isinstance(source, Camera | Capture) else None
+        frames = None if isinstance(source, Camera | Capture) else iter(source)
         t_start = time.monotonic()
         t_status, n_status = t_start, 0
         busy_s, busy_max_s = 0.0, 0.0  # the loop's own time per frame, this interval
@@ -342,11 +357,24 @@ class Runner:
             ):
                 self._check(frame)
 
-    def _next(self, cam: Camera | None) -> Frame | _End | None:
-        """The next frame of a camera; None after a timeout or a bad frame (counted)."""
+    def _next(self, cam: Camera | Capture | None) -> Frame | _End | None:
+        """The next frame of a camera or capture queue; None after a timeout or a bad
+        frame (counted), or when the queue had nothing yet."""
         assert cam is not None
         try:
-            return cam.grab(self.config.grab_timeout_s)
+            if isinstance(cam, Camera):
+                return cam.grab(self.config.grab_timeout_s)
+            taken = cam.take(self.config.grab_timeout_s)
+            if taken is None:
+                return None  # nothing yet (the capture thread counts the camera's timeouts)
+            if taken.overrun:
+                self.stats.count(Reason.OVERRUN, taken.overrun)
+                self._overrun_since_last += taken.overrun
+            if taken.timeouts:
+                self.stats.count(Reason.TIMEOUT, taken.timeouts)
+            if not isinstance(taken.item, Frame):
+                raise taken.item
+            return taken.item
         except EndOfStream:
             log.info("end of stream")
             return _END
@@ -362,19 +390,25 @@ class Runner:
                 log.warning("bad frame skipped (%d so far): %s", n, e)
             return None
 
-    def _count_gap(self, counter: int, cam: Camera | None = None) -> None:
+    def _count_gap(self, counter: int, cam: Camera | Capture | None = None) -> None:
         """Frames the camera never delivered: gaps in the counter not explained by the
-        bad frames in between. At the loop's first frame of a camera, the frames of its
+        bad frames in between nor by the frames the capture queue dropped
+        (``Reason.OVERRUN``). At the loop's first frame of a camera, the frames of its
         stream since the first (:attr:`Camera.first_counter`) that nothing took, neither
-        the calibration at start (:attr:`Camera.delivered`) nor the loop: they passed
-        while the process was starting (``Reason.STARTING``)."""
+        the calibration at start (:attr:`Camera.delivered`; of a capture: what the
+        camera had delivered before it started) nor the loop: they passed while the
+        process was starting (``Reason.STARTING``)."""
+        camera = cam.camera if isinstance(cam, Capture) else cam
         if self._last_counter is not None:
             gap = counter - self._last_counter - 1 - self._bad_since_last
+            gap -= self._overrun_since_last
             if gap > 0:
                 self.stats.count(Reason.DROPPED, gap)
-        elif cam is not None and cam.first_counter is not None:
-            taken = cam.delivered - 1  # before this frame: the calibration's
-            missed = counter - cam.first_counter - taken - self._bad_since_last
+        elif camera is not None and camera.first_counter is not None:
+            # before this frame: the calibration's
+            taken = cam.taken_before if isinstance(cam, Capture) else camera.delivered - 1
+            missed = counter - camera.first_counter - taken - self._bad_since_last
+            missed -= self._overrun_since_last
             if missed > 0:
                 self.stats.count(Reason.STARTING, missed)
                 log.info(
@@ -386,6 +420,7 @@ class Runner:
                 )
         self._last_counter = counter
         self._bad_since_last = 0
+        self._overrun_since_last = 0
 
     def _emit(self, tracks: list[TrackResult]) -> None:
         tr = self.tracker

@@ -31,7 +31,7 @@ from tofcell.calib.edges import (
     reference_from,
     sample_positions,
 )
-from tofcell.calib.errors import CalibrationError
+from tofcell.calib.errors import BeltNotEmpty, CalibrationError
 from tofcell.calib.plane import Plane, ransac_plane
 from tofcell.calib.region import (
     BeltEdges,
@@ -619,7 +619,7 @@ def _check_empty(
         listed = ", ".join(f"{c} ({n} px)" for c, n in busy[:5])
         more = f" and {len(busy) - 5} more" if len(busy) > 5 else ""
         above = f"{lim_hi:.0f} mm" if lim_hi - lim_lo < 0.5 else f"{lim_lo:.0f}-{lim_hi:.0f} mm"
-        raise CalibrationError(
+        raise BeltNotEmpty(
             f"objects on the belt: {len(busy)} of {len(frames)} frames have pixels more than "
             f"{above} above the belt plane (the larger of {p.object_height_m * 1000:.0f} mm and "
             f"{p.object_height_sigmas:g} sigma of the noise measured, {sig_lo:.1f}-{sig_hi:.1f} "

@@ -107,6 +107,20 @@ class Camera(ABC):
         (``Reason.STARTING``)."""
         return self._first_counter
 
+    def stream_until_stopped(self) -> None:
+        """Called by the main job (``tofcell run``) before :meth:`open`: a source that
+        would end on its own goes on until stopped where it can (the simulated cell's
+        random stream); nothing for a real camera or a recording."""
+        return None
+
+    @property
+    def paced(self) -> bool:
+        """Do frames come at the camera's own rate whether or not they are grabbed (a
+        live camera; the simulator or a replay in real time)? Then a slow reader loses
+        frames; otherwise (a recording, the simulator not in real time) the stream waits
+        for its reader and loses nothing."""
+        return True
+
     @property
     def delivered(self) -> int:
         """Frames :meth:`grab` handed out since :meth:`open`."""

@@ -216,6 +216,10 @@ class ReplayCamera(Camera):
         )
         return cls(uri, Path(target), topics, bool_param(params, "realtime", False, uri))
 
+    @property
+    def paced(self) -> bool:
+        return self.realtime
+
     def _open_internal(self) -> None:
         if not self.path.is_file():
             raise RecordingError(f"{self.path}: no such recording")

@@ -6,7 +6,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def voxel_centroids(q, weight, voxel):
     """Weighted centroids (M, 3) and total weights (M,) of the points ``q`` (N, 3)
     with weights ``weight`` (N,) per occupied voxel ``round(q / voxel)``, in

@@ -231,7 +231,7 @@ def test_train_values_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[
 @pytest.mark.parametrize(
     ("uri", "unknown", "known"),
     [
-        ("sim://default?sed=3", "sed", "count, frames, kinds, realtime, seed"),
+        ("sim://default?sed=3", "sed", "count, endless, frames, kinds, realtime, seed"),
         ("replay://x.mcap?foo=1", "foo", "amplitude_topic, depth_topic, info_topic, realtime"),
         ("sim://empty?seed=1&b=2&a=1", "a, b", "count, frames, kinds, realtime, seed"),
     ],

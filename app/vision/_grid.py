@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from tofcell.app.vision.scene import Scene
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _off_belt(depth, d_lo, d_hi, out):
     """Indices of the pixels whose depth is not within [d_lo, d_hi] (not the belt,
     invalid ones included) into ``out``; returns their number (branch-free)."""
@@ -27,7 +27,7 @@ def _off_belt(depth, d_lo, d_hi, out):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _project_foreground(
     off,
     n_off,

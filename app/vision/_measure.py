@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from tofcell.app.vision.config import TopFaceConfig
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _hist_quantile(x, q, lo, hi, width):
     """q-quantile (linear within a bin) of the values of ``x`` in [lo, hi), bins of ``width``.
 
@@ -39,7 +39,7 @@ def _hist_quantile(x, q, lo, hi, width):
     return hi
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _min_max(x):
     """(min, max) of a non-empty array without NaN, in one pass."""
     lo = x[0]
@@ -51,7 +51,7 @@ def _min_max(x):
     return lo, hi
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _top_face_level(h, band_sigmas, min_band, fallback_sigma):
     """(level, sigma, half band) of the top face among point heights ``h`` (metres).
 
@@ -77,7 +77,7 @@ def _top_face_level(h, band_sigmas, min_band, fallback_sigma):
     return level, sigma, band
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pixel_mask(u, v):
     """(mask, u0, v0): the pixel set (u, v), n >= 1, as a 0/1 image with a one-pixel
     border, pixel (u, v) at ``mask[v - v0 + 1, u - u0 + 1]``."""
@@ -89,7 +89,7 @@ def pixel_mask(u, v):
     return mask, u0, v0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _outline(u, v):
     """Which pixels (u, v) of a set lie on its outline (a 4-neighbour is missing)."""
     n = u.shape[0]
@@ -105,7 +105,7 @@ def _outline(u, v):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _extents(x, y, c, s, q, bin_m):
     """(a0, a1, b0, b1): the q and 1-q quantiles of the points (x, y) along the axes
     a = (c, s) and b = (-s, c), from histograms of ``bin_m`` bins (linear within a bin)."""
@@ -120,7 +120,7 @@ def _extents(x, y, c, s, q, bin_m):
     return a0, a1, b0, b1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _hist_quantile_pair(x, q, width):
     """The q and 1-q quantiles of ``x`` from one histogram (linear within a bin)."""
     lo, hi = _min_max(x)
@@ -145,14 +145,14 @@ def _hist_quantile_pair(x, q, width):
     return out[0], out[1]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _quantile(x, q, bin_m):
     """The q-quantile of ``x`` from a histogram of ``bin_m`` bins (linear within a bin)."""
     lo, hi = _min_max(x)
     return _hist_quantile(x, q, lo, hi + 1e-9, bin_m)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _top_face_sums(h, coef, level, band):
     """(members, number, sum of ``coef``) of the points within ``band`` of ``level``."""
     n = h.shape[0]
@@ -167,7 +167,7 @@ def _top_face_sums(h, coef, level, band):
     return top, k, s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _height_moments(h):
     """(sum of max(h, 0), sum of max(h, 0)^2) of cell heights (NaN counts as 0)."""
     s1 = 0.0
@@ -180,7 +180,7 @@ def _height_moments(h):
     return s1, s2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pixel_noise(h, u, v):
     """The noise (robust standard deviation, m) of single pixels of a face from the
     height differences of its 4-neighbour pixel pairs (independent noise: a difference
@@ -218,7 +218,7 @@ def _pixel_noise(h, u, v):
     return 1.4826 * med / np.sqrt(2.0)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _top_face_points(x, y, h, coef, u, v, level, band):
     """The top face's points (within ``band`` of ``level``): their x, y, h, the sum of
     their ``coef``, which of them lie on the top face's outline in the image (a
@@ -244,7 +244,7 @@ def _top_face_points(x, y, h, coef, u, v, level, band):
     return tx, ty, th, s, edge, _pixel_noise(th, tu, tv)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _spread_within(h, level, half):
     """The spread (robust standard deviation, m) about ``level`` of the heights ``h``
     within ``half`` of it, NaN when none is."""
@@ -253,7 +253,7 @@ def _spread_within(h, level, half):
     return 1.4826 * mad
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _share_within(x, y, c, s, ca, cb, half_a, half_b):
     """Share of the points (x, y) within the rectangle of centre (ca, cb) and half
     sides ``half_a``, ``half_b`` along the axes a = (c, s) and b = (-s, c)."""

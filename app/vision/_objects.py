@@ -16,7 +16,7 @@ if TYPE_CHECKING:
     from tofcell.app.vision.grid import Foreground
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bucket_foreground(cell_of_pixel, fg_pix, n_fg, labels_flat, n):
     """Indices into the foreground list grouped by the label (1..n) of their cell,
     and the bounds: label k's are ``order[bounds[k - 1]:bounds[k]]`` (counting sort)."""
@@ -36,7 +36,7 @@ def _bucket_foreground(cell_of_pixel, fg_pix, n_fg, labels_flat, n):
     return order, bounds
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gather(sel, fg_pix, fg_pts, coef_all, W):
     """An object's points from the foreground list: rows ``sel`` of it as contiguous
     x, y, h, area coefficient, u, v."""
@@ -82,7 +82,7 @@ def gather(
     return ObjectPoints(x, y, h, coef, u, v)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _unseen_border_share(u, v, depth_flat, W, H):
     """Share of the 4-neighbours outside the pixel set (u, v) that have no valid depth."""
     n = u.shape[0]

@@ -14,7 +14,7 @@ if TYPE_CHECKING:
     from tofcell.app.vision.scene import Scene
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _keep_strong(labels, n, h, high, out):
     """out = 1 where the cell's component (``labels`` 1..n-1, 0 = none) holds a cell
     with ``h`` above ``high`` (NaN is not above), else 0."""
@@ -30,7 +30,7 @@ def _keep_strong(labels, n, h, high, out):
             out[i, j] = 1 if strong[labels[i, j]] else 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _touch_counts(
     parts_flat, border_flat, cell_of_pixel, depth, d_lo, d_hi, fg_pix, n_fg, W, step, counts
 ):
@@ -85,7 +85,7 @@ def _touch_counts(
                 counts[b, a] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _label_bounds(labels, out):
     """out[k] = (i0, i1, j0, j1), the bounding window (exclusive ends) of label k > 0;
     rows of absent labels stay as they are."""

@@ -8,7 +8,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _step_cells(labels, h, step, out):
     """out[i, j] = a 4-neighbour with the same (non-zero) label differs in ``h`` by
     more than ``step``."""
@@ -26,7 +26,7 @@ def _step_cells(labels, h, step, out):
             out[i, j] = up or down or left or right
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _piece_moments(pieces, labels, h, m):
     """Per piece label 0..m-1 of ``pieces``: cell count, sum and sum of squares of
     ``h``, and the ``labels`` value of its cells (the component holding it)."""

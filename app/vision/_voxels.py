@@ -8,7 +8,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bin_voxels(points, used, x0, y0, inv, low, nz, counts):
     """Count the points (rows ``used`` of (N, 3) x, y, height) above ``low`` per voxel."""
     nx, ny, _ = counts.shape
@@ -26,7 +26,7 @@ def _bin_voxels(points, used, x0, y0, inv, low, nz, counts):
             counts[i, j, k] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _label6(full, labels):
     """6-connected labelling of a 3-D boolean grid by breadth-first search; returns n."""
     nx, ny, nz = full.shape

@@ -31,7 +31,7 @@ _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _mix(x: np.uint64) -> np.uint64:
     z = x + _GOLDEN
     z = (z ^ (z >> np.uint64(30))) * _M1
@@ -39,7 +39,7 @@ def _mix(x: np.uint64) -> np.uint64:
     return z ^ (z >> np.uint64(31))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _uniform(key: np.uint64) -> float:
     """Uniform in (0, 1) from a 64-bit key."""
     return (float(_mix(key) >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
@@ -75,12 +75,12 @@ MP_REACH = 4.0
 EXPNEG = np.exp(-np.linspace(0.0, MP_REACH, 4097))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _normal(key: np.uint64, table: np.ndarray) -> float:
     return table[_mix(key) & _NORMAL_MASK]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _sin2pi(x: float, table: np.ndarray) -> float:
     """sin(2 pi x) by table interpolation (error < 3e-7)."""
     f = (x - math.floor(x)) * 4096.0
@@ -89,7 +89,7 @@ def _sin2pi(x: float, table: np.ndarray) -> float:
     return table[i] * (1.0 - w) + table[i + 1] * w
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _expneg(x: float, table: np.ndarray) -> float:
     """exp(-x) for 0 <= x < MP_REACH by table interpolation (0 beyond)."""
     if x >= MP_REACH:
@@ -100,12 +100,12 @@ def _expneg(x: float, table: np.ndarray) -> float:
     return table[i] * (1.0 - w) + table[i + 1] * w
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def frame_key(seed: int, frame: int) -> np.uint64:
     return _mix(np.uint64(seed) ^ _mix(np.uint64(frame) * _GOLDEN))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _hit_box(ox, oy, oz, dx, dy, dz, hx, hy, hz):
     tmin = -_INF
     tmax = _INF
@@ -139,7 +139,7 @@ def _hit_box(ox, oy, oz, dx, dy, dz, hx, hy, hz):
     return tmin, 0.0, 0.0, s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _hit_cylinder(ox, oy, oz, dx, dy, dz, r, hl):
     best = _INF
     nx = 0.0
@@ -174,7 +174,7 @@ def _hit_cylinder(ox, oy, oz, dx, dy, dz, r, hl):
     return best, nx, ny, nz
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _hit_hemishell(ox, oy, oz, dx, dy, dz, ro, ri):
     best = _INF
     nx = 0.0
@@ -211,7 +211,7 @@ def _hit_hemishell(ox, oy, oz, dx, dy, dz, ro, ri):
     return best, nx, ny, nz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cast_primitives(
     dirs,
     kind,
@@ -262,7 +262,7 @@ def cast_primitives(
 _FAST = {"contract", "arcp", "afn", "reassoc"}  # no nnan/ninf: NaN tests must stay
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, nogil=True, fastmath=_FAST)
 def add_multipath(rect, obj, belt_xy, id_buf, lam, expneg, bias):
     """Add each object's multipath range bias to the belt pixels of its rectangle.
 
@@ -289,7 +289,7 @@ def add_multipath(rect, obj, belt_xy, id_buf, lam, expneg, bias):
                 bias[v, u] += w * _expneg(math.sqrt(qx * qx + qy * qy) / lam, expneg)
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, nogil=True, fastmath=_FAST)
 def sense(
     t_buf,
     cos_buf,

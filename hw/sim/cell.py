@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
+import math
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -11,7 +14,7 @@ from tofcell.hw.errors import ConfigError
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
 from tofcell.hw.sim import _render
-from tofcell.hw.sim.scenario import PlacedObject, Scenario, generate_objects
+from tofcell.hw.sim.scenario import PlacedObject, Scenario, generate_objects, random_groups
 from tofcell.hw.sim.shapes import BOX
 
 #: host clock of simulated frames starts at 2026-01-01T00:00:00Z
@@ -29,15 +32,27 @@ class SimCell:
     ``render(i)`` returns the depth (z, metres, float32, NaN invalid) and amplitude
     (counts, float32) of frame ``i`` (time ``i / fps``); the same (scenario, seed, i)
     always gives the same bytes. ``truth(i)`` gives what is in the cell then.
+
+    ``endless``: the scenario's random stream goes on without end (its first
+    ``count`` groups as in a finite run, then more from the same generator, added as
+    time reaches them: the same seed gives the same stream); :attr:`objects` holds
+    those generated so far.
     """
 
-    def __init__(self, scenario: Scenario, seed: int = 0) -> None:
+    def __init__(self, scenario: Scenario, seed: int = 0, endless: bool = False) -> None:
         if not 0 <= int(seed) <= MAX_SEED:
             raise ConfigError(f"seed {seed}: need 0 to {MAX_SEED}")
         self.scenario = scenario
         self.seed = int(seed)
         self.intrinsics: Intrinsics = scenario.camera.intrinsics()
         self.objects: list[PlacedObject] = generate_objects(scenario, self.seed)
+        self._more: Iterator[list[PlacedObject]] | None = None
+        if endless and scenario.stream.random is not None:
+            n = scenario.stream.random.count
+            explicit = len(scenario.stream.objects)
+            self._more = itertools.islice(random_groups(scenario, self.seed, explicit), n, None)
+        #: an endless stream: its random objects before this index have left for good
+        self._first = len(scenario.stream.objects)
         H, W = self.intrinsics.shape
         rays = self.intrinsics.normalized_rays()
         ray = np.concatenate([rays, np.ones((H, W, 1))], axis=2)
@@ -175,21 +190,50 @@ class SimCell:
     def time_s(self, index: int) -> float:
         return index / self.scenario.fps
 
+    def empty_until_s(self) -> float:
+        """The time the first object reaches the spawn line (the belt is empty before)."""
+        if self.objects:
+            return min(self.scenario.stream.empty_s, min(o.t_enter_s for o in self.objects))
+        return self.scenario.stream.empty_s if self._more is not None else math.inf
+
+    def _extend(self, t_s: float) -> None:
+        """An endless stream: generate groups until one enters after ``t_s``, and skip
+        the random objects that left the cell for good by then (they come in
+        ``t_enter_s`` order; more than 5 m past the exit line). Time only goes forward
+        in a live stream; an endless cell is not asked about earlier times."""
+        if self._more is None:
+            return
+        while len(self.objects) == self._first or self.objects[-1].t_enter_s <= t_s:
+            self.objects += next(self._more)
+        st = self.scenario.stream
+        v = self.scenario.belt.speed_m_s
+        while self._first < len(self.objects) - 1 and (
+            self.objects[self._first].x_at(t_s, st.spawn_x_m, v) > st.exit_x_m + 5.0
+        ):
+            self._first += 1
+
     def objects_at(self, t_s: float) -> list[tuple[PlacedObject, float]]:
         """Objects on the belt between the spawn and exit lines at time ``t_s``, with x."""
         st = self.scenario.stream
         v = self.scenario.belt.speed_m_s
+        self._extend(t_s)
         out = []
-        for o in self.objects:
+        n = len(st.objects)  # explicit objects first, then the random stream
+        scan = (
+            self.objects if self._more is None else self.objects[:n] + self.objects[self._first :]
+        )
+        for o in scan:
             x = o.x_at(t_s, st.spawn_x_m, v)
             if st.spawn_x_m <= x <= st.exit_x_m:
                 out.append((o, x))
         return out
 
-    def frame(self, index: int) -> Frame:
+    def frame(self, index: int, scene_index: int | None = None) -> Frame:
         """Frame ``index`` as the ``sim://`` camera delivers it: synthetic, deterministic
-        stamps ``device_ns = index * 1e9 / fps``, ``host_ns = EPOCH_NS + device_ns``."""
-        depth, amp = self.render(index)
+        stamps ``device_ns = index * 1e9 / fps``, ``host_ns = EPOCH_NS + device_ns``.
+        ``scene_index``: what it shows, when not frame ``index`` of the scene (a
+        real-time camera whose empty belt waited for a slow reader)."""
+        depth, amp = self.render(index if scene_index is None else scene_index)
         device_ns = round(index * 1e9 / self.scenario.fps)
         return Frame(depth, amp, device_ns, EPOCH_NS + device_ns, index, self.intrinsics)
 

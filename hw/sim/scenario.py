@@ -17,8 +17,10 @@ as ``x(t) = spawn_x_m + speed_m_s * (t - t_enter_s)``.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import re
 import tomllib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -416,18 +418,33 @@ def _half_width_y(size_xy: tuple[float, float], yaw_deg: float) -> tuple[float, 
 
 
 def generate_objects(s: Scenario, seed: int) -> list[PlacedObject]:
-    """All objects of the scenario: explicit ones, then the seeded random stream."""
+    """All objects of the scenario: explicit ones, then the seeded random stream (its
+    ``count`` groups)."""
     objects = [place(spec, i) for i, spec in enumerate(s.stream.objects)]
     r = s.stream.random
     if r is None or r.count <= 0:
         return objects
+    for group in itertools.islice(random_groups(s, seed, len(objects)), r.count):
+        objects += group
+    return objects
+
+
+def random_groups(s: Scenario, seed: int, first_id: int = 0) -> Iterator[list[PlacedObject]]:
+    """The seeded random stream without end, one group (an object, or a touching pair)
+    at a time, in the order they come along the belt (``t_enter_s`` increasing);
+    object ids from ``first_id``. The first ``count`` groups are the scenario's random
+    objects; a live simulated cell takes more (:class:`~tofcell.hw.sim.cell.SimCell`,
+    ``endless``). Same (scenario, seed): the same stream."""
+    r = s.stream.random
+    assert r is not None
     rng = np.random.default_rng(seed)
     v = s.belt.speed_m_s
     half_belt = s.belt.width_m / 2 - 0.02
     cursor = 0.0
     n_groups = 0
     pair_kind = ""
-    while n_groups < r.count:
+    next_id = first_id
+    while True:
         n_groups += 1
         kind = str(rng.choice(list(r.kinds)))
         specs: list[tuple[ObjectSpec, float]] = []  # (spec without t, offset along x)
@@ -511,15 +528,17 @@ def generate_objects(s: Scenario, seed: int) -> list[PlacedObject]:
             )
         gap = float(_u(rng, r.gap_m))
         cursor += gap + hx
+        group: list[PlacedObject] = []
         for spec, dx in specs:
             s_m = cursor - dx
             t_enter = s.stream.empty_s + s_m / v
-            placed = place(dataclasses.replace(spec, t_enter_s=t_enter), len(objects))
+            placed = place(dataclasses.replace(spec, t_enter_s=t_enter), next_id)
+            next_id += 1
             if len(specs) == 2:
                 placed = dataclasses.replace(placed, group=n_groups, touching=pair_kind)
-            objects.append(placed)
+            group.append(placed)
         cursor += hx
-    return objects
+        yield group
 
 
 def _u(rng: np.random.Generator, bounds: tuple[float, ...]) -> float:
