@@ -90,6 +90,10 @@ def calibrate_from_camera(cam: Camera, section: CalibrationSection) -> BeltCalib
     return calibrate(frames, params=section.fit, source={"camera": cam.uri})
 
 
+#: start-up steps that are faults (logged as warnings; the start goes on trying)
+_FAULTS = frozenset({"camera-absent", "waiting-empty-belt"})
+
+
 class _Start:
     """The start-up's progress and its stop: set by the first SIGTERM/SIGINT (or
     :meth:`stop`), which also stops the runner once there is one."""
@@ -100,7 +104,9 @@ class _Start:
         self.runner: Runner | None = None
 
     def progress(self, step: str, line: str) -> None:
-        log.info("%s", line)
+        """Log ``line`` (a fault, the camera absent or objects on the belt at the
+        calibration: WARNING) and hand it to ``on_progress``."""
+        log.log(logging.WARNING if step in _FAULTS else logging.INFO, "%s", line)
         if self.config.on_progress is not None:
             self.config.on_progress(step, line)
 

@@ -233,7 +233,7 @@ def test_train_values_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[
     [
         ("sim://default?sed=3", "sed", "count, endless, frames, kinds, realtime, seed"),
         ("replay://x.mcap?foo=1", "foo", "amplitude_topic, depth_topic, info_topic, realtime"),
-        ("sim://empty?seed=1&b=2&a=1", "a, b", "count, frames, kinds, realtime, seed"),
+        ("sim://empty?seed=1&b=2&a=1", "a, b", "count, endless, frames, kinds, realtime, seed"),
     ],
 )
 def test_unknown_uri_parameters_are_refused(uri: str, unknown: str, known: str) -> None:
@@ -252,7 +252,7 @@ def test_negative_sim_uri_numbers_are_refused(param: str) -> None:
 
 def test_unknown_uri_parameter_through_the_cli(capsys: pytest.CaptureFixture[str]) -> None:
     line = one_error(capsys, ["run", "--camera", "sim://empty?sed=3&frames=1", "--model", "none"])
-    assert "unknown parameter sed (known: count, frames, kinds, realtime, seed)" in line
+    assert "unknown parameter sed (known: count, endless, frames, kinds, realtime, seed)" in line
 
 
 def test_contradictory_options_are_refused(
