@@ -7,14 +7,15 @@ the duration ends, the stream ends, or SIGTERM/SIGINT asks it to stop.
 
 Start-up, in this order (each step reported to ``RunConfig.on_progress``): the
 configuration, calibration file and model come loaded (the CLI); the numba kernels
-are compiled or loaded from their cache ("warm-up", when a calibration file is
-given: the pipeline needs one); the PLC interface starts (heartbeat, CALIBRATED
-clear); the camera opens ("camera"; a live camera that is absent is retried with
-back-off, "camera-absent"); without a calibration file the belt is calibrated from
-the camera's next frames ("calibrating"; objects on the belt: "waiting for an empty
-belt", and again after ``calibration.retry_s``), then the kernels warm up; the
-capture thread starts; ``RunConfig.on_ready`` is called as the loop takes its first
-frame ("ready": where the daemon sends ``READY=1``).
+are compiled or loaded from their cache ("warm-up"; with the calibration file, or
+without one with :func:`warm_up_calibration`); the PLC interface starts (heartbeat,
+CALIBRATED clear); the camera opens ("camera"; a live camera that is absent is
+retried with back-off, "camera-absent"); without a calibration file the belt is
+calibrated from the camera's next frames ("calibrating": frames grabbed now, none
+from before; objects on the belt: "waiting-empty-belt", and again after
+``calibration.retry_s``); the capture thread starts and ``RunConfig.on_ready`` is
+called as the loop is about to take its first frame ("ready": where the daemon
+sends ``READY=1``).
 
 Threads: the capture thread reads the camera into a bounded queue
 (:class:`~tofcell.app.capture.Capture`: newest frame wins for a live camera, drops
@@ -54,6 +55,8 @@ from tofcell.calib.calibration import BeltCalibration, calibrate
 from tofcell.calib.errors import BeltNotEmpty
 from tofcell.hw.camera import Camera, open_camera
 from tofcell.hw.errors import CameraError, RecordingError
+from tofcell.hw.sim.cell import SimCell
+from tofcell.hw.sim.scenario import load_scenario, scaled
 
 log = logging.getLogger("tofcell.cell")
 
@@ -237,8 +240,7 @@ def run(
     for s in signals:
         signal.signal(s, stop)
     try:
-        if config.calibration is not None:
-            _warm_up(config, config.calibration, start)
+        _warm_up(config, config.calibration or warm_up_calibration(), start)
         if plc_link is not None:
             return _run(config, sinks, plc_link, start)
         start.progress("plc", "starting the PLC interface")
@@ -251,6 +253,15 @@ def run(
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+def warm_up_calibration() -> BeltCalibration:
+    """A calibration only for compiling the kernels before the camera opens, when the
+    cell calibrates from live frames: the simulator's empty cell at 160x120 (numba
+    compiles for the types, not the sizes, of the arrays). About 0.3 s."""
+    scenario = scaled(load_scenario("empty"), 4)
+    cell = SimCell(scenario, 0)
+    return calibrate([cell.frame(i) for i in range(3)], source={"warm-up": scenario.name})
 
 
 def _warm_up(config: RunConfig, cal: BeltCalibration, start: _Start) -> None:
@@ -308,7 +319,6 @@ def _run(
                 if cal is None:
                     return Stats()
                 log_calibration(cal)
-                _warm_up(config, cal, start)
             else:
                 log_calibration(cal)
             runner = Runner(

@@ -85,7 +85,7 @@ def test_a_start_held_busy_calibrates_on_the_empty_belt(caplog: pytest.LogCaptur
     # the frames that passed while the process was held are counted, not hidden
     assert stats.starting_frames > 0
     order = [s for s in steps.steps if s in ("plc", "camera", "calibrating", "warm-up", "ready")]
-    assert order == ["plc", "camera", "calibrating", "warm-up", "ready"]
+    assert order == ["warm-up", "plc", "camera", "calibrating", "ready"]  # the order
 
 
 def test_the_simulated_empty_belt_is_measured_in_frames_delivered() -> None:
