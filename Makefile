@@ -59,6 +59,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/robustness.py --cells 20
 	$(BIN)/python benchmarks/modbus_load.py
 	$(BIN)/python benchmarks/logging_cost.py
+	$(BIN)/python benchmarks/startup.py
 
 ## model: rebuild models/default, the shipped tool classifier, the way an operator
 ## teaches one: a simulated run per tool class (random stable poses and yaw, seed 1),

@@ -12,9 +12,10 @@ waits for room instead.
 
 What the camera raises travels through the same queue, in order: a timeout or a
 bad frame (the loop counts it and goes on), the end of the stream (the loop ends),
-any other :class:`~tofcell.hw.errors.CameraError` (the loop ends with it). Only
-frames are ever dropped; a timeout dropped with them is folded into the next item
-(:attr:`Taken.timeouts`), so that it is still counted.
+any other :class:`~tofcell.hw.errors.CameraError` (the loop ends with it). A full
+queue drops frames, bad frames (counted as overrun: frames the loop never took) and
+timeouts (folded into the next item, :attr:`Taken.timeouts`, so that they are still
+counted); the stream's last word (its end, a failed camera) is never dropped.
 """
 
 from __future__ import annotations
@@ -39,8 +40,9 @@ class Taken:
 
     #: the frame, or the camera's error (FrameTimeout, FrameError, EndOfStream, ...)
     item: Frame | CameraError
-    #: frames dropped from the queue just before this item (newest frame wins): all of
-    #: them later than the previous item taken, earlier than this one
+    #: frames dropped from the queue just before this item (newest frame wins; a bad
+    #: frame dropped is one of them): all later than the previous item taken, earlier
+    #: than this one
     overrun: int = 0
     #: camera timeouts dropped with them (still to be counted)
     timeouts: int = 0
@@ -131,14 +133,15 @@ class Capture:
             self._cond.notify_all()
 
     def _drop_oldest(self, new: Taken) -> bool:
-        """Remove the oldest frame or timeout of the queue; what it carried, and itself,
-        is counted on the item after it (``new`` if it was the last). False if the queue
-        holds only other errors (they stay: the queue goes beyond its size)."""
+        """Remove the oldest frame, bad frame or timeout of the queue; what it carried,
+        and itself, is counted on the item after it (``new`` if it was the last). False
+        if nothing can go (only the stream's last word is left: it stays, one beyond
+        the size)."""
         for i, t in enumerate(self._items):
-            if isinstance(t.item, Frame | FrameTimeout):
+            if isinstance(t.item, Frame | FrameTimeout | FrameError):
                 del self._items[i]
                 nxt = self._items[i] if i < len(self._items) else new
-                is_frame = isinstance(t.item, Frame)
+                is_frame = not isinstance(t.item, FrameTimeout)  # a bad frame is a frame
                 nxt.overrun += t.overrun + is_frame
                 nxt.timeouts += t.timeouts + (not is_frame)
                 self.overrun += is_frame
