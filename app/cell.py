@@ -106,10 +106,11 @@ class _Start:
         self.stopped = threading.Event()
         self.runner: Runner | None = None
 
-    def progress(self, step: str, line: str) -> None:
-        """Log ``line`` (a fault, the camera absent or objects on the belt at the
-        calibration: WARNING) and hand it to ``on_progress``."""
-        log.log(logging.WARNING if step in _FAULTS else logging.INFO, "%s", line)
+    def progress(self, step: str, line: str, detail: str = "") -> None:
+        """Log ``line`` and ``detail`` (a fault, the camera absent or objects on the belt
+        at the calibration: WARNING) and hand ``line`` to ``on_progress``."""
+        level = logging.WARNING if step in _FAULTS else logging.INFO
+        log.log(level, "%s%s", line, f" [{detail}]" if detail else "")
         if self.config.on_progress is not None:
             self.config.on_progress(step, line)
 
@@ -169,11 +170,14 @@ def calibrate_when_empty(
         try:
             return calibrate_from_camera(cam, section)
         except BeltNotEmpty as e:
+            why = str(e).split(" (")[0]  # "objects on the belt: N of M frames ... above"
             start.progress(
                 "waiting-empty-belt",
-                f"waiting for an empty belt to calibrate (try {tries}): {e}",
+                f"waiting for an empty belt to calibrate (try {tries}): {why}",
+                str(e),
             )
-        if start.wait(section.retry_s):
+        # a source that waits for its reader shows new frames without waiting
+        if start.wait(section.retry_s if cam.paced else 0.0):
             return None
 
 

@@ -818,8 +818,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="the main job: calibrate (or load a calibration) and stream",
         description="Open the camera, calibrate from the first frames of an empty "
         "belt (or load --calibration), then stream frames with a status line "
-        "every second. Stops on SIGTERM/SIGINT, at --duration or at the end "
-        f"of a finite source. The environment variables {ENV_CAMERA}, {ENV_CALIBRATION} "
+        "every second. A live camera absent at start is retried; objects on the belt "
+        "at the calibration: it waits for an empty belt and tries again. Stops on "
+        "SIGTERM/SIGINT, at --duration or at the end of a finite source (the simulated "
+        "cell's random stream has none: sim://...&frames=N to end it). The environment "
+        f"variables {ENV_CAMERA}, {ENV_CALIBRATION} "
         f"and {ENV_MODEL} give the defaults of --camera, --calibration and --model (the "
         "systemd unit sets them in its environment file); unset or empty, the built-in "
         "default applies. An option given on the command line wins.",
