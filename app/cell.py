@@ -19,6 +19,7 @@ from tofcell.app.classify import ClassifyStage, TrackClassifier
 from tofcell.app.config import CalibrationSection, CellConfig
 from tofcell.app.records import Stats
 from tofcell.app.runner import Runner
+from tofcell.app.sdnotify import Notifier, NotifySink
 from tofcell.app.sinks.base import Overflow, Sink
 from tofcell.app.sinks.console import ConsoleSink
 from tofcell.app.sinks.jsonl import jsonl_sink
@@ -100,6 +101,7 @@ def run(
     config: RunConfig,
     sinks: Sequence[Sink] = (),
     plc_link: ModbusServer | PlcClient | None = None,
+    notifier: Notifier | None = None,
 ) -> Stats:
     """Run the cell until the duration ends, the stream ends or a signal stops it.
     Results go to the log, to ``config.results_path``, to the PLC (``cell.modbus``) and
@@ -107,20 +109,33 @@ def run(
     cell calibrates) and stops last. The first SIGTERM/SIGINT stops the loop after the
     frame in hand and lets the sinks finish; a second one acts as if tofcell had no
     handler (SIGINT: KeyboardInterrupt). ``plc_link``: a started PLC interface to use
-    instead of the configuration's (it outlives the run: the caller stops it)."""
-    if plc_link is not None:
-        return _run(config, sinks, plc_link)
-    link = open_plc_link(config.cell.modbus)
+    instead of the configuration's (it outlives the run: the caller stops it).
+    ``notifier``: systemd's notifications (default: from the environment, a no-op
+    outside systemd): STATUS while starting, READY=1 at the first processed frame, the
+    loop's watchdog, STOPPING=1 at a signal."""
+    notifier = notifier or Notifier()
     try:
-        return _run(config, sinks, link)
+        if plc_link is not None:
+            return _run(config, sinks, plc_link, notifier)
+        notifier.status("starting the PLC interface")
+        link = open_plc_link(config.cell.modbus)
+        try:
+            return _run(config, sinks, link, notifier)
+        finally:
+            if link is not None:
+                link.stop()
     finally:
-        if link is not None:
-            link.stop()
+        notifier.close()
 
 
-def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClient | None) -> Stats:
+def _run(
+    config: RunConfig,
+    sinks: Sequence[Sink],
+    link: ModbusServer | PlcClient | None,
+    notifier: Notifier,
+) -> Stats:
     cell = config.cell
-    all_sinks: list[Sink] = [ConsoleSink()]
+    all_sinks: list[Sink] = [ConsoleSink(), NotifySink(notifier)]
     if config.results_path is not None:
         all_sinks.append(
             jsonl_sink(
@@ -143,6 +158,7 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
     if cell.live.enabled:
         all_sinks.append(LiveViewSink(cell.live, cell.runner.sink_close_timeout_s))
     all_sinks += sinks
+    notifier.status(f"opening the camera {cell.camera.uri}")
     with open_camera(cell.camera.uri) as cam:
         log.info("camera %s open", cam.uri)
         cal = config.calibration
@@ -151,6 +167,7 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
                 "calibrating from the first %d frames (keep the belt empty)",
                 cell.calibration.frames,
             )
+            notifier.status(f"calibrating from {cell.calibration.frames} frames of the empty belt")
             cal = calibrate_from_camera(cam, cell.calibration)
         log_calibration(cal)
         runner = Runner(
@@ -163,12 +180,15 @@ def _run(config: RunConfig, sinks: Sequence[Sink], link: ModbusServer | PlcClien
             live=True,
             # the PLC interface outlives the run: its ids are never given twice
             result_ids=link.result_ids if link is not None else None,
+            notifier=notifier,
         )
+        notifier.status("preparing the pipeline's kernels")
         signals = (signal.SIGTERM, signal.SIGINT)
         old = {s: signal.getsignal(s) for s in signals}
 
         def stop(signum: int, frame: FrameType | None) -> None:
             runner.stop()
+            notifier.stopping()
             for s, h in old.items():  # a second signal is not caught again
                 signal.signal(s, h)
 

@@ -48,6 +48,7 @@ from tofcell.app.records import (
     Stats,
     Status,
 )
+from tofcell.app.sdnotify import Notifier
 from tofcell.app.sinks.base import Sink, SinkError
 from tofcell.app.tracking import Tracker, TrackerConfig, TrackResult
 from tofcell.app.vision.config import PipelineConfig
@@ -156,7 +157,9 @@ class Runner:
     ``belt_speed_overrides_m_s``: the belt speed override in force at the frames with
     these device times (ns; None: the measured speed), as if the PLC had set it: a
     replay of a log uses what the run used. :meth:`check_drift_at`: where a replay
-    checks the drift.
+    checks the drift. ``notifier``: systemd's (:mod:`tofcell.app.sdnotify`): each turn of
+    the loop, a frame or a grab that timed out, is progress for the watchdog; a timeout
+    is the status "camera lost".
     """
 
     def __init__(
@@ -171,6 +174,7 @@ class Runner:
         live: bool = False,
         result_ids: ResultIds | None = None,
         belt_speed_overrides_m_s: Mapping[int, float | None] | None = None,
+        notifier: Notifier | None = None,
     ) -> None:
         names = [s.name for s in sinks]
         if len(set(names)) != len(names):
@@ -180,6 +184,7 @@ class Runner:
         self.classify = classify or ClassifyStage()
         self.sinks = list(sinks)
         self.live = live
+        self.notifier = notifier or Notifier({})
         self.result_ids = result_ids or ResultIds()
         self._overrides_m_s = dict(belt_speed_overrides_m_s or {})
         self._check_at: frozenset[int] | None = None
@@ -277,6 +282,7 @@ class Runner:
         t_status, n_status = t_start, 0
         busy_s, busy_max_s = 0.0, 0.0  # the loop's own time per frame, this interval
         while not self._stop.is_set():
+            self.notifier.progress()  # the watchdog: only this thread's turns feed it
             if duration_s and time.monotonic() - t_start >= duration_s:
                 break
             got = next(frames, _END) if frames is not None else self._next(cam)
@@ -353,6 +359,7 @@ class Runner:
         except FrameTimeout as e:
             self.stats.count(Reason.TIMEOUT)
             log.warning("%s", e)
+            self.notifier.status(f"camera lost: {e}")
             return None
         except FrameError as e:
             self.stats.count(Reason.BAD_FRAME)
