@@ -1,7 +1,10 @@
 """``tofcell`` command line.
 
 Every reported problem is one line ``tofcell: error: ...`` on stderr and exit
-status 2; a traceback means a bug. Arguments are checked before a command does
+status 2; a traceback means a bug. ``tofcell run`` exits 78 (EX_CONFIG) instead when
+what it starts from is invalid (configuration, camera URI, calibration file, model):
+:class:`~tofcell.hw.errors.InvalidSetup`, on which systemd does not restart it; its
+argument errors stay 2. Arguments are checked before a command does
 any work (:mod:`tofcell.app.cli_checks`): each command's ``check`` runs in
 :func:`main` before the command itself, and fills in the defaults that depend on
 other options or on the environment.
@@ -16,7 +19,8 @@ import json
 import logging
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
@@ -33,7 +37,7 @@ from tofcell.app.cli_checks import (
     env_default,
     uri_input_path,
 )
-from tofcell.hw.errors import ConfigError, TofcellError
+from tofcell.hw.errors import ConfigError, InvalidSetup, TofcellError
 from tofcell.hw.files import write_text
 
 if TYPE_CHECKING:
@@ -80,11 +84,28 @@ def _setup_logging(verbose: bool) -> None:
     )
 
 
+@contextmanager
+def invalid_setup(where: str = "") -> Iterator[None]:
+    """What ``tofcell run`` starts from: an error of the configuration, calibration or
+    model layer in the block is :class:`InvalidSetup` (exit 78), its message prefixed
+    with ``where`` (where the value came from, when the message cannot say)."""
+    from tofcell.calib.errors import CalibrationError
+    from tofcell.models.errors import ModelError
+
+    try:
+        yield
+    except (ConfigError, CalibrationError, ModelError) as e:
+        raise InvalidSetup(f"{where}{e}") from e
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from tofcell.app.cell import RunConfig, run
     from tofcell.calib.calibration import load_calibration
+    from tofcell.calib.errors import CalibrationError
 
-    cal = load_calibration(args.calibration) if args.calibration else None
+    with invalid_setup():
+        cal = load_calibration(args.calibration) if args.calibration else None
+        classifier = _classifier(args.model, args.average_frames)
     tree = args.tree
     cell = dataclasses.replace(
         tree,
@@ -94,15 +115,21 @@ def cmd_run(args: argparse.Namespace) -> int:
         log=args.log,
         live=args.live_section,
     )
-    stats = run(
-        RunConfig(
-            cell=cell,
-            calibration=cal,
-            duration_s=args.duration,
-            classifier=_classifier(args.model, args.average_frames),
-            results_path=Path(args.results) if args.results else None,
+    try:
+        stats = run(
+            RunConfig(
+                cell=cell,
+                calibration=cal,
+                duration_s=args.duration,
+                classifier=classifier,
+                results_path=Path(args.results) if args.results else None,
+            )
         )
-    )
+    except CalibrationError as e:
+        if cal is None:  # calibrating from live frames was refused: not the files' fault
+            raise
+        # a calibration file for another camera (size, intrinsics): the file is wrong
+        raise InvalidSetup(f"{args.calibration}: {e}") from e
     if stats.frames > 0:
         return 0
     why = f" ({stats.reasons_line()})" if stats.reasons else ""
@@ -458,11 +485,40 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def check_config_file(path: str) -> CellConfig:
+    """Every section of a configuration file as ``tofcell run`` would take it: the
+    keys, types and ranges of each table (:func:`load_config`), then what they name:
+    the camera URI (its backend's parameters, a simulator scenario file), the
+    calibration file (read and checked) and the model (loaded). The first problem
+    raises, naming the file and the dotted key."""
+    from tofcell.app.config import load_config
+    from tofcell.calib.calibration import load_calibration
+    from tofcell.calib.errors import CalibrationError
+    from tofcell.hw.camera import open_camera
+    from tofcell.models.errors import ModelError
+    from tofcell.models.store import load_model, model_dir_of
+
+    tree = load_config(path)
+    checks: list[tuple[str, Callable[[], object]]] = [
+        ("camera.uri", lambda: open_camera(tree.camera.uri))
+    ]
+    if tree.calibration.file:
+        checks.append(("calibration.file", lambda: load_calibration(tree.calibration.file)))
+    if tree.classify.model != "none":
+        checks.append(("classify.model", lambda: load_model(model_dir_of(tree.classify.model))))
+    for key, check in checks:
+        try:
+            check()
+        except (ConfigError, CalibrationError, ModelError) as e:
+            raise ConfigError(f"{path}: {key}: {e}") from e
+    return tree
+
+
 def cmd_config(args: argparse.Namespace) -> int:
-    from tofcell.app.config import load_config, reference_markdown, reference_toml
+    from tofcell.app.config import reference_markdown, reference_toml
 
     if args.check_file:
-        load_config(args.check_file)
+        check_config_file(args.check_file)
         sys.stdout.write(f"{args.check_file}: valid\n")
         return 0
     sys.stdout.write(reference_markdown() if args.format == "md" else reference_toml())
@@ -546,10 +602,18 @@ def _check_run(args: argparse.Namespace) -> None:
     configuration file (--config), else the configuration's default."""
     if args.config is None:
         args.config = env_default(ENV_CONFIG, None)
-    tree = _load_tree(args)
+    with invalid_setup():
+        tree = _load_tree(args)
+    from tofcell.hw.camera import open_camera
+
+    camera_from = "--camera"
     if args.camera is None:
         args.camera = env_default(ENV_CAMERA, tree.camera.uri)
+        from_env = env_default(ENV_CAMERA, None) is not None
+        camera_from = ENV_CAMERA if from_env else f"{args.config or 'defaults'}: camera.uri"
     check_not_empty("--camera", args.camera)
+    with invalid_setup(f"{camera_from}: "):
+        open_camera(args.camera)  # the URI and its scenario file (nothing opened yet)
     if args.calibration is not None:
         check_not_empty("--calibration", args.calibration)
         if args.calibration_frames is not None:
@@ -567,7 +631,8 @@ def _check_run(args: argparse.Namespace) -> None:
     check_int_range("--calibration-frames", args.calibration_frames, 1)
     check_min_float("--duration", args.duration, 0.0)
     if args.calibration:
-        check_text_file("--calibration", args.calibration)
+        with invalid_setup():
+            check_text_file("--calibration", args.calibration)
     if args.results is not None:
         check_output_file("--results", args.results)
         check_not_input(
@@ -1192,7 +1257,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return code
     except TofcellError as e:
         sys.stderr.write(f"tofcell: error: {e}\n")
-        return 2
+        exit_code: int = getattr(e, "exit_code", 2)  # InvalidSetup: 78
+        return exit_code
     except KeyboardInterrupt:
         return 130
 

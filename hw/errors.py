@@ -20,6 +20,22 @@ class ConfigError(TofcellError):
     wrong. The message names the file and the field (or the option)."""
 
 
+#: exit status of ``tofcell run`` when it cannot start from its configuration,
+#: calibration or model (sysexits.h EX_CONFIG); the systemd unit does not restart on it
+#: (``RestartPreventExitStatus=78``): a restart would meet the same file
+EX_CONFIG = 78
+
+
+class InvalidSetup(TofcellError):
+    """``tofcell run`` cannot start from what it was given to start from: the
+    configuration file, the camera URI, the calibration file or the model is invalid
+    (the message names the file and the key). Not a fault that a restart could clear:
+    exit :data:`EX_CONFIG`. Raised from the layer's own error (a :class:`ConfigError`,
+    ``CalibrationError`` or ``ModelError``) by the CLI, which knows where it started."""
+
+    exit_code = EX_CONFIG
+
+
 class CameraError(TofcellError):
     """A camera could not be opened, or failed while streaming."""
 

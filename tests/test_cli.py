@@ -88,7 +88,7 @@ def test_scenarios_and_help(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_unknown_camera_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["run", "--camera", "gige://x", "--duration", "1"]) == 2
+    assert main(["run", "--camera", "gige://x", "--duration", "1"]) == 78  # EX_CONFIG
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown scheme 'gige'" in err[0]
 

@@ -38,14 +38,15 @@ def _no_tofcell_env(monkeypatch: pytest.MonkeyPatch) -> None:
         monkeypatch.delenv(name, raising=False)
 
 
-def one_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
-    """Run the CLI, expect exit status 2 and exactly one line ``tofcell: error: ...``."""
+def one_error(capsys: pytest.CaptureFixture[str], argv: list[str], expect: int = 2) -> str:
+    """Run the CLI, expect exit status ``expect`` (2; 78 for what ``tofcell run`` starts
+    from: tests/test_exit_codes.py) and exactly one line ``tofcell: error: ...``."""
     try:
         code = main(argv)
     except SystemExit as e:  # argparse's own errors
         code = e.code  # type: ignore[assignment]
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2, err
+    assert code == expect, err
     assert len(err) == 1 and err[0].startswith("tofcell: error: "), err
     return err[0]
 
@@ -251,7 +252,8 @@ def test_negative_sim_uri_numbers_are_refused(param: str) -> None:
 
 
 def test_unknown_uri_parameter_through_the_cli(capsys: pytest.CaptureFixture[str]) -> None:
-    line = one_error(capsys, ["run", "--camera", "sim://empty?sed=3&frames=1", "--model", "none"])
+    argv = ["run", "--camera", "sim://empty?sed=3&frames=1", "--model", "none"]
+    line = one_error(capsys, argv, expect=78)
     assert "unknown parameter sed (known: count, frames, kinds, realtime, seed)" in line
 
 
@@ -320,9 +322,9 @@ def test_run_takes_its_defaults_from_the_environment(
     assert f"{MISSING_REC}: no such recording" in line
     assert re.search(r"model \S+default: classes 0 unknown, 1 box", caplog.text)
     monkeypatch.setenv("TOFCELL_MODEL", "/nonexistent/model")
-    assert "/nonexistent/model" in one_error(capsys, ["run", "--duration", "1"])
+    assert "/nonexistent/model" in one_error(capsys, ["run", "--duration", "1"], expect=78)
     monkeypatch.setenv("TOFCELL_CALIBRATION", "/nonexistent/calib.json")
-    assert "/nonexistent/calib.json" in one_error(capsys, ["run", "--model", "none"])
+    assert "/nonexistent/calib.json" in one_error(capsys, ["run", "--model", "none"], expect=78)
     # the command line wins over the environment
     line = one_error(
         capsys,

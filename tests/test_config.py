@@ -143,7 +143,7 @@ def test_run_reads_the_file_named_by_the_environment(
     cfg = tmp_path / "env.toml"
     cfg.write_text("[runner]\nstatus_every_s = -1\n")
     monkeypatch.setenv("TOFCELL_CONFIG", str(cfg))
-    assert main(["run", "--camera", "sim://empty?seed=1&frames=22"]) == 2
+    assert main(["run", "--camera", "sim://empty?seed=1&frames=22"]) == 78  # EX_CONFIG
     err = capsys.readouterr().err
     assert "env.toml: runner: status_every_s = -1.0: need >= 0" in err
 
@@ -153,6 +153,7 @@ def test_run_refuses_a_bad_file_before_work(
 ) -> None:
     cfg = tmp_path / "cell.toml"
     cfg.write_text("[tracker]\ngate_mm = 80\n")
-    assert main(["run", "--config", str(cfg), "--camera", "sim://empty?seed=1&frames=22"]) == 2
+    argv = ["run", "--config", str(cfg), "--camera", "sim://empty?seed=1&frames=22"]
+    assert main(argv) == 78  # EX_CONFIG
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cell.toml: unknown key 'tracker.gate_mm'" in err[0]

@@ -57,10 +57,11 @@ def run_cli(capsys: pytest.CaptureFixture[str], argv: list[str]) -> tuple[int, l
     return code, capsys.readouterr().err.strip().splitlines()
 
 
-def one_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
-    """Exit status 2 and the last stderr line ``tofcell: error: ...``, no traceback."""
+def one_error(capsys: pytest.CaptureFixture[str], argv: list[str], expect: int = 2) -> str:
+    """Exit status ``expect`` (2; 78 when ``tofcell run``'s configuration, calibration or
+    model is invalid) and the last stderr line ``tofcell: error: ...``, no traceback."""
     code, err = run_cli(capsys, argv)
-    assert code == 2, err
+    assert code == expect, err
     assert err and err[-1].startswith("tofcell: error: "), err
     assert not any("Traceback" in line for line in err), err
     return err[-1]
@@ -320,7 +321,7 @@ def test_sim_with_a_huge_seed_is_one_line_and_keeps_the_old_file(
         assert "--seed" in line
     assert out.read_bytes() == b"an old recording\n"
     line = one_error(
-        capsys, ["run", "--camera", f"sim://empty?seed={2**64}", "--no-log", "--no-modbus"]
+        capsys, ["run", "--camera", f"sim://empty?seed={2**64}", "--no-log", "--no-modbus"], 78
     )
     assert "seed" in line
 
@@ -376,7 +377,7 @@ def test_binary_config_and_calibration_are_one_line(
 ) -> None:
     binary = tmp_path / "binary"
     binary.write_bytes(bytes(range(256)) * 4)
-    line = one_error(capsys, ["run", "--config", str(binary)])
+    line = one_error(capsys, ["run", "--config", str(binary)], 78)
     assert str(binary) in line and "UTF-8" in line
     line = one_error(capsys, ["config", "--check", str(binary)])
     assert str(binary) in line

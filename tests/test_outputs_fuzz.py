@@ -294,7 +294,7 @@ def test_no_traceback_no_input_changed_no_output_lost(
             code, err = call(argv, capsys)
         after = snapshot(d)
         event(f"{command} exit {code}")
-        assert code in (0, 1, 2), (argv, err)
+        assert code in (0, 1, 2) or (command == "run" and code == 78), (argv, err)  # 78: EX_CONFIG
         if code != 0:
             assert err and err[-1].startswith("tofcell: error: "), (argv, err)
         assert not any("Traceback" in line for line in err), (argv, err)
