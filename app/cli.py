@@ -100,9 +100,11 @@ def invalid_setup(where: str = "") -> Iterator[None]:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from tofcell.app.cell import RunConfig, run
+    from tofcell.app.service import limit_threads
     from tofcell.calib.calibration import load_calibration
     from tofcell.calib.errors import CalibrationError
 
+    limit_threads(1)
     with invalid_setup():
         cal = load_calibration(args.calibration) if args.calibration else None
         classifier = _classifier(args.model, args.average_frames)
@@ -523,6 +525,40 @@ def cmd_config(args: argparse.Namespace) -> int:
         return 0
     sys.stdout.write(reference_markdown() if args.format == "md" else reference_toml())
     return 0
+
+
+def cmd_install_service(args: argparse.Namespace) -> int:
+    from tofcell.app.service import install, uninstall
+
+    root = Path(args.root)
+    if args.uninstall:
+        rep = uninstall(root, purge=args.purge)
+    else:
+        venv = Path(args.venv) if args.venv else None
+        config = Path(args.config) if args.config else None
+        rep = install(root, venv, config, tuple(args.allow_ip))
+    for what, paths in (("wrote", rep.written), ("kept", rep.kept), ("removed", rep.removed)):
+        for rel in paths:
+            sys.stdout.write(f"{what} {root / rel}\n")
+    for cmd in rep.commands:
+        sys.stdout.write(f"ran {' '.join(cmd)}\n")
+    if not args.uninstall:
+        sys.stdout.write(
+            "next: commission the cell (docs/service.md), then systemctl enable --now tofcell\n"
+        )
+    return 0
+
+
+def _check_install_service(args: argparse.Namespace) -> None:
+    check_not_empty("--root", args.root)
+    if args.purge and not args.uninstall:
+        raise ConfigError("--purge: only with --uninstall")
+    if args.uninstall and (args.config or args.allow_ip or args.venv):
+        raise ConfigError("--uninstall takes no --config, --allow-ip or --venv")
+    if not Path(args.root).is_dir():
+        raise ConfigError(f"--root {args.root}: not a folder")
+    if args.config:
+        check_not_empty("--config", args.config)
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
@@ -1227,6 +1263,45 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pl.add_argument("--no-ack", action="store_true", help="read only: never acknowledge (watch)")
     pl.set_defaults(func=cmd_plc, check=_check_plc)
+
+    sv = sub.add_parser(
+        "install-service",
+        parents=[verbose],
+        help="install (or remove) the systemd service: unit, user, folders, configuration",
+        description="Install tofcell as a systemd service under --root (default /): the "
+        "unit with ExecStart at this venv's tofcell, the drop-ins the configuration needs "
+        "(a Modbus port below 1024; the PLC network), the user tofcell (sysusers.d), "
+        "/etc/tofcell/tofcell.env and a starter /etc/tofcell/tofcell.toml (each only when "
+        "missing) and the state, cache and log folders; then systemctl daemon-reload when "
+        "the root is / and systemd runs. Run it again after changing the configuration's "
+        "modbus section. --uninstall removes the unit, its drop-ins and the user's line, "
+        "and keeps configuration, calibration and logs (--purge removes them and the user "
+        "too). docs/service.md.",
+    )
+    sv.add_argument("--root", default="/", help="install under this folder (default /)")
+    sv.add_argument(
+        "--venv",
+        help="the venv whose bin/tofcell the unit runs, as seen on the target (default: "
+        "the one running this command)",
+    )
+    sv.add_argument(
+        "--config",
+        metavar="FILE",
+        help="a configuration to install as /etc/tofcell/tofcell.toml when none is there",
+    )
+    sv.add_argument(
+        "--allow-ip",
+        action="append",
+        default=[],
+        metavar="CIDR",
+        help="an address or network the unit may talk to besides loopback (the PLC; "
+        "repeat for more; modbus.allow and modbus.client.host are added by themselves)",
+    )
+    sv.add_argument("--uninstall", action="store_true", help="remove the service")
+    sv.add_argument(
+        "--purge", action="store_true", help="with --uninstall: also configuration, data, user"
+    )
+    sv.set_defaults(func=cmd_install_service, check=_check_install_service)
 
     sc = sub.add_parser("scenarios", parents=[verbose], help="list the shipped simulator scenarios")
     sc.set_defaults(func=cmd_scenarios)

@@ -425,12 +425,13 @@ def test_unit_command_line_names_no_variable() -> None:
 
 
 def test_env_example_sets_what_run_reads(capsys: pytest.CaptureFixture[str]) -> None:
-    names = [
-        line.split("=", 1)[0]
-        for line in ENV_EXAMPLE.read_text(encoding="utf-8").splitlines()
-        if line.strip() and not line.startswith("#")
-    ]
-    assert names == ["TOFCELL_CAMERA", "TOFCELL_CALIBRATION", "TOFCELL_MODEL"]
+    lines = ENV_EXAMPLE.read_text(encoding="utf-8").splitlines()
+    names = [x.split("=", 1)[0] for x in lines if x.strip() and not x.startswith("#")]
+    # the installed file names the configuration; the options' variables are there,
+    # commented out, for the cell that needs them
+    assert names == ["TOFCELL_CONFIG"]
+    names += [x[1:].split("=", 1)[0] for x in lines if re.match(r"#TOFCELL_\w+=", x)]
+    assert names == ["TOFCELL_CONFIG", "TOFCELL_CAMERA", "TOFCELL_CALIBRATION", "TOFCELL_MODEL"]
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     help_text = capsys.readouterr().out

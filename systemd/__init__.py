@@ -1,0 +1,1 @@
+"""The systemd service's files, installed by ``tofcell install-service`` (docs/service.md)."""
