@@ -14,8 +14,9 @@ time), ``STOPPING=1``. With ``WatchdogSec=`` systemd sets ``WATCHDOG_USEC`` (and
 (``WATCHDOG=1`` at most every half watchdog interval; the processing loop calls it
 once per turn, so that a stalled loop stops it whatever other threads, the Modbus
 heartbeat among them, still do) and :meth:`Notifier.stopping`. Outside systemd
-(no ``NOTIFY_SOCKET``) every call does nothing. A send never raises into the loop:
-a failure is counted (:attr:`Notifier.send_errors`) and logged once.
+(no ``NOTIFY_SOCKET``) every call does nothing. A send never raises into the loop and
+never blocks it (the socket is non-blocking: a receiver whose queue is full loses the
+datagram): a failure is counted (:attr:`Notifier.send_errors`) and logged once.
 
 :class:`NotifySink` is the sink that feeds it from the frame loop (on the processing
 thread): ``READY=1`` at the first processed frame, a ``STATUS=`` line from each
@@ -160,6 +161,9 @@ class Notifier:
                     self._sock = socket.socket(
                         socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC
                     )
+                    # a receiver that does not read (its queue of about ten datagrams
+                    # full) must not stall the loop: the datagram is dropped, counted
+                    self._sock.setblocking(False)
                 self._sock.sendto(message.encode(), self._address)
                 self.sent += 1
         except OSError as e:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import NO_LOG
+from tests.conftest import NO_LOG, render_frames
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.config import CameraSection, CellConfig
 from tofcell.app.records import FrameReport
@@ -26,6 +26,8 @@ from tofcell.app.sinks.base import Sink
 from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.app.sinks.modbus.plc import PlcPoller
 from tofcell.app.sinks.modbus.server import ModbusServer
+from tofcell.calib.calibration import calibrate
+from tofcell.hw.sim.scenario import load_scenario
 
 SCENARIO = Path(__file__).parent / "data" / "e2e.toml"
 
@@ -112,6 +114,27 @@ def test_a_send_error_is_counted_and_logged_once(
     assert len([r for r in caplog.records if "sd_notify" in r.getMessage()]) == 1
 
 
+def test_a_receiver_that_does_not_read_never_blocks_the_sender(
+    notify_socket: tuple[socket.socket, str],
+) -> None:
+    """The socket's queue holds about ten datagrams: the rest are dropped and counted,
+    and the sender (the processing loop) goes on."""
+    s, path = notify_socket
+    n = Notifier({"NOTIFY_SOCKET": path})
+    done = threading.Event()
+
+    def send() -> None:
+        for k in range(1000):
+            n.status(f"status {k}")
+        done.set()
+
+    t = threading.Thread(target=send, daemon=True)
+    t.start()
+    assert done.wait(60), "the sender blocked on a full notification socket"
+    assert n.sent + n.send_errors == 1000 and n.send_errors > 0
+    assert receive(s)[0] == "STATUS=status 0"
+
+
 def test_the_watchdog_is_fed_at_most_every_half_interval(
     notify_socket: tuple[socket.socket, str],
 ) -> None:
@@ -187,6 +210,8 @@ def test_a_stalled_loop_stops_the_watchdog_while_the_heartbeat_goes_on(
             stall.release.set()
             os.kill(os.getpid(), signal.SIGTERM)  # the cell's handler stops the loop
 
+    # the SIGTERM that ends the run: harmless should the run have ended before it
+    old = signal.signal(signal.SIGTERM, lambda signum, frame: None)
     with ModbusServer(ModbusSection(port=0)) as srv:
         t = threading.Thread(target=watch, args=(srv.address[1],))
         t.start()
@@ -194,10 +219,13 @@ def test_a_stalled_loop_stops_the_watchdog_while_the_heartbeat_goes_on(
             stats = run(
                 RunConfig(
                     CellConfig(
-                        camera=CameraSection(f"sim://{SCENARIO}?seed=4"),
+                        camera=CameraSection(f"sim://{SCENARIO}?seed=4&realtime=1"),
                         runner=RunnerConfig(status_every_s=0.2),
                         log=NO_LOG,
                     ),
+                    # calibrated beforehand: the real-time cell's empty belt is not
+                    # what this test is about
+                    calibration=calibrate(render_frames(load_scenario(str(SCENARIO)), 4, 20)),
                     duration_s=120,
                 ),
                 [stall],
@@ -207,6 +235,7 @@ def test_a_stalled_loop_stops_the_watchdog_while_the_heartbeat_goes_on(
         finally:
             stall.release.set()
             t.join(30)
+            signal.signal(signal.SIGTERM, old)
     assert not failure, failure
     before, during, after = seen["before"], seen["during"], seen["after"]
     assert "READY=1" in "\n".join(map(str, before))
