@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run run-config test typecheck-tree bench model clean
+.PHONY: run run-config test typecheck-tree bench model clean install uninstall
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -55,6 +55,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/robustness.py --cells 20
 	$(BIN)/python benchmarks/modbus_load.py
 	$(BIN)/python benchmarks/logging_cost.py
+	$(BIN)/python benchmarks/service_exposure.py
 
 ## model: rebuild models/default, the shipped tool classifier, the way an operator
 ## teaches one: a simulated run per tool class (random stable poses and yaw, seed 1),
@@ -71,6 +72,19 @@ model: $(STAMP)
 	done
 	$(BIN)/tofcell train $(foreach k,$(MODEL_CLASSES),--class $(k)=$(TEACH)/$(k).mcap) \
 	  --calibration $(TEACH)/calibration.json --with-dimensions --overwrite --out models/default
+
+## install: the systemd service on this machine (as root): a venv in SERVICE_VENV with
+## tofcell from this checkout, then tofcell install-service (docs/service.md); uninstall
+## removes the service (keeping configuration, calibration and logs) and the venv
+SERVICE_VENV ?= /opt/tofcell/venv
+install:
+	$(PYTHON) -m venv $(SERVICE_VENV)
+	$(SERVICE_VENV)/bin/python -m pip install --quiet .
+	$(SERVICE_VENV)/bin/tofcell install-service --venv $(SERVICE_VENV)
+
+uninstall:
+	$(SERVICE_VENV)/bin/tofcell install-service --uninstall
+	rm -rf $(SERVICE_VENV)
 
 ## clean: the venv, tool caches and numba's kernel caches (an index written under an
 ## old module name fails to load after a move: 'No module named ...')

@@ -117,12 +117,14 @@ def test_wheel_holds_one_top_level_package(wheel: Path) -> None:
     tracked = {
         f"tofcell/{p}"
         for p in _source_files()
-        if p.endswith(".py") and p.split("/")[0] in ("app", "hw", "calib", "models")
+        if p.endswith(".py") and p.split("/")[0] in ("app", "hw", "calib", "models", "systemd")
     }
     assert modules == tracked
     assert "tofcell/models/default/model.npz" in names
     assert "tofcell/models/default/model.json" in names
     assert "tofcell/hw/sim/scenarios/default.toml" in names
+    for f in ("tofcell.service", "tofcell.env.example", "tofcell.sysusers", "tofcell.toml.example"):
+        assert f"tofcell/systemd/{f}" in names
     top_level = [n for n in names if n.endswith("top_level.txt")]
     if top_level:  # older setuptools write it
         with zipfile.ZipFile(wheel) as z:
@@ -178,3 +180,21 @@ def test_installed_run_finds_its_default_model(installed: Path, tmp_path: Path) 
     assert proc.returncode == 0, proc.stderr
     assert f"model {installed}" in proc.stderr, proc.stderr
     assert "helmet" in proc.stderr
+
+
+def test_installed_wheel_installs_its_service(installed: Path, tmp_path: Path) -> None:
+    """``tofcell install-service`` of the installed wheel finds the unit in the package
+    and points ExecStart at its own venv."""
+    root = tmp_path / "root"
+    root.mkdir()
+    proc = subprocess.run(
+        [str(installed / "bin" / "tofcell"), "install-service", "--root", str(root)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=_env(),
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    unit = (root / "etc/systemd/system/tofcell.service").read_text()
+    assert f"ExecStart={installed}/bin/tofcell run" in unit.splitlines()

@@ -261,3 +261,23 @@ def test_thread_counts_are_set_at_start() -> None:
         limit_threads(1)
         assert all(p["num_threads"] == 1 for p in threadpool_info()), threadpool_info()
         assert numba.get_num_threads() == 1
+
+
+def test_make_install_runs_install_service_from_the_venv_it_makes(tmp_path: Path) -> None:
+    """``make install`` / ``make uninstall`` (dry run): the venv, then the command."""
+    venv = tmp_path / "venv"
+    cmds = {}
+    for target in ("install", "uninstall"):
+        proc = subprocess.run(
+            ["make", "-n", "--no-print-directory", "-C", str(ROOT), target, f"SERVICE_VENV={venv}"],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        cmds[target] = proc.stdout.splitlines()
+    assert cmds["install"][0].endswith(f"-m venv {venv}")
+    assert cmds["install"][-1] == f"{venv}/bin/tofcell install-service --venv {venv}"
+    assert cmds["uninstall"] == [
+        f"{venv}/bin/tofcell install-service --uninstall",
+        f"rm -rf {venv}",
+    ]
