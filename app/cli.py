@@ -105,8 +105,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from tofcell.calib.errors import CalibrationError
 
     limit_threads(1)
-    with invalid_setup():
+    with invalid_setup(args.calibration_from):
         cal = load_calibration(args.calibration) if args.calibration else None
+    with invalid_setup(args.model_from):
         classifier = _classifier(args.model, args.average_frames)
     tree = args.tree
     cell = dataclasses.replace(
@@ -131,7 +132,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if cal is None:  # calibrating from live frames was refused: not the files' fault
             raise
         # a calibration file for another camera (size, intrinsics): the file is wrong
-        raise InvalidSetup(f"{args.calibration}: {e}") from e
+        raise InvalidSetup(f"{args.calibration_from}{args.calibration}: {e}") from e
     if stats.frames > 0:
         return 0
     why = f" ({stats.reasons_line()})" if stats.reasons else ""
@@ -633,6 +634,17 @@ def _check_model_args(args: argparse.Namespace, average_default: int) -> None:
     check_int_range("--average-frames", args.average_frames, 1)
 
 
+def _origin(args: argparse.Namespace, option_value: str | None, env: str, key: str) -> str:
+    """Where a setting of run came from, as the prefix of an error's line: "" for an
+    option (its message names it), the environment variable, or the configuration
+    file and the dotted key (or the default's key)."""
+    if option_value is not None:
+        return ""
+    if env_default(env, None) is not None:
+        return f"{env}: "
+    return f"{args.config or 'the default'}: {key}: "
+
+
 def _check_run(args: argparse.Namespace) -> None:
     """Each of run's settings from its option, else its environment variable, else the
     configuration file (--config), else the configuration's default."""
@@ -642,13 +654,11 @@ def _check_run(args: argparse.Namespace) -> None:
         tree = _load_tree(args)
     from tofcell.hw.camera import open_camera
 
-    camera_from = "--camera"
+    given = {"camera": args.camera, "calibration": args.calibration, "model": args.model}
     if args.camera is None:
         args.camera = env_default(ENV_CAMERA, tree.camera.uri)
-        from_env = env_default(ENV_CAMERA, None) is not None
-        camera_from = ENV_CAMERA if from_env else f"{args.config or 'defaults'}: camera.uri"
     check_not_empty("--camera", args.camera)
-    with invalid_setup(f"{camera_from}: "):
+    with invalid_setup(_origin(args, given["camera"], ENV_CAMERA, "camera.uri")):
         open_camera(args.camera)  # the URI and its scenario file (nothing opened yet)
     if args.calibration is not None:
         check_not_empty("--calibration", args.calibration)
@@ -666,8 +676,10 @@ def _check_run(args: argparse.Namespace) -> None:
         args.calibration_frames = tree.calibration.frames
     check_int_range("--calibration-frames", args.calibration_frames, 1)
     check_min_float("--duration", args.duration, 0.0)
+    # where the calibration and the model come from, for the messages of exit 78
+    args.calibration_from = _origin(args, given["calibration"], ENV_CALIBRATION, "calibration.file")
     if args.calibration:
-        with invalid_setup():
+        with invalid_setup(args.calibration_from):
             check_text_file("--calibration", args.calibration)
     if args.results is not None:
         check_output_file("--results", args.results)
@@ -682,6 +694,7 @@ def _check_run(args: argparse.Namespace) -> None:
         )
     if args.model is None:
         args.model = env_default(ENV_MODEL, tree.classify.model)
+    args.model_from = _origin(args, given["model"], ENV_MODEL, "classify.model")
     _check_model_args(args, tree.classify.average_frames)
     modbus = tree.modbus
     if args.modbus_port is not None:

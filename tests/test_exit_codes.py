@@ -72,8 +72,14 @@ def toml(tmp_path: Path, text: str) -> str:
             '[camera]\nuri = "sim:///nonexistent/scenario.toml"\n',
             r"cell\.toml: camera\.uri: .*/nonexistent/scenario\.toml",
         ),
-        ('[classify]\nmodel = "/nonexistent/model"\n', r"/nonexistent/model/\S+: missing"),
-        ('[calibration]\nfile = "/nonexistent/calib.json"\n', r"/nonexistent/calib\.json"),
+        (
+            '[classify]\nmodel = "/nonexistent/model"\n',
+            r"cell\.toml: classify\.model: /nonexistent/model/\S+: missing",
+        ),
+        (
+            '[calibration]\nfile = "/nonexistent/calib.json"\n',
+            r"cell\.toml: calibration\.file: /nonexistent/calib\.json: cannot read",
+        ),
     ],
     ids=[
         "toml-syntax",
