@@ -245,3 +245,44 @@ def test_a_stalled_loop_stops_the_watchdog_while_the_heartbeat_goes_on(
     assert len(set(beats)) == len(beats)  # the heartbeat went on meanwhile
     assert [m for m in after if "WATCHDOG=1" in str(m)]  # released: fed again
     assert stats.frames >= stall.after
+
+
+def test_a_log_that_cannot_be_written_shows_in_the_status(
+    notify_socket: tuple[socket.socket, str], tmp_path: Path
+) -> None:
+    """The MCAP log's folder cannot be made (a file is in the way, as a full or
+    read-only disk would refuse it): the STATUS line says so while the cell runs on."""
+    from tofcell.app.sinks.mcaplog import LogSection
+
+    s, path = notify_socket
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("a file where the log folder should be")
+    messages: list[str] = []
+    done = threading.Event()
+
+    def listen() -> None:
+        while not done.is_set():
+            messages.extend(receive(s, 0.1))
+
+    t = threading.Thread(target=listen)
+    t.start()
+    try:
+        stats = run(
+            RunConfig(
+                CellConfig(
+                    camera=CameraSection(f"sim://{SCENARIO}?seed=4"),
+                    runner=RunnerConfig(status_every_s=0.1),
+                    log=LogSection(dir=str(blocker / "logs"), retry_s=0.1),
+                    modbus=ModbusSection(mode="off"),
+                ),
+                calibration=calibrate(render_frames(load_scenario(str(SCENARIO)), 4, 20)),
+            ),
+            notifier=Notifier({"NOTIFY_SOCKET": path}),
+        )
+    finally:
+        time.sleep(0.3)
+        done.set()
+        t.join(10)
+    assert stats.sink_errors["mcap"] > 0
+    statuses = [m for m in messages if m.startswith("STATUS=running at")]
+    assert any("log not written (disk full or unwritable)" in m for m in statuses), statuses
