@@ -91,9 +91,10 @@ def test_run_as_a_notify_service_until_sigterm(tmp_path: Path) -> None:
         t = threading.Thread(target=lambda: asyncio.run(plc()))
         t.start()
         deadline = time.monotonic() + 120
-        while len(taken) < 2 and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
-        assert len(taken) >= 2, (taken, proc.poll(), messages)
+        # the first result comes at about 9 s of the 12 s scene: SIGTERM while it streams
+        while not taken and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.02)
+        assert taken, (proc.poll(), messages)
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
         time.sleep(0.5)  # the last notifications
@@ -107,6 +108,7 @@ def test_run_as_a_notify_service_until_sigterm(tmp_path: Path) -> None:
         notify.close()
         os.unlink(sock_path)
     assert proc.returncode == 0, err[-3000:]
+    assert "end of stream" not in err, "the stream ended before SIGTERM stopped the run"
     text = "\n".join(messages)
     assert "READY=1" in text and "STOPPING=1" in text
     assert "WATCHDOG=1" in text
@@ -114,7 +116,7 @@ def test_run_as_a_notify_service_until_sigterm(tmp_path: Path) -> None:
     # no result lost: the PLC took every one the run reported, in order
     lines = [json.loads(x) for x in results.read_text().splitlines()]
     assert [r["result_id"] for r in lines] == [r["result_id"] for r in taken]
-    assert len(lines) >= 2
+    assert len(lines) >= 1
     # the last MCAP file: complete (no .active left), and its replay gives the same results
     assert not list(logs.glob("*.active"))
     last = sorted(logs.glob("*.mcap"))[-1]
