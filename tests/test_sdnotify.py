@@ -20,13 +20,16 @@ from tests.conftest import NO_LOG, render_frames
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.config import CameraSection, CellConfig
 from tofcell.app.records import FrameReport
-from tofcell.app.runner import RunnerConfig
-from tofcell.app.sdnotify import Notifier, watchdog_interval_s
+from tofcell.app.runner import Runner, RunnerConfig
+from tofcell.app.sdnotify import Notifier, NotifySink, watchdog_interval_s
 from tofcell.app.sinks.base import Sink
 from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.app.sinks.modbus.plc import PlcPoller
 from tofcell.app.sinks.modbus.server import ModbusServer
 from tofcell.calib.calibration import calibrate
+from tofcell.hw.camera import Camera
+from tofcell.hw.errors import EndOfStream, FrameTimeout
+from tofcell.hw.frame import Frame
 from tofcell.hw.sim.scenario import load_scenario
 
 SCENARIO = Path(__file__).parent / "data" / "e2e.toml"
@@ -286,3 +289,70 @@ def test_a_log_that_cannot_be_written_shows_in_the_status(
     assert stats.sink_errors["mcap"] > 0
     statuses = [m for m in messages if m.startswith("STATUS=running at")]
     assert any("log not written (disk full or unwritable)" in m for m in statuses), statuses
+
+
+class FlakyCamera(Camera):
+    """A camera that delivers the e2e cell's frames, but none for ``lost`` grabs in the
+    middle: each of those waits its timeout and raises FrameTimeout, as a camera
+    unplugged for a while does."""
+
+    def __init__(self, frames: list[Frame], lost_after: int, lost: int) -> None:
+        super().__init__("flaky://e2e")
+        self.frames, self.lost_after, self.lost = frames, lost_after, lost
+        self.next = 0
+        self.timeouts = 0
+
+    def _open_internal(self) -> None:
+        pass
+
+    def _close_internal(self) -> None:
+        pass
+
+    def _grab_internal(self, timeout_s: float) -> Frame:
+        if self.next == self.lost_after and self.timeouts < self.lost:
+            self.timeouts += 1
+            time.sleep(timeout_s)
+            raise FrameTimeout(f"{self.uri}: no frame within {timeout_s} s")
+        if self.next >= len(self.frames):
+            raise EndOfStream(self.uri)
+        self.next += 1
+        return self.frames[self.next - 1]
+
+
+def test_a_camera_that_stops_is_camera_lost_while_the_loop_feeds_the_watchdog(
+    notify_socket: tuple[socket.socket, str],
+) -> None:
+    """Timeouts are turns of the loop: the watchdog goes on (the process is fine; the
+    camera is not) and the STATUS line says "camera lost"; then running again."""
+    s, path = notify_socket
+    frames = render_frames(load_scenario(str(SCENARIO)), 4, 40)
+    notifier = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "100000"})
+    runner = Runner(
+        calibrate(frames[:20]),
+        sinks=[NotifySink(notifier)],
+        config=RunnerConfig(status_every_s=0.0, grab_timeout_s=0.05),
+        live=True,
+        notifier=notifier,
+    )
+    cam = FlakyCamera(frames[20:], lost_after=5, lost=20)  # 1 s without frames
+    messages: list[str] = []
+    done = threading.Event()
+
+    def listen() -> None:
+        while not done.is_set():
+            messages.extend(receive(s, 0.1))
+
+    t = threading.Thread(target=listen)
+    t.start()
+    try:
+        with cam:
+            stats = runner.run(cam)
+    finally:
+        time.sleep(0.2)
+        done.set()
+        t.join(10)
+    assert stats.timeouts == 20 and stats.frames == 20
+    lost = next(i for i, m in enumerate(messages) if m.startswith("STATUS=camera lost"))
+    back = next(i for i, m in enumerate(messages[lost:]) if m.startswith("STATUS=running")) + lost
+    assert messages[lost:back].count("WATCHDOG=1") >= 2, messages  # alive all along
+    assert "READY=1" in "\n".join(messages[:lost])
