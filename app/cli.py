@@ -936,7 +936,10 @@ def build_parser() -> argparse.ArgumentParser:
         f"of a finite source. The environment variables {ENV_CAMERA}, {ENV_CALIBRATION} "
         f"and {ENV_MODEL} give the defaults of --camera, --calibration and --model (the "
         "systemd unit sets them in its environment file); unset or empty, the built-in "
-        "default applies. An option given on the command line wins.",
+        "default applies. An option given on the command line wins. Exit status 78 "
+        "(EX_CONFIG: systemd's unit does not restart on it) when the configuration, camera "
+        "URI, calibration file or model is invalid, 2 for other problems; under systemd "
+        "(NOTIFY_SOCKET) it sends READY=1, STATUS= and WATCHDOG=1 (docs/service.md).",
     )
     r.add_argument(
         "--camera",

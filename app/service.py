@@ -208,6 +208,12 @@ def install(
     for rel, text in {ENV_PATH: packaged("tofcell.env.example"), CONFIG_PATH: starter}.items():
         if (root / rel).exists():
             report.kept.append(rel)
+            if rel == CONFIG_PATH and config is not None:
+                log.warning(
+                    "%s is there and kept: %s not installed (edit it, or remove it first)",
+                    root / rel,
+                    config,
+                )
         else:
             _write(root, rel, text, report)
     cell = load_config(root / CONFIG_PATH)
