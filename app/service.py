@@ -229,10 +229,14 @@ def install(
             (root / rel).unlink()
             report.removed.append(rel)
     sysusers = shutil.which("systemd-sysusers")
-    if sysusers is not None:
+    if sysusers is not None and os.geteuid() == 0:
         _run([sysusers, f"--root={root}", str(root / SYSUSERS_PATH)], report)
     else:
-        log.warning("no systemd-sysusers: the user %s is created at the next boot", USER)
+        log.warning(
+            "the user %s is created at the next boot (systemd-sysusers.service): %s",
+            USER,
+            "no systemd-sysusers here" if sysusers is None else "not run as root",
+        )
     for rel in STATE_DIRS:
         d = root / rel
         d.mkdir(parents=True, exist_ok=True)
@@ -290,7 +294,7 @@ def uninstall(root: Path, purge: bool = False) -> InstallReport:
                 shutil.rmtree(root / rel)
                 report.removed.append(rel)
         userdel = shutil.which("userdel")
-        if userdel and _has_user(root):
+        if userdel and os.geteuid() == 0 and _has_user(root):
             _run([userdel, "--root", str(root.resolve()), USER], report)
     else:
         report.kept += [p for p in (ENV_PATH, CONFIG_PATH, *STATE_DIRS) if (root / p).exists()]

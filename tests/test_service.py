@@ -5,6 +5,7 @@ security --offline=yes`` (when the tool exists), and the thread counts at start.
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -67,7 +68,7 @@ def test_install_then_uninstall_in_a_throwaway_root(
     for rel in (SYSUSERS_PATH, ENV_PATH, CONFIG_PATH, *STATE_DIRS):
         assert (root / rel).exists(), rel
     assert not (root / DROPIN_DIR).exists()  # loopback, port 5020: nothing to open
-    if shutil.which("systemd-sysusers"):
+    if shutil.which("systemd-sysusers") and os.geteuid() == 0:
         assert has_user(root)
         assert any("systemd-sysusers" in line for line in out)
     assert not any(line.startswith("ran systemctl") for line in out)  # not the real root
