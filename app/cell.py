@@ -39,6 +39,7 @@ from tofcell.app.classify import ClassifyStage, TrackClassifier
 from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
 from tofcell.app.records import Stats
 from tofcell.app.runner import Runner
+from tofcell.app.sdnotify import Notifier, NotifySink
 from tofcell.app.sinks.base import Overflow, Sink
 from tofcell.app.sinks.console import ConsoleSink
 from tofcell.app.sinks.jsonl import jsonl_sink
@@ -96,14 +97,18 @@ def calibrate_from_camera(cam: Camera, section: CalibrationSection) -> BeltCalib
 
 #: start-up steps that are faults (logged as warnings; the start goes on trying)
 _FAULTS = frozenset({"camera-absent", "waiting-empty-belt"})
+#: seconds each such step asks systemd to wait longer for READY=1 (at least twice the
+#: longest retry interval, camera.retry_max_s)
+_FAULT_EXTEND_S = 60.0
 
 
 class _Start:
     """The start-up's progress and its stop: set by the first SIGTERM/SIGINT (or
     :meth:`stop`), which also stops the runner once there is one."""
 
-    def __init__(self, config: RunConfig) -> None:
+    def __init__(self, config: RunConfig, notifier: Notifier) -> None:
         self.config = config
+        self.notifier = notifier
         self.stopped = threading.Event()
         self.runner: Runner | None = None
 
@@ -112,11 +117,18 @@ class _Start:
         at the calibration: WARNING) and hand ``line`` to ``on_progress``."""
         level = logging.WARNING if step in _FAULTS else logging.INFO
         log.log(level, "%s%s", line, f" [{detail}]" if detail else "")
+        self.notifier.status(line)  # systemd's STATUS= (a no-op outside systemd)
+        if step in _FAULTS:  # waiting for the camera or an empty belt: a start that
+            # goes on, not one that hangs (systemd's TimeoutStartSec= counts from here)
+            self.notifier.extend_timeout(
+                max(_FAULT_EXTEND_S, 2 * self.config.cell.camera.retry_max_s)
+            )
         if self.config.on_progress is not None:
             self.config.on_progress(step, line)
 
     def stop(self) -> None:
         self.stopped.set()
+        self.notifier.stopping()
         if self.runner is not None:
             self.runner.stop()
 
@@ -222,6 +234,7 @@ def run(
     config: RunConfig,
     sinks: Sequence[Sink] = (),
     plc_link: ModbusServer | PlcClient | None = None,
+    notifier: Notifier | None = None,
 ) -> Stats:
     """Run the cell until the duration ends, the stream ends or a signal stops it.
     Results go to the log, to ``config.results_path``, to the PLC (``cell.modbus``) and
@@ -232,8 +245,12 @@ def run(
     frame in hand and lets the sinks finish; a second one acts as if tofcell had no
     handler (SIGINT: KeyboardInterrupt). ``plc_link``: a started PLC interface to use
     instead of the configuration's (it outlives the run: the caller stops it). A run
-    stopped before the loop began returns empty stats."""
-    start = _Start(config)
+    stopped before the loop began returns empty stats. ``notifier``: systemd's
+    notifications (default: from the environment, a no-op outside systemd): STATUS at
+    each start-up step, READY=1 at the first processed frame, the loop's watchdog,
+    STOPPING=1 at a signal."""
+    notifier = notifier or Notifier()
+    start = _Start(config, notifier)
     signals = (signal.SIGTERM, signal.SIGINT)
     old = {s: signal.getsignal(s) for s in signals}
 
@@ -258,6 +275,7 @@ def run(
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        notifier.close()
 
 
 def warm_up_calibration() -> BeltCalibration:
@@ -288,7 +306,7 @@ def _run(
     start: _Start,
 ) -> Stats:
     cell = config.cell
-    all_sinks: list[Sink] = [ConsoleSink()]
+    all_sinks: list[Sink] = [ConsoleSink(), NotifySink(start.notifier)]
     if config.results_path is not None:
         all_sinks.append(
             jsonl_sink(
@@ -338,6 +356,7 @@ def _run(
                 live=True,
                 # the PLC interface outlives the run: its ids are never given twice
                 result_ids=link.result_ids if link is not None else None,
+                notifier=start.notifier,
             )
             start.runner = runner
             if start.stopped.is_set():

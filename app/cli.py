@@ -1,7 +1,10 @@
 """``tofcell`` command line.
 
 Every reported problem is one line ``tofcell: error: ...`` on stderr and exit
-status 2; a traceback means a bug. Arguments are checked before a command does
+status 2; a traceback means a bug. ``tofcell run`` exits 78 (EX_CONFIG) instead when
+what it starts from is invalid (configuration, camera URI, calibration file, model):
+:class:`~tofcell.hw.errors.InvalidSetup`, on which systemd does not restart it; its
+argument errors stay 2. Arguments are checked before a command does
 any work (:mod:`tofcell.app.cli_checks`): each command's ``check`` runs in
 :func:`main` before the command itself, and fills in the defaults that depend on
 other options or on the environment.
@@ -16,7 +19,8 @@ import json
 import logging
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
@@ -33,7 +37,7 @@ from tofcell.app.cli_checks import (
     env_default,
     uri_input_path,
 )
-from tofcell.hw.errors import ConfigError, TofcellError
+from tofcell.hw.errors import ConfigError, InvalidSetup, TofcellError
 from tofcell.hw.files import write_text
 
 if TYPE_CHECKING:
@@ -80,12 +84,32 @@ def _setup_logging(verbose: bool) -> None:
     )
 
 
+@contextmanager
+def invalid_setup(where: str = "") -> Iterator[None]:
+    """What ``tofcell run`` starts from: an error of the configuration, calibration or
+    model layer in the block is :class:`InvalidSetup` (exit 78), its message prefixed
+    with ``where`` (where the value came from, when the message cannot say)."""
+    from tofcell.calib.errors import CalibrationError
+    from tofcell.models.errors import ModelError
+
+    try:
+        yield
+    except (ConfigError, CalibrationError, ModelError) as e:
+        raise InvalidSetup(f"{where}{e}") from e
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from tofcell.app.cell import RunConfig, run
+    from tofcell.app.service import limit_threads
     from tofcell.app.sinks.terminal import TerminalView, wanted
     from tofcell.calib.calibration import load_calibration
+    from tofcell.calib.errors import CalibrationError
 
-    cal = load_calibration(args.calibration) if args.calibration else None
+    limit_threads(1)
+    with invalid_setup(args.calibration_from):
+        cal = load_calibration(args.calibration) if args.calibration else None
+    with invalid_setup(args.model_from):
+        classifier = _classifier(args.model, args.average_frames)
     tree = args.tree
     cell = dataclasses.replace(
         tree,
@@ -96,17 +120,23 @@ def cmd_run(args: argparse.Namespace) -> int:
         live=args.live_section,
         status_page=args.status_page_section,
     )
-    stats = run(
-        RunConfig(
-            cell=cell,
-            calibration=cal,
-            duration_s=args.duration,
-            classifier=_classifier(args.model, args.average_frames),
-            results_path=Path(args.results) if args.results else None,
-        ),
-        # the terminal view when stderr is a terminal; plain log lines otherwise
-        [TerminalView(sys.stderr)] if not args.plain and wanted(sys.stderr) else [],
-    )
+    try:
+        stats = run(
+            RunConfig(
+                cell=cell,
+                calibration=cal,
+                duration_s=args.duration,
+                classifier=classifier,
+                results_path=Path(args.results) if args.results else None,
+            ),
+            # the terminal view when stderr is a terminal; plain log lines otherwise
+            [TerminalView(sys.stderr)] if not args.plain and wanted(sys.stderr) else [],
+        )
+    except CalibrationError as e:
+        if cal is None:  # calibrating from live frames was refused: not the files' fault
+            raise
+        # a calibration file for another camera (size, intrinsics): the file is wrong
+        raise InvalidSetup(f"{args.calibration_from}{args.calibration}: {e}") from e
     if stats.frames > 0:
         return 0
     why = f" ({stats.reasons_line()})" if stats.reasons else ""
@@ -462,15 +492,78 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def check_config_file(path: str) -> CellConfig:
+    """Every section of a configuration file as ``tofcell run`` would take it: the
+    keys, types and ranges of each table (:func:`load_config`), then what they name:
+    the camera URI (its backend's parameters, a simulator scenario file), the
+    calibration file (read and checked) and the model (loaded). The first problem
+    raises, naming the file and the dotted key."""
+    from tofcell.app.config import load_config
+    from tofcell.calib.calibration import load_calibration
+    from tofcell.calib.errors import CalibrationError
+    from tofcell.hw.camera import open_camera
+    from tofcell.models.errors import ModelError
+    from tofcell.models.store import load_model, model_dir_of
+
+    tree = load_config(path)
+    checks: list[tuple[str, Callable[[], object]]] = [
+        ("camera.uri", lambda: open_camera(tree.camera.uri))
+    ]
+    if tree.calibration.file:
+        checks.append(("calibration.file", lambda: load_calibration(tree.calibration.file)))
+    if tree.classify.model != "none":
+        checks.append(("classify.model", lambda: load_model(model_dir_of(tree.classify.model))))
+    for key, check in checks:
+        try:
+            check()
+        except (ConfigError, CalibrationError, ModelError) as e:
+            raise ConfigError(f"{path}: {key}: {e}") from e
+    return tree
+
+
 def cmd_config(args: argparse.Namespace) -> int:
-    from tofcell.app.config import load_config, reference_markdown, reference_toml
+    from tofcell.app.config import reference_markdown, reference_toml
 
     if args.check_file:
-        load_config(args.check_file)
+        check_config_file(args.check_file)
         sys.stdout.write(f"{args.check_file}: valid\n")
         return 0
     sys.stdout.write(reference_markdown() if args.format == "md" else reference_toml())
     return 0
+
+
+def cmd_install_service(args: argparse.Namespace) -> int:
+    from tofcell.app.service import install, uninstall
+
+    root = Path(args.root)
+    if args.uninstall:
+        rep = uninstall(root, purge=args.purge)
+    else:
+        venv = Path(args.venv) if args.venv else None
+        config = Path(args.config) if args.config else None
+        rep = install(root, venv, config, tuple(args.allow_ip))
+    for what, paths in (("wrote", rep.written), ("kept", rep.kept), ("removed", rep.removed)):
+        for rel in paths:
+            sys.stdout.write(f"{what} {root / rel}\n")
+    for cmd in rep.commands:
+        sys.stdout.write(f"ran {' '.join(cmd)}\n")
+    if not args.uninstall:
+        sys.stdout.write(
+            "next: commission the cell (docs/service.md), then systemctl enable --now tofcell\n"
+        )
+    return 0
+
+
+def _check_install_service(args: argparse.Namespace) -> None:
+    check_not_empty("--root", args.root)
+    if args.purge and not args.uninstall:
+        raise ConfigError("--purge: only with --uninstall")
+    if args.uninstall and (args.config or args.allow_ip or args.venv):
+        raise ConfigError("--uninstall takes no --config, --allow-ip or --venv")
+    if not Path(args.root).is_dir():
+        raise ConfigError(f"--root {args.root}: not a folder")
+    if args.config:
+        check_not_empty("--config", args.config)
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
@@ -545,15 +638,32 @@ def _check_model_args(args: argparse.Namespace, average_default: int) -> None:
     check_int_range("--average-frames", args.average_frames, 1)
 
 
+def _origin(args: argparse.Namespace, option_value: str | None, env: str, key: str) -> str:
+    """Where a setting of run came from, as the prefix of an error's line: "" for an
+    option (its message names it), the environment variable, or the configuration
+    file and the dotted key (or the default's key)."""
+    if option_value is not None:
+        return ""
+    if env_default(env, None) is not None:
+        return f"{env}: "
+    return f"{args.config or 'the default'}: {key}: "
+
+
 def _check_run(args: argparse.Namespace) -> None:
     """Each of run's settings from its option, else its environment variable, else the
     configuration file (--config), else the configuration's default."""
     if args.config is None:
         args.config = env_default(ENV_CONFIG, None)
-    tree = _load_tree(args)
+    with invalid_setup():
+        tree = _load_tree(args)
+    from tofcell.hw.camera import open_camera
+
+    given = {"camera": args.camera, "calibration": args.calibration, "model": args.model}
     if args.camera is None:
         args.camera = env_default(ENV_CAMERA, tree.camera.uri)
     check_not_empty("--camera", args.camera)
+    with invalid_setup(_origin(args, given["camera"], ENV_CAMERA, "camera.uri")):
+        open_camera(args.camera)  # the URI and its scenario file (nothing opened yet)
     if args.calibration is not None:
         check_not_empty("--calibration", args.calibration)
         if args.calibration_frames is not None:
@@ -570,8 +680,11 @@ def _check_run(args: argparse.Namespace) -> None:
         args.calibration_frames = tree.calibration.frames
     check_int_range("--calibration-frames", args.calibration_frames, 1)
     check_min_float("--duration", args.duration, 0.0)
+    # where the calibration and the model come from, for the messages of exit 78
+    args.calibration_from = _origin(args, given["calibration"], ENV_CALIBRATION, "calibration.file")
     if args.calibration:
-        check_text_file("--calibration", args.calibration)
+        with invalid_setup(args.calibration_from):
+            check_text_file("--calibration", args.calibration)
     if args.results is not None:
         check_output_file("--results", args.results)
         check_not_input(
@@ -585,6 +698,7 @@ def _check_run(args: argparse.Namespace) -> None:
         )
     if args.model is None:
         args.model = env_default(ENV_MODEL, tree.classify.model)
+    args.model_from = _origin(args, given["model"], ENV_MODEL, "classify.model")
     _check_model_args(args, tree.classify.average_frames)
     if args.results is not None and args.model != "none":
         check_not_input("--results", args.results, _model_files(args.model))
@@ -851,7 +965,10 @@ def build_parser() -> argparse.ArgumentParser:
         f"variables {ENV_CAMERA}, {ENV_CALIBRATION} "
         f"and {ENV_MODEL} give the defaults of --camera, --calibration and --model (the "
         "systemd unit sets them in its environment file); unset or empty, the built-in "
-        "default applies. An option given on the command line wins.",
+        "default applies. An option given on the command line wins. Exit status 78 "
+        "(EX_CONFIG: systemd's unit does not restart on it) when the configuration, camera "
+        "URI, calibration file or model is invalid, 2 for other problems; under systemd "
+        "(NOTIFY_SOCKET) it sends READY=1, STATUS= and WATCHDOG=1 (docs/service.md).",
     )
     r.add_argument(
         "--camera",
@@ -1214,6 +1331,45 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--no-ack", action="store_true", help="read only: never acknowledge (watch)")
     pl.set_defaults(func=cmd_plc, check=_check_plc)
 
+    sv = sub.add_parser(
+        "install-service",
+        parents=[verbose],
+        help="install (or remove) the systemd service: unit, user, folders, configuration",
+        description="Install tofcell as a systemd service under --root (default /): the "
+        "unit with ExecStart at this venv's tofcell, the drop-ins the configuration needs "
+        "(a Modbus port below 1024; the PLC network), the user tofcell (sysusers.d), "
+        "/etc/tofcell/tofcell.env and a starter /etc/tofcell/tofcell.toml (each only when "
+        "missing) and the state, cache and log folders; then systemctl daemon-reload when "
+        "the root is / and systemd runs. Run it again after changing the configuration's "
+        "modbus section. --uninstall removes the unit, its drop-ins and the user's line, "
+        "and keeps configuration, calibration and logs (--purge removes them and the user "
+        "too). docs/service.md.",
+    )
+    sv.add_argument("--root", default="/", help="install under this folder (default /)")
+    sv.add_argument(
+        "--venv",
+        help="the venv whose bin/tofcell the unit runs, as seen on the target (default: "
+        "the one running this command)",
+    )
+    sv.add_argument(
+        "--config",
+        metavar="FILE",
+        help="a configuration to install as /etc/tofcell/tofcell.toml when none is there",
+    )
+    sv.add_argument(
+        "--allow-ip",
+        action="append",
+        default=[],
+        metavar="CIDR",
+        help="an address or network the unit may talk to besides loopback (the PLC; "
+        "repeat for more; modbus.allow and modbus.client.host are added by themselves)",
+    )
+    sv.add_argument("--uninstall", action="store_true", help="remove the service")
+    sv.add_argument(
+        "--purge", action="store_true", help="with --uninstall: also configuration, data, user"
+    )
+    sv.set_defaults(func=cmd_install_service, check=_check_install_service)
+
     sc = sub.add_parser("scenarios", parents=[verbose], help="list the shipped simulator scenarios")
     sc.set_defaults(func=cmd_scenarios)
     return p
@@ -1243,7 +1399,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return code
     except TofcellError as e:
         sys.stderr.write(f"tofcell: error: {e}\n")
-        return 2
+        exit_code: int = getattr(e, "exit_code", 2)  # InvalidSetup: 78
+        return exit_code
     except KeyboardInterrupt:
         return 130
 
