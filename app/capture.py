@@ -23,7 +23,8 @@ from __future__ import annotations
 import collections
 import logging
 import threading
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 
 from tofcell.hw.camera import Camera
 from tofcell.hw.errors import CameraError, FrameError, FrameTimeout
@@ -46,6 +47,8 @@ class Taken:
     overrun: int = 0
     #: camera timeouts dropped with them (still to be counted)
     timeouts: int = 0
+    #: when the grab returned it (time.monotonic(), s): the start of the frame's latency
+    arrived_s: float = field(default_factory=time.monotonic)
 
 
 class Capture:

@@ -37,7 +37,7 @@ from types import FrameType
 from tofcell.app.capture import Capture
 from tofcell.app.classify import ClassifyStage, TrackClassifier
 from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
-from tofcell.app.records import Stats
+from tofcell.app.records import CameraState, Stats
 from tofcell.app.runner import Runner
 from tofcell.app.sinks.base import Overflow, Sink
 from tofcell.app.sinks.console import ConsoleSink
@@ -106,6 +106,13 @@ class _Start:
         self.config = config
         self.stopped = threading.Event()
         self.runner: Runner | None = None
+        #: the PLC interface, told the camera's state at start (the health block)
+        self.link: ModbusServer | PlcClient | None = None
+
+    def camera(self, state: CameraState, failed_opens: int) -> None:
+        """Tell the PLC interface what the start-up knows of the camera."""
+        if isinstance(self.link, ModbusServer):
+            self.link.camera_state(state, failed_opens)
 
     def progress(self, step: str, line: str, detail: str = "") -> None:
         """Log ``line`` and ``detail`` (a fault, the camera absent or objects on the belt
@@ -139,11 +146,13 @@ def open_with_retry(uri: str, section: CameraSection, start: _Start) -> Camera |
             cam.open()
             if tries:
                 log.info("camera %s open after %d failed tries", uri, tries)
+            start.camera(CameraState.OPEN, tries)
             return cam
         except (CameraError, RecordingError) as e:
             if not cam.paced:
                 raise
             tries += 1
+            start.camera(CameraState.ABSENT, tries)
             start.progress(
                 "camera-absent", f"camera absent: {e} (try {tries}; next in {wait_s:.1f} s)"
             )
@@ -313,6 +322,7 @@ def _run(
     if cell.status_page.enabled:
         all_sinks.append(StatusPageSink(cell.status_page))
     all_sinks += sinks
+    start.link = link
     try:
         start.progress("camera", f"opening the camera {cell.camera.uri}")
         cam = open_with_retry(cell.camera.uri, cell.camera, start)

@@ -512,6 +512,19 @@ def cmd_plc(args: argparse.Namespace) -> int:
     return asyncio.run(play_plc(args))
 
 
+def cmd_status(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from tofcell.app.sinks.modbus.health import show_status
+
+    if not args.verbose:  # no answer is our one line, not also the library's warning
+        logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+    try:
+        return asyncio.run(show_status(args))
+    except KeyboardInterrupt:
+        return 0  # the end of --watch
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from tofcell.hw.sim.scenario import list_scenarios, load_scenario
 
@@ -640,6 +653,13 @@ def _check_plc(args: argparse.Namespace) -> None:
     check_min_float("--duration", args.duration, 0.0)
     check_int_range("--count", args.count, 0)
     check_min_float("--status-every", args.status_every, 0.0)
+
+
+def _check_status(args: argparse.Namespace) -> None:
+    check_not_empty("--host", args.host)
+    check_int_range("--port", args.port, 1, 65535)
+    check_int_range("--unit", args.unit, 0, 255)
+    check_min_float("--watch", args.watch, 0.0)
 
 
 def _check_sim(args: argparse.Namespace) -> None:
@@ -1213,6 +1233,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pl.add_argument("--no-ack", action="store_true", help="read only: never acknowledge (watch)")
     pl.set_defaults(func=cmd_plc, check=_check_plc)
+
+    stp = sub.add_parser(
+        "status",
+        parents=[verbose],
+        help="the running cell's health, read over Modbus (for the technician at the cell)",
+        description="Read the status and health blocks of a running tofcell (its Modbus "
+        "server) and print them for a person: fault and status bits by name, frame rate, "
+        "the loop's time per frame and the latency (p50/p95/p99 over the last status "
+        "interval), frames dropped by reason, queue depths, logging, PLC connections, "
+        "camera state, belt drift and results in doubt (docs/statuspage.md, 'Health'). "
+        "Read-only: it takes no result. No answer from the cell: one line, exit 2.",
+    )
+    stp.add_argument("--host", default="127.0.0.1", help="the cell's address (default 127.0.0.1)")
+    stp.add_argument(
+        "--port", type=int, default=mb.port, help=f"Modbus TCP port (default {mb.port})"
+    )
+    stp.add_argument("--unit", type=int, default=1, help="unit id to send (default 1)")
+    stp.add_argument(
+        "--word-order",
+        choices=("ABCD", "CDAB"),
+        default=mb.word_order,
+        help=f"order of 32-bit values' registers, as the cell's (default {mb.word_order})",
+    )
+    stp.add_argument(
+        "--watch",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="read again every S seconds until Ctrl-C (default 0: once)",
+    )
+    stp.add_argument(
+        "--json", action="store_true", help="one JSON object per read (the decoded blocks)"
+    )
+    stp.set_defaults(func=cmd_status, check=_check_status)
 
     sc = sub.add_parser("scenarios", parents=[verbose], help="list the shipped simulator scenarios")
     sc.set_defaults(func=cmd_scenarios)

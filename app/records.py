@@ -9,6 +9,9 @@ checks and what each sink dropped.
 from __future__ import annotations
 
 import copy
+import dataclasses
+import enum
+import math
 import threading
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,12 +25,15 @@ from tofcell.hw.frame import Frame
 
 __all__ = [
     "MAX_RESULT_ID",
+    "CameraState",
     "FrameReport",
+    "Health",
     "Reason",
     "Result",
     "ResultIds",
     "RunCommands",
     "RunContext",
+    "SinkHealth",
     "Stats",
     "Status",
     "next_result_id",
@@ -246,6 +252,99 @@ class Stats:
         return ", ".join(f"{k.value} {v}" for k, v in sorted(self.reasons.items()))
 
 
+class CameraState(enum.StrEnum):
+    """What the camera is doing (the health block's ``camera_state``)."""
+
+    #: not opened yet (the process is starting)
+    NOT_OPEN = "not_open"
+    #: open, and frames arrive
+    OPEN = "open"
+    #: open, but no frame within ``modbus.camera_timeout_s``
+    NO_FRAMES = "no_frames"
+    #: did not open: retried with back-off (``camera.retry_s``)
+    ABSENT = "absent"
+
+
+@dataclass(frozen=True)
+class SinkHealth:
+    """One sink's figures at a status (what it has; None: not a figure of this sink)."""
+
+    #: events in its queue now, and the queue's capacity (0: the sink has no queue)
+    queue_depth: int = 0
+    queue_size: int = 0
+    #: bytes it wrote so far in this run (the MCAP log)
+    bytes_written: int | None = None
+    #: its output's faults so far (the MCAP log: files it could not open, write or complete)
+    faults: int | None = None
+    #: peers connected now (the PLC interface: Modbus clients of the server; the client
+    #: mode: 1 while connected to the PLC)
+    clients: int | None = None
+
+
+@dataclass(frozen=True)
+class Health:
+    """The health of a live run over one status interval (docs/statuspage.md, "Health").
+
+    Percentiles come from bounded rings of per-frame times that the loop writes (one
+    store per frame; sorted only at the status): ``frame_ms_*`` the loop's own time
+    per frame (pipeline, tracker, the sinks' calls; not the wait for the camera),
+    ``latency_ms_*`` from the frame's arrival on this host (the capture thread's
+    monotonic stamp, or the grab's return) to its results and report handed to the
+    sinks: the time in the capture queue included. (The frame's device stamp runs on
+    the camera's clock and the simulator's stamps are synthetic: neither compares with
+    the host's clock.) ``samples``: frames in the interval the rings hold (the last
+    :data:`~tofcell.app.runner.HEALTH_RING` at most). No frame: NaN.
+    """
+
+    frame_ms_p50: float = math.nan
+    frame_ms_p95: float = math.nan
+    frame_ms_p99: float = math.nan
+    latency_ms_p50: float = math.nan
+    latency_ms_p95: float = math.nan
+    latency_ms_p99: float = math.nan
+    samples: int = 0
+    #: frames in the capture queue now, and its capacity (0: no capture thread)
+    capture_queue_depth: int = 0
+    capture_queue_size: int = 0
+    #: the camera's state and its faults in this run (timeouts and bad frames)
+    camera: CameraState = CameraState.OPEN
+    camera_faults: int = 0
+    #: every output other than the PLC's took every event since the previous status
+    #: (no drops, no errors: the status bit LOGGING_OK)
+    logging_ok: bool = True
+    #: each sink's figures, by sink name
+    sinks: dict[str, SinkHealth] = field(default_factory=dict)
+
+    def sink(self, name: str) -> SinkHealth | None:
+        return self.sinks.get(name)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON record (``/cell/status``'s ``health``): times in ms rounded to 1 us,
+        NaN as null, sinks' figures without the ones they do not have."""
+
+        def ms(x: float) -> float | None:
+            return None if math.isnan(x) else round(x, 3)
+
+        return {
+            "frame_ms_p50": ms(self.frame_ms_p50),
+            "frame_ms_p95": ms(self.frame_ms_p95),
+            "frame_ms_p99": ms(self.frame_ms_p99),
+            "latency_ms_p50": ms(self.latency_ms_p50),
+            "latency_ms_p95": ms(self.latency_ms_p95),
+            "latency_ms_p99": ms(self.latency_ms_p99),
+            "samples": self.samples,
+            "capture_queue_depth": self.capture_queue_depth,
+            "capture_queue_size": self.capture_queue_size,
+            "camera": self.camera.value,
+            "camera_faults": self.camera_faults,
+            "logging_ok": self.logging_ok,
+            "sinks": {
+                k: {f: v for f, v in dataclasses.asdict(h).items() if v is not None}
+                for k, h in sorted(self.sinks.items())
+            },
+        }
+
+
 @dataclass(frozen=True)
 class Status:
     """What the status line shows, once per status interval of a live run."""
@@ -271,6 +370,8 @@ class Status:
     #: status or before (latched until a new calibration, while ``moved`` follows each
     #: check)
     in_doubt: bool = False
+    #: percentiles, queues, camera, outputs (:class:`Health`)
+    health: Health = field(default_factory=Health)
 
 
 class RunCommands:

@@ -40,7 +40,9 @@ import numpy as np
 from tofcell.app.capture import Capture
 from tofcell.app.classify import ClassifyStage
 from tofcell.app.records import (
+    CameraState,
     FrameReport,
+    Health,
     Reason,
     Result,
     ResultIds,
@@ -83,6 +85,9 @@ _T = TypeVar("_T")
 
 #: bad frames logged one by one before only every 100th is
 LOG_FIRST_BAD_FRAMES = 10
+
+#: per-frame times the health's percentiles are taken from (the interval's last ones)
+HEALTH_RING = 4096
 
 
 @dataclass(frozen=True)
@@ -209,6 +214,16 @@ class Runner:
         self._held: list[TrackResult] = []
         self._faults_base = 0
         self._feature_faults_base = 0
+        #: the health's rings (s): the loop's time per frame and the latency from the
+        #: frame's arrival to its hand-over to the sinks; one store each per frame
+        self._ring_frame_s = np.zeros(HEALTH_RING)
+        self._ring_latency_s = np.zeros(HEALTH_RING)
+        self._ring_n = 0
+        #: when the frame in hand arrived (a capture queue's stamp; None: at its grab)
+        self._arrived_s: float | None = None
+        self._capture: Capture | None = None
+        #: the other outputs' drops and errors at the previous status (logging_ok)
+        self._outputs_before: dict[str, int] = {}
 
     def check_drift_at(self, counters: Collection[int]) -> None:
         """Not live: check the drift at the frames with these counters instead of every
@@ -288,13 +303,17 @@ class Runner:
         cfg = self.config
         cam = source if isinstance(source, Camera | Capture) else None
         frames = None if isinstance(source, Camera | Capture) else iter(source)
+        self._capture = source if isinstance(source, Capture) else None
+        ring_frame, ring_latency = self._ring_frame_s, self._ring_latency_s
         t_start = time.monotonic()
         t_status, n_status = t_start, 0
         busy_s, busy_max_s = 0.0, 0.0  # the loop's own time per frame, this interval
         while not self._stop.is_set():
             if duration_s and time.monotonic() - t_start >= duration_s:
                 break
+            self._arrived_s = None
             got = next(frames, _END) if frames is not None else self._next(cam)
+            t_arrived = self._arrived_s if self._arrived_s is not None else time.monotonic()
             if got is _END:
                 break
             if not isinstance(got, Frame):
@@ -338,13 +357,17 @@ class Runner:
                     self._call(s, s.frame, report)
             dt = time.perf_counter() - t_frame
             busy_s, busy_max_s = busy_s + dt, max(busy_max_s, dt)
+            i = self._ring_n % HEALTH_RING
+            ring_frame[i] = dt
+            ring_latency[i] = time.monotonic() - t_arrived
+            self._ring_n += 1
             if self.live:
                 now = time.monotonic()
                 if check_now or now - t_status >= cfg.status_every_s:
                     fps = n_status / max(now - t_status, 1e-9)
                     ms = (1000 * busy_s / max(n_status, 1), 1000 * busy_max_s)
                     t0 = time.perf_counter()
-                    self._status(frame, fps, len(found.objects), ms)
+                    self._status(frame, fps, len(found.objects), ms, n_status)
                     t_status, n_status = now, 0
                     # the status line's own time: in the next interval's figures (it
                     # held this frame's successor)
@@ -367,6 +390,7 @@ class Runner:
             taken = cam.take(self.config.grab_timeout_s)
             if taken is None:
                 return None  # nothing yet (the capture thread counts the camera's timeouts)
+            self._arrived_s = taken.arrived_s
             if taken.overrun:
                 self.stats.count(Reason.OVERRUN, taken.overrun)
                 self._overrun_since_last += taken.overrun
@@ -519,8 +543,50 @@ class Runner:
         self._moved = moved
         return d, moved
 
+    def _health(self, n_frames: int) -> Health:
+        """The health at a status: percentiles of the interval's last ``n_frames``
+        per-frame times (at most :data:`HEALTH_RING`), the queues, the camera, the
+        outputs."""
+        k = min(n_frames, HEALTH_RING, self._ring_n)
+        p_frame = p_latency = (math.nan,) * 3
+        if k:
+            idx = (self._ring_n - k + np.arange(k)) % HEALTH_RING
+            q = (50, 95, 99)
+            p_frame = tuple(1000 * np.percentile(self._ring_frame_s[idx], q))
+            p_latency = tuple(1000 * np.percentile(self._ring_latency_s[idx], q))
+        cap = self._capture
+        sinks = {s.name: s.health() for s in self.sinks}
+        st = self.stats
+        totals = {
+            name: st.sink_drops.get(name, 0) + st.sink_errors.get(name, 0)
+            for name in sinks
+            if name != "modbus"  # the PLC's own (LOGGING_OK: every other output)
+        }
+        ok = all(v == self._outputs_before.get(n, 0) for n, v in totals.items())
+        self._outputs_before = totals
+        return Health(
+            frame_ms_p50=float(p_frame[0]),
+            frame_ms_p95=float(p_frame[1]),
+            frame_ms_p99=float(p_frame[2]),
+            latency_ms_p50=float(p_latency[0]),
+            latency_ms_p95=float(p_latency[1]),
+            latency_ms_p99=float(p_latency[2]),
+            samples=k,
+            capture_queue_depth=cap.depth if cap is not None else 0,
+            capture_queue_size=cap.size if cap is not None else 0,
+            camera=CameraState.OPEN,
+            camera_faults=st.timeouts + st.bad_frames,
+            logging_ok=ok,
+            sinks=sinks,
+        )
+
     def _status(
-        self, frame: Frame, fps: float, in_view: int, frame_ms: tuple[float, float]
+        self,
+        frame: Frame,
+        fps: float,
+        in_view: int,
+        frame_ms: tuple[float, float],
+        n_frames: int = 0,
     ) -> None:
         sample = self._sample(frame)
         h = sample.h_m
@@ -539,6 +605,7 @@ class Runner:
             frame_ms_mean=frame_ms[0],
             frame_ms_max=frame_ms[1],
             in_doubt=self._in_doubt,
+            health=self._health(n_frames),
         )
         for s in self.sinks:
             self._call(s, s.status, status)

@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from tofcell.app.records import FrameReport, Result, RunContext, Stats, Status
+from tofcell.app.records import FrameReport, Result, RunContext, SinkHealth, Stats, Status
 from tofcell.hw.errors import ConfigError, TofcellError
 
 log = logging.getLogger("tofcell.sinks")
@@ -68,6 +68,11 @@ class Sink:
     def errors(self) -> int:
         """Calls that raised (only a :class:`ThreadedSink` counts them itself)."""
         return 0
+
+    def health(self) -> SinkHealth:
+        """Its figures for the status's health (called by the loop at each status: must
+        not wait on I/O): by default none."""
+        return SinkHealth()
 
 
 class Overflow(enum.StrEnum):
@@ -128,6 +133,10 @@ class ThreadedSink(Sink):
     @property
     def errors(self) -> int:
         return self._errors
+
+    def health(self) -> SinkHealth:
+        """Events in its queue now, and the queue's capacity."""
+        return SinkHealth(queue_depth=self._q.qsize(), queue_size=self.queue_size)
 
     def open(self, context: RunContext) -> None:
         self.inner.open(context)

@@ -48,7 +48,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Annotated, Any, Literal
 
@@ -61,7 +61,7 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import register_schema
 
-from tofcell.app.records import FrameReport, Result, RunContext, Stats, Status
+from tofcell.app.records import FrameReport, Result, RunContext, SinkHealth, Stats, Status
 from tofcell.app.sinks.base import Overflow, Sink, ThreadedSink
 from tofcell.calib.calibration import BeltCalibration
 from tofcell.hw.frame import Frame
@@ -71,6 +71,42 @@ from tofcell.hw.settings import Checked, Ge, Gt
 log = logging.getLogger("tofcell.log")
 
 ACTIVE = ".active"
+
+_MS = {"type": ["number", "null"], "description": "ms (null: no frame in the interval)"}
+_COUNT = {"type": "integer", "minimum": 0}
+
+#: ``/cell/status``'s ``health`` (:class:`~tofcell.app.records.Health`)
+_HEALTH_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "description": "percentiles over the status interval, queues, camera, outputs",
+    "properties": {
+        **{f"{what}_ms_p{p}": _MS for what in ("frame", "latency") for p in (50, 95, 99)},
+        "samples": _COUNT,
+        "capture_queue_depth": _COUNT,
+        "capture_queue_size": _COUNT,
+        "camera": {"enum": ["not_open", "open", "no_frames", "absent"]},
+        "camera_faults": _COUNT,
+        "logging_ok": {"type": "boolean"},
+        "sinks": {
+            "type": "object",
+            "additionalProperties": {
+                "type": "object",
+                "properties": {
+                    "queue_depth": _COUNT,
+                    "queue_size": _COUNT,
+                    "bytes_written": _COUNT,
+                    "faults": _COUNT,
+                    "clients": _COUNT,
+                },
+                "required": ["queue_depth", "queue_size"],
+                "additionalProperties": False,
+            },
+        },
+    },
+    "required": ["frame_ms_p50", "latency_ms_p50", "samples", "camera", "sinks"],
+    "additionalProperties": False,
+}
+
 
 #: the JSON channels and their JSON Schemas (documented in docs/logging.md)
 JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -178,6 +214,7 @@ JSON_CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
                     "additionalProperties": {"type": "integer"},
                 },
                 "summary": {"type": "string"},
+                "health": _HEALTH_SCHEMA,
                 "log_lost": {"type": "integer", "description": "events the log could not write"},
                 "log_faults": {"type": "integer", "description": "the log's write faults"},
             },
@@ -309,6 +346,7 @@ def status_record(status: Status) -> dict[str, Any]:
         "frame_ms_max": round(status.frame_ms_max, 2),
         "counters": status.stats.counters(),
         "summary": status.stats.summary(),
+        "health": status.health.to_dict(),
     }
 
 
@@ -525,6 +563,10 @@ class McapLogWriter(Sink):
         self.completed: list[Path] = []
         self.lost = 0
         self.faults = 0
+        #: bytes written into this run's files so far (the completed ones and the
+        #: current one, as far as written: what the status's health shows)
+        self.bytes_written = 0
+        self._bytes_done = 0
         self._retry_at = 0.0
         self._frames = 0
         self._seq = 0
@@ -653,6 +695,9 @@ class McapLogWriter(Sink):
             self.lost += 1
             self._fault(f"cannot complete {f.active}: {e}")
             return
+        with contextlib.suppress(OSError):
+            self._bytes_done += path.stat().st_size
+        self.bytes_written = self._bytes_done
         self.completed.append(path)
         log.info("log file complete: %s", path)
         # retention runs when the next file opens: the file just completed is kept
@@ -693,6 +738,7 @@ class McapLogWriter(Sink):
             if self.lost <= 10 or self.lost % 100 == 0:
                 log.error("log: a record could not be written (%s; %d lost)", e, self.lost)
             return
+        self.bytes_written = self._bytes_done + f.size
         self._rotate_if_due()
 
     def open(self, context: RunContext) -> None:
@@ -834,6 +880,13 @@ class LogSink(ThreadedSink):
     @property
     def errors(self) -> int:
         return super().errors + self.writer.lost
+
+    def health(self) -> SinkHealth:
+        """Its queue, the bytes it wrote and its faults (read from the loop's thread:
+        plain integers the writer's thread sets)."""
+        return replace(
+            super().health(), bytes_written=self.writer.bytes_written, faults=self.writer.faults
+        )
 
     def open(self, context: RunContext) -> None:
         super().open(context)

@@ -184,6 +184,14 @@ class TerminalView(LatestSink):
                 f"lost frames: {lost}   faults {c.measurement_faults}   belt offset "
                 f"{st.drift.offset_mm:+.2f} mm  tilt {st.drift.tilt_deg:.3f} deg"
             )
+            h = st.health
+            if h.samples:
+                out.append(
+                    f"loop p50/p95/p99 {h.frame_ms_p50:.1f}/{h.frame_ms_p95:.1f}/"
+                    f"{h.frame_ms_p99:.1f} ms   latency {h.latency_ms_p50:.1f}/"
+                    f"{h.latency_ms_p95:.1f}/{h.latency_ms_p99:.1f} ms   capture queue "
+                    f"{h.capture_queue_depth}/{h.capture_queue_size}   camera {h.camera.value}"
+                )
             if st.in_doubt:
                 out.append(f"{RED}{BOLD}RESULTS IN DOUBT: the camera moved, recalibrate{RESET}")
             elif st.moved:

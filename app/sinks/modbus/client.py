@@ -197,6 +197,11 @@ class PlcClient(LoopThread):
         assert self._wake is not None
         self._wake.set()
 
+    @property
+    def connected_clients(self) -> int:
+        """1 while connected to the PLC, else 0 (the health's PLC connections)."""
+        return int(self.connects > self.disconnects)
+
     # -- the link ----------------------------------------------------------------------
     async def _run(self) -> None:
         s = self.section

@@ -20,10 +20,12 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from tofcell.app.records import FrameReport, Result, Status
+from tofcell.app.reasons import Reason
+from tofcell.app.records import CameraState, FrameReport, Result, Status
 from tofcell.app.sinks.modbus import registers as rm
 from tofcell.app.sinks.modbus.handshake import AckRefused, ResultQueue
 from tofcell.app.sinks.modbus.registers import (
+    CameraCode,
     Command,
     FaultCode,
     LiveFlag,
@@ -179,6 +181,11 @@ class StatusUpdate:
     in_doubt: bool = False
     results_flagged: int = 0
     results_withheld: int = 0
+    #: the health block's values of this status, in register units (all of them but
+    #: camera_state, camera_faults and connections, which the image keeps)
+    health: dict[str, int] = dataclasses.field(default_factory=dict)
+    #: the camera's timeouts and bad frames in this run
+    camera_faults: int = 0
 
     @classmethod
     def of(cls, status: Status, own_name: str, before: dict[str, int]) -> StatusUpdate:
@@ -194,6 +201,8 @@ class StatusUpdate:
         before.clear()
         before.update(totals)
         return cls(
+            health=health_values(status),
+            camera_faults=status.health.camera_faults,
             moved=status.moved,
             drift_offset_mm=status.drift.offset_mm,
             drift_tilt_deg=status.drift.tilt_deg,
@@ -204,6 +213,57 @@ class StatusUpdate:
             results_flagged=s.results_flagged,
             results_withheld=s.results_withheld,
         )
+
+
+#: the health fields the image fills itself (the rest come with the status)
+_IMAGE_HEALTH = ("camera_state", "camera_faults", "connections")
+
+
+def _us(ms: float) -> float:
+    return 0.0 if math.isnan(ms) else 1000 * ms
+
+
+def health_values(status: Status) -> dict[str, int]:
+    """The health block of ``status`` in register units (but camera_state,
+    camera_faults and connections: :meth:`RegisterImage.health_values`); saturated."""
+    b = rm.HEALTH
+    h, s = status.health, status.stats
+    c: list[str] = []
+    v = {
+        "status_counter": status.counter & 0xFFFFFFFF,
+        "fps_0p01": _sat(b, "fps_0p01", 100 * status.fps, c),
+    }
+    for p in rm.PERCENTILES:
+        v[f"frame_p{p}_us"] = _sat(b, f"frame_p{p}_us", _us(getattr(h, f"frame_ms_p{p}")), c)
+        v[f"latency_p{p}_us"] = _sat(b, f"latency_p{p}_us", _us(getattr(h, f"latency_ms_p{p}")), c)
+    for r in Reason:
+        v[f"frames_{r.value}"] = _sat(b, f"frames_{r.value}", s.reasons.get(r, 0), c)
+    log_h = h.sink("mcap")
+    queues = [x for x in h.sinks.values() if x.queue_size]
+    fullest = max((x.queue_depth / x.queue_size for x in queues), default=0.0)
+    v.update(
+        capture_queue_depth=_sat(b, "capture_queue_depth", h.capture_queue_depth, c),
+        capture_queue_capacity=_sat(b, "capture_queue_capacity", h.capture_queue_size, c),
+        log_queue_depth=_sat(b, "log_queue_depth", log_h.queue_depth if log_h else 0, c),
+        log_queue_capacity=_sat(b, "log_queue_capacity", log_h.queue_size if log_h else 0, c),
+        sink_queue_max_permille=_sat(b, "sink_queue_max_permille", 1000 * fullest, c),
+        sink_drops=_sat(b, "sink_drops", sum(s.sink_drops.values()), c),
+        log_written_mb=_sat(
+            b, "log_written_mb", (log_h.bytes_written or 0) / 1e6 if log_h else 0, c
+        ),
+        log_faults=_sat(b, "log_faults", (log_h.faults or 0) if log_h else 0, c),
+        drift_lateral_0p1mm=_drift(b, "drift_lateral_0p1mm", 10 * status.drift.lateral_mm),
+        drift_yaw_0p01deg=_drift(b, "drift_yaw_0p01deg", 100 * status.drift.yaw_deg),
+    )
+    return v
+
+
+def _drift(block: rm.Block, name: str, value: float) -> int:
+    """A drift component in register units; NaN (no belt edge) is NOT_MEASURED_I16."""
+    if math.isnan(value):
+        return rm.NOT_MEASURED_I16
+    v, _ = rm.saturate(block.field(name).type, value)
+    return max(v, rm.NOT_MEASURED_I16 + 1)
 
 
 class RegisterImage:
@@ -232,6 +292,13 @@ class RegisterImage:
         self._status: StatusUpdate | None = None
         self.heartbeat = 0
         self.clients = 0
+        #: connections accepted since the server started
+        self.connections = 0
+        #: the camera as the start-up told it (before the loop runs), and its failed
+        #: opens; camera faults of the runs before this one
+        self.camera = CameraState.NOT_OPEN
+        self.camera_open_faults = 0
+        self._camera_faults_before = 0
         self.ever_connected = False
         #: the connected clients' addresses ("host:port")
         self.peers: list[str] = []
@@ -269,6 +336,16 @@ class RegisterImage:
 
     def stop(self) -> None:
         self.running = False
+        if self._status is not None:  # a new run counts its camera faults from 0
+            self._camera_faults_before += self._status.camera_faults
+            self._status = dataclasses.replace(self._status, camera_faults=0)
+        self.refresh()
+
+    def set_camera(self, state: CameraState, open_faults: int = 0) -> None:
+        """The camera as the start-up sees it (absent and retried; open) with its
+        failed opens so far."""
+        self.camera = state
+        self.camera_open_faults = open_faults
         self.refresh()
 
     def event(self, kind: str, **fields: object) -> None:
@@ -404,9 +481,38 @@ class RegisterImage:
             "results_withheld": _sat(b, "results_withheld", st.results_withheld if st else 0, c),
         }
 
+    def camera_code(self) -> CameraCode:
+        """The camera's state now: while the loop runs, open or no frames (by
+        ``camera_timeout_s``); before, what the start-up told."""
+        if self.running:
+            fresh = self._clock() - self._frame_t <= self.camera_timeout_s
+            return CameraCode.OPEN if fresh else CameraCode.NO_FRAMES
+        if self.camera is CameraState.OPEN:
+            return CameraCode.OPEN
+        return CameraCode[self.camera.name]
+
+    def health_values(self) -> dict[str, int]:
+        """The health block: the last status's values, with the camera and the
+        connections as the image knows them now (zeros before the first status)."""
+        st = self._status
+        b = rm.HEALTH
+        if st is not None and st.health:
+            v = dict(st.health)
+        else:
+            v = {f.name: 0 for f in b.fields if f.name not in _IMAGE_HEALTH}
+            v["drift_lateral_0p1mm"] = v["drift_yaw_0p01deg"] = rm.NOT_MEASURED_I16
+        faults = self.camera_open_faults + self._camera_faults_before
+        faults += st.camera_faults if st else 0
+        c: list[str] = []
+        v["camera_state"] = int(self.camera_code())
+        v["camera_faults"] = _sat(b, "camera_faults", faults, c)
+        v["connections"] = _sat(b, "connections", self.connections, c)
+        return v
+
     def refresh(self) -> None:
-        """Rewrite the status block (and the result block's valid word)."""
+        """Rewrite the status and health blocks (and the result block's valid word)."""
         self._put(rm.STATUS, self.status_values())
+        self._put(rm.HEALTH, self.health_values())
 
     def _write_result(self) -> None:
         head = self.queue.head

@@ -26,11 +26,14 @@ import enum
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
+from tofcell.app.reasons import Reason
+
 #: the layout's version (status register ``protocol_version``): changes whenever an
 #: address, type or meaning changes (2: results in doubt: the RESULTS_IN_DOUBT bit,
 #: the CAMERA_MOVED result flag, results_flagged and results_withheld, and fault
-#: CAMERA_MOVED latched until a new calibration)
-PROTOCOL_VERSION = 2
+#: CAMERA_MOVED latched until a new calibration; 3: the health block from address 40,
+#: new registers only: every address before stays)
+PROTOCOL_VERSION = 3
 
 #: registers one read request may ask for (Modbus: 125)
 MAX_READ_COUNT = 125
@@ -111,6 +114,25 @@ class FaultCode(enum.IntEnum):
     CAMERA_MOVED = 2
     #: the process is starting (no calibration yet) or stopping
     NOT_RUNNING = 3
+
+
+class CameraCode(enum.IntEnum):
+    """Values of the health register ``camera_state`` (the names of
+    :class:`~tofcell.app.records.CameraState`)."""
+
+    #: not opened yet: the process is starting
+    NOT_OPEN = 0
+    #: open, and frames arrive (within ``modbus.camera_timeout_s``)
+    OPEN = 1
+    #: open, but no frame within ``modbus.camera_timeout_s``
+    NO_FRAMES = 2
+    #: did not open at start: retried with back-off (``camera.retry_s``)
+    ABSENT = 3
+
+
+#: a signed health register whose value was not measured (a drift component without
+#: belt edges to compare)
+NOT_MEASURED_I16 = -32768
 
 
 class ResultFlag(enum.IntFlag):
@@ -279,6 +301,89 @@ STATUS = Block(
     doc="health and counters; read it every PLC cycle (the heartbeat shows the process lives)",
 )
 
+#: the percentiles of the health block (frame_p50_us, ...)
+PERCENTILES = (50, 95, 99)
+
+HEALTH = Block(
+    "health",
+    40,
+    _fields(
+        (
+            "status_counter",
+            U32,
+            "count",
+            "frame counter of the status interval this block shows (0: none yet; the "
+            "log's /cell/status record with this counter holds the same figures)",
+        ),
+        ("fps_0p01", U16, "0.01 fps", "frames processed per second over the status interval"),
+        *(
+            (
+                f"frame_p{p}_us",
+                U32,
+                "us",
+                f"p{p} of the loop's time per frame over the status interval (pipeline, "
+                "tracker, the sinks' calls; not the wait for the camera)",
+            )
+            for p in PERCENTILES
+        ),
+        *(
+            (
+                f"latency_p{p}_us",
+                U32,
+                "us",
+                f"p{p} of the latency from a frame's arrival on the host to its results "
+                "handed to the outputs (the capture queue's wait included)",
+            )
+            for p in PERCENTILES
+        ),
+        *(
+            (
+                f"frames_{r.value}",
+                U32,
+                "count",
+                f"frames lost or unusable in this run, reason {r.value}",
+            )
+            for r in Reason
+        ),
+        ("capture_queue_depth", U16, "count", "frames in the capture queue now"),
+        ("capture_queue_capacity", U16, "count", "frames the capture queue holds"),
+        ("log_queue_depth", U16, "count", "events in the MCAP log's queue now"),
+        ("log_queue_capacity", U16, "count", "events the MCAP log's queue holds (0: no log)"),
+        (
+            "sink_queue_max_permille",
+            U16,
+            "0.001",
+            "the fullest output queue now (any sink), share of its capacity",
+        ),
+        ("sink_drops", U32, "count", "events the outputs dropped (full queues) in this run"),
+        ("log_written_mb", U32, "MB", "MB (10^6 bytes) the MCAP log wrote in this run"),
+        ("log_faults", U32, "count", "the MCAP log's faults (open, write, complete) in this run"),
+        ("camera_state", U16, "-", "CameraCode: 0 not open, 1 open, 2 no frames, 3 absent"),
+        (
+            "camera_faults",
+            U32,
+            "count",
+            "failed opens at start, timeouts and bad frames since the process started",
+        ),
+        (
+            "drift_lateral_0p1mm",
+            I16,
+            "0.1 mm",
+            f"camera's move across the belt at the last check ({NOT_MEASURED_I16}: no edge)",
+        ),
+        (
+            "drift_yaw_0p01deg",
+            I16,
+            "0.01 deg",
+            f"camera's turn about the belt normal at the last check ({NOT_MEASURED_I16}: no edge)",
+        ),
+        ("connections", U32, "count", "Modbus connections accepted since the process started"),
+    ),
+    writable=False,
+    doc="the cell's health for the technician (`tofcell status`): percentiles, losses "
+    "by reason, queues, outputs, camera; updated at each status interval",
+)
+
 RESULT = Block(
     "result",
     100,
@@ -388,7 +493,7 @@ LIVE_SLOT = Block(
 )
 
 #: every block, in address order
-BLOCKS: tuple[Block, ...] = (STATUS, RESULT, ACK, COMMANDS, LIVE, LIVE_SLOT)
+BLOCKS: tuple[Block, ...] = (STATUS, HEALTH, RESULT, ACK, COMMANDS, LIVE, LIVE_SLOT)
 
 #: one past the highest address of the map
 MAP_END = max(b.end for b in BLOCKS)
@@ -403,7 +508,7 @@ def _check_map() -> None:
         last = b.end
         if b.writable != all(f.write_range is not None for f in b.fields):
             raise AssertionError(f"block {b.name}: every writable field needs a write range")
-    for b in (STATUS, RESULT, ACK, COMMANDS):
+    for b in (STATUS, HEALTH, RESULT, ACK, COMMANDS):
         if b.size > MAX_READ_COUNT:
             raise AssertionError(f"block {b.name} does not fit one read")
     if LIVE.size + LIVE_SLOT.size > MAX_READ_COUNT:
@@ -644,6 +749,7 @@ def to_markdown(intro: str) -> str:
     for title, cls, bits in (
         ("`status_bits`: StatusBit", StatusBit, True),
         ("`fault_code`: FaultCode", FaultCode, False),
+        ("`camera_state`: CameraCode", CameraCode, False),
         ("`flags` of a result: ResultFlag", ResultFlag, True),
         ("`flags` of a live slot: LiveFlag", LiveFlag, True),
         ("`command`: Command", Command, False),

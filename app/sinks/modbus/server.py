@@ -27,7 +27,7 @@ from pymodbus.exceptions import NoSuchIdException
 from pymodbus.server import ModbusTcpServer
 from pymodbus.server.requesthandler import ServerRequestHandler
 
-from tofcell.app.records import ResultIds
+from tofcell.app.records import CameraState, ResultIds
 from tofcell.app.sinks.base import SinkError
 from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.app.sinks.modbus.image import (
@@ -361,8 +361,20 @@ class ModbusServer(LoopThread):
 
         self._call(set_it)
 
+    @property
+    def connected_clients(self) -> int:
+        """Modbus clients connected now (an integer the server's loop sets)."""
+        return self.image.clients
+
+    def camera_state(self, state: CameraState, faults: int = 0) -> None:
+        """What the start-up knows of the camera before the loop runs (absent and
+        retried, or open): the health block shows it (from any thread)."""
+        self._call(lambda: self.image.set_camera(state, faults))
+
     def _on_clients(self, delta: int, peer: str) -> None:
         self.image.clients += delta
+        if delta > 0:
+            self.image.connections += 1
         if delta > 0:
             self.image.peers.append(peer)
         elif peer in self.image.peers:

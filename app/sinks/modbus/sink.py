@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Protocol
 
-from tofcell.app.records import FrameReport, Result, ResultIds, RunContext, Status
+from tofcell.app.records import FrameReport, Result, ResultIds, RunContext, SinkHealth, Status
 from tofcell.app.sinks.base import Sink
 from tofcell.app.sinks.modbus.image import (
     FrameUpdate,
@@ -37,6 +37,8 @@ class Link(Protocol):
         on_belt_speed: Callable[[float | None], None] | None,
     ) -> None: ...
     def drain(self, timeout_s: float | None = None) -> list[int]: ...
+    @property
+    def connected_clients(self) -> int: ...
 
 
 class ModbusSink(Sink):
@@ -69,6 +71,11 @@ class ModbusSink(Sink):
             return
         # the id the frame loop gave it (from link.result_ids): the log names it too
         self.link.submit_result(result_values(result), result.result_id or None)
+
+    def health(self) -> SinkHealth:
+        """The PLC connections now (the server's clients; the client mode: 1 while
+        connected to the PLC)."""
+        return SinkHealth(clients=self.link.connected_clients)
 
     def status(self, status: Status) -> None:
         self.link.submit_status(StatusUpdate.of(status, self.name, self._others))
