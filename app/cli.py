@@ -43,6 +43,7 @@ from tofcell.hw.files import write_text
 if TYPE_CHECKING:
     from tofcell.app.classify import TrackClassifier
     from tofcell.app.config import CalibrationSection, CellConfig
+    from tofcell.app.sinks.modbus.config import ModbusSection
     from tofcell.calib.calibration import BeltCalibration
 
 # one BLAS thread (set before numpy loads): the eigen-solves of the shape features are
@@ -759,10 +760,15 @@ def _check_inspect(args: argparse.Namespace) -> None:
         check_not_input("--csv", args.csv, {"log": args.log})
 
 
-def _check_plc(args: argparse.Namespace) -> None:
+def _check_cell_address(args: argparse.Namespace) -> None:
+    """``--host``, ``--port``, ``--unit`` of a command that reads a running cell."""
     check_not_empty("--host", args.host)
     check_int_range("--port", args.port, 1, 65535)
     check_int_range("--unit", args.unit, 0, 255)
+
+
+def _check_plc(args: argparse.Namespace) -> None:
+    _check_cell_address(args)
     check_min_float("--poll", args.poll, 0.0, inclusive=False)
     check_min_float("--duration", args.duration, 0.0)
     check_int_range("--count", args.count, 0)
@@ -770,9 +776,7 @@ def _check_plc(args: argparse.Namespace) -> None:
 
 
 def _check_status(args: argparse.Namespace) -> None:
-    check_not_empty("--host", args.host)
-    check_int_range("--port", args.port, 1, 65535)
-    check_int_range("--unit", args.unit, 0, 255)
+    _check_cell_address(args)
     check_min_float("--watch", args.watch, 0.0)
 
 
@@ -950,6 +954,20 @@ def _class_args(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="TOML configuration: its teach section (which tracks are fragments), and the "
         "pipeline and tracker sections the replays use (default: the defaults)",
+    )
+
+
+def _cell_address_args(p: argparse.ArgumentParser, mb: ModbusSection) -> None:
+    """Where a command that reads a running cell over Modbus finds it (plc, status)."""
+    p.add_argument("--host", default="127.0.0.1", help="the cell's address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=mb.port, help=f"Modbus TCP port (default {mb.port})")
+    p.add_argument("--unit", type=int, default=1, help="unit id to send (default 1)")
+    p.add_argument(
+        "--word-order",
+        choices=("ABCD", "CDAB"),
+        default=mb.word_order,
+        help="order of 32-bit values' registers, as the cell's modbus.word_order (default "
+        f"{mb.word_order})",
     )
 
 
@@ -1328,18 +1346,7 @@ def build_parser() -> argparse.ArgumentParser:
         "the status block every --status-every seconds (stderr). Reconnects when the cell "
         "goes away. Ends after --count results or --duration seconds (0: until Ctrl-C).",
     )
-    pl.add_argument("--host", default="127.0.0.1", help="the cell's address (default 127.0.0.1)")
-    pl.add_argument(
-        "--port", type=int, default=mb.port, help=f"Modbus TCP port (default {mb.port})"
-    )
-    pl.add_argument("--unit", type=int, default=1, help="unit id to send (default 1)")
-    pl.add_argument(
-        "--word-order",
-        choices=("ABCD", "CDAB"),
-        default=mb.word_order,
-        help="order of 32-bit values' registers, as the cell's modbus.word_order (default "
-        f"{mb.word_order})",
-    )
+    _cell_address_args(pl, mb)
     pl.add_argument("--poll", type=float, default=0.1, help="seconds between polls (default 0.1)")
     pl.add_argument(
         "--count", type=int, default=0, help="stop after this many results (0: no limit)"
@@ -1400,17 +1407,7 @@ def build_parser() -> argparse.ArgumentParser:
         "camera state, belt drift and results in doubt (docs/statuspage.md, 'Health'). "
         "Read-only: it takes no result. No answer from the cell: one line, exit 2.",
     )
-    stp.add_argument("--host", default="127.0.0.1", help="the cell's address (default 127.0.0.1)")
-    stp.add_argument(
-        "--port", type=int, default=mb.port, help=f"Modbus TCP port (default {mb.port})"
-    )
-    stp.add_argument("--unit", type=int, default=1, help="unit id to send (default 1)")
-    stp.add_argument(
-        "--word-order",
-        choices=("ABCD", "CDAB"),
-        default=mb.word_order,
-        help=f"order of 32-bit values' registers, as the cell's (default {mb.word_order})",
-    )
+    _cell_address_args(stp, mb)
     stp.add_argument(
         "--watch",
         type=float,
