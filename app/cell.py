@@ -56,7 +56,7 @@ from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import BeltCalibration, calibrate
 from tofcell.calib.errors import BeltNotEmpty
 from tofcell.hw.camera import Camera, open_camera
-from tofcell.hw.errors import CameraError, RecordingError
+from tofcell.hw.errors import CameraError, FrameError, FrameTimeout, RecordingError
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import load_scenario, scaled
 
@@ -173,12 +173,19 @@ def open_with_retry(uri: str, section: CameraSection, start: _Start) -> Camera |
         wait_s = min(2 * wait_s, section.retry_max_s)
 
 
+class StoppedAtStart(Stats):
+    """The (empty) stats of a run stopped by SIGTERM/SIGINT before its loop began:
+    nothing was processed, and that is no fault (``tofcell run`` exits 0)."""
+
+
 def calibrate_when_empty(
     cam: Camera, section: CalibrationSection, start: _Start
 ) -> BeltCalibration | None:
     """Calibrate from the camera's next ``section.frames`` frames; while they show
     objects on the belt (:class:`BeltNotEmpty`), report "waiting-empty-belt", wait
-    ``section.retry_s`` and calibrate again from new frames. None if stopped first.
+    ``section.retry_s`` and calibrate again from new frames; a grab that timed out or a
+    bad frame (a camera's passing fault) is reported ("camera-absent") and tried again
+    the same way. None if stopped first.
     Any other refusal is raised (a camera that cannot see a belt does not get one by
     waiting)."""
     tries = 0
@@ -191,6 +198,11 @@ def calibrate_when_empty(
         )
         try:
             return calibrate_from_camera(cam, section)
+        except (FrameTimeout, FrameError) as e:  # a camera's passing fault: try again
+            start.progress(
+                "camera-absent",
+                f"no frames to calibrate from (try {tries}): {e}; trying again",
+            )
         except BeltNotEmpty as e:
             why = str(e).split(" (")[0]  # "objects on the belt: N of M frames ... above"
             start.progress(
@@ -345,14 +357,14 @@ def _run(
         start.progress("camera", f"opening the camera {cell.camera.uri}")
         cam = open_with_retry(cell.camera.uri, cell.camera, start)
         if cam is None:
-            return Stats()
+            return StoppedAtStart()
         with cam:
             log.info("camera %s open", cam.uri)
             cal = config.calibration
             if cal is None:
                 cal = calibrate_when_empty(cam, cell.calibration, start)
                 if cal is None:
-                    return Stats()
+                    return StoppedAtStart()
                 log_calibration(cal)
             else:
                 log_calibration(cal)
@@ -370,7 +382,7 @@ def _run(
             )
             start.runner = runner
             if start.stopped.is_set():
-                return Stats()
+                return StoppedAtStart()
             capture = Capture(cam, cell.camera.queue_frames, cell.runner.grab_timeout_s)
 
             def ready() -> None:

@@ -100,7 +100,7 @@ def invalid_setup(where: str = "") -> Iterator[None]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from tofcell.app.cell import RunConfig, run
+    from tofcell.app.cell import RunConfig, StoppedAtStart, run
     from tofcell.app.service import limit_threads
     from tofcell.app.sinks.terminal import TerminalView, wanted
     from tofcell.calib.calibration import load_calibration
@@ -139,6 +139,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         # a calibration file for another camera (size, intrinsics): the file is wrong
         raise InvalidSetup(f"{args.calibration_from}{args.calibration}: {e}") from e
     if stats.frames > 0:
+        return 0
+    if isinstance(stats, StoppedAtStart):
+        log.info("stopped before the first frame was processed (a signal during the start)")
         return 0
     why = f" ({stats.reasons_line()})" if stats.reasons else ""
     sys.stderr.write(

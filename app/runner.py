@@ -153,6 +153,13 @@ class _End:
 _END = _End()
 
 
+class _Idle:
+    """The capture queue had nothing within the grab timeout (not a camera's answer)."""
+
+
+_IDLE = _Idle()
+
+
 class Runner:
     """The frame loop for one calibration (one run: create a new runner for the next).
 
@@ -313,13 +320,24 @@ class Runner:
         t_start = time.monotonic()
         t_status, n_status = t_start, 0
         busy_s, busy_max_s = 0.0, 0.0  # the loop's own time per frame, this interval
+        idle_since: float | None = None
         while not self._stop.is_set():
-            self.notifier.progress()  # the watchdog: only this thread's turns feed it
             if duration_s and time.monotonic() - t_start >= duration_s:
                 break
             self._arrived_s = None
             got = next(frames, _END) if frames is not None else self._next(cam)
             t_arrived = self._arrived_s if self._arrived_s is not None else time.monotonic()
+            if got is _IDLE:
+                # the capture queue gave nothing: its thread is stuck in a grab that
+                # never returns (a camera's timeout would have come through the queue):
+                # no turn of the loop, so the watchdog is not fed
+                now = time.monotonic()
+                idle_since = now if idle_since is None else idle_since
+                waited_s = now - idle_since + cfg.grab_timeout_s
+                self.notifier.status(f"no frame from the capture thread for {waited_s:.0f} s")
+                continue
+            idle_since = None
+            self.notifier.progress()  # the watchdog: only this thread's turns feed it
             if got is _END:
                 break
             if not isinstance(got, Frame):
@@ -386,16 +404,16 @@ class Runner:
             ):
                 self._check(frame)
 
-    def _next(self, cam: Camera | Capture | None) -> Frame | _End | None:
+    def _next(self, cam: Camera | Capture | None) -> Frame | _End | _Idle | None:
         """The next frame of a camera or capture queue; None after a timeout or a bad
-        frame (counted), or when the queue had nothing yet."""
+        frame (counted); :data:`_IDLE` when the capture queue had nothing."""
         assert cam is not None
         try:
             if isinstance(cam, Camera):
                 return cam.grab(self.config.grab_timeout_s)
             taken = cam.take(self.config.grab_timeout_s)
             if taken is None:
-                return None  # nothing yet (the capture thread counts the camera's timeouts)
+                return _IDLE  # nothing (a camera's timeouts come through the queue)
             self._arrived_s = taken.arrived_s
             if taken.overrun:
                 self.stats.count(Reason.OVERRUN, taken.overrun)

@@ -116,17 +116,23 @@ def privileged_port_dropin(cell: CellConfig) -> str | None:
 def network_dropin(cell: CellConfig, allow_ip: tuple[str, ...] = ()) -> str | None:
     """The drop-in that opens the unit's IP allow list (loopback only) to the PLC:
     ``allow_ip``, ``modbus.allow`` and ``modbus.client.host`` when they are addresses;
-    any address when something listens beyond loopback or connects out and no address
-    is known. None when everything stays on loopback."""
+    any address when something listens beyond loopback (the PLC interface, the live
+    view, the status page) or connects out and no address is known. None when
+    everything stays on loopback."""
     m, live = cell.modbus, cell.live
     needs = (m.mode == "server" and not _is_loopback(m.bind)) or (
         m.mode == "client" and not _is_loopback(m.client.host)
     )
-    needs |= live.enabled and not _is_loopback(live.host)
+    page = cell.status_page
+    # viewers (Foxglove, a technician's browser): anywhere
+    viewers = (live.enabled and not _is_loopback(live.host)) or (
+        page.enabled and not _is_loopback(page.bind)
+    )
+    needs |= viewers
     if not needs and not allow_ip:
         return None
     allowed = [_ip_or_net(a, "--allow-ip") for a in allow_ip]
-    unknown = live.enabled and not _is_loopback(live.host)  # viewers: anywhere
+    unknown = viewers
     if m.mode == "server" and not _is_loopback(m.bind):
         allowed += [_ip_or_net(a, "modbus.allow") for a in m.allow]
         unknown |= not m.allow

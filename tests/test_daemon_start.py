@@ -21,7 +21,9 @@ from tofcell.app.reasons import Reason
 from tofcell.app.records import FrameReport
 from tofcell.app.runner import RunnerConfig
 from tofcell.app.sinks.base import Sink
-from tofcell.hw.camera import open_camera
+from tofcell.hw.camera import Camera, open_camera
+from tofcell.hw.errors import FrameTimeout
+from tofcell.hw.frame import Frame
 from tofcell.hw.recording import RecordingWriter
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import generate_objects, load_scenario
@@ -317,3 +319,83 @@ def test_make_run_takes_the_ports() -> None:
         ["make", "-n", "-C", str(repo), "run"], capture_output=True, text=True, check=True
     ).stdout
     assert "--modbus-port 5020" in default and "--live-port 8765" in default
+
+
+def test_a_signal_while_the_camera_is_absent_exits_0(tmp_path: Path) -> None:
+    """``systemctl stop`` while the start waits for the camera: a clean stop (exit 0),
+    not "no frame processed" and exit 1, which left the unit failed."""
+    import subprocess
+    import sys
+
+    missing = tmp_path / "missing.mcap"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tofcell.app.cli",
+            "run",
+            "--plain",
+            "--no-log",
+            "--modbus-port",
+            "0",
+            "--model",
+            "none",
+            "--camera",
+            f"replay://{missing}?realtime=1",
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stderr is not None
+    lines = []
+    for line in proc.stderr:  # wait for the start to report the camera absent
+        lines.append(line)
+        if "no such recording" in line:
+            break
+    proc.send_signal(signal.SIGTERM)
+    _, rest = proc.communicate(timeout=60)
+    assert proc.returncode == 0, "".join(lines) + rest
+    assert "tofcell: error" not in rest
+
+
+class TimingOutCamera(Camera):
+    """The e2e cell's frames; the first ``lost`` grabs time out (a camera that starts
+    streaming a moment after it opened)."""
+
+    def __init__(self, frames: list[Frame], lost: int) -> None:
+        super().__init__("timingout://e2e")
+        self.frames, self.lost, self.next = frames, lost, 0
+
+    def _open_internal(self) -> None:
+        pass
+
+    def _close_internal(self) -> None:
+        pass
+
+    def _grab_internal(self, timeout_s: float) -> Frame:
+        if self.lost > 0:
+            self.lost -= 1
+            raise FrameTimeout(f"{self.uri}: no frame within {timeout_s} s")
+        self.next += 1
+        return self.frames[self.next - 1]
+
+
+def test_a_timeout_while_calibrating_at_start_is_retried() -> None:
+    """A grab that times out during the calibration at start is a camera's passing
+    fault: reported and tried again, not an error that ends the daemon (exit 2 and a
+    restart loop)."""
+    from tofcell.app.cell import _Start, calibrate_when_empty
+    from tofcell.app.sdnotify import Notifier
+
+    frames = render_frames(load_scenario(str(DATA / "e2e.toml")), 4, 20)
+    steps = Steps()
+    config = RunConfig(on_progress=steps.progress)
+    start = _Start(config, Notifier({}))
+    cam = TimingOutCamera(frames, lost=3)
+    with cam:
+        cal = calibrate_when_empty(cam, CalibrationSection(frames=10, retry_s=0.01), start)
+    assert cal is not None
+    # each try met one timeout (a grab of the calibration's frames raises it), the
+    # fourth calibrated
+    assert steps.steps.count("camera-absent") == 3
+    assert steps.steps.count("calibrating") == 4

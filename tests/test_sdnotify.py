@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import NO_LOG, render_frames
+from tofcell.app.capture import Capture
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.config import CameraSection, CellConfig
 from tofcell.app.records import FrameReport
@@ -356,3 +357,58 @@ def test_a_camera_that_stops_is_camera_lost_while_the_loop_feeds_the_watchdog(
     back = next(i for i, m in enumerate(messages[lost:]) if m.startswith("STATUS=running")) + lost
     assert messages[lost:back].count("WATCHDOG=1") >= 2, messages  # alive all along
     assert "READY=1" in "\n".join(messages[:lost])
+
+
+class HangingCamera(FlakyCamera):
+    """Delivers ``lost_after`` frames, then hangs in its grab (a driver call that never
+    returns: no timeout, no error) until ``release`` is set, then ends the stream."""
+
+    def __init__(self, frames: list[Frame], lost_after: int) -> None:
+        super().__init__(frames, lost_after, 0)
+        self.release = threading.Event()
+
+    def _grab_internal(self, timeout_s: float) -> Frame:
+        if self.next == self.lost_after:
+            self.release.wait(30)
+            raise EndOfStream(self.uri)
+        return super()._grab_internal(timeout_s)
+
+
+def test_a_grab_that_never_returns_stops_the_watchdog(
+    notify_socket: tuple[socket.socket, str],
+) -> None:
+    """The camera is read on the capture thread: a grab stuck there leaves the frame
+    loop waiting on an empty queue. Those waits are not turns of the loop, so the
+    watchdog stops (systemd restarts the service) and STATUS says no frame comes."""
+    s, path = notify_socket
+    frames = render_frames(load_scenario(str(SCENARIO)), 4, 30)
+    notifier = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "100000"})
+    runner = Runner(
+        calibrate(frames[:20]),
+        sinks=[NotifySink(notifier)],
+        config=RunnerConfig(status_every_s=0.0, grab_timeout_s=0.05),
+        live=True,
+        notifier=notifier,
+    )
+    cam = HangingCamera(frames[20:], lost_after=5)
+    messages: list[str] = []
+
+    def listen() -> None:
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            messages.extend(receive(s, 0.1))
+        cam.release.set()
+
+    t = threading.Thread(target=listen)
+    t.start()
+    with cam:
+        capture = Capture(cam, 2, 0.05)
+        try:
+            stats = runner.run(capture, on_started=capture.start)
+        finally:
+            capture.stop()
+    t.join(10)
+    assert stats.frames >= 1  # (a live camera: the newest of the five may win)
+    hung = next(i for i, m in enumerate(messages) if m.startswith("STATUS=no frame from"))
+    assert "WATCHDOG=1" in messages[:hung]  # fed while frames came
+    assert "WATCHDOG=1" not in messages[hung:], messages[hung:]  # not while the grab hangs

@@ -135,8 +135,10 @@ def test_port_502_gets_the_capability_only_then(
             ["10.1.2.3/32"],
         ),
         ('[modbus]\nmode = "client"\n[modbus.client]\nhost = "plc.local"\n', [], ["any"]),
+        # the technician's browser, anywhere on the cell's network
+        ('[status_page]\nenabled = true\nbind = "0.0.0.0"\n', [], ["any"]),
     ],
-    ids=["server-allow", "allow-ip", "server-anyone", "client-ip", "client-name"],
+    ids=["server-allow", "allow-ip", "server-anyone", "client-ip", "client-name", "status-page"],
 )
 def test_the_plc_network_drop_in(
     text: str,
