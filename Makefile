@@ -44,7 +44,7 @@ typecheck-tree:
 	mkdir -p build/typecheck/tofcell
 	for d in app hw calib models; do ln -sfn ../../../$$d build/typecheck/tofcell/$$d; done
 
-## bench: every benchmark (about 1.5 hours; numbers go to docs/benchmarks.md by hand)
+## bench: every benchmark (about 2 hours; numbers go to docs/benchmarks.md by hand)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/sim_speed.py
 	$(BIN)/python benchmarks/calibration_accuracy.py
@@ -61,6 +61,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/logging_cost.py
 	$(BIN)/python benchmarks/startup.py
 	$(BIN)/python benchmarks/service_exposure.py
+	$(BIN)/python benchmarks/soak.py
 
 ## model: rebuild models/default, the shipped tool classifier, the way an operator
 ## teaches one: a simulated run per tool class (random stable poses and yaw, seed 1),
