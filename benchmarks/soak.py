@@ -110,19 +110,26 @@ class Probe(Sink):
     name = "soak-probe"
     wants_frames = True
 
-    def __init__(self, rss_every: int = 0, stop_after: int = 0) -> None:
+    def __init__(self, rss_every: int = 0, stop_after: int = 0, capacity: int = 1 << 16) -> None:
         self.rss_every, self.stop_after = rss_every, stop_after
-        self.frame_s: list[float] = []
+        # allocated (and touched) now: the probe's own memory does not grow in the run
+        self._frame_s = np.ones(max(capacity, stop_after + 1024))
+        self._n = 0
         self.rss: list[tuple[int, float]] = []  # (frames processed, MB)
-        self.wall: list[tuple[int, float]] = []  # (frames processed, monotonic s)
         self._stopping = False
 
+    @property
+    def frame_s(self) -> np.ndarray:
+        """Each frame's time, s."""
+        return self._frame_s[: self._n]
+
     def frame(self, report: FrameReport) -> None:
-        self.frame_s.append(time.perf_counter() - _T_PROCESS[0])
-        n = len(self.frame_s)
+        if self._n < len(self._frame_s):
+            self._frame_s[self._n] = time.perf_counter() - _T_PROCESS[0]
+        self._n += 1
+        n = self._n
         if self.rss_every and n % self.rss_every == 0:
             self.rss.append((n, rss_mb()))
-            self.wall.append((n, time.monotonic()))
         if self.stop_after and n >= self.stop_after and not self._stopping:
             self._stopping = True
             signal.raise_signal(signal.SIGTERM)  # as systemd stops the daemon
@@ -223,7 +230,7 @@ def live_part(name: str, camera: str, duration_s: float, clf: TrackClassifier | 
     stats, m, plc = run_part(camera, duration_s, clf, probe)
     wall = m["end_wall"] - m["ready_wall"]
     cores = (m["end_cpu"] - m["ready_cpu"]) / wall
-    t = np.array(probe.frame_s) * 1000
+    t = probe.frame_s * 1000
     out(f"[{name}] {camera}, {duration_s:g} s, log and Modbus on")
     out(f"[{name}]   start-up to ready {m['ready_wall'] - m['t0']:.2f} s")
     out(f"[{name}]   {share_line(stats)}")
@@ -291,7 +298,7 @@ def soak_part(args: argparse.Namespace, clf: TrackClassifier | None) -> None:
         f"sink drops {stats.sink_drops or 'none'}; log {m['log_mb']:.0f} MB at the end"
     )
     per = int(args.window_s * FPS)
-    t = np.array(probe.frame_s) * 1000
+    t = probe.frame_s * 1000
     out("[soak] window (cell time) | frames | p50 ms | p99 ms | max ms")
     for k in range(0, n, per):
         w = t[k : k + per]
