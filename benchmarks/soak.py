@@ -114,6 +114,7 @@ class Probe(Sink):
         self.rss_every, self.stop_after = rss_every, stop_after
         # allocated (and touched) now: the probe's own memory does not grow in the run
         self._frame_s = np.ones(max(capacity, stop_after + 1024))
+        self._counter = np.full(len(self._frame_s), -1, dtype=np.int64)
         self._n = 0
         self.rss: list[tuple[int, float]] = []  # (frames processed, MB)
         self._stopping = False
@@ -123,9 +124,21 @@ class Probe(Sink):
         """Each frame's time, s."""
         return self._frame_s[: self._n]
 
+    def gaps_line(self, first_s: float = 5.0) -> str:
+        """Where the source's frames the loop missed were: counters skipped within the
+        first ``first_s`` seconds (at 30 fps) of the loop's frames, and after."""
+        c = self._counter[: min(self._n, len(self._counter))]
+        if len(c) < 2:
+            return "no frames"
+        gap = np.diff(c) - 1
+        early = int(gap[: int(first_s * FPS)].sum())
+        late = int(gap[int(first_s * FPS) :].sum())
+        return f"counters skipped: {early} in the first {first_s:g} s of the loop, {late} after"
+
     def frame(self, report: FrameReport) -> None:
         if self._n < len(self._frame_s):
             self._frame_s[self._n] = time.perf_counter() - _T_PROCESS[0]
+            self._counter[self._n] = report.frame.counter
         self._n += 1
         n = self._n
         if self.rss_every and n % self.rss_every == 0:
@@ -240,6 +253,7 @@ def live_part(name: str, camera: str, duration_s: float, clf: TrackClassifier | 
         f"{np.percentile(t, 50):.1f} ms, p99 {np.percentile(t, 99):.1f} ms; PLC took "
         f"{plc.taken} results; log {m['log_mb']:.0f} MB on disk at the end"
     )
+    out(f"[{name}]   {probe.gaps_line()}")
 
 
 def recording(duration_s: float) -> Path:
