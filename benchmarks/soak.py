@@ -1,7 +1,7 @@
 """The cell daemon over a long run: memory and per-frame time over one hour of cell
 time, and the share of a real-time source's frames processed (issue 18, must show).
 
-    python benchmarks/soak.py [--factor 2] [--soak-frames 108000] [--live-s 60]
+    python benchmarks/soak.py [--factor 2] [--soak-frames 108000] [--soak-max-s 0] [--live-s 60]
                               [--parts replay,readme,soak] [--model default]
 
 Every part runs :func:`tofcell.app.cell.run`, the composition root of ``tofcell run``
@@ -30,7 +30,8 @@ each result, as ``tofcell plc`` does).
   the start of ``Pipeline.process`` (wrapped here to note the time) to the frame sink
   (the pipeline, the tracker and the other frame sinks: the loop's own work on the
   frame, the grab excluded). When the count is reached it raises SIGTERM, which stops
-  the run as it stops the daemon. Printed: p50/p99 of that time per window of
+  the run as it stops the daemon (so does ``--soak-max-s`` seconds of wall time: the
+  longest span that fits). Printed: p50/p99 of that time per window of
   ``--window-s`` seconds of cell time (at 30 fps), RSS at the start (after the first
   window: warm-up, the tracker and the log's buffers filled) and at the end, and the
   slope of a least-squares line through the samples after the first window (MB per
@@ -110,8 +111,13 @@ class Probe(Sink):
     name = "soak-probe"
     wants_frames = True
 
-    def __init__(self, rss_every: int = 0, stop_after: int = 0, capacity: int = 1 << 16) -> None:
+    def __init__(
+        self, rss_every: int = 0, stop_after: int = 0, capacity: int = 1 << 16, max_s: float = 0.0
+    ) -> None:
         self.rss_every, self.stop_after = rss_every, stop_after
+        #: also stop after this many seconds of wall time from the first frame (0: never)
+        self.max_s = max_s
+        self._t_first = 0.0
         # allocated (and touched) now: the probe's own memory does not grow in the run
         self._frame_s = np.ones(max(capacity, stop_after + 1024))
         self._counter = np.full(len(self._frame_s), -1, dtype=np.int64)
@@ -141,9 +147,12 @@ class Probe(Sink):
             self._counter[self._n] = report.frame.counter
         self._n += 1
         n = self._n
+        if n == 1:
+            self._t_first = time.monotonic()
+        late = self.max_s and n % 30 == 0 and time.monotonic() - self._t_first >= self.max_s
         if self.rss_every and n % self.rss_every == 0:
             self.rss.append((n, rss_mb()))
-        if self.stop_after and n >= self.stop_after and not self._stopping:
+        if (late or (self.stop_after and n >= self.stop_after)) and not self._stopping:
             self._stopping = True
             signal.raise_signal(signal.SIGTERM)  # as systemd stops the daemon
 
@@ -299,7 +308,7 @@ def scaled_scenario(factor: int) -> Path:
 def soak_part(args: argparse.Namespace, clf: TrackClassifier | None) -> None:
     scenario = scaled_scenario(args.factor)
     camera = f"sim://{scenario}?endless=1"
-    probe = Probe(args.rss_every, args.soak_frames)
+    probe = Probe(args.rss_every, args.soak_frames, max_s=args.soak_max_s)
     t0 = time.monotonic()
     stats, m, plc = run_part(camera, 0.0, clf, probe)
     wall = m["end_wall"] - m["ready_wall"]
@@ -343,6 +352,9 @@ def main() -> None:
     ap.add_argument("--parts", default="replay,readme,soak")
     ap.add_argument("--factor", type=int, default=2, help="soak resolution: 640x480 / factor")
     ap.add_argument("--soak-frames", type=int, default=108_000)
+    ap.add_argument(
+        "--soak-max-s", type=float, default=0.0, help="end the soak after this wall time"
+    )
     ap.add_argument("--rss-every", type=int, default=900)
     ap.add_argument("--window-s", type=float, default=300.0)
     ap.add_argument("--live-s", type=float, default=60.0)
