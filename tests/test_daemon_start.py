@@ -8,7 +8,6 @@ from __future__ import annotations
 import logging
 import os
 import signal
-import threading
 import time
 from pathlib import Path
 
@@ -112,39 +111,39 @@ def write_empty_recording(path: Path) -> None:
 
 def test_a_camera_absent_at_start_is_retried(tmp_path: Path) -> None:
     """A live camera that does not open is a fault, retried with back-off, not a
-    crash: the recording standing in for it appears after a moment."""
+    crash: the recording standing in for it appears once the start has reported it
+    absent (on that report, not after a fixed time: a cold numba cache makes the
+    warm-up before the camera take longer than any fixed wait)."""
     late = tmp_path / "late.mcap"
     steps = Steps()
 
-    def appear() -> None:
-        time.sleep(1.0)
-        part = tmp_path / "part.mcap"
-        write_empty_recording(part)
-        os.replace(part, late)
+    def progress(step: str, line: str) -> None:
+        steps.progress(step, line)
+        if step == "camera-absent" and not late.exists():
+            part = tmp_path / "part.mcap"
+            write_empty_recording(part)
+            os.replace(part, late)
 
-    t = threading.Thread(target=appear)
-    t.start()
-    try:
-        stats = run(
-            RunConfig(
-                CellConfig(
-                    camera=CameraSection(f"replay://{late}?realtime=1", retry_s=0.1),
-                    calibration=CalibrationSection(frames=10),
-                    modbus=ANY_PORT,
-                    log=NO_LOG,
-                ),
-                on_progress=steps.progress,
-                on_ready=steps.on_ready,
-            )
+    stats = run(
+        RunConfig(
+            CellConfig(
+                camera=CameraSection(f"replay://{late}?realtime=1", retry_s=0.1),
+                calibration=CalibrationSection(frames=10),
+                modbus=ANY_PORT,
+                log=NO_LOG,
+            ),
+            on_progress=progress,
+            on_ready=steps.on_ready,
         )
-    finally:
-        t.join()
+    )
     absent = [
         line for s, line in zip(steps.steps, steps.lines, strict=True) if s == "camera-absent"
     ]
     assert absent and "no such recording" in absent[0]
     assert steps.steps[-1] == "ready" and steps.ready == 1
-    assert stats.frames == 5  # 15 frames: 10 for the calibration, 5 for the loop
+    # 15 frames: 10 for the calibration, 5 for the loop (a live camera's newest wins:
+    # those whose time passed before the loop was ready are dropped, counted)
+    assert stats.frames + stats.reasons.get(Reason.OVERRUN, 0) == 5
 
 
 def test_calibration_with_objects_on_the_belt_waits_for_an_empty_belt(
