@@ -975,7 +975,25 @@ def _check_inspect(args: argparse.Namespace) -> None:
 
 
 def _check_cell_address(args: argparse.Namespace) -> None:
-    """``--host``, ``--port``, ``--unit`` of a command that reads a running cell."""
+    """``--host``, ``--port``, ``--unit``, ``--word-order`` of a command that reads a
+    running cell: a flag that was not given takes the ``modbus`` section of the cell's
+    configuration (``--config``, else ``$TOFCELL_CONFIG``, else the defaults)."""
+    if args.config is None:
+        args.config = env_default(ENV_CONFIG, None)
+    if args.config is not None:
+        check_not_empty("--config", args.config)
+    mb = _load_tree(args).modbus
+    if args.port is None:
+        if mb.port == 0:
+            raise ConfigError(
+                f"--port: not given, and {args.config or 'the default configuration'} has "
+                "modbus.port 0 (any free port: the cell logs the one it took); give --port"
+            )
+        args.port = mb.port
+    if args.unit is None:
+        args.unit = mb.unit_id or 1
+    if args.word_order is None:
+        args.word_order = mb.word_order
     check_not_empty("--host", args.host)
     check_int_range("--port", args.port, 1, 65535)
     check_int_range("--unit", args.unit, 0, 255)
@@ -1185,22 +1203,31 @@ def _class_args(p: argparse.ArgumentParser) -> None:
 
 
 def _cell_address_args(p: argparse.ArgumentParser, mb: ModbusSection) -> None:
-    """Where a command that reads a running cell over Modbus finds it (plc, status)."""
+    """Where a command that reads a running cell over Modbus finds it (plc, status):
+    the defaults of ``--port``, ``--unit`` and ``--word-order`` are the ``modbus``
+    section of ``--config`` (resolved in :func:`_check_cell_address`)."""
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the cell's TOML configuration, whose modbus section gives the defaults of "
+        f"--port, --unit and --word-order (default ${ENV_CONFIG}, as tofcell run; on an "
+        "installed cell /etc/tofcell/tofcell.toml; without either, the defaults below)",
+    )
     p.add_argument("--host", default="127.0.0.1", help="the cell's address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=mb.port, help=f"Modbus TCP port (default {mb.port})")
+    p.add_argument(
+        "--port", type=int, help=f"Modbus TCP port (default the cell's modbus.port, {mb.port})"
+    )
     p.add_argument(
         "--unit",
         type=int,
-        default=mb.unit_id or 1,
-        help=f"unit id to send (default {mb.unit_id or 1}: the cell's modbus.unit_id, "
-        f"{mb.unit_id}, answers any; a cell with modbus.unit_id set answers that one only "
-        "and discards the others unanswered)",
+        help=f"unit id to send (default the cell's modbus.unit_id, or 1 when it is 0: "
+        f"{mb.unit_id or 1}; a cell with modbus.unit_id 0 answers any, one with it set "
+        "answers that one only and discards the others unanswered)",
     )
     p.add_argument(
         "--word-order",
         choices=("ABCD", "CDAB"),
-        default=mb.word_order,
-        help="order of 32-bit values' registers, as the cell's modbus.word_order (default "
+        help="order of 32-bit values' registers (default the cell's modbus.word_order, "
         f"{mb.word_order})",
     )
 

@@ -173,3 +173,32 @@ def test_health_block_before_any_status_shows_the_camera_absent() -> None:
 
 def test_camera_codes_name_the_camera_states() -> None:
     assert [c.name for c in rm.CameraCode] == [s.name for s in CameraState]
+
+
+def test_status_and_plc_take_the_cells_address_from_its_configuration(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A cell set to unit id 7 and CDAB discards unit 1's frames: `tofcell status`
+    without flags failed against it, with its configuration (--config or
+    $TOFCELL_CONFIG) it reads the cell; a flag given wins over the file."""
+    with ModbusServer(ModbusSection(port=0, unit_id=7, word_order="CDAB")) as srv:
+        port = srv.address[1]
+        cfg = tmp_path / "cell.toml"
+        cfg.write_text(f'[modbus]\nport = {port}\nunit_id = 7\nword_order = "CDAB"\n')
+        assert main(["status", "--config", str(cfg), "--json"]) == 0
+        got = json.loads(capsys.readouterr().out)
+        assert got["status"]["protocol_version"] == rm.PROTOCOL_VERSION
+        monkeypatch.setenv("TOFCELL_CONFIG", str(cfg))
+        assert main(["status", "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["status"]["protocol_version"] == 4
+        assert main(["status", "--unit", "1"]) == 2  # the flag wins: unit 1 is not answered
+        capsys.readouterr()
+        # plc: the word-order check passes with the file's CDAB (ABCD would be refused)
+        assert main(["plc", "--count", "0", "--duration", "0.3", "--status-every", "0"]) == 0
+        assert "word order" not in capsys.readouterr().err.lower()
+        assert main(["plc", "--word-order", "ABCD", "--duration", "0.3"]) == 2
+        assert "--word-order CDAB" in capsys.readouterr().err
+    zero = tmp_path / "zero.toml"
+    zero.write_text("[modbus]\nport = 0\n")
+    assert main(["status", "--config", str(zero)]) == 2
+    assert "modbus.port 0" in capsys.readouterr().err
