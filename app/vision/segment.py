@@ -170,10 +170,10 @@ def label_objects(
     (:func:`join_touching_in_image`). With ``seen`` (cells that got points), only
     those count toward the area.
     """
-    n, lab = cv2.connectedComponents(mask, connectivity=8)
+    n, found = cv2.connectedComponents(mask, connectivity=8)
+    lab = np.asarray(found, dtype=np.int32)
     if touch is not None and n > 2:
-        parts = np.asarray(lab, dtype=np.int32)
-        lab, m = join_touching_in_image(parts, n - 1, touch(parts, n - 1), min_pairs)
+        lab, m = join_touching_in_image(lab, n - 1, touch(lab, n - 1), min_pairs)
         n = m + 1
     weights = None if seen is None else seen.ravel().astype(np.float64)
     area = np.bincount(lab.ravel(), weights=weights, minlength=n)
