@@ -185,8 +185,14 @@ def test_a_refused_live_calibration_is_not_78(capsys: pytest.CaptureFixture[str]
     """Objects on the belt while calibrating from live frames: the belt's state, not the
     files'; systemd may try again (or the daemon waits for an empty belt)."""
     argv = ["run", "--camera", f"sim://{E2E}?seed=4", "--calibration-frames", "100"]
-    code, line = exit_line(capsys, [*argv, "--model", "none", *FAST])
+    # not FAST's 1 s: --duration bounds the start's waits for an empty belt, and on a
+    # busy machine the first 100 frames took longer than that (exit 1, the duration's
+    # end); the unpaced stream ends long before 600 s, refusing the calibration
+    code, line = exit_line(
+        capsys, [*argv, "--model", "none", "--duration", "600", "--no-modbus", "--no-log"]
+    )
     assert code == 2, line
+    assert "frames to calibrate from" in line, line
 
 
 def test_the_process_exit_status_is_78(tmp_path: Path) -> None:
