@@ -70,6 +70,7 @@ from tofcell.hw.errors import (
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import load_scenario, scaled
+from tofcell.models.laplacian import FeatureParams
 
 log = logging.getLogger("tofcell.cell")
 
@@ -90,6 +91,12 @@ class RunConfig:
     classifier: TrackClassifier | None = None
     #: JSON-lines results file (None: results only logged)
     results_path: Path | None = None
+    #: shape features to compute without a classifier (teaching at the cell: the
+    #: results carry them; None: the classifier's, or none without one)
+    features: FeatureParams | None = None
+    #: called with the runner once it is made, before its loop (teaching at the cell
+    #: stops it when it has its examples; None: nothing)
+    on_runner: Callable[[Runner], None] | None = field(default=None, compare=False)
     #: called at each step of the start-up with the step's name and a line for the
     #: operator (the daemon's ``STATUS=``): "warm-up", "plc", "camera", "camera-absent",
     #: "calibrating", "waiting-empty-belt", "ready"; from the thread that called
@@ -410,7 +417,7 @@ def _warm_up(config: RunConfig, cal: BeltCalibration, start: _Start) -> None:
         "warm-up: the pipeline's kernels before the camera streams (compiled once after an "
         "install, then loaded from numba's cache)",
     )
-    features = ClassifyStage(config.classifier).features
+    features = ClassifyStage(config.classifier, config.features).features
     Pipeline(cal, config.cell.pipeline, features).warm_up()
 
 
@@ -464,7 +471,7 @@ def _run(
             log_calibration(cal)
             runner = Runner(
                 cal,
-                classify=ClassifyStage(config.classifier),
+                classify=ClassifyStage(config.classifier, config.features),
                 sinks=all_sinks,
                 config=cell.runner,
                 pipeline_config=cell.pipeline,
@@ -475,6 +482,8 @@ def _run(
                 notifier=start.notifier,
             )
             start.runner = runner
+            if config.on_runner is not None:
+                config.on_runner(runner)
             if start.stopped:
                 return start.ended()
             capture = Capture(cam, cell.camera.queue_frames, cell.runner.grab_timeout_s)

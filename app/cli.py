@@ -520,6 +520,7 @@ def _replay_classifier(args: argparse.Namespace, rec: Path) -> TrackClassifier |
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from tofcell.app.coverage import coverage_of
     from tofcell.app.teach import (
         describe_recording,
         file_sha256,
@@ -531,18 +532,24 @@ def cmd_train(args: argparse.Namespace) -> int:
         tracks_of_recording,
         train_from_tracks,
     )
+    from tofcell.app.teach_live import SESSION_NPZ, load_session
     from tofcell.calib.calibration import load_calibration
     from tofcell.models.errors import ModelError
     from tofcell.models.laplacian import FeatureParams
     from tofcell.models.store import save_model
 
-    recs = parse_class_args(args.cls)
-    classes = sorted({r.class_name for r in recs})
-    require_two_classes(classes)  # before the replays, which take long
+    recs = parse_class_args(args.cls) if args.cls or not args.session else []
     cal = load_calibration(args.calibration)
     params = FeatureParams(with_dimensions=args.with_dimensions)
+    # the sessions first: one recorded with another calibration or feature version is
+    # refused before the replays, which take long
+    cal_bytes = Path(args.calibration).read_bytes()
+    sessions = [load_session(Path(d), params, cal_bytes, args.calibration) for d in args.session]
+    classes = sorted({r.class_name for r in recs} | {s.rec.class_name for s in sessions})
+    require_two_classes(classes)
     tree = args.tree
     found = [tracks_of_recording(rec, cal, params, tree.tracker, tree.pipeline) for rec in recs]
+    found += sessions
     why = judge_recordings(found, tree.teach)
     for rt in found:
         sys.stdout.write("\n".join(describe_recording(rt, why[str(rt.rec.path)])) + "\n")
@@ -556,7 +563,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     sources = [
         {"class": rec.class_name, "file": rec.path.name, "sha256": file_sha256(rec.path)}
         for rec in recs
+    ] + [
+        {
+            "class": s.rec.class_name,
+            "session": s.rec.path.name,
+            "sha256": file_sha256(s.rec.path / SESSION_NPZ),
+        }
+        for s in sessions
     ]
+    cover = coverage_of(tracks, found, tree.teach)
+    for c in cover.values():
+        sys.stdout.write("\n".join(c.lines()) + "\n")
+        for w in c.warnings:
+            log.warning("%s", w)
     clf = train_from_tracks(
         tracks,
         classes,
@@ -585,6 +604,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             "calibration": Path(args.calibration).name,
             "tracks": len(tracks),
             "fragments_not_taught": len(all_tracks) - len(tracks),
+            "coverage": {n: c.to_dict() for n, c in cover.items()},
+            "coverage_warnings": [w for c in cover.values() for w in c.warnings],
         },
     )
     info = clf.info
@@ -598,8 +619,66 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_teach(args: argparse.Namespace) -> int:
+    from tofcell.app.cell import RunConfig, run
+    from tofcell.app.service import limit_threads
+    from tofcell.app.sinks.mcaplog import LogSection
+    from tofcell.app.sinks.modbus.config import ModbusSection
+    from tofcell.app.teach_live import TeachSession, TeachSink
+    from tofcell.calib.calibration import load_calibration
+    from tofcell.models.laplacian import FeatureParams
+
+    limit_threads(1)
+    cal = load_calibration(args.calibration) if args.calibration else None
+    tree = args.tree
+    out = Path(args.out)
+    cell = dataclasses.replace(
+        tree,
+        camera=dataclasses.replace(tree.camera, uri=args.camera),
+        # teaching is not production: no PLC, no live view, no status page
+        modbus=ModbusSection(mode="off"),
+        live=dataclasses.replace(tree.live, enabled=False),
+        status_page=dataclasses.replace(tree.status_page, enabled=False),
+        log=dataclasses.replace(tree.log, enabled=True, dir=str(out / "log"))
+        if args.log
+        else LogSection(enabled=False),
+    )
+    session = TeachSession(
+        args.class_name,
+        args.camera,
+        args.count,
+        out,
+        FeatureParams(with_dimensions=args.with_dimensions),
+        tree.teach,
+        tree.tracker,
+        sys.stdout.write,
+        Path(args.calibration).read_bytes() if args.calibration else None,
+    )
+    run(
+        RunConfig(
+            cell=cell,
+            calibration=cal,
+            duration_s=args.duration,
+            features=session.params,
+            on_runner=session.on_runner,
+        ),
+        [TeachSink(session)],
+    )
+    if session.cal is not None:
+        session.save()  # the final counts (the folder holds every accepted example)
+    sys.stdout.write(session.summary() + "\n")
+    if not session.accepted:
+        sys.stderr.write(
+            f"tofcell: error: no example of {args.class_name!r} accepted from {args.camera}"
+            + (f"; the session's counts are in {out / 'session.json'}\n" if session.cal else "\n")
+        )
+        return 1
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from tofcell.app.plots import confusion_png, eigenvalue_png, write_png
+    from tofcell.app.coverage import TRACK_CONFUSION_PNG, confusion_of_tracks
+    from tofcell.app.plots import confusion_png, eigenvalue_png, track_confusion_png, write_png
     from tofcell.app.teach import (
         evaluate_tracks,
         judge_recordings,
@@ -635,7 +714,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     cols = ["unknown", "box", *model.classifier.class_names]
     write_png(out_dir / "confusion.png", confusion_png(ev.confusion, cols))
     write_png(out_dir / "eigenvalues.png", eigenvalue_png(ev.features, model.features.k))
-    sys.stdout.write(f"wrote {out_dir / 'confusion.png'} and {out_dir / 'eigenvalues.png'}\n")
+    window = tree.classify.average_frames
+    conf = confusion_of_tracks(model, tracks, window)
+    sys.stdout.write(
+        f"\nper track ({window}-frame average, as the cell decides; classify.average_frames):"
+        "\n" + conf.markdown() + "\n"
+    )
+    write_png(out_dir / TRACK_CONFUSION_PNG, track_confusion_png(conf))
+    sys.stdout.write(
+        f"wrote {out_dir / 'confusion.png'}, {out_dir / TRACK_CONFUSION_PNG} and "
+        f"{out_dir / 'eigenvalues.png'}\n"
+    )
     return 0
 
 
@@ -1105,6 +1194,9 @@ def _class_inputs(args: argparse.Namespace) -> dict[str, str | None]:
     inputs: dict[str, str | None] = {"--calibration": args.calibration, "--config": args.config}
     for item in args.cls:
         inputs[f"--class {item}"] = item.partition("=")[2] or None
+    for d in getattr(args, "session", []):
+        inputs[f"--session {d}"] = str(Path(d) / "session.json")
+        inputs[f"--session {d} "] = str(Path(d) / "tracks.npz")
     return inputs
 
 
@@ -1137,13 +1229,49 @@ def _check_train(args: argparse.Namespace) -> None:
     check_int_range("--seed", args.seed, 0)
     check_int_range("--frame-step", args.frame_step, 1)
     check_text_file("--calibration", args.calibration)
+    _check_sessions(args)
     _load_tree(args)
+
+
+def _check_sessions(args: argparse.Namespace) -> None:
+    for d in args.session:
+        check_not_empty("--session", d)
+        if not (Path(d) / "session.json").is_file():
+            raise ConfigError(f"--session {d}: not a teaching session folder (no session.json)")
+    if not args.cls and not args.session:
+        raise ConfigError("no --class NAME=RECORDING.mcap or --session DIR given")
+
+
+def _check_teach(args: argparse.Namespace) -> None:
+    from tofcell.app.teach import check_class_name
+    from tofcell.hw.camera import open_camera
+
+    check_class_name("--class", args.class_name)
+    check_not_empty("--camera", args.camera)
+    check_int_range("--count", args.count, 1)
+    check_min_float("--duration", args.duration, 0.0)
+    check_output_dir("--out", args.out)
+    if (Path(args.out) / "session.json").exists():
+        raise ConfigError(
+            f"--out {args.out}: holds a teaching session already: give another folder"
+        )
+    inputs = {
+        "--camera": uri_input_path(args.camera),
+        "--calibration": args.calibration,
+        "--config": args.config,
+    }
+    for name in ("session.json", "tracks.npz", "calibration.json"):
+        check_not_input("--out", str(Path(args.out) / name), inputs)
+    if args.calibration is not None:
+        check_text_file("--calibration", args.calibration)
+    _load_tree(args)
+    open_camera(args.camera)  # the URI and its scenario file (nothing opened yet)
 
 
 def _check_evaluate(args: argparse.Namespace) -> None:
     check_output_dir("--out-dir", args.out_dir)
     inputs = {**_class_inputs(args), **_model_files(args.model)}
-    for name in ("confusion.png", "eigenvalues.png"):
+    for name in ("confusion.png", "confusion_tracks.png", "eigenvalues.png"):
         check_not_input("--out-dir", str(Path(args.out_dir) / name), inputs)
     check_text_file("--calibration", args.calibration)
     _load_tree(args)
@@ -1498,9 +1626,24 @@ def build_parser() -> argparse.ArgumentParser:
         description="Replay each recording (every object tracked in it belongs to its "
         "class), compute the shape features of every whole frame, train the one-vs-rest "
         "RBF SVMs with cross-validated C and gamma, and write the model directory. "
-        "Class ids: 0 unknown, 1 box, then the classes in sorted name order from 2.",
+        "Class ids: 0 unknown, 1 box, then the classes in sorted name order from 2. "
+        "Teaching sessions of 'tofcell teach' (--session) are merged in. Tracks that are "
+        "fragments of an object are listed and not taught. Prints, per class, the poses "
+        "seen (groups of whole tracks of similar dimensions) with their tracks and size "
+        "spread, and warns (log and model.json) of a class with fewer than "
+        "teach.min_class_tracks tracks or a pose seen in fewer than teach.min_pose_tracks.",
     )
     _class_args(tr)
+    tr.add_argument(
+        "--session",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="a teaching session folder written by 'tofcell teach' (repeat for more; with "
+        "or without --class): its accepted examples are taught as its class; a session "
+        "recorded with another calibration than --calibration, or other features, is "
+        "refused",
+    )
     tr.add_argument(
         "--out",
         required=True,
@@ -1533,6 +1676,74 @@ def build_parser() -> argparse.ArgumentParser:
         "against the taught examples (untaught shapes are then often given a class)",
     )
     tr.set_defaults(func=cmd_train, check=_check_train)
+    te = sub.add_parser(
+        "teach",
+        parents=[verbose],
+        help="teach at the cell: record the next N objects of one class that pass",
+        description="Run the cell's pipeline live on --camera (as 'tofcell run' does, "
+        "with the shape features on, no model and no PLC), judge each object that passes "
+        "as 'tofcell train' judges a class recording's tracks (a fragment of an object, "
+        "seen too short against the belt transit or the class's median, or too small "
+        "against its median top area, is refused with the reason; so is an object never "
+        "seen whole), print each accepted and refused one, and stop when --count were "
+        "accepted, at SIGINT/SIGTERM, at --duration or at the end of the stream, keeping "
+        "what was accepted. The session folder (--out) holds session.json (class, camera, "
+        "calibration digest, counts, software version, date), tracks.npz (the accepted "
+        "tracks' features and dimensions), calibration.json (the calibration it ran "
+        "with) and, with --log, the MCAP log in log/. 'tofcell train --session DIR' "
+        "teaches it. Exit status 1 when no example was accepted.",
+    )
+    te.add_argument(
+        "--class",
+        dest="class_name",
+        required=True,
+        metavar="NAME",
+        help="the class of every object put on the belt during the session",
+    )
+    te.add_argument(
+        "--camera",
+        required=True,
+        help="camera URI: sim://SCENARIO?seed=N, replay://PATH.mcap, uvc://...",
+    )
+    te.add_argument("--count", type=int, required=True, help="accepted examples to record, >= 1")
+    te.add_argument(
+        "--out",
+        required=True,
+        metavar="SESSION_DIR",
+        help="session folder to write, created with missing parents; one that holds a "
+        "session is refused",
+    )
+    te.add_argument(
+        "--calibration",
+        help="calibration JSON of the cell (default: calibrate from the first "
+        "calibration.frames frames, belt empty; the session keeps it as calibration.json: "
+        "train with it)",
+    )
+    te.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML configuration: its teach (fragments), pipeline, tracker, calibration "
+        "and camera sections (default: the defaults)",
+    )
+    te.add_argument(
+        "--with-dimensions",
+        action="store_true",
+        help="the features with length, width and height (as train --with-dimensions: "
+        "a session is taught only by a train with the same features)",
+    )
+    te.add_argument(
+        "--duration",
+        type=float,
+        default=0.0,
+        help="seconds to run at most, >= 0; 0 = until --count or stopped (default 0)",
+    )
+    te.add_argument(
+        "--log",
+        action="store_true",
+        help="write the session's MCAP log in SESSION_DIR/log, with the configuration's "
+        "log settings (default: no log)",
+    )
+    te.set_defaults(func=cmd_teach, check=_check_teach)
     ev = sub.add_parser(
         "evaluate",
         parents=[verbose],
@@ -1541,7 +1752,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(features averaged over its last 3, 5 and 8 frames), print the success rates "
         "per class in the layout of the paper's Table 2, and write a confusion matrix "
         "and a plot of the eigenvalue means and standard deviations per class as PNG. "
-        "A class the model does not know is scored on being reported unknown.",
+        "A class the model does not know is scored on being reported unknown. Then the "
+        "per-track confusion matrix (each track decided as the cell decides it, over "
+        "classify.average_frames frames: rows the true classes, never-taught ones "
+        "included; columns each class, unknown, box), per-class precision and recall and "
+        "the unknown rate, as a table and as confusion_tracks.png.",
     )
     _class_args(ev)
     ev.add_argument("--model", required=True, help="model directory")

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.app.coverage import Confusion
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.files import write_bytes
 
@@ -67,6 +68,90 @@ def confusion_png(
                 img, str(n), (x0 + 6, y0 + cell // 2 + 5), FONT, 0.42, colour, 1, cv2.LINE_AA
             )
     return img
+
+
+#: the layout of :func:`track_confusion_png` (pixels): a square per count, the row
+#: labels' column, the column labels' band, the margin
+CELL_PX, LEFT_PX, TOP_PX, MARGIN_PX = 64, 210, 120, 20
+
+
+def track_confusion_size(n_rows: int, n_cols: int) -> tuple[int, int]:
+    """(height, width) of :func:`track_confusion_png` for a matrix of ``n_rows`` true
+    classes and ``n_cols`` reported names: one more column (recall) and one more row
+    (precision)."""
+    return TOP_PX + CELL_PX * (n_rows + 1) + MARGIN_PX, LEFT_PX + CELL_PX * (n_cols + 1) + MARGIN_PX
+
+
+def track_confusion_png(conf: Confusion) -> NDArray[np.uint8]:
+    """The per-track confusion matrix of ``evaluate``: rows the true classes (never
+    taught ones marked), columns the reported names (taught classes, unknown, box),
+    each count shaded by its share of the row (green on the right answer: the class,
+    or unknown or box for a never-taught one; red elsewhere); a last column with the
+    row's recall (never taught: the share unknown or box), a last row with each taught
+    class's precision."""
+    n_r, n_c = len(conf.rows), len(conf.cols)
+    h, w = track_confusion_size(n_r, n_c)
+    img = np.full((h, w, 3), 255, np.uint8)
+    black = (0, 0, 0)
+    cv2.putText(
+        img,
+        "true class (rows) / reported (columns), tracks",
+        (10, 22),
+        FONT,
+        0.5,
+        black,
+        1,
+        cv2.LINE_AA,
+    )
+    for j, c in enumerate([*conf.cols, "recall"]):
+        _vertical_text(img, c[:14], (LEFT_PX + j * CELL_PX + 6, TOP_PX - 8))
+    for i, r in enumerate(conf.rows):
+        novel = r in conf.novel
+        total = int(conf.counts[i].sum())
+        y0 = TOP_PX + i * CELL_PX
+        label = f"{r[:12]} (untaught)" if novel else r[:22]
+        cv2.putText(img, label, (6, y0 + CELL_PX // 2 + 5), FONT, 0.45, black, 1, cv2.LINE_AA)
+        right_cols = {"unknown", "box"} if novel else {r}
+        for j, c in enumerate(conf.cols):
+            n = int(conf.counts[i, j])
+            share = n / total if total else 0.0
+            fade = int(255 - 200 * share)
+            colour = (fade, 255, fade) if c in right_cols else (fade, fade, 255)
+            _square(img, i, j, colour, str(n), share > 0.6 and c not in right_cols)
+        ok = sum(int(conf.counts[i, conf.cols.index(c)]) for c in right_cols if c in conf.cols)
+        _square(img, i, n_c, (235, 235, 235), _short_pct(ok / total if total else float("nan")))
+    cv2.putText(
+        img,
+        "precision",
+        (6, TOP_PX + n_r * CELL_PX + CELL_PX // 2 + 5),
+        FONT,
+        0.45,
+        black,
+        1,
+        cv2.LINE_AA,
+    )
+    for j, c in enumerate(conf.cols):
+        if c not in ("unknown", "box"):
+            _square(img, n_r, j, (235, 235, 235), _short_pct(conf.precision(c)))
+    return img
+
+
+def _square(
+    img: NDArray[np.uint8],
+    i: int,
+    j: int,
+    colour: tuple[int, int, int],
+    text: str,
+    white: bool = False,
+) -> None:
+    x0, y0 = LEFT_PX + j * CELL_PX, TOP_PX + i * CELL_PX
+    cv2.rectangle(img, (x0, y0), (x0 + CELL_PX - 2, y0 + CELL_PX - 2), colour, -1)
+    ink = (255, 255, 255) if white else (0, 0, 0)
+    cv2.putText(img, text, (x0 + 6, y0 + CELL_PX // 2 + 5), FONT, 0.42, ink, 1, cv2.LINE_AA)
+
+
+def _short_pct(x: float) -> str:
+    return "-" if x != x else f"{100 * x:.0f}%"
 
 
 def _vertical_text(img: NDArray[np.uint8], text: str, org: tuple[int, int]) -> None:

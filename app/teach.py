@@ -39,7 +39,7 @@ from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import BeltCalibration
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.recording import ground_truth
-from tofcell.hw.settings import SHARE, Checked, Ge
+from tofcell.hw.settings import SHARE, Checked, Ge, Gt
 from tofcell.hw.sim.score import score
 from tofcell.models.classifier import C_GRID, GAMMA_GRID, ToolClassifier, train
 from tofcell.models.errors import ModelError
@@ -80,6 +80,15 @@ def parse_class_args(items: Sequence[str]) -> list[LabelledRecording]:
     return out
 
 
+def check_class_name(option: str, name: str) -> None:
+    """A class name as ``--class NAME=...`` takes it (ConfigError naming ``option``)."""
+    if not _NAME.match(name) or name in ("unknown", "box"):
+        raise ConfigError(
+            f"{option} {name!r}: a class name must be a letter then letters, digits, _ or - "
+            "(at most 40), and not 'unknown' or 'box'"
+        )
+
+
 @dataclass(frozen=True)
 class TeachConfig(Checked):
     """Teaching (`tofcell train`, `evaluate`): fragments, and refused class recordings."""
@@ -103,6 +112,22 @@ class TeachConfig(Checked):
     #: by a margin, and far above what classes the features cannot tell apart reach
     #: (about chance: 1/n for n classes, 50 % for two); the shipped model reaches 99.6 %
     min_cv_success: Annotated[float, SHARE] = 0.8
+    # -- teaching coverage (tofcell.app.coverage): warnings, the model is written --
+    #: two whole tracks of a class are one pose seen when each of their fused length,
+    #: width and height differ by less than this share (of the smaller; single
+    #: linkage). 0.35: members of a tool family of +-15 % sizes differ by up to
+    #: 1.15 / 0.85 - 1 = 35 % on an axis, so one family in one pose stays one group;
+    #: the simulator's stable poses whose extents differ at all differ by 41 % (an
+    #: angle on its leg or apex up) to 700 % on some axis (docs/classification.md)
+    pose_link: Annotated[float, Gt(0.0)] = 0.35
+    #: a class taught from fewer whole tracks than this is warned of: the
+    #: cross-validation holds tracks out in 5 folds; with fewer tracks than folds some
+    #: folds test nothing of the class and its cross-validated figure says little
+    min_class_tracks: Annotated[int, Ge(1)] = 5
+    #: a pose seen in fewer whole tracks than this is warned of: one example gives no
+    #: spread of its sizes and two give one difference (n draws of a uniform family
+    #: span (n - 1) / (n + 1) of its range on average: a third for two, half for three)
+    min_pose_tracks: Annotated[int, Ge(1)] = 3
 
 
 @dataclass

@@ -30,20 +30,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.app.coverage import poses
+
 UNTAUGHT = ("pipe", "bowl", "t_bar", "tray", "clamp")
-
-
-def poses(ex: NDArray[np.float64], link: float) -> list[NDArray[np.float64]]:
-    """Single-linkage groups of examples whose every axis differs by < ``link``."""
-    n = ex.shape[0]
-    label = list(range(n))
-    for i in range(n):
-        for j in range(i + 1, n):
-            rel = np.abs(ex[i] - ex[j]) / np.maximum(np.minimum(ex[i], ex[j]), 1e-6)
-            if np.all(rel < link):
-                a, b = label[i], label[j]
-                label = [a if v == b else v for v in label]
-    return [ex[[k for k in range(n) if label[k] == g]] for g in sorted(set(label))]
 
 
 def family_accepts(
