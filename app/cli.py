@@ -651,7 +651,7 @@ def cmd_teach(args: argparse.Namespace) -> int:
         FeatureParams(with_dimensions=args.with_dimensions),
         tree.teach,
         tree.tracker,
-        sys.stdout.write,
+        _print_now,
         Path(args.calibration).read_bytes() if args.calibration else None,
     )
     run(
@@ -674,6 +674,13 @@ def cmd_teach(args: argparse.Namespace) -> int:
         )
         return 1
     return 0
+
+
+def _print_now(text: str) -> None:
+    """Write to stdout at once (a pipe is block-buffered: the operator sees each
+    example as it is judged)."""
+    sys.stdout.write(text)
+    sys.stdout.flush()
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

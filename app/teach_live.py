@@ -65,6 +65,11 @@ SESSION_NPZ = "tracks.npz"
 SESSION_CALIBRATION = "calibration.json"
 
 
+#: ``stopped_by`` of a session that ended before its count (the runner does not say
+#: which of these it was)
+STOPPED_OTHERWISE = "a signal, --duration or the end of the stream"
+
+
 def calibration_sha256(data: bytes) -> str:
     """The digest a session and ``train`` compare: SHA-256 of the calibration file."""
     return hashlib.sha256(data).hexdigest()
@@ -226,7 +231,7 @@ class TeachSession:
         return (
             f"session {self.out_dir}: {len(self.accepted)} of {self.count} examples of "
             f"{self.class_name!r} accepted, {len(self.refused)} refused"
-            f" (stopped by: {self.stopped_by or 'the end of the stream'})"
+            f" (stopped by: {self.stopped_by or STOPPED_OTHERWISE})"
         )
 
 
@@ -254,7 +259,7 @@ class TeachSink(Sink):
 
     def end(self, stats: Stats) -> None:
         if not self.session.stopped_by:
-            self.session.stopped_by = "stop" if stats.frames else "no frame"
+            self.session.stopped_by = STOPPED_OTHERWISE
 
 
 def session_arrays(tracks: Sequence[TrackFeatures], n_features: int) -> dict[str, np.ndarray]:

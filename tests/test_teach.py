@@ -170,8 +170,13 @@ def test_evaluate_prints_table_2_and_writes_the_figures(
     assert row.split("|")[5].strip() == "100.0%"  # av 3: both tracks right
     # per recording: tracks, fragments, objects matched, phantoms, missed (ground truth)
     assert f"| {rec.name} | plate | 2 | 0 | 2 | 0 | 0 |" in out.splitlines()
-    for png in ("confusion.png", "eigenvalues.png"):
+    for png in ("confusion.png", "confusion_tracks.png", "eigenvalues.png"):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # per track, as the cell decides: rows the true classes, columns the model's
+    # classes, unknown and box
+    assert "| true \\ reported | plate | u_channel | unknown | box | tracks | recall |" in out
+    assert "| plate | 2 | 0 | 0 | 0 | 2 | 100.0% |" in out.splitlines()
+    assert "reported unknown: taught classes 0.0%" in out
 
 
 def test_train_without_objects_fails_clearly(

@@ -1,0 +1,131 @@
+"""Teaching coverage (poses seen, warnings) and the per-track confusion matrix of
+``tofcell evaluate``: small synthetic inputs, no replay."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tofcell.app.coverage import (
+    class_coverage,
+    missing_stable_poses,
+    pose_groups,
+    poses,
+    track_confusion,
+)
+from tofcell.app.plots import track_confusion_png, track_confusion_size, write_png
+from tofcell.app.teach import TeachConfig
+
+#: a helmet upright and on its side (the simulator's nominal extents, m)
+UPRIGHT = (0.260, 0.220, 0.110)
+ON_SIDE = (0.260, 0.110, 0.220)
+
+
+def family(dims: tuple[float, float, float], factors: list[float]) -> list[tuple[float, ...]]:
+    """Members of a family: ``dims`` scaled by each factor (the +-15 % of the simulator)."""
+    return [tuple(f * d for d in dims) for f in factors]
+
+
+def test_poses_group_a_family_and_part_two_stable_poses() -> None:
+    ex = np.array(family(UPRIGHT, [0.86, 1.0, 1.14]) + family(ON_SIDE, [0.9, 1.12]))
+    groups = pose_groups(ex, TeachConfig().pose_link)
+    assert [g.tolist() for g in groups] == [[0, 1, 2], [3, 4]]
+    assert [len(p) for p in poses(ex, 0.35)] == [3, 2]
+    # single linkage: a chain of members each close to the next is one pose
+    chain = np.array(family(UPRIGHT, [0.7, 0.9, 1.15]))
+    assert len(poses(chain, 0.35)) == 1
+
+
+def test_a_well_covered_class_is_not_warned_of() -> None:
+    dims = family(UPRIGHT, [0.86, 0.95, 1.05, 1.14]) + family(ON_SIDE, [0.9, 1.0, 1.1])
+    c = class_coverage("helmet", dims, TeachConfig())  # type: ignore[arg-type]
+    assert c.n_tracks == 7 and [p.n_tracks for p in c.poses] == [4, 3]
+    assert c.warnings == []
+    lines = c.lines()
+    assert lines[0] == "helmet: 7 whole tracks in 2 poses seen"
+    # pose 1: 224-296 x 189-251 x 95-125 mm (0.86 .. 1.14 of the nominal), spread 28 %
+    assert lines[1] == "  pose 1: 4 tracks, 224-296 x 189-251 x 95-125 mm, spread 28 / 28 / 28 %"
+    assert c.to_dict()["poses"][1] == {
+        "tracks": 3,
+        "min_mm": [234.0, 99.0, 198.0],
+        "max_mm": [286.0, 121.0, 242.0],
+    }
+
+
+def test_a_class_taught_in_one_pose_from_too_few_tracks_is_warned_of() -> None:
+    c = class_coverage("helmet", family(UPRIGHT, [0.95, 1.05]), TeachConfig())  # type: ignore[arg-type]
+    assert len(c.poses) == 1
+    assert c.warnings == [
+        "class 'helmet': taught from 2 whole tracks, fewer than teach.min_class_tracks 5: "
+        "show it more objects, in every pose it can lie in",
+        "class 'helmet': pose 1 (260 x 220 x 110 mm) seen in 2 tracks, fewer than "
+        "teach.min_pose_tracks 3: its sizes are not learnt (show it more often in that pose)",
+    ]
+
+
+def test_a_pose_seen_once_is_warned_of_in_a_class_of_enough_tracks() -> None:
+    dims = [*family(UPRIGHT, [0.86, 0.95, 1.0, 1.05, 1.14]), ON_SIDE]
+    c = class_coverage("helmet", dims, TeachConfig())  # type: ignore[arg-type]
+    assert [p.n_tracks for p in c.poses] == [5, 1]
+    assert len(c.warnings) == 1
+    assert c.warnings[0].startswith("class 'helmet': pose 2 (260 x 110 x 220 mm) seen in 1 ")
+    # the thresholds are the configuration's
+    assert class_coverage("helmet", dims, TeachConfig(min_pose_tracks=1)).warnings == []  # type: ignore[arg-type]
+
+
+def test_the_simulators_stable_poses_never_shown_are_named() -> None:
+    shown = [{"kind": "helmet", "pose": "upright"}, {"kind": "helmet", "pose": "upright"}]
+    assert missing_stable_poses("helmet", shown) == [
+        "class 'helmet': the simulator's helmet has 3 stable poses; never shown in its "
+        "recordings: on_side, upside_down"
+    ]
+    every = [{"kind": "helmet", "pose": p} for p in ("upright", "upside_down", "on_side")]
+    assert missing_stable_poses("helmet", every) == []
+    assert missing_stable_poses("x", [{"kind": "box", "pose": ""}]) == []  # not a tool shape
+
+
+def constructed() -> list[tuple[str, str]]:
+    """Ten plates (8 right, 1 unknown, 1 as a helmet), six helmets (5 right, 1 box),
+    four pipes never taught (3 unknown, 1 as a helmet)."""
+    return (
+        [("plate", "plate")] * 8
+        + [("plate", "unknown"), ("plate", "helmet")]
+        + [("helmet", "helmet")] * 5
+        + [("helmet", "box")]
+        + [("pipe", "unknown")] * 3
+        + [("pipe", "helmet")]
+    )
+
+
+def test_the_confusion_matrix_counts_and_rates() -> None:
+    c = track_confusion(["helmet", "plate", "pipe"], ["helmet", "plate"], constructed())
+    assert c.cols == ["helmet", "plate", "unknown", "box"]
+    assert c.counts.tolist() == [[5, 0, 0, 1], [1, 8, 1, 0], [1, 0, 3, 0]]
+    assert c.novel == frozenset({"pipe"})
+    assert c.recall("plate") == 0.8 and c.recall("helmet") == 5 / 6
+    assert c.precision("helmet") == 5 / 7 and c.precision("plate") == 1.0
+    assert c.unknown_rate(["helmet", "plate"]) == 1 / 16 and c.unknown_rate(["pipe"]) == 0.75
+    table = c.markdown().splitlines()
+    assert table[0] == "| true \\ reported | helmet | plate | unknown | box | tracks | recall |"
+    assert table[2] == "| helmet | 5 | 0 | 0 | 1 | 6 | 83.3% |"
+    assert table[3] == "| plate | 1 | 8 | 1 | 0 | 10 | 80.0% |"
+    assert table[4] == "| pipe (never taught) | 1 | 0 | 3 | 0 | 4 | 75.0% unknown or box |"
+    assert table[5] == "| precision | 71.4% | 100.0% | - | - | | |"
+    assert table[-1] == "reported unknown: taught classes 6.2%, never-taught classes 75.0%"
+
+
+def test_the_confusion_png_decodes_at_its_size(tmp_path: Path) -> None:
+    c = track_confusion(["helmet", "plate", "pipe"], ["helmet", "plate"], constructed())
+    path = tmp_path / "confusion_tracks.png"
+    write_png(path, track_confusion_png(c))
+    img = cv2.imread(str(path))
+    assert img is not None
+    # 3 rows + precision, 4 columns + recall, 64 px each, beside the labels and margins
+    assert track_confusion_size(3, 4) == (120 + 4 * 64 + 20, 210 + 5 * 64 + 20)
+    assert img.shape == (396, 550, 3)
+    # the right answers are shaded green: the plate row's plate cell (8 of 10)
+    y, x = 120 + 64 + 32, 210 + 64 + 50
+    b, g, r = (int(v) for v in img[y, x])
+    assert g == 255 and b == r < 255
