@@ -34,21 +34,25 @@ if TYPE_CHECKING:
 UNKNOWN, BOX = "unknown", "box"
 
 
-def poses(ex: NDArray[np.float64], link: float) -> list[NDArray[np.float64]]:
-    """Single-linkage groups of the rows of ``ex`` ((n, 3): length, width, height, m)
-    whose every axis differs by less than ``link`` relative (to the smaller of the
-    two), in the order of their first row."""
-    return [ex[g] for g in pose_groups(ex, link)]
+def poses(ex: NDArray[np.float64], link: float, abs_m: float = 0.0) -> list[NDArray[np.float64]]:
+    """Single-linkage groups of the rows of ``ex`` ((n, 3): length, width, height, m):
+    two rows are linked when every axis differs by less than ``link`` times the
+    smaller of the two plus ``abs_m`` (a measurement tolerance: a thin axis, a plate's
+    6 mm, is not split by the noise of its measurement); in the order of their first
+    row."""
+    return [ex[g] for g in pose_groups(ex, link, abs_m)]
 
 
-def pose_groups(ex: NDArray[np.float64], link: float) -> list[NDArray[np.int64]]:
+def pose_groups(
+    ex: NDArray[np.float64], link: float, abs_m: float = 0.0
+) -> list[NDArray[np.int64]]:
     """The row indices of each group of :func:`poses`."""
     n = ex.shape[0]
     label = list(range(n))
     for i in range(n):
         for j in range(i + 1, n):
-            rel = np.abs(ex[i] - ex[j]) / np.maximum(np.minimum(ex[i], ex[j]), 1e-6)
-            if np.all(rel < link):
+            near = np.abs(ex[i] - ex[j]) < link * np.minimum(ex[i], ex[j]) + abs_m
+            if np.all(near):
                 a, b = label[i], label[j]
                 label = [a if v == b else v for v in label]
     order = sorted(set(label), key=label.index)
@@ -119,7 +123,7 @@ def class_coverage(
             tuple(float(v) for v in 1000 * g.min(axis=0)),  # type: ignore[arg-type]
             tuple(float(v) for v in 1000 * g.max(axis=0)),  # type: ignore[arg-type]
         )
-        for g in poses(ex, config.pose_link)
+        for g in poses(ex, config.pose_link, config.pose_tolerance_m)
     ]
     seen.sort(key=lambda p: -p.n_tracks)
     warnings = []

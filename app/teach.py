@@ -114,12 +114,16 @@ class TeachConfig(Checked):
     min_cv_success: Annotated[float, SHARE] = 0.8
     # -- teaching coverage (tofcell.app.coverage): warnings, the model is written --
     #: two whole tracks of a class are one pose seen when each of their fused length,
-    #: width and height differ by less than this share (of the smaller; single
-    #: linkage). 0.35: members of a tool family of +-15 % sizes differ by up to
-    #: 1.15 / 0.85 - 1 = 35 % on an axis, so one family in one pose stays one group;
-    #: the simulator's stable poses whose extents differ at all differ by 41 % (an
-    #: angle on its leg or apex up) to 700 % on some axis (docs/classification.md)
-    pose_link: Annotated[float, Gt(0.0)] = 0.35
+    #: width and height differ by less than this share of the smaller plus
+    #: pose_tolerance_m (single linkage: a chain of such tracks is one pose). 0.2: on
+    #: the simulator's tool shapes, 3 or 12 members of a family (sizes +-15 %) in each
+    #: stable pose give one group per pose of distinct extents and none mixing two
+    #: poses (the closest two, an angle on its leg or apex up, differ by 42 %);
+    #: benchmarks/stable_poses.py, docs/classification.md
+    pose_link: Annotated[float, Gt(0.0)] = 0.2
+    #: ... plus this (m): the measurement's own error, which a share of a thin axis
+    #: cannot absorb (a 6 mm plate measured 10 to 16 mm high at 320x240)
+    pose_tolerance_m: Annotated[float, Ge(0.0)] = 0.005
     #: a class taught from fewer whole tracks than this is warned of: the
     #: cross-validation holds tracks out in 5 folds; with fewer tracks than folds some
     #: folds test nothing of the class and its cross-validated figure says little

@@ -17,6 +17,8 @@ from tofcell.app.coverage import (
 )
 from tofcell.app.plots import track_confusion_png, track_confusion_size, write_png
 from tofcell.app.teach import TeachConfig
+from tofcell.hw.sim.scenario import ObjectSpec, place
+from tofcell.hw.sim.shapes import TOOL_SHAPES
 
 #: a helmet upright and on its side (the simulator's nominal extents, m)
 UPRIGHT = (0.260, 0.220, 0.110)
@@ -29,13 +31,34 @@ def family(dims: tuple[float, float, float], factors: list[float]) -> list[tuple
 
 
 def test_poses_group_a_family_and_part_two_stable_poses() -> None:
-    ex = np.array(family(UPRIGHT, [0.86, 1.0, 1.14]) + family(ON_SIDE, [0.9, 1.12]))
+    ex = np.array(family(UPRIGHT, [0.86, 1.0, 1.14]) + family(ON_SIDE, [0.95, 1.1]))
     groups = pose_groups(ex, TeachConfig().pose_link)
     assert [g.tolist() for g in groups] == [[0, 1, 2], [3, 4]]
     assert [len(p) for p in poses(ex, 0.35)] == [3, 2]
     # single linkage: a chain of members each close to the next is one pose
     chain = np.array(family(UPRIGHT, [0.7, 0.9, 1.15]))
     assert len(poses(chain, 0.35)) == 1
+
+
+def test_the_pose_link_parts_the_simulators_stable_poses() -> None:
+    # 12 members of each tool family (sizes +-15 %) in each of its stable poses of
+    # distinct extents, measured perfectly: one group per pose, none mixing two
+    cfg = TeachConfig()
+    for kind, shape in TOOL_SHAPES.items():
+        by_extents: dict[tuple[float, ...], str] = {}
+        for pose in shape.poses:
+            by_extents.setdefault(tuple(np.round(extents(kind, pose, -1), 4)), pose)
+        rows = [(p, extents(kind, p, v)) for p in by_extents.values() for v in range(12)]
+        groups = pose_groups(np.array([r[1] for r in rows]), cfg.pose_link, cfg.pose_tolerance_m)
+        assert len(groups) == len(by_extents), kind
+        assert all(len({rows[i][0] for i in g}) == 1 for g in groups), kind
+
+
+def extents(kind: str, pose: str, variant: int) -> tuple[float, float, float]:
+    """The true (length, width, height) of a member of a tool family in a pose (m)."""
+    s = place(ObjectSpec(kind=kind, pose=pose, variant=variant), 0).size_m
+    a, b = sorted(s[:2], reverse=True)
+    return (a, b, s[2])
 
 
 def test_a_well_covered_class_is_not_warned_of() -> None:
