@@ -4,6 +4,7 @@ then ``tofcell train --session``."""
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import shutil
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 
 from tofcell.app.cli import main
+from tofcell.calib.calibration import load_calibration
 from tofcell.models.store import load_model
 
 #: the cell of tests/test_teach.py (320x240, 15 fps); ``{objects}``: the stream
@@ -220,3 +222,53 @@ def test_sigint_stops_the_session_keeping_what_was_accepted(
     with np.load(folder / "tracks.npz", allow_pickle=False) as z:
         assert z["track_id"].shape == (n_accepted,)
     assert lines[-1].startswith(f"session {folder}: {n_accepted} of 50 examples of 'u_channel'")
+
+
+def test_teach_without_a_calibration_keeps_the_one_it_made(
+    sessions: dict[str, object], tmp_path: Path
+) -> None:
+    folder = tmp_path / "s"
+    code, out = teach(
+        "--class", "u_channel", "--camera", f"sim://{sessions['uch']}?seed=1", "--count", "1",
+        "--out", str(folder),
+    )  # fmt: skip
+    assert code == 0 and "accepted 1/1: " in out, out
+    meta = json.loads((folder / "session.json").read_text())
+    data = (folder / "calibration.json").read_bytes()
+    assert meta["calibration_sha256"] == hashlib.sha256(data).hexdigest()
+    cal = load_calibration(folder / "calibration.json")  # a calibration file as any other
+    assert cal.camera.shape == (240, 320)
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--class", "box"], "--class 'box': a class name must be a letter then"),
+        (["--count", "0"], "--count 0: need >= 1"),
+        (["--duration", "-1"], "--duration -1: need a finite number >= 0"),
+        (["--camera", "sim://nowhere"], "nowhere"),
+        (["--calibration", "/nonexistent/c.json"], "/nonexistent/c.json"),
+    ],
+)
+def test_teach_arguments_are_checked_first(
+    argv: list[str], expected: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = {"--class": "plate", "--camera": "sim://empty", "--count": "2"}
+    args.update(dict(zip(argv[::2], argv[1::2], strict=True)))
+    flat = [x for kv in args.items() for x in kv]
+    assert main(["teach", *flat, "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expected in err[0], err
+    assert not (tmp_path / "s").exists()
+
+
+def test_train_refuses_a_folder_that_is_no_session(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cal = tmp_path / "c.json"
+    cal.write_text("{}")
+    args = ["train", "--session", str(tmp_path), "--calibration", str(cal)]
+    assert main([*args, "--out", str(tmp_path / "m")]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"tofcell: error: --session {tmp_path}: not a teaching session folder (no session.json)"
+    )
