@@ -135,8 +135,8 @@ class TeachSession:
         if self.calibration_bytes is None and self.cal is not None:
             self.calibration_bytes = (json.dumps(self.cal.to_dict(), indent=2) + "\n").encode()
         self.write(
-            f"teaching {self.class_name!r} from {self.camera_uri}: put {self.count} objects "
-            "on the belt, one at a time, in the poses it can lie in\n"
+            f"teaching {self.class_name!r} from {self.camera_uri}: put {self.count} "
+            f"object{'s' * (self.count != 1)} on the belt, apart, in every pose it can lie in\n"
         )
 
     def take(self, track: TrackResult) -> Verdict | None:
