@@ -694,17 +694,24 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         table2,
         tracks_of_recording,
     )
+    from tofcell.app.teach_live import load_session
     from tofcell.calib.calibration import load_calibration
     from tofcell.models.store import load_model
 
-    recs = parse_class_args(args.cls)
+    recs = parse_class_args(args.cls) if args.cls or not args.session else []
     cal = load_calibration(args.calibration)
     model = load_model(args.model)
-    novel = [r.class_name for r in recs if r.class_name not in model.class_ids]
+    cal_bytes = Path(args.calibration).read_bytes()
+    sessions = [
+        load_session(Path(d), model.features, cal_bytes, args.calibration) for d in args.session
+    ]
+    names = [r.class_name for r in recs] + [s.rec.class_name for s in sessions]
+    novel = sorted({n for n in names if n not in model.class_ids})
     tree = args.tree
     found = [
         tracks_of_recording(rec, cal, model.features, tree.tracker, tree.pipeline) for rec in recs
     ]
+    found += sessions
     tracks = [t for rt in found for t in rt.tracks]
     ev = evaluate_tracks(model, tracks, novel=novel)
     sys.stdout.write(table2(model, ev, novel=novel) + "\n")
@@ -1281,6 +1288,7 @@ def _check_evaluate(args: argparse.Namespace) -> None:
     for name in ("confusion.png", "confusion_tracks.png", "eigenvalues.png"):
         check_not_input("--out-dir", str(Path(args.out_dir) / name), inputs)
     check_text_file("--calibration", args.calibration)
+    _check_sessions(args)
     _load_tree(args)
 
 
@@ -1766,6 +1774,14 @@ def build_parser() -> argparse.ArgumentParser:
         "the unknown rate, as a table and as confusion_tracks.png.",
     )
     _class_args(ev)
+    ev.add_argument(
+        "--session",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="a teaching session folder of 'tofcell teach' (repeat for more; with or "
+        "without --class): its accepted examples, as test tracks of its class",
+    )
     ev.add_argument("--model", required=True, help="model directory")
     ev.add_argument(
         "--out-dir",

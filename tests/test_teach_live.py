@@ -154,6 +154,15 @@ def test_train_merges_two_sessions_into_a_model_that_names_a_test_track(
     assert main([*replay, "--model", str(model)]) == 0
     rows = [json.loads(line) for line in res.read_text().splitlines()]
     assert [r["class_name"] for r in rows] == ["u_channel", "u_channel"]
+    # evaluate takes sessions as test tracks too (here its own training tracks)
+    capsys.readouterr()
+    ev = ["evaluate", "--session", str(sessions["s_uch"]), "--session", str(sessions["s_plate"])]
+    ev += ["--calibration", str(sessions["cal"]), "--model", str(model)]
+    assert main([*ev, "--out-dir", str(tmp_path / "ev")]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert "| u_channel | 0 | 2 | 0 | 0 | 2 | 100.0% |" in table
+    assert "| plate | 2 | 0 | 0 | 0 | 2 | 100.0% |" in table
+    assert (tmp_path / "ev" / "confusion_tracks.png").is_file()
 
 
 def test_a_session_of_another_calibration_is_refused(
