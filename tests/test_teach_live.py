@@ -130,7 +130,10 @@ def test_teach_refuses_a_fragment_with_its_reason(sessions: dict[str, object]) -
 
 
 def test_train_merges_two_sessions_into_a_model_that_names_a_test_track(
-    sessions: dict[str, object], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    sessions: dict[str, object],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
     model = tmp_path / "m"
     args = ["train", "--session", str(sessions["s_uch"]), "--session", str(sessions["s_plate"])]
@@ -146,6 +149,8 @@ def test_train_merges_two_sessions_into_a_model_that_names_a_test_track(
     }
     # two tracks a class: the coverage warnings are in the model's training info
     assert any("taught from 2 whole tracks" in w for w in training["coverage_warnings"])
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert sorted(w for w in warned if "coverage" not in w) == sorted(training["coverage_warnings"])
     # a u-channel of another seed through the replay, with the model
     rec = tmp_path / "u7.mcap"
     assert main(["sim", "--scenario", str(sessions["uch"]), "--seed", "7", "--out", str(rec)]) == 0
