@@ -149,8 +149,9 @@ def test_train_merges_two_sessions_into_a_model_that_names_a_test_track(
     }
     # two tracks a class: the coverage warnings are in the model's training info
     assert any("taught from 2 whole tracks" in w for w in training["coverage_warnings"])
+    # ... and each is a log warning line
     warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
-    assert sorted(w for w in warned if "coverage" not in w) == sorted(training["coverage_warnings"])
+    assert [w for w in warned if w.startswith("class '")] == training["coverage_warnings"]
     # a u-channel of another seed through the replay, with the model
     rec = tmp_path / "u7.mcap"
     assert main(["sim", "--scenario", str(sessions["uch"]), "--seed", "7", "--out", str(rec)]) == 0
