@@ -664,13 +664,13 @@ def cmd_teach(args: argparse.Namespace) -> int:
         ),
         [TeachSink(session)],
     )
-    if session.cal is not None:
+    if session.accepted:
         session.save()  # the final counts (the folder holds every accepted example)
     sys.stdout.write(session.summary() + "\n")
     if not session.accepted:
         sys.stderr.write(
-            f"tofcell: error: no example of {args.class_name!r} accepted from {args.camera}"
-            + (f"; the session's counts are in {out / 'session.json'}\n" if session.cal else "\n")
+            f"tofcell: error: no example of {args.class_name!r} accepted from {args.camera}: "
+            f"no session written to {out}\n"
         )
         return 1
     return 0
@@ -1706,7 +1706,7 @@ def build_parser() -> argparse.ArgumentParser:
         "calibration digest, counts, software version, date), tracks.npz (the accepted "
         "tracks' features and dimensions), calibration.json (the calibration it ran "
         "with) and, with --log, the MCAP log in log/. 'tofcell train --session DIR' "
-        "teaches it. Exit status 1 when no example was accepted.",
+        "teaches it. Exit status 1 when no example was accepted (no session is written).",
     )
     te.add_argument(
         "--class",

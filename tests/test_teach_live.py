@@ -287,3 +287,22 @@ def test_train_refuses_a_folder_that_is_no_session(
     assert capsys.readouterr().err.strip() == (
         f"tofcell: error: --session {tmp_path}: not a teaching session folder (no session.json)"
     )
+
+
+def test_a_session_that_accepts_nothing_writes_nothing(
+    sessions: dict[str, object], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "s"
+    # two seconds of the stream: no object has crossed the view yet
+    code, out = teach(
+        "--class", "u_channel", "--camera", f"sim://{sessions['uch']}?seed=1&frames=30",
+        "--count", "1", "--out", str(folder), "--calibration", str(sessions["cal"]),
+    )  # fmt: skip
+    assert code == 1
+    assert f"session {folder}: 0 of 1 examples of 'u_channel' accepted" in out
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (
+        f"tofcell: error: no example of 'u_channel' accepted from sim://{sessions['uch']}"
+        f"?seed=1&frames=30: no session written to {folder}"
+    )
+    assert not (folder / "session.json").exists()
