@@ -67,6 +67,7 @@ from tofcell.hw.errors import (
     FrameTimeout,
     RecordingError,
 )
+from tofcell.hw.faults import CameraFault, FaultCause
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import load_scenario, scaled
@@ -174,10 +175,13 @@ class _Start:
         )
         return EndedAtStart(during=self.last_line)
 
-    def camera(self, state: CameraState, failed_opens: int) -> None:
-        """Tell the PLC interface what the start-up knows of the camera."""
+    def camera(
+        self, state: CameraState, failed_opens: int, fault: CameraFault | None = None
+    ) -> None:
+        """Tell the PLC interface what the start-up knows of the camera (and why it
+        did not open, where its backend knows)."""
         if isinstance(self.link, ModbusServer):
-            self.link.camera_state(state, failed_opens)
+            self.link.camera_state(state, failed_opens, fault)
 
     def progress(self, step: str, line: str, detail: str = "") -> None:
         """Log ``line`` and ``detail`` (a fault, the camera absent or objects on the belt
@@ -223,6 +227,15 @@ class _Start:
             os.close(fd)
 
 
+def camera_not_open(fault: CameraFault | None) -> str:
+    """The head of the start-up's line for a camera that did not open: "camera
+    absent", or the cause its backend gave where it is another (no permission, busy,
+    no USB bus...)."""
+    if fault is None or fault.cause is FaultCause.ABSENT:
+        return "camera absent"
+    return f"camera not opened ({fault.cause.value.replace('_', ' ')})"
+
+
 def open_with_retry(uri: str, section: CameraSection, start: _Start) -> Camera | None:
     """The camera of ``uri``, open. A live camera (:attr:`Camera.paced`) that does not
     open is a fault: logged, reported ("camera-absent") and tried again after
@@ -245,9 +258,10 @@ def open_with_retry(uri: str, section: CameraSection, start: _Start) -> Camera |
             if not cam.paced:
                 raise
             tries += 1
-            start.camera(CameraState.ABSENT, tries)
+            start.camera(CameraState.ABSENT, tries, cam.fault)
             start.progress(
-                "camera-absent", f"camera absent: {e} (try {tries}; next in {wait_s:.1f} s)"
+                "camera-absent",
+                f"{camera_not_open(cam.fault)}: {e} (try {tries}; next in {wait_s:.1f} s)",
             )
         if start.wait(wait_s):
             return None

@@ -21,6 +21,7 @@ from tofcell.app.tracking import LiveTrack, TrackResult
 from tofcell.app.vision.pipeline import FrameObjects
 from tofcell.calib.calibration import BeltCalibration, DriftReport
 from tofcell.hw.errors import ConfigError
+from tofcell.hw.faults import CameraFault
 from tofcell.hw.frame import Frame
 
 __all__ = [
@@ -329,6 +330,14 @@ class Health:
     #: the camera's state and its faults in this run (timeouts and bad frames)
     camera: CameraState = CameraState.OPEN
     camera_faults: int = 0
+    #: why the camera gives no frames now, as its backend knows it (the device
+    #: unplugged, no permission, a stream that stopped: :class:`FaultCause`); None
+    #: while frames come, or for a source that knows no causes (simulator, recording)
+    camera_fault: CameraFault | None = None
+    #: the camera's latest fault in this run, kept after it passed (None: none yet)
+    camera_last_fault: CameraFault | None = None
+    #: times the camera's backend opened the device again after a fault
+    camera_reconnects: int = 0
     #: every output other than the PLC's took every event since the previous status
     #: (no drops, no errors: the status bit LOGGING_OK)
     logging_ok: bool = True
@@ -357,6 +366,12 @@ class Health:
             "capture_queue_size": self.capture_queue_size,
             "camera": self.camera.value,
             "camera_faults": self.camera_faults,
+            "camera_fault": self.camera_fault.cause.value if self.camera_fault else None,
+            "camera_fault_message": self.camera_fault.message if self.camera_fault else "",
+            "camera_last_fault": (
+                self.camera_last_fault.cause.value if self.camera_last_fault else None
+            ),
+            "camera_reconnects": self.camera_reconnects,
             "logging_ok": self.logging_ok,
             "sinks": {
                 k: {f: v for f, v in dataclasses.asdict(h).items() if v is not None}

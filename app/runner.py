@@ -261,6 +261,8 @@ class Runner:
         #: when the frame in hand arrived (a capture queue's stamp; None: at its grab)
         self._arrived_s: float | None = None
         self._capture: Capture | None = None
+        #: the camera the loop reads (its faults go into the health), if it reads one
+        self._camera: Camera | None = None
         #: the last status taken at a frame (a status without frame repeats its figures)
         self._last_status: Status | None = None
         #: the other outputs' drops and errors at the previous status (logging_ok)
@@ -361,6 +363,9 @@ class Runner:
         cam = source if isinstance(source, Camera | Capture) else None
         frames = None if isinstance(source, Camera | Capture) else iter(source)
         self._capture = source if isinstance(source, Capture) else None
+        self._camera = source.camera if isinstance(source, Capture) else None
+        if isinstance(source, Camera):
+            self._camera = source
         ring_frame, ring_latency = self._ring_frame_s, self._ring_latency_s
         t_start = time.monotonic()
         t_status, n_status = t_start, 0
@@ -676,7 +681,7 @@ class Runner:
             q = (50, 95, 99)
             p_frame = tuple(1000 * np.percentile(self._ring_frame_s[idx], q))
             p_latency = tuple(1000 * np.percentile(self._ring_latency_s[idx], q))
-        cap = self._capture
+        cap, camera = self._capture, self._camera
         sinks = {s.name: s.health() for s in self.sinks}
         st = self.stats
         totals = {
@@ -698,6 +703,9 @@ class Runner:
             capture_queue_size=cap.size if cap is not None else 0,
             camera=CameraState.OPEN,
             camera_faults=st.timeouts + st.bad_frames,
+            camera_fault=camera.fault if camera is not None else None,
+            camera_last_fault=camera.last_fault if camera is not None else None,
+            camera_reconnects=camera.reconnects if camera is not None else 0,
             logging_ok=ok,
             sinks=sinks,
         )

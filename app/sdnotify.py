@@ -187,7 +187,9 @@ def status_text(status: Status, log_errors_before: int) -> str:
     ``log not written (disk full or unwritable)`` (the log sink's errors rose since
     ``log_errors_before``)."""
     if status.no_frames_s > 0:
-        parts = [f"camera lost: no frame for {status.no_frames_s:.0f} s"]
+        f = status.health.camera_fault
+        cause = f" (camera {_one_line(f.describe())})" if f is not None else ""
+        parts = [f"camera lost: no frame for {status.no_frames_s:.0f} s{cause}"]
     else:
         parts = [f"running at {status.fps:.1f} fps", f"{status.in_view} objects in view"]
     s = status.stats

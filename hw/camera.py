@@ -29,6 +29,7 @@ from urllib.parse import parse_qsl, unquote, urlsplit
 import numpy as np
 
 from tofcell.hw.errors import CameraError, ConfigError, FrameError
+from tofcell.hw.faults import CameraFault, FaultCause
 from tofcell.hw.frame import Frame
 
 #: URI scheme -> (module, class). Imported only when a URI of that scheme is opened.
@@ -53,6 +54,10 @@ class Camera(ABC):
         self._last_device_ns: int | None = None
         self._first_counter: int | None = None
         self._delivered = 0
+        self._fault: CameraFault | None = None
+        self._last_fault: CameraFault | None = None
+        #: times the backend opened the device again after it failed or went away
+        self.reconnects = 0
 
     # -- lifecycle -------------------------------------------------------------
     def open(self) -> None:
@@ -99,7 +104,32 @@ class Camera(ABC):
         self._last_counter = frame.counter
         self._last_device_ns = frame.device_ns
         self._delivered += 1
+        self._fault = None  # frames come: whatever kept them away has passed
         return frame
+
+    # -- faults ----------------------------------------------------------------------
+    @property
+    def fault(self) -> CameraFault | None:
+        """What keeps frames from coming now, as the backend knows it (the device
+        unplugged, no permission, a stream that stopped...); None while frames come, or
+        for a source that knows no causes (the simulator, a recording). Cleared by the
+        next frame :meth:`grab` hands out."""
+        return self._fault
+
+    @property
+    def last_fault(self) -> CameraFault | None:
+        """The latest fault since the camera object was made, kept after it passed
+        (a stall or a dropped payload that the stream survived, an unplug that ended
+        with a replug); None if there was none."""
+        return self._last_fault
+
+    def _set_fault(self, cause: FaultCause, message: str, ongoing: bool = True) -> None:
+        """A backend reports a fault: ``ongoing`` (frames do not come until it
+        passes) or not (one frame lost, the stream goes on: only :attr:`last_fault`)."""
+        f = CameraFault(cause, message)
+        self._last_fault = f
+        if ongoing:
+            self._fault = f
 
     @property
     def first_counter(self) -> int | None:

@@ -165,7 +165,7 @@ def test_health_block_before_any_status_shows_the_camera_absent() -> None:
         time.sleep(0.2)
         got = _health_now(srv.address[1])
     h = got["health"]
-    assert got["status"]["protocol_version"] == rm.PROTOCOL_VERSION == 4
+    assert got["status"]["protocol_version"] == rm.PROTOCOL_VERSION == 5
     assert h is not None and rm.CameraCode(h["camera_state"]) is rm.CameraCode.ABSENT
     assert h["camera_faults"] == 3 and h["status_counter"] == 0
     assert h["drift_lateral_0p1mm"] == rm.NOT_MEASURED_I16

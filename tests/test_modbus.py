@@ -273,7 +273,9 @@ def test_reads_outside_the_map_and_other_functions_are_refused(server: ModbusSer
     async def plc(p: PlcPoller):
         c = p.client
         out = []
-        gaps = ((rm.CHECK.end, 1), (90, 20), (120, 10), (391, 1), (5000, 3))  # and past the end
+        # (0-39 is one run of blocks since the camera block at 36: the first gap is
+        # after the health block)
+        gaps = ((rm.HEALTH.end, 1), (90, 20), (120, 10), (391, 1), (5000, 3))  # and past the end
         for a, n in gaps:
             rr = await c.read_holding_registers(a, count=n, device_id=1)
             out.append(rr.exception_code if rr.isError() else None)

@@ -10,8 +10,9 @@ import pytest
 from tofcell.app.cli import main
 from tofcell.hw.camera import open_camera
 from tofcell.hw.errors import CameraError
+from tofcell.hw.faults import FaultCause
 from tofcell.hw.sim.scenario import load_scenario
-from tofcell.hw.uvc import listing
+from tofcell.hw.uvc import device, listing
 from tofcell.hw.uvc.emulator import EmulatedBackend, EmulatedDevice
 
 
@@ -45,9 +46,32 @@ def test_the_emulated_camera_is_listed_with_a_uri_that_opens_it() -> None:
         "no UVC camera that a known profile fits attached (0 UVC video functions seen) "
         "(--all: every UVC video function)"
     ]
-    # the same URI on this machine's (empty) bus: the camera is not there, one line
-    with pytest.raises(CameraError, match="no camera 1209:7d01 serial EMU0001 on the bus"):
+    # the same URI on this machine: no USB bus (this VM), or a bus without it
+    missing = (
+        "no camera 1209:7d01 can be attached"
+        if not listing.USB_SYSFS.is_dir()
+        else "no camera 1209:7d01 serial EMU0001 on the bus"
+    )
+    with pytest.raises(CameraError, match=missing):
         open_camera(uri).open()
+
+
+def test_a_camera_on_a_machine_without_a_usb_bus_is_told_the_bus_is_missing(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """Not "no camera on the bus": there is no bus. One line naming what is missing,
+    and the cause through the camera interface."""
+    bus = tmp_path / "no-bus"
+    monkeypatch.setattr(device, "USB_SYSFS", bus)
+    cam = open_camera("uvc://2bc5:0401")
+    with pytest.raises(CameraError) as e:
+        cam.open()
+    assert str(e.value) == (
+        f"uvc://2bc5:0401: no USB bus on this machine ({bus} is absent): "
+        "no camera 2bc5:0401 can be attached"
+    )
+    assert cam.fault is not None and cam.fault.cause is FaultCause.NO_USB_BUS
+    assert cam.fault.message == str(e.value)
 
 
 def test_config_check_validates_the_camera_profile_the_uri_names(

@@ -45,10 +45,12 @@ class ConsoleSink(Sink):
     def status(self, status: Status) -> None:
         s = status.stats
         if status.no_frames_s > 0:
+            f = status.health.camera_fault
             log.warning(
-                "no frame from the camera for %.0f s (last frame %d): camera lost?",
+                "no frame from the camera for %.0f s (last frame %d): %s",
                 status.no_frames_s,
                 status.counter,
+                f"camera {f.describe()}" if f is not None else "camera lost?",
             )
             return
         log.info(

@@ -64,6 +64,7 @@ from mcap_protobuf.schema import register_schema
 from tofcell.app.records import FrameReport, Result, RunContext, SinkHealth, Stats, Status
 from tofcell.app.sinks.base import Overflow, Sink, ThreadedSink
 from tofcell.calib.calibration import BeltCalibration
+from tofcell.hw.faults import FaultCause
 from tofcell.hw.frame import Frame
 from tofcell.hw.recording import Topics, camera_calibration, depth_to_u16_mm, raw_image
 from tofcell.hw.settings import Checked, Ge, Gt
@@ -74,6 +75,7 @@ ACTIVE = ".active"
 
 _MS = {"type": ["number", "null"], "description": "ms (null: no frame in the interval)"}
 _COUNT = {"type": "integer", "minimum": 0}
+_CAUSES = [c.value for c in FaultCause]
 
 #: ``/cell/status``'s ``health`` (:class:`~tofcell.app.records.Health`)
 _HEALTH_SCHEMA: dict[str, Any] = {
@@ -86,6 +88,17 @@ _HEALTH_SCHEMA: dict[str, Any] = {
         "capture_queue_size": _COUNT,
         "camera": {"enum": ["not_open", "open", "no_frames", "absent"]},
         "camera_faults": _COUNT,
+        "camera_fault": {
+            "enum": [*_CAUSES, None],
+            "description": "why the camera gives no frames now (its backend's cause; null: "
+            "frames come, or a source without causes)",
+        },
+        "camera_fault_message": {"type": "string"},
+        "camera_last_fault": {
+            "enum": [*_CAUSES, None],
+            "description": "the camera's latest fault in this run (null: none)",
+        },
+        "camera_reconnects": _COUNT,
         "logging_ok": {"type": "boolean"},
         "sinks": {
             "type": "object",

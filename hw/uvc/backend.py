@@ -27,6 +27,7 @@ raises :class:`CameraError` (the main job retries the open).
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from collections import Counter, deque
 from typing import Any, Protocol
@@ -36,8 +37,10 @@ from numpy.typing import NDArray
 
 from tofcell.hw.camera import Camera, bool_param, check_params, int_param
 from tofcell.hw.errors import CameraError, ConfigError, EndOfStream, FrameError, FrameTimeout
+from tofcell.hw.faults import FaultCause
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.uvc import device as _device
 from tofcell.hw.uvc.clock import DeviceClock
 from tofcell.hw.uvc.convert import amplitude_from_codes, depth_from_codes, z_per_range
 from tofcell.hw.uvc.device import (
@@ -72,6 +75,48 @@ BACKOFF_MAX_S = 1.0
 RESTART_S = 2.0
 
 _Event = tuple[int, Assembled | Dropped]
+
+#: the fault cause of a USB transfer's failure (:attr:`UsbFault.kind`)
+KIND_CAUSE: dict[str, FaultCause] = {
+    "timeout": FaultCause.TIMEOUT,
+    "unplugged": FaultCause.UNPLUGGED,
+    "stall": FaultCause.STALLED,
+    "overflow": FaultCause.BAD_PAYLOAD,
+    "access": FaultCause.NO_PERMISSION,
+    "busy": FaultCause.BUSY,
+    "io": FaultCause.IO,
+}
+#: the fault cause of a dropped frame (the stream goes on: the camera's last fault)
+DROP_CAUSE: dict[DropReason, FaultCause] = {
+    DropReason.INCOMPLETE: FaultCause.BAD_PAYLOAD,
+    DropReason.TOO_LONG: FaultCause.BAD_PAYLOAD,
+    DropReason.ERROR_BIT: FaultCause.BAD_PAYLOAD,
+    DropReason.BAD_HEADER: FaultCause.BAD_PAYLOAD,
+    DropReason.UNPAIRED: FaultCause.BAD_PAYLOAD,
+    DropReason.DUPLICATE: FaultCause.BAD_PAYLOAD,
+    DropReason.STALL: FaultCause.STALLED,
+    DropReason.TIMEOUT: FaultCause.TIMEOUT,
+    DropReason.UNPLUGGED: FaultCause.UNPLUGGED,
+}
+
+
+class Unavailable(CameraError):
+    """The camera cannot be opened, and why (:class:`~tofcell.hw.faults.FaultCause`)."""
+
+    def __init__(self, message: str, cause: FaultCause) -> None:
+        super().__init__(message)
+        self.cause = cause
+
+
+def cause_of(e: CameraError) -> FaultCause:
+    """The fault cause of an error of the driver: a USB failure by its kind, a camera
+    that is not there or not readable by what was found; anything else the device
+    refused (format, size, negotiation, intrinsics)."""
+    if isinstance(e, Unavailable):
+        return e.cause
+    if isinstance(e, UsbFault):
+        return KIND_CAUSE.get(e.kind, FaultCause.IO)
+    return FaultCause.REFUSED
 
 
 class HostClock(Protocol):
@@ -132,10 +177,6 @@ class UvcCamera(Camera):
         self.emulator: Any = None
         #: frames dropped, by reason (each frame once)
         self.drops: Counter[str] = Counter()
-        #: times the device was opened again after it failed or went away
-        self.reconnects = 0
-        #: the last fault, as reported ("" while streaming without one)
-        self.fault = ""
         #: raw bytes of the last frame handed on: (depth, amplitude or None)
         self.last_raw: tuple[bytes, bytes | None] | None = None
         self.intrinsics: Intrinsics | None = None
@@ -181,9 +222,19 @@ class UvcCamera(Camera):
     # -- connection ------------------------------------------------------------------------
     def _find(self) -> Found | None:
         if self.backend is None:  # found at the first open: a URI is checked without it
+            bus = _device.USB_SYSFS
+            if sys.platform.startswith("linux") and not bus.is_dir():
+                raise Unavailable(
+                    f"{self.uri}: no USB bus on this machine ({bus} is absent): "
+                    f"no camera {self.vendor_id:04x}:{self.product_id:04x} can be attached",
+                    FaultCause.NO_USB_BUS,
+                )
             self.backend = default_backend()
             if self.backend is None:
-                raise CameraError(f"{self.uri}: no libusb (pip install libusb-package)")
+                raise Unavailable(
+                    f"{self.uri}: no libusb on this machine (pip install libusb-package)",
+                    FaultCause.NO_DRIVER,
+                )
         unreadable: list[Unreadable] = []
         for f in find_devices(self.backend, unreadable):
             if (f.vendor_id, f.product_id) != (self.vendor_id, self.product_id):
@@ -193,16 +244,17 @@ class UvcCamera(Camera):
             return f
         for u in unreadable:  # there, but not ours to read: say why
             if (u.vendor_id, u.product_id) == (self.vendor_id, self.product_id):
-                raise CameraError(f"{self.uri}: {u.fault}")
+                raise Unavailable(f"{self.uri}: {u.fault}", cause_of(u.fault))
         return None
 
     def _connect(self) -> None:
         found = self._find()
         if found is None:
             who = f"{self.vendor_id:04x}:{self.product_id:04x}"
-            raise CameraError(
+            raise Unavailable(
                 f"{self.uri}: no camera {who}"
-                f"{' serial ' + self.serial if self.serial else ''} on the bus"
+                f"{' serial ' + self.serial if self.serial else ''} on the bus",
+                FaultCause.ABSENT,
             )
         dev = UvcDevice(found, self.profile)
         dev.open()
@@ -235,7 +287,7 @@ class UvcCamera(Camera):
         else:
             self._device_clock.new_segment(self.clock.now_ns(), self._interval_ns)
         self._last_payload_ns = self.clock.mono_ns()
-        self.fault = ""
+        self._fault = None
         self._backoff_s = BACKOFF_FIRST_S
 
     def _intrinsics(self, dev: UvcDevice, w: int, h: int) -> Intrinsics:
@@ -259,14 +311,14 @@ class UvcCamera(Camera):
             "tofcell intrinsics: docs/camera.md)"
         )
 
-    def _disconnect(self, reason: DropReason, why: str) -> None:
+    def _disconnect(self, reason: DropReason, why: str, cause: FaultCause) -> None:
         for k, r in enumerate(self._reasm):
             self._queue(k, r.abort(reason))
         self._flush_pending(reason)
         if self._dev is not None:
             self._dev.close()
             self._dev = None
-        self.fault = why
+        self._set_fault(cause, why)
         self._next_try_ns = self.clock.mono_ns() + round(self._backoff_s * 1e9)
         log.warning("%s: %s; opening it again", self.uri, why)
 
@@ -291,16 +343,31 @@ class UvcCamera(Camera):
                     log.info("%s: camera back (reconnect %d)", self.uri, self.reconnects)
                     return
                 except CameraError as e:
-                    self.fault = str(e)
+                    self._retry_failed(e)
                     self._next_try_ns = now + round(self._backoff_s * 1e9)
                     self._backoff_s = min(2 * self._backoff_s, BACKOFF_MAX_S)
             if self._next_try_ns >= deadline_ns:
                 self.clock.sleep(max(0, deadline_ns - now) / 1e9)
-                raise FrameTimeout(f"{self.uri}: camera not there ({self.fault}); retrying")
+                why = self._fault.message if self._fault else "?"
+                raise FrameTimeout(f"{self.uri}: camera not there ({why}); retrying")
             self.clock.sleep((self._next_try_ns - now) / 1e9)
 
+    def _retry_failed(self, e: CameraError) -> None:
+        """An open again after a fault failed: the fault now, but a camera that went
+        away (unplugged) and is not on the bus yet stays unplugged."""
+        cause = cause_of(e)
+        was = self._fault
+        if not (
+            cause is FaultCause.ABSENT and was is not None and was.cause is FaultCause.UNPLUGGED
+        ):
+            self._set_fault(cause, str(e))
+
     def _open_internal(self) -> None:
-        self._connect()
+        try:
+            self._connect()
+        except CameraError as e:
+            self._set_fault(cause_of(e), str(e))
+            raise
 
     def _close_internal(self) -> None:
         if self._dev is not None:
@@ -353,26 +420,35 @@ class UvcCamera(Camera):
     def _on_fault(self, f: UsbFault, deadline_ns: int) -> None:
         if f.kind == "timeout":
             if self.clock.mono_ns() - self._last_payload_ns > RESTART_S * 1e9:
-                self._disconnect(DropReason.TIMEOUT, f"no payload for {RESTART_S:g} s ({f})")
+                self._disconnect(
+                    DropReason.TIMEOUT,
+                    f"no payload for {RESTART_S:g} s ({f})",
+                    FaultCause.NOT_STREAMING,
+                )
                 return
+            self._set_fault(FaultCause.TIMEOUT, str(f))
             raise FrameTimeout(str(f)) from None
         which = range(len(self._reasm)) if f.stream is None else [f.stream]
         if f.kind == "stall":
             assert self._dev is not None
+            self._set_fault(FaultCause.STALLED, str(f), ongoing=False)
             for k in which:
                 self._queue(k, self._reasm[k].abort(DropReason.STALL))
             try:
                 for k in which:
                     self._dev.clear_halt(k)
             except UsbFault as g:
-                self._disconnect(DropReason.UNPLUGGED, str(g))
+                self._disconnect(DropReason.UNPLUGGED, str(g), cause_of(g))
             return
         if f.kind == "overflow":
+            self._set_fault(FaultCause.BAD_PAYLOAD, str(f), ongoing=False)
             for k in which:
                 self._queue(k, self._reasm[k].abort(DropReason.TOO_LONG))
             return
         self._disconnect(
-            DropReason.UNPLUGGED if f.kind == "unplugged" else DropReason.TIMEOUT, str(f)
+            DropReason.UNPLUGGED if f.kind == "unplugged" else DropReason.TIMEOUT,
+            str(f),
+            cause_of(f),
         )
 
     def _next_frame(self, deadline_ns: int) -> Frame:
@@ -394,7 +470,9 @@ class UvcCamera(Camera):
             dropped = [p.reason for p in parts if isinstance(p, Dropped)]
             reason = dropped[0] if dropped else DropReason.UNPAIRED
             self.drops[reason] += 1
-            raise FrameError(f"{self.uri}: frame {c} dropped: {reason}")
+            message = f"{self.uri}: frame {c} dropped: {reason}"
+            self._set_fault(DROP_CAUSE[reason], message, ongoing=False)
+            raise FrameError(message)
 
     def _frame(self, counter: int, parts: list[Assembled]) -> Frame:
         assert (
@@ -418,7 +496,6 @@ class UvcCamera(Camera):
         else:  # a device that sends no PTS: its frames take the host's time
             device_ns = host_ns = max(now, (self._last_device_ns or 0) + 1)
         self.last_raw = (depth_part.data, amp_raw)
-        self.fault = ""
         return Frame(depth, amp, device_ns, host_ns, counter, self.intrinsics)
 
 

@@ -28,6 +28,7 @@ import errno
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import usb.core
@@ -48,6 +49,8 @@ from tofcell.hw.uvc.probe import NegotiationError, StreamControl, block_length, 
 from tofcell.hw.uvc.profile import CameraProfile
 
 UDEV_RULE = "/etc/udev/rules.d/70-tofcell-camera.rules"
+#: where Linux shows its USB buses (absent: the machine has none)
+USB_SYSFS = Path("/sys/bus/usb")
 
 
 class UsbFault(CameraError):

@@ -183,7 +183,7 @@ def string_descriptor(text: str) -> bytes:
 # -- faults and time ------------------------------------------------------------------------
 
 
-_DURATIONS = ("pause_ms", "unplug_every_s", "unplugged_s")
+_DURATIONS = ("pause_ms", "unplug_every_s", "unplugged_s", "denied_s")
 
 
 @dataclass
@@ -205,6 +205,9 @@ class Faults:
     #: unplugged for ``unplugged_s`` every ``unplug_every_s`` seconds (0: never)
     unplug_every_s: float = 0.0
     unplugged_s: float = 0.5
+    #: the device node refuses the host (EACCES, no udev rule) for the first
+    #: ``denied_s`` seconds, then lets it in (the rule installed)
+    denied_s: float = 0.0
 
     @classmethod
     def parse(cls, text: str, uri: str) -> Faults:
@@ -365,7 +368,10 @@ class EmulatedDevice:
         self.streaming_stopped = stopped
 
     def apply_schedule(self) -> None:
-        """Unplug or replug as :attr:`Faults.unplug_every_s` says for the time now."""
+        """Unplug or replug as :attr:`Faults.unplug_every_s` says for the time now;
+        refuse the host while :attr:`Faults.denied_s` says so."""
+        if self.faults.denied_s > 0:
+            self.access_denied = self.clock.now_ns() < self.faults.denied_s * 1e9
         every = self.faults.unplug_every_s
         if every <= 0:
             return

@@ -9,14 +9,18 @@ without a camera gets one line that says so (the command still succeeds).
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 from typing import Any
 
 from tofcell.hw.errors import CameraError
-from tofcell.hw.uvc.device import Found, Unreadable, choose, default_backend, find_devices
+from tofcell.hw.uvc.device import (
+    USB_SYSFS,
+    Found,
+    Unreadable,
+    choose,
+    default_backend,
+    find_devices,
+)
 from tofcell.hw.uvc.profile import GENERIC, CameraProfile, load_profile, shipped_profiles
-
-USB_SYSFS = Path("/sys/bus/usb")
 
 
 def _formats(f: Found) -> str:

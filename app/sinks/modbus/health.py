@@ -27,19 +27,24 @@ _LOST = (Reason.STARTING, Reason.OVERRUN, Reason.DROPPED, Reason.TIMEOUT, Reason
 
 
 async def read_health(plc: PlcPoller) -> dict[str, Any]:
-    """``{"status": {...}, "health": {...} or None, "link": {...} or None}``: the
-    blocks decoded by field name (health None from a cell whose protocol has no health
-    block, < 3; link None before protocol 4)."""
+    """``{"status": {...}, "health": {...} or None, "link": {...} or None, "camera":
+    {...} or None}``: the blocks decoded by field name (health None from a cell whose
+    protocol has no health block, < 3; link None before protocol 4; camera None
+    before protocol 5)."""
     status = await plc.status()
     health: dict[str, int] | None = None
     link: dict[str, int] | None = None
+    camera: dict[str, int] | None = None
+    if status["protocol_version"] >= 5:
+        regs = await plc.read(rm.CAMERA.base, rm.CAMERA.size)
+        camera = rm.decode(rm.CAMERA, regs, plc.order)
     if status["protocol_version"] >= 3:
         regs = await plc.read(rm.HEALTH.base, rm.HEALTH.size)
         health = rm.decode(rm.HEALTH, regs, plc.order)
     if status["protocol_version"] >= 4:
         regs = await plc.read(rm.LINK.base, rm.LINK.size)
         link = rm.decode(rm.LINK, regs, plc.order)
-    return {"status": status, "health": health, "link": link}
+    return {"status": status, "health": health, "link": link, "camera": camera}
 
 
 def _names(s: dict[str, Any]) -> dict[str, Any]:
@@ -51,10 +56,15 @@ def _names(s: dict[str, Any]) -> dict[str, Any]:
     }
     if s["health"] is not None:
         out["camera_state"] = _enum_name(rm.CameraCode, s["health"]["camera_state"])
+    if s.get("camera") is not None:
+        for k in ("camera_fault", "camera_last_fault"):
+            out[k] = _enum_name(rm.CameraFaultCode, s["camera"][k])
     return out
 
 
-def _enum_name(cls: type[rm.FaultCode] | type[rm.CameraCode], v: int) -> str:
+def _enum_name(
+    cls: type[rm.FaultCode] | type[rm.CameraCode] | type[rm.CameraFaultCode], v: int
+) -> str:
     try:
         return cls(v).name.lower()
     except ValueError:
@@ -106,7 +116,13 @@ def describe_health(s: dict[str, Any], where: str = "") -> str:
             f"latency:      {lat} (arrival to outputs)",
             f"dropped:      {', '.join(lost) or 'none'} (by reason)",
             f"unusable:     {', '.join(unusable) or 'none'}",
-            f"camera:       {names['camera_state']}, {h['camera_faults']} faults",
+            f"camera:       {names['camera_state']}, {h['camera_faults']} faults"
+            + (
+                f"; fault {names['camera_fault']}, last {names['camera_last_fault']}, "
+                f"{s['camera']['camera_reconnects']} reconnects"
+                if s.get("camera") is not None
+                else ""
+            ),
             f"queues:       capture {h['capture_queue_depth']}/{h['capture_queue_capacity']}, "
             f"log {h['log_queue_depth']}/{h['log_queue_capacity']}, fullest output "
             f"{h['sink_queue_max_permille'] / 10:.1f} %, results for the PLC "

@@ -34,6 +34,7 @@ from tofcell.app.sinks.modbus.registers import (
     StatusBit,
     WordOrder,
 )
+from tofcell.hw.faults import CameraFault
 
 log = logging.getLogger("tofcell.modbus")
 
@@ -186,6 +187,10 @@ class StatusUpdate:
     health: dict[str, int] = dataclasses.field(default_factory=dict)
     #: the camera's timeouts and bad frames in this run
     camera_faults: int = 0
+    #: the camera's fault cause now and its latest one (CameraFaultCode), its reconnects
+    camera_fault: int = 0
+    camera_last_fault: int = 0
+    camera_reconnects: int = 0
 
     @classmethod
     def of(cls, status: Status, own_name: str, before: dict[str, int]) -> StatusUpdate:
@@ -203,6 +208,9 @@ class StatusUpdate:
         return cls(
             health=health_values(status),
             camera_faults=status.health.camera_faults,
+            camera_fault=fault_code(status.health.camera_fault),
+            camera_last_fault=fault_code(status.health.camera_last_fault),
+            camera_reconnects=status.health.camera_reconnects,
             moved=status.moved,
             drift_offset_mm=status.drift.offset_mm,
             drift_tilt_deg=status.drift.tilt_deg,
@@ -213,6 +221,11 @@ class StatusUpdate:
             results_flagged=s.results_flagged,
             results_withheld=s.results_withheld,
         )
+
+
+def fault_code(fault: CameraFault | None) -> int:
+    """The register code of a camera's fault (0: none)."""
+    return int(rm.CameraFaultCode[fault.cause.name]) if fault is not None else 0
 
 
 #: the health fields the image fills itself (the rest come with the status)
@@ -331,6 +344,11 @@ class RegisterImage:
         #: opens; camera faults of the runs before this one
         self.camera = CameraState.NOT_OPEN
         self.camera_open_faults = 0
+        #: the camera's fault as the start-up saw it (CameraFaultCode), and the
+        #: latest fault and reconnects of the runs before this one
+        self.camera_open_fault = 0
+        self._camera_last_fault = 0
+        self._camera_reconnects_before = 0
         self._camera_faults_before = 0
         self.ever_connected = False
         #: the connected clients' addresses ("host:port")
@@ -380,14 +398,23 @@ class RegisterImage:
         self.running = False
         if self._status is not None:  # a new run counts its camera faults from 0
             self._camera_faults_before += self._status.camera_faults
-            self._status = dataclasses.replace(self._status, camera_faults=0)
+            self._camera_reconnects_before += self._status.camera_reconnects
+            self._camera_last_fault = self._status.camera_last_fault or self._camera_last_fault
+            self._status = dataclasses.replace(
+                self._status, camera_faults=0, camera_reconnects=0, camera_last_fault=0
+            )
         self.refresh()
 
-    def set_camera(self, state: CameraState, open_faults: int = 0) -> None:
+    def set_camera(
+        self, state: CameraState, open_faults: int = 0, fault: CameraFault | None = None
+    ) -> None:
         """The camera as the start-up sees it (absent and retried; open) with its
-        failed opens so far."""
+        failed opens so far and the cause of the last one (None: open, or no cause)."""
         self.camera = state
         self.camera_open_faults = open_faults
+        self.camera_open_fault = fault_code(fault)
+        if fault is not None:
+            self._camera_last_fault = self.camera_open_fault
         self.refresh()
 
     def event(self, kind: str, **fields: object) -> None:
@@ -552,9 +579,29 @@ class RegisterImage:
         v["connections"] = _sat(b, "connections", self.connections, c)
         return v
 
+    def camera_values(self) -> dict[str, int]:
+        """The camera block: while the loop runs, the last status's cause while
+        CAMERA_OK is clear (0 while frames come); before, the start-up's."""
+        st = self._status
+        if self.running:
+            ok = self._clock() - self._frame_t <= self.camera_timeout_s
+            fault = st.camera_fault if st is not None and not ok else 0
+        else:
+            fault = self.camera_open_fault
+        last = (st.camera_last_fault if st is not None else 0) or self._camera_last_fault
+        reconnects = self._camera_reconnects_before + (st.camera_reconnects if st else 0)
+        c: list[str] = []
+        return {
+            "camera_fault": fault,
+            "camera_last_fault": last,
+            "camera_reconnects": _sat(rm.CAMERA, "camera_reconnects", reconnects, c),
+        }
+
     def refresh(self) -> None:
-        """Rewrite the status and health blocks (and the result block's valid word)."""
+        """Rewrite the status, camera and health blocks (and the result block's valid
+        word)."""
         self._put(rm.STATUS, self.status_values())
+        self._put(rm.CAMERA, self.camera_values())
         self._put(rm.HEALTH, self.health_values())
         self._put(rm.LINK, self.link.values())
 

@@ -34,8 +34,9 @@ from tofcell.app.reasons import Reason
 #: CAMERA_MOVED latched until a new calibration; 3: the health block from address 40,
 #: new registers only: every address before stays; 4: the word-order check block
 #: (32-35), the status block's link_faults (30-31) and the link block at 400, new
-#: registers only)
-PROTOCOL_VERSION = 4
+#: registers only; 5: the camera block (36-39): the camera's fault cause, its latest
+#: one and its reconnects, new registers only)
+PROTOCOL_VERSION = 5
 
 #: registers one read request may ask for (Modbus: 125)
 MAX_READ_COUNT = 125
@@ -132,6 +133,41 @@ class CameraCode(enum.IntEnum):
     NO_FRAMES = 2
     #: did not open at start: retried with back-off (``camera.retry_s``)
     ABSENT = 3
+
+
+class CameraFaultCode(enum.IntEnum):
+    """Values of the camera registers ``camera_fault`` and ``camera_last_fault``: why
+    the camera gives no frames, as its backend knows it (the names of
+    :class:`~tofcell.hw.faults.FaultCause`). The simulator and a recording know no
+    causes: 0."""
+
+    #: no fault known (frames come, or a source that knows no causes)
+    NONE = 0
+    #: the camera went away while open (USB: ENODEV) and is not back
+    UNPLUGGED = 1
+    #: the camera is not on the bus
+    ABSENT = 2
+    #: the machine has no USB bus at all
+    NO_USB_BUS = 3
+    #: the camera is there but the process may not open it: install the udev rule
+    #: (/etc/udev/rules.d/70-tofcell-camera.rules: ``tofcell install-service``)
+    NO_PERMISSION = 4
+    #: the library the camera's backend needs is missing (libusb)
+    NO_DRIVER = 5
+    #: another process or driver holds the camera
+    BUSY = 6
+    #: an endpoint stalled: halt cleared, the frame in progress dropped
+    STALLED = 7
+    #: no frame within the grab's timeout (stream still open)
+    TIMEOUT = 8
+    #: the camera sent nothing for 2 s: closed and opened again
+    NOT_STREAMING = 9
+    #: a payload of the wrong length, a bad header or the error bit: frame dropped
+    BAD_PAYLOAD = 10
+    #: the camera refuses the stream its profile asks for (format, size, intrinsics)
+    REFUSED = 11
+    #: any other device error
+    IO = 12
 
 
 #: a signed health register whose value was not measured (a drift component without
@@ -340,6 +376,38 @@ CHECK = Block(
     writable=False,
     doc="fixed values to check the word order and the float decoding against before "
     "trusting any 32-bit value",
+)
+
+CAMERA = Block(
+    "camera",
+    36,
+    _fields(
+        (
+            "camera_fault",
+            U16,
+            "-",
+            "CameraFaultCode: why the camera gives no frames while CAMERA_OK is clear "
+            "(1 unplugged, 2 absent, 4 no permission, 9 not streaming, ...); 0 while "
+            "frames come or no cause is known",
+        ),
+        (
+            "camera_last_fault",
+            U16,
+            "-",
+            "CameraFaultCode of the camera's latest fault since the process started, "
+            "kept after it passed (a stall, a dropped payload, an unplug ended by a "
+            "replug); 0: none",
+        ),
+        (
+            "camera_reconnects",
+            U32,
+            "count",
+            "times the camera was opened again after a fault since the process started",
+        ),
+    ),
+    writable=False,
+    doc="the camera's fault and its cause (read with the status block: 0-39 is one "
+    "request); updated at each status interval and at start",
 )
 
 #: the percentiles of the health block (frame_p50_us, ...)
@@ -587,7 +655,18 @@ LINK = Block(
 )
 
 #: every block, in address order
-BLOCKS: tuple[Block, ...] = (STATUS, CHECK, HEALTH, RESULT, ACK, COMMANDS, LIVE, LIVE_SLOT, LINK)
+BLOCKS: tuple[Block, ...] = (
+    STATUS,
+    CHECK,
+    CAMERA,
+    HEALTH,
+    RESULT,
+    ACK,
+    COMMANDS,
+    LIVE,
+    LIVE_SLOT,
+    LINK,
+)
 
 #: one past the highest address of the map
 MAP_END = max(b.end for b in BLOCKS)
@@ -602,7 +681,7 @@ def _check_map() -> None:
         last = b.end
         if b.writable != all(f.write_range is not None for f in b.fields):
             raise AssertionError(f"block {b.name}: every writable field needs a write range")
-    for b in (STATUS, CHECK, HEALTH, RESULT, ACK, COMMANDS, LINK):
+    for b in (STATUS, CHECK, CAMERA, HEALTH, RESULT, ACK, COMMANDS, LINK):
         if b.size > MAX_READ_COUNT:
             raise AssertionError(f"block {b.name} does not fit one read")
     if LIVE.size + LIVE_SLOT.size > MAX_READ_COUNT:
@@ -759,6 +838,8 @@ CODE_TABLES: dict[tuple[str, str], type[enum.Enum]] = {
     ("status", "status_bits"): StatusBit,
     ("status", "fault_code"): FaultCode,
     ("health", "camera_state"): CameraCode,
+    ("camera", "camera_fault"): CameraFaultCode,
+    ("camera", "camera_last_fault"): CameraFaultCode,
     ("result", "flags"): ResultFlag,
     ("live_slot", "flags"): LiveFlag,
     ("commands", "command"): Command,
@@ -961,6 +1042,7 @@ def to_markdown(intro: str) -> str:
         ("`status_bits`: StatusBit", StatusBit, True),
         ("`fault_code`: FaultCode", FaultCode, False),
         ("`camera_state`: CameraCode", CameraCode, False),
+        ("`camera_fault`, `camera_last_fault`: CameraFaultCode", CameraFaultCode, False),
         ("`flags` of a result: ResultFlag", ResultFlag, True),
         ("`flags` of a live slot: LiveFlag", LiveFlag, True),
         ("`command`: Command", Command, False),

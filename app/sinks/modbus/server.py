@@ -44,6 +44,7 @@ from tofcell.app.sinks.modbus.image import (
 )
 from tofcell.app.sinks.modbus.loop import LoopThread
 from tofcell.app.sinks.modbus.registers import WordOrder
+from tofcell.hw.faults import CameraFault
 
 log = logging.getLogger("tofcell.modbus")
 
@@ -493,10 +494,13 @@ class ModbusServer(LoopThread):
         """Modbus clients connected now (an integer the server's loop sets)."""
         return self.image.clients
 
-    def camera_state(self, state: CameraState, faults: int = 0) -> None:
+    def camera_state(
+        self, state: CameraState, faults: int = 0, fault: CameraFault | None = None
+    ) -> None:
         """What the start-up knows of the camera before the loop runs (absent and
-        retried, or open): the health block shows it (from any thread)."""
-        self._call(lambda: self.image.set_camera(state, faults))
+        retried, or open) and the cause of its last failed open: the health and camera
+        blocks show it (from any thread)."""
+        self._call(lambda: self.image.set_camera(state, faults, fault))
 
     def _on_clients(self, delta: int, peer: str) -> None:
         self.image.clients += delta
