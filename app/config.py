@@ -51,7 +51,8 @@ class CameraSection(Checked):
     """Where frames come from."""
 
     #: camera URI: sim://SCENARIO?seed=N (simulated cell), replay://PATH.mcap (a recording),
-    #: uvc://VID:PID?profile=P (a USB camera), uvc://emulated?scenario=S (docs/camera.md)
+    #: uvc://VID:PID?profile=P (a USB camera, pyusb), v4l2:///dev/videoN?profile=P (one
+    #: the kernel serves), uvc://emulated?scenario=S (docs/camera.md)
     uri: str = "sim://default?realtime=1"
     #: frames the capture thread holds for the processing loop; when full, the oldest
     #: goes (newest frame wins; counted as overrun) for a camera that streams at its own

@@ -12,6 +12,8 @@ URIs::
     replay://PATH.mcap?realtime=0|1&depth_topic=...&amplitude_topic=...&info_topic=...
     uvc://VID:PID?serial=S&profile=P           a USB Video Class camera (hw.uvc, pyusb)
     uvc://emulated?scenario=S&seed=N&faults=.. the emulated UVC camera (hw.uvc.emulator)
+    v4l2:///dev/videoN?profile=P&amplitude=/dev/videoM  a camera the kernel serves (hw.v4l2)
+    v4l2://emulated?scenario=S&seed=N          its emulated nodes (hw.v4l2.emulator)
 
 A backend refuses parameters it does not know (:func:`check_params`), so a typo
 such as ``sim://default?sed=3`` is an error, not a silently ignored seed.
@@ -37,6 +39,7 @@ BACKENDS: dict[str, tuple[str, str]] = {
     "sim": ("tofcell.hw.sim.backend", "SimCamera"),
     "replay": ("tofcell.hw.replay", "ReplayCamera"),
     "uvc": ("tofcell.hw.uvc.backend", "UvcCamera"),
+    "v4l2": ("tofcell.hw.v4l2.backend", "V4l2Camera"),
 }
 
 DEFAULT_TIMEOUT_S = 2.0

@@ -1,0 +1,200 @@
+"""``v4l2://``: our V4L2 ioctl layer and the backend over it, driven through an emulated
+uvcvideo camera that answers the same ioctls (no /dev/video* on this machine): the
+kernel's request numbers and structure sizes, URI parsing, the profile's formats,
+frames bit-identical to what the nodes served, z-depth from radial range and invalid
+codes by the shared profile code, pairing by timestamp, dropped buffers counted,
+unplug and reopen, a missing node, a permission error and a file that is no V4L2 node,
+each one line."""
+
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import render_frames
+from tests.test_uvc_emulated import quantised
+from tofcell.hw.camera import open_camera
+from tofcell.hw.errors import CameraError, ConfigError, FrameError, FrameTimeout
+from tofcell.hw.faults import FaultCause
+from tofcell.hw.sim.scenario import load_scenario
+from tofcell.hw.uvc.convert import depth_from_codes, z_per_range
+from tofcell.hw.v4l2 import ioctl as v
+from tofcell.hw.v4l2.backend import V4l2Camera, pixel_format
+
+E2E = Path(__file__).parent / "data" / "e2e.toml"
+
+
+def emulated(query: str = "") -> V4l2Camera:
+    cam = open_camera(f"v4l2://emulated?scenario={E2E}&seed=4{'&' + query if query else ''}")
+    assert isinstance(cam, V4l2Camera)
+    return cam
+
+
+def test_request_numbers_and_layouts_are_the_kernels() -> None:
+    # linux/videodev2.h on x86_64 (the values strace shows)
+    assert v.VIDIOC_QUERYCAP == 0x80685600
+    assert v.VIDIOC_ENUM_FMT == 0xC0405602
+    assert v.VIDIOC_G_FMT == 0xC0D05604 and v.VIDIOC_S_FMT == 0xC0D05605
+    assert v.VIDIOC_REQBUFS == 0xC0145608
+    assert v.VIDIOC_QUERYBUF == 0xC0585609
+    assert v.VIDIOC_QBUF == 0xC058560F and v.VIDIOC_DQBUF == 0xC0585611
+    assert v.VIDIOC_STREAMON == 0x40045612 and v.VIDIOC_STREAMOFF == 0x40045613
+    assert ctypes.sizeof(v.Buffer) == 88 and v.Buffer.sequence.offset == 56
+    assert v.Buffer.m.offset == 64 and v.Buffer.timestamp.offset == 24
+    assert ctypes.sizeof(v.Format) == 208 and v.Format.fmt.offset == 8
+    assert v.fourcc("Z16 ") == 0x2036315A and v.fourcc_name(v.fourcc("GREY")) == "GREY"
+
+
+def test_uri_and_profile_formats() -> None:
+    cam = open_camera("v4l2:///dev/video2?amplitude=/dev/video4&nominal_intrinsics=1")
+    assert isinstance(cam, V4l2Camera)
+    assert cam.paths == ["/dev/video2", "/dev/video4"] and cam.nominal_intrinsics
+    assert cam.profile.name == "generic-uvc-depth"
+    with pytest.raises(ConfigError, match="unknown parameter sed"):
+        open_camera("v4l2:///dev/video2?sed=1")
+    with pytest.raises(ConfigError, match="is not a device path"):
+        open_camera("v4l2://video2")
+    assert pixel_format("Z16") == pixel_format("D16") == "Z16 "
+    assert pixel_format("Y8") == pixel_format("GREY") == "GREY" and pixel_format("Y16") == "Y16 "
+    assert pixel_format("4d4a5047" + "0" * 24) == "MJPG"  # a vendor GUID: its FourCC
+
+
+def test_frames_are_bit_identical_to_what_the_nodes_served() -> None:
+    n = 200
+    cam = emulated()
+    sim = render_frames(load_scenario(str(E2E)), 4, n)
+    with cam:
+        frames = [cam.grab() for _ in range(n)]
+    depth_node, amp_node = cam.emulator.nodes.values()
+    assert [f.counter for f in frames] == list(range(n))
+    for f, s, d, a in zip(frames, sim, depth_node.served, amp_node.served, strict=True):
+        assert d[1] == a[1] == f.counter  # the same capture
+        q = quantised(s)
+        assert f.depth_m.tobytes() == q.depth_m.tobytes()
+        assert f.amplitude is not None and q.amplitude is not None
+        assert f.amplitude.tobytes() == q.amplitude.tobytes()
+        assert f.device_ns == d[2]
+    assert not cam.drops and cam.fault is None
+
+
+def test_radial_range_becomes_z_and_invalid_codes_are_nan(tmp_path: Path) -> None:
+    k = load_scenario(str(E2E))
+    cell = open_camera(f"sim://{E2E}?seed=4")
+    with cell:
+        intr = cell.grab().intrinsics
+    prof = tmp_path / "radial.toml"
+    d = ", ".join(repr(x) for x in intr.distortion)
+    prof.write_text(
+        f'name = "radial"\nwidth_px = {intr.width}\nheight_px = {intr.height}\n'
+        f"fps = {k.fps}\n"
+        'depth_format = "Z16"\namplitude_format = "Y16"\ndepth_unit_m = 0.001\n'
+        'depth_kind = "radial"\ninvalid_codes = [0, 65535]\n[intrinsics]\n'
+        f'source = "profile"\nfx_px = {intr.fx}\nfy_px = {intr.fy}\ncx_px = {intr.cx}\n'
+        f"cy_px = {intr.cy}\ndistortion = [{d}]\n"
+    )
+    cam = emulated(f"profile={prof}")
+    with cam:
+        f = cam.grab()
+    served = cam.emulator.nodes["/dev/video0"].served[0][3]
+    raw = np.frombuffer(served, "<u2").reshape(f.depth_m.shape)
+    want = depth_from_codes(raw, 0.001, (0, 65535), z_per_range(intr))
+    assert np.array_equal(f.depth_m, want, equal_nan=True)
+    assert np.isnan(f.depth_m[raw == 0]).all()
+    ok = raw > 0
+    assert (f.depth_m[ok] < raw[ok] * np.float32(0.001) + 1e-6).all()  # z <= range
+
+
+def test_depth_and_amplitude_pair_by_timestamp_not_sequence() -> None:
+    cam = emulated()
+    cam.emulator.nodes["/dev/video2"].lose_every = 7  # the amplitude node loses frames
+    got, unpaired = [], 0
+    with cam:
+        while len(got) < 60:
+            try:
+                got.append(cam.grab())
+            except FrameError as e:
+                assert "unpaired" in str(e)
+                unpaired += 1
+    depth_node, amp_node = cam.emulator.nodes.values()
+    by_capture = {k: data for _, k, _, data in amp_node.served}
+    seq_to_capture = {seq: k for seq, k, _, _ in depth_node.served}
+    for f in got:  # every frame handed on has the amplitude of its own capture
+        k = seq_to_capture[f.counter]
+        assert f.amplitude is not None
+        assert f.amplitude.astype("<u2").tobytes() == by_capture[k]
+    assert unpaired == cam.drops["unpaired"] >= 8
+    assert cam.last_fault is not None and cam.last_fault.cause is FaultCause.BAD_PAYLOAD
+
+
+@pytest.mark.parametrize(
+    ("fault", "reason"), [("error_every", "error_flag"), ("short_every", "wrong_length")]
+)
+def test_a_buffer_with_the_error_flag_or_the_wrong_length_is_dropped_and_counted(
+    fault: str, reason: str
+) -> None:
+    cam = emulated()
+    setattr(cam.emulator.nodes["/dev/video0"], fault, 5)
+    got, dropped = [], 0
+    with cam:
+        while len(got) < 40:
+            try:
+                got.append(cam.grab().counter)
+            except FrameError:
+                dropped += 1
+    assert dropped == cam.drops[reason] >= 9
+    assert all(c % 5 != 4 for c in got) and got == sorted(got)
+
+
+def test_unplug_is_a_fault_with_its_cause_and_the_replug_reopens() -> None:
+    cam = emulated()
+    with cam:
+        first = cam.grab().counter
+        cam.emulator.unplug()
+        for _ in range(3):
+            with pytest.raises(FrameTimeout):
+                cam.grab(timeout_s=0.3)
+        assert cam.fault is not None and cam.fault.cause is FaultCause.UNPLUGGED
+        cam.emulator.replug()
+        while True:
+            try:
+                f = cam.grab(timeout_s=0.3)
+                break
+            except FrameTimeout:
+                pass
+    assert cam.reconnects == 1 and f.counter > first and cam.fault is None
+    assert cam.last_fault is not None and cam.last_fault.cause is FaultCause.UNPLUGGED
+
+
+def test_a_missing_node_is_one_line_naming_the_path() -> None:
+    cam = open_camera("v4l2:///dev/video97?nominal_intrinsics=1")
+    with pytest.raises(CameraError) as e:
+        cam.open()
+    assert str(e.value) == (
+        "v4l2:///dev/video97?nominal_intrinsics=1: /dev/video97 does not exist "
+        "(no V4L2 device there: ls /dev/video*; docs/camera.md)"
+    )
+    assert cam.fault is not None and cam.fault.cause is FaultCause.ABSENT
+
+
+def test_no_permission_names_the_group_to_give_the_service() -> None:
+    cam = emulated()
+    cam.emulator.denied = True
+    with pytest.raises(CameraError) as e:
+        cam.open()
+    line = str(e.value)
+    assert "/dev/video0: open: Permission denied (no permission: " in line
+    assert "group video" in line and "SupplementaryGroups=video" in line and "\n" not in line
+    assert cam.fault is not None and cam.fault.cause is FaultCause.NO_PERMISSION
+
+
+def test_a_file_that_is_no_v4l2_node_is_one_line(tmp_path: Path) -> None:
+    path = tmp_path / "video0"
+    path.write_bytes(b"")
+    cam = open_camera(f"v4l2://{path}?nominal_intrinsics=1")
+    with pytest.raises(CameraError) as e:
+        cam.open()  # the real ioctl (fcntl) on a regular file: ENOTTY
+    assert str(e.value).startswith(f"v4l2://{path}?nominal_intrinsics=1: {path}: set up: ")
+    assert "\n" not in str(e.value)
