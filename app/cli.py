@@ -827,8 +827,14 @@ def _check_intrinsics(args: argparse.Namespace) -> None:
 
 def cmd_devices(args: argparse.Namespace) -> int:
     from tofcell.hw.uvc.listing import device_lines
+    from tofcell.hw.v4l2.ioctl import LinuxIo
+    from tofcell.hw.v4l2.listing import node_lines, video_nodes
 
-    for line in device_lines(all_functions=args.all):
+    lines = device_lines(all_functions=args.all)
+    nodes = video_nodes()
+    if nodes:  # the kernel's cameras too (v4l2://)
+        lines += node_lines(LinuxIo(), nodes, all_nodes=args.all)
+    for line in lines:
         sys.stdout.write(line + "\n")
     return 0
 
@@ -1750,10 +1756,13 @@ def build_parser() -> argparse.ArgumentParser:
         "devices",
         parents=[verbose],
         help="list the attached USB (UVC) cameras that a known camera profile fits, with "
-        "the URI that opens each; one line and exit 0 when there is no USB bus, no libusb "
-        "or no camera",
+        "the URI that opens each (uvc://, and v4l2:// for /dev/video* nodes the kernel "
+        "serves whose formats a generic profile fits); one line and exit 0 when there is "
+        "no USB bus, no libusb or no camera",
     )
-    dv.add_argument("--all", action="store_true", help="every UVC video function, fitted or not")
+    dv.add_argument(
+        "--all", action="store_true", help="every UVC video function and video node, fitted or not"
+    )
     dv.set_defaults(func=cmd_devices)
 
     sc = sub.add_parser("scenarios", parents=[verbose], help="list the shipped simulator scenarios")

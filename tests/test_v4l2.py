@@ -198,3 +198,23 @@ def test_a_file_that_is_no_v4l2_node_is_one_line(tmp_path: Path) -> None:
         cam.open()  # the real ioctl (fcntl) on a regular file: ENOTTY
     assert str(e.value).startswith(f"v4l2://{path}?nominal_intrinsics=1: {path}: set up: ")
     assert "\n" not in str(e.value)
+
+
+def test_devices_lists_the_emulated_nodes_with_a_uri_that_names_both() -> None:
+    from tofcell.hw.v4l2.emulator import EmulatedCamera, EmulatedIo
+    from tofcell.hw.v4l2.listing import node_lines, video_nodes
+
+    emu = EmulatedCamera(load_scenario(str(E2E)))
+    io = EmulatedIo(emu)
+    (line,) = node_lines(io, ["/dev/video0", "/dev/video1", "/dev/video2"])
+    uri = line.split()[0]
+    assert uri == "v4l2:///dev/video0?amplitude=/dev/video2"
+    assert "Emulated ToF depth camera" in line and "formats Z16" in line
+    cam = open_camera(uri)
+    assert isinstance(cam, V4l2Camera) and cam.paths == ["/dev/video0", "/dev/video2"]
+    every = node_lines(io, ["/dev/video0", "/dev/video1", "/dev/video2"], all_nodes=True)
+    assert len(every) == 3 and every[0].startswith("/dev/video1: cannot read it:")
+    emu.denied = True
+    (denied,) = node_lines(io, ["/dev/video0"])
+    assert "cannot read it: Permission denied" in denied and "group video" in denied
+    assert video_nodes(Path("/nonexistent")) == []
