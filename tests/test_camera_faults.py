@@ -191,14 +191,14 @@ def test_an_unplug_during_a_run_is_told_with_its_cause_and_the_replug_clears_it(
     caplog: pytest.LogCaptureFixture,
     notify_socket: tuple[socket.socket, str],  # noqa: F811
 ) -> None:
-    """The camera pulled for 1.5 s every 3 s (the emulator's schedule, real time):
+    """The camera pulled for 1 s every 2.5 s (the emulator's schedule, real time):
     the PLC reads CAMERA_OK clear with camera_fault UNPLUGGED (not just "no frames"),
     then CAMERA_OK again with camera_fault 0, camera_last_fault UNPLUGGED and the
     reconnect counted; /cell/status, the status line and STATUS= say "unplugged"."""
     sock, path = notify_socket
-    uri = f"uvc://emulated?scenario={E2E}&seed=4&realtime=1&faults=unplug_every_s:3,unplugged_s:1.5"
+    uri = f"uvc://emulated?scenario={E2E}&seed=4&realtime=1&faults=unplug_every_s:2.5,unplugged_s:1"
     caplog.set_level(logging.INFO)
-    cfg = _cell(uri, tmp_path, 8.0)
+    cfg = _cell(uri, tmp_path, 4.0)  # the loop's 4 s: one unplug, from 2.5 s to 3.5 s
     messages: list[str] = []
     done = threading.Event()
 
@@ -241,14 +241,14 @@ def test_an_unplug_during_a_run_is_told_with_its_cause_and_the_replug_clears_it(
 def test_no_permission_at_start_is_told_with_its_cause_and_the_udev_rule(
     tmp_path: Path,
 ) -> None:
-    """The device node refuses the process for its first 1.5 s (no udev rule), then
+    """The device node refuses the process for its first 1 s (no udev rule), then
     lets it in: while the start retries, the PLC reads camera_fault NO_PERMISSION (not
     "absent"), the start-up's line names the udev rule; then CAMERA_OK with
     camera_fault 0 and camera_last_fault NO_PERMISSION."""
     lines: list[str] = []
-    uri = f"uvc://emulated?scenario={E2E}&seed=4&realtime=1&faults=denied_s:1.5"
+    uri = f"uvc://emulated?scenario={E2E}&seed=4&realtime=1&faults=denied_s:1"
     cfg = dataclasses.replace(
-        _cell(uri, tmp_path, 5.0), on_progress=lambda step, line: lines.append(line)
+        _cell(uri, tmp_path, 3.0), on_progress=lambda step, line: lines.append(line)
     )
     with ModbusServer(cfg.cell.modbus) as srv, Registers(srv.address[1]) as plc:
         run(cfg, plc_link=srv)
