@@ -12,6 +12,8 @@ URIs::
     replay://PATH.mcap?realtime=0|1&depth_topic=...&amplitude_topic=...&info_topic=...
     uvc://VID:PID?serial=S&profile=P           a USB Video Class camera (hw.uvc, pyusb)
     uvc://emulated?scenario=S&seed=N&faults=.. the emulated UVC camera (hw.uvc.emulator)
+    v4l2:///dev/videoN?profile=P&amplitude=/dev/videoM  a camera the kernel serves (hw.v4l2)
+    v4l2://emulated?scenario=S&seed=N          its emulated nodes (hw.v4l2.emulator)
 
 A backend refuses parameters it does not know (:func:`check_params`), so a typo
 such as ``sim://default?sed=3`` is an error, not a silently ignored seed.
@@ -29,6 +31,7 @@ from urllib.parse import parse_qsl, unquote, urlsplit
 import numpy as np
 
 from tofcell.hw.errors import CameraError, ConfigError, FrameError
+from tofcell.hw.faults import CameraFault, FaultCause
 from tofcell.hw.frame import Frame
 
 #: URI scheme -> (module, class). Imported only when a URI of that scheme is opened.
@@ -36,6 +39,7 @@ BACKENDS: dict[str, tuple[str, str]] = {
     "sim": ("tofcell.hw.sim.backend", "SimCamera"),
     "replay": ("tofcell.hw.replay", "ReplayCamera"),
     "uvc": ("tofcell.hw.uvc.backend", "UvcCamera"),
+    "v4l2": ("tofcell.hw.v4l2.backend", "V4l2Camera"),
 }
 
 DEFAULT_TIMEOUT_S = 2.0
@@ -53,6 +57,10 @@ class Camera(ABC):
         self._last_device_ns: int | None = None
         self._first_counter: int | None = None
         self._delivered = 0
+        self._fault: CameraFault | None = None
+        self._last_fault: CameraFault | None = None
+        #: times the backend opened the device again after it failed or went away
+        self.reconnects = 0
 
     # -- lifecycle -------------------------------------------------------------
     def open(self) -> None:
@@ -99,7 +107,32 @@ class Camera(ABC):
         self._last_counter = frame.counter
         self._last_device_ns = frame.device_ns
         self._delivered += 1
+        self._fault = None  # frames come: whatever kept them away has passed
         return frame
+
+    # -- faults ----------------------------------------------------------------------
+    @property
+    def fault(self) -> CameraFault | None:
+        """What keeps frames from coming now, as the backend knows it (the device
+        unplugged, no permission, a stream that stopped...); None while frames come, or
+        for a source that knows no causes (the simulator, a recording). Cleared by the
+        next frame :meth:`grab` hands out."""
+        return self._fault
+
+    @property
+    def last_fault(self) -> CameraFault | None:
+        """The latest fault since the camera object was made, kept after it passed
+        (a stall or a dropped payload that the stream survived, an unplug that ended
+        with a replug); None if there was none."""
+        return self._last_fault
+
+    def _set_fault(self, cause: FaultCause, message: str, ongoing: bool = True) -> None:
+        """A backend reports a fault: ``ongoing`` (frames do not come until it
+        passes) or not (one frame lost, the stream goes on: only :attr:`last_fault`)."""
+        f = CameraFault(cause, message)
+        self._last_fault = f
+        if ongoing:
+            self._fault = f
 
     @property
     def first_counter(self) -> int | None:
