@@ -190,7 +190,9 @@ def test_status_and_plc_take_the_cells_address_from_its_configuration(
         assert got["status"]["protocol_version"] == rm.PROTOCOL_VERSION
         monkeypatch.setenv("TOFCELL_CONFIG", str(cfg))
         assert main(["status", "--json"]) == 0
-        assert json.loads(capsys.readouterr().out)["status"]["protocol_version"] == 4
+        assert (
+            json.loads(capsys.readouterr().out)["status"]["protocol_version"] == rm.PROTOCOL_VERSION
+        )
         assert main(["status", "--unit", "1"]) == 2  # the flag wins: unit 1 is not answered
         capsys.readouterr()
         # plc: the word-order check passes with the file's CDAB (ABCD would be refused)
