@@ -68,6 +68,7 @@ STATE_DIRS = (Path("var/lib/tofcell"), Path("var/cache/tofcell"), Path("var/log/
 DEFAULT_VENV = Path("/opt/tofcell/venv")
 PRIVILEGED_PORT_DROPIN = "privileged-port.conf"
 NETWORK_DROPIN = "network.conf"
+VIDEO_DROPIN = "video-node.conf"
 
 
 def packaged(name: str) -> str:
@@ -114,6 +115,28 @@ def privileged_port_dropin(cell: CellConfig) -> str | None:
         "CapabilityBoundingSet=CAP_NET_BIND_SERVICE\n"
         "AmbientCapabilities=CAP_NET_BIND_SERVICE\n"
         "PrivateUsers=no\n"
+    )
+
+
+def video_dropin(cell: CellConfig) -> str | None:
+    """The drop-in for a camera the kernel serves (``camera.uri`` ``v4l2://``; None for
+    any other, and for the emulated nodes). The unit's own /dev (``PrivateDevices=``)
+    holds the USB nodes only; a video node gets a new number at each replug
+    (``/dev/videoN``), so no path can be bound: the unit keeps the host's /dev with the
+    device policy closed to all but the USB and video4linux character devices, and the
+    user joins the node's group (``video`` on Debian and most distributions)."""
+    uri = cell.camera.uri
+    if not uri.startswith("v4l2://") or uri.startswith("v4l2://emulated"):
+        return None
+    return (
+        f"# written by tofcell install-service: camera.uri = {uri} is a video node\n"
+        "# of the kernel's driver; /dev/videoN changes number at a replug, so no\n"
+        "# path is bound: the host's /dev, every device closed but USB and video4linux\n"
+        "[Service]\n"
+        "PrivateDevices=no\n"
+        "DevicePolicy=closed\n"
+        "DeviceAllow=char-video4linux rw\n"
+        "SupplementaryGroups=video\n"
     )
 
 
@@ -231,6 +254,7 @@ def install(
     dropins = {
         PRIVILEGED_PORT_DROPIN: privileged_port_dropin(cell),
         NETWORK_DROPIN: network_dropin(cell, allow_ip),
+        VIDEO_DROPIN: video_dropin(cell),
     }
     for name, dropin in dropins.items():
         rel = DROPIN_DIR / name
@@ -295,7 +319,7 @@ def uninstall(root: Path, purge: bool = False) -> InstallReport:
         _run(["systemctl", "disable", "--now", UNIT], report)
     paths = [
         UNIT_PATH,
-        *(DROPIN_DIR / n for n in (PRIVILEGED_PORT_DROPIN, NETWORK_DROPIN)),
+        *(DROPIN_DIR / n for n in (PRIVILEGED_PORT_DROPIN, NETWORK_DROPIN, VIDEO_DROPIN)),
         SYSUSERS_PATH,
         UDEV_PATH,
         ETC_DIR / "tofcell.env.example",

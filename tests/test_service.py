@@ -25,6 +25,7 @@ from tofcell.app.service import (
     STATE_DIRS,
     SYSUSERS_PATH,
     UNIT_PATH,
+    VIDEO_DROPIN,
     limit_threads,
 )
 
@@ -206,6 +207,7 @@ def installed_roots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> dict[
         "port-502-plc-network": '[modbus]\nbind = "192.168.10.5"\nport = 502\n'
         'allow = ["192.168.10.20"]\n',
         "anyone": '[modbus]\nbind = "0.0.0.0"\n',
+        "v4l2-camera": '[camera]\nuri = "v4l2:///dev/video2?profile=generic"\n',
     }
     roots = {}
     for name, text in sites.items():
@@ -252,6 +254,32 @@ def test_the_exposure_is_at_most_1_5(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert all(v <= MAX_EXPOSURE for v in figures.values()), figures
     # the drop-ins cost something: the measure sees them
     assert figures["port-502-plc-network"] > figures["default"]
+    assert figures["v4l2-camera"] > figures["default"]
+
+
+def test_a_camera_of_the_kernel_gets_the_video_node_drop_in(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A v4l2:// camera is a /dev/videoN of the host (renumbered at a replug): the
+    unit's private /dev cannot hold it. Without this drop-in the service could not
+    open the camera its configuration names."""
+    root = tmp_path / "root"
+    root.mkdir()
+    cfg = config_file(tmp_path, '[camera]\nuri = "v4l2:///dev/video2?profile=generic"\n')
+    install(capsys, root, "--config", cfg)
+    s = read_unit(root / DROPIN_DIR / VIDEO_DROPIN)["Service"]
+    assert s["PrivateDevices"] == ["no"] and s["DevicePolicy"] == ["closed"]
+    assert s["DeviceAllow"] == ["char-video4linux rw"]
+    assert s["SupplementaryGroups"] == ["video"]
+    # the USB camera's (uvc://) and the default simulated cell's need none
+    for uri in ("uvc://2bc5:0401", "sim://default", "v4l2://emulated"):
+        other = tmp_path / uri.split(":")[0]
+        other.mkdir(exist_ok=True)
+        install(capsys, other, "--config", config_file(tmp_path, f'[camera]\nuri = "{uri}"\n'))
+        assert not (other / DROPIN_DIR / VIDEO_DROPIN).exists(), uri
+    # and an uninstall removes it with the unit
+    assert main(["install-service", "--root", str(root), "--uninstall"]) == 0
+    assert not (root / DROPIN_DIR / VIDEO_DROPIN).exists()
 
 
 def test_thread_counts_are_set_at_start() -> None:
