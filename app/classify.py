@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from tofcell.app.records import Result
 from tofcell.app.tracking import TrackResult
 from tofcell.hw.errors import ConfigError
-from tofcell.models.classifier import BOX_ID, FIRST_TOOL_ID, UNKNOWN_ID, Decision
+from tofcell.models.classifier import BOX_ID, FIRST_TOOL_ID, UNKNOWN_ID, Decision, fuse_features
 from tofcell.models.laplacian import FeatureParams
 from tofcell.models.store import Model
 
@@ -43,15 +43,28 @@ class TrackClassifier:
         self.model = model
         self.average_frames = average_frames
 
+    def fused(
+        self, features: Sequence[NDArray[np.float64]], points: Sequence[int] = ()
+    ) -> NDArray[np.float64]:
+        """The track's feature vector: its last ``average_frames`` views' features,
+        weighted by their points on the object (``points``, one per view; empty: equal
+        weights)."""
+        n = self.average_frames
+        w = np.asarray(points[-n:], dtype=np.float64) if len(points) == len(features) else None
+        return fuse_features(np.stack(features[-n:]), w)
+
     def classify(
-        self, features: Sequence[NDArray[np.float64]], dims_m: NDArray[np.float64] | None
+        self,
+        features: Sequence[NDArray[np.float64]],
+        dims_m: NDArray[np.float64] | None,
+        points: Sequence[int] = (),
     ) -> Decision:
         """The class of a track from its per-frame features (oldest first) and its
-        length, width, height (m; None: no dimension check)."""
+        length, width, height (m; None: no dimension check); ``points``: see
+        :meth:`fused`."""
         if not features:
             return Decision(UNKNOWN_ID, "unknown", 0.0)
-        mean = np.mean(np.stack(features[-self.average_frames :]), axis=0)
-        return self.model.classifier.decide(mean, dims_m)[0]
+        return self.model.classifier.decide(self.fused(features, points), dims_m)[0]
 
     def for_track(
         self,
@@ -59,11 +72,12 @@ class TrackClassifier:
         features: Sequence[NDArray[np.float64]],
         dims_m: NDArray[np.float64] | None,
         box_confidence: float = 1.0,
+        points: Sequence[int] = (),
     ) -> Decision:
-        """A trained class if the SVMs (and the dimension check) say so; else box for
+        """A trained class if the SVMs (and the dimension model) say so; else box for
         a box (the cuboid test's kind; confidence ``box_confidence``, e.g. the
         measurement's quality), else unknown."""
-        d = self.classify(features, dims_m)
+        d = self.classify(features, dims_m, points)
         if d.class_id == UNKNOWN_ID and kind == "box":
             return Decision(BOX_ID, "box", box_confidence)
         return d
@@ -92,6 +106,7 @@ class ClassifyStage:
             track.frame_features,
             np.array([track.length_m, track.width_m, track.height_m]),
             box_confidence=track.quality,
+            points=track.frame_points,
         )
         if d.class_id >= FIRST_TOOL_ID and track.kind == "box":
             # a taught tool is never a box, though the cuboid test took its views for

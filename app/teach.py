@@ -122,6 +122,9 @@ class TrackFeatures:
     seen_s: float = math.nan
     #: the belt transit of its recording (s; NaN: unknown, see :func:`belt_transit_s`)
     transit_s: float = math.nan
+    #: per frame with features: foreground points on the object (how well it was
+    #: seen; empty: not known, every view weighs the same)
+    points: list[int] = field(default_factory=list)
 
 
 def tracks_from_results(
@@ -139,6 +142,7 @@ def tracks_from_results(
             r.n_frames,
             (r.t_last_ns - r.t_first_ns) * 1e-9,
             transit_s,
+            list(r.frame_points),
         )
         for r in results
     ]
@@ -435,6 +439,16 @@ def train_from_tracks(
     require_two_classes(classes)
     require_examples(tracks, classes)
     x, labels, groups, dims = training_rows(tracks, frame_step)
+    # per row: its view's points on the object (fusion weights) and its track's fused
+    # dimensions (the dimension model learns one per track, as the live check sees it)
+    points = [
+        p
+        for t in tracks
+        for p in (t.points if len(t.points) == len(t.features) else [1] * len(t.features))[
+            ::frame_step
+        ]
+    ]
+    track_dims = [t.track_dims for t in tracks for _ in t.features[::frame_step]]
     c_grid, gamma_grid = (C_GRID, GAMMA_GRID) if grids is None else grids
     bar = Progress(len(c_grid) * len(gamma_grid), "cross-validation")
     clf = train(
@@ -447,6 +461,8 @@ def train_from_tracks(
         c_grid=c_grid,
         gamma_grid=gamma_grid,
         on_step=lambda done, _total: bar.update(done),
+        weights=np.asarray(points, dtype=np.float64),
+        group_dims_m=np.asarray(track_dims, dtype=np.float64).reshape(-1, 3),
     )
     bar.close()
     per_class = {}
@@ -520,7 +536,8 @@ def evaluate_tracks(
         r.n_frames += len(t.features)
         td = np.array(t.track_dims)
         for w, tc in per_window.items():
-            r.tracks_ok[w] += tc.for_track(t.kind, t.features, td).class_name in right
+            got = tc.for_track(t.kind, t.features, td, points=t.points).class_name
+            r.tracks_ok[w] += got in right
     return Evaluation(rep, conf, feats)
 
 

@@ -257,6 +257,9 @@ class TrackResult:
     frame_dims: tuple[tuple[float, float, float], ...] = field(
         default=(), repr=False, compare=False
     )
+    #: those frames' foreground points on the object: how well each view saw it (the
+    #: classifier weighs views by them)
+    frame_points: tuple[int, ...] = field(default=(), repr=False, compare=False)
     #: a replay's track cut by a restart (:attr:`Track.partial`); "" whole
     partial: str = ""
 
@@ -371,6 +374,7 @@ def fuse(track: Track, speed_m_s: float, belt_speed_m_s: float | None = None) ->
         truncated=not track.whole,
         frame_features=feats,
         frame_dims=tuple((m.length_m, m.width_m, m.height_m) for m in with_f),
+        frame_points=tuple(m.n_points for m in with_f),
         partial=track.partial,
     )
 

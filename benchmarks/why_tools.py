@@ -74,11 +74,13 @@ from tofcell.calib.calibration import calibrate
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, random_cell
 from tofcell.hw.sim.score import score, truth_xy
-from tofcell.models.classifier import DIMS_TOLERANCE
 from tofcell.models.laplacian import FeatureParams
 from tofcell.models.store import Model
 
 ROUND = ("pipe", "bowl")
+#: "measurement off": (absolute m, relative) tolerance per axis against the truth (the
+#: dimension check's before issue 21)
+DIMS_TOLERANCE = (0.015, 0.05)
 STAGES = (
     "no result",
     "no whole view",
@@ -148,12 +150,10 @@ def diagnose(
         row["stage"] = "SVM vote"
     elif not clf.dims_match(clf.class_names.index(t.class_name), td):
         row["stage"] = "dimension check"
-        ex = clf.examples_dims[clf.class_names.index(t.class_name)]
-        a, r = clf.dims_tolerance
-        excess = np.max(np.abs(ex - td) / (a + r * ex), axis=1)
-        row["nearest_example_mm"] = [round(1000 * v, 1) for v in ex[int(np.argmin(excess))]]
-        row["n_examples"] = int(ex.shape[0])
-        row["excess"] = round(float(excess.min()), 2)
+        assert clf.dims_model is not None
+        k = clf.class_names.index(t.class_name)
+        row["excess"] = round(clf.dims_model.excess(k, td), 2)
+        row["margin"] = round(clf.dims_model.margin, 2)
     elif got == "box":
         row["stage"] = "cuboid decision"
     else:
@@ -234,9 +234,9 @@ def cell_unit(
         "cell": cell_id,
         "width": width,
         "cv": float(clf.info.get("cv_success", float("nan"))),
-        # the taught examples' dimensions per class (m), for studying a dimension model
+        # the taught tracks' dimensions per class (m), for studying a dimension model
         "examples_m": {
-            n: e.tolist() for n, e in zip(clf.class_names, clf.examples_dims, strict=True)
+            n: [list(t.track_dims) for t in teach if t.class_name == n] for n in clf.class_names
         },
         "rows": rows,
         "extras": extras,
@@ -273,7 +273,7 @@ def summary(units: list[dict[str, Any]]) -> str:
 def details(units: list[dict[str, Any]]) -> str:
     lines = [
         "| cell | px | class | pose | stage | got | kind | SVM positive | dims mm | truth mm "
-        "| nearest taught example mm (of n; excess over tolerance) |",
+        "| dimension model: excess |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for u in units:
@@ -284,9 +284,8 @@ def details(units: list[dict[str, Any]]) -> str:
             dm = "x".join(f"{v:.0f}" for v in r.get("dims_mm", [])) or "-"
             tm = "x".join(f"{v:.0f}" for v in r["truth_mm"])
             near = "-"
-            if "nearest_example_mm" in r:
-                near = "x".join(f"{v:.0f}" for v in r["nearest_example_mm"])
-                near += f" (of {r['n_examples']}; {r['excess']:.2f})"
+            if "excess" in r:
+                near = f"{r['excess']:.2f} half-ranges out (margin {r['margin']:.2f})"
             lines.append(
                 f"| {u['cell']} | {u['width']} | {r['class']} | {r['pose']} | {r['stage']} | "
                 f"{r['got']} | {r.get('kind', '-')} | {pos} | {dm} | {tm} | {near} |"

@@ -2,17 +2,22 @@
 
 The decision rule of the conveyor paper: exactly one SVM positive -> that class;
 none or several -> unknown (class id 0). Then, not in the paper, the **dimension
-check**: the object's length, width and height must match those of one of the
-tracks the class was taught with (each within ``DIMS_TOLERANCE``: 15 mm + 5 %),
-else it is unknown. The SVMs see shape; the check keeps a shape the model never
-learnt, of other size, from being reported as the nearest taught class (a pipe as
-a U-channel, a bowl as a helmet), which the SVMs alone do (``docs/classification.md``).
+model** (:mod:`models.dimensions`): the object's length, width and height must lie
+within the family range of one of the poses the class was taught in, widened by an
+open-set margin chosen on held-out teaching tracks, else it is unknown. The SVMs see
+shape; the dimension model keeps a shape the model never learnt, of other size, from
+being reported as the nearest taught class (a pipe as a U-channel, a bowl as a
+helmet), which the SVMs alone do (``docs/classification.md``).
+
+**Confidence** is a probability: each SVM's output is mapped by a Platt sigmoid
+fitted on the outputs it gave to held-out tracks in the cross-validation
+(:mod:`models.calibration`); a class's confidence is its calibrated probability.
 
 Training (scikit-learn ``SVC``) scales the features to zero mean and unit variance
 and chooses ``C`` and ``gamma`` by cross-validation over groups (the frames of one
 track never sit on both sides of a fold), scored by the decision itself. A trained
 model is held as plain arrays (support vectors, dual coefficients, intercepts,
-scaler, dimension examples): the decision function is evaluated here, and
+scaler, dimension ranges, Platt maps): the decision function is evaluated here, and
 :mod:`models.store` saves and loads the arrays without any code execution on load.
 """
 
@@ -26,6 +31,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.models.calibration import platt_apply, platt_fit, reliability
+from tofcell.models.dimensions import DimsModel, fit_dims_model
 from tofcell.models.errors import ModelError
 
 #: class id of "none of the trained classes"
@@ -35,8 +42,8 @@ BOX_ID = 1
 #: first class id of the trained classes (in sorted name order)
 FIRST_TOOL_ID = 2
 
-#: dimension check: (absolute m, relative) tolerance per axis, see the module docstring
-DIMS_TOLERANCE = (0.015, 0.05)
+#: bins of the reliability table (calibrated confidence of the decisions)
+RELIABILITY_EDGES = (0.0, 0.5, 0.7, 0.8, 0.9, 0.95, 1.0)
 
 C_GRID = (1.0, 10.0, 100.0, 1000.0)
 GAMMA_GRID = (0.01, 0.03, 0.1, 0.3, 1.0)
@@ -48,8 +55,9 @@ class Decision:
 
     class_id: int  # UNKNOWN_ID, or FIRST_TOOL_ID + index of the class
     class_name: str  # "unknown" or the class name
-    #: 0..1: for a class, sigmoid(2 f_win) * (1 - sigmoid(2 f_next)), f the SVM outputs;
-    #: for unknown, 1 - sigmoid(2 f_max)
+    #: 0..1: for a class, its calibrated probability (Platt map of its SVM's output;
+    #: a model without maps: sigmoid(2 f_win) * (1 - sigmoid(2 f_next))); for unknown,
+    #: 1 - the highest class probability
     confidence: float
 
 
@@ -80,10 +88,10 @@ class ToolClassifier:
     svms: list[BinarySvm]
     #: cross-validation figures and chosen hyper-parameters (for the metadata)
     info: dict[str, Any] = field(default_factory=dict)
-    #: per class the (length, width, height) in m of the tracks it was taught with,
-    #: (m_k, 3); empty: no dimension check (the paper's rule alone)
-    examples_dims: list[NDArray[np.float64]] = field(default_factory=list)
-    dims_tolerance: tuple[float, float] = DIMS_TOLERANCE
+    #: the per-class dimension model; None: no dimension check (the paper's rule alone)
+    dims_model: DimsModel | None = None
+    #: (n_classes, 2) Platt maps (a, b) of the SVM outputs; None: uncalibrated
+    platt: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         if len(self.svms) != len(self.class_names):
@@ -120,22 +128,33 @@ class ToolClassifier:
         return [self._rule(row, None if d is None else d[i]) for i, row in enumerate(f)]
 
     def dims_match(self, k: int, dims_m: NDArray[np.float64]) -> bool:
-        """Whether ``dims_m`` matches a taught example of class index ``k`` (True when
-        the model has no examples: no check)."""
-        if not self.examples_dims:
+        """Whether ``dims_m`` lies within the dimension model of class index ``k`` (True
+        without a dimension model: no check)."""
+        if self.dims_model is None:
             return True
-        ex = self.examples_dims[k]
-        tol = self.dims_tolerance[0] + self.dims_tolerance[1] * ex
-        return bool(np.any(np.all(np.abs(ex - dims_m) <= tol, axis=1)))
+        return self.dims_model.accepts(k, np.asarray(dims_m, dtype=np.float64))
+
+    def probabilities(self, f: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        """Calibrated class probabilities (n, k) of SVM outputs (n, k); None without
+        Platt maps."""
+        if self.platt is None:
+            return None
+        return platt_apply(self.platt, np.atleast_2d(f))
 
     def _rule(self, f: NDArray[np.float64], dims_m: NDArray[np.float64] | None) -> Decision:
         pos = np.flatnonzero(f > 0)
         order = np.argsort(-f)
+        p = self.probabilities(f)
         if pos.size == 1 and (dims_m is None or self.dims_match(int(pos[0]), dims_m)):
             i = int(pos[0])
-            nxt = float(f[order[1]]) if f.size > 1 else -10.0
-            conf = _sigmoid(2 * float(f[i])) * (1.0 - _sigmoid(2 * nxt))
+            if p is not None:
+                conf = float(p[0, i])
+            else:
+                nxt = float(f[order[1]]) if f.size > 1 else -10.0
+                conf = _sigmoid(2 * float(f[i])) * (1.0 - _sigmoid(2 * nxt))
             return Decision(FIRST_TOOL_ID + i, self.class_names[i], conf)
+        if p is not None:
+            return Decision(UNKNOWN_ID, "unknown", 1.0 - float(p[0].max()))
         return Decision(UNKNOWN_ID, "unknown", 1.0 - _sigmoid(2 * float(f[order[0]])))
 
     def predict_ids(
@@ -148,6 +167,23 @@ def _sigmoid(x: float) -> float:
     return 1.0 / (1.0 + math.exp(-max(min(x, 50.0), -50.0)))
 
 
+def fuse_features(
+    features: NDArray[np.float64], weights: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """One feature vector of a track from its views (n, d): their mean weighted by
+    ``weights`` (n,) (how well each view saw the object, e.g. its points on the object;
+    None or all zero: equal weights)."""
+    x = np.atleast_2d(np.asarray(features, dtype=np.float64))
+    if weights is None:
+        return np.asarray(x.mean(axis=0), dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (x.shape[0],) or not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValueError(f"weights: need ({x.shape[0]},) finite and >= 0")
+    if w.sum() <= 0:
+        return np.asarray(x.mean(axis=0), dtype=np.float64)
+    return np.asarray(w @ x / w.sum(), dtype=np.float64)
+
+
 def train(
     features: NDArray[np.float64],
     labels: list[str],
@@ -158,16 +194,24 @@ def train(
     c_grid: tuple[float, ...] = C_GRID,
     gamma_grid: tuple[float, ...] = GAMMA_GRID,
     on_step: Callable[[int, int], None] | None = None,
+    weights: NDArray[np.float64] | None = None,
+    group_dims_m: NDArray[np.float64] | None = None,
 ) -> ToolClassifier:
     """Train the one-vs-rest SVMs on feature rows with their class names.
 
     ``groups`` (one id per row, e.g. the track) keep related rows in one fold.
-    ``dims_m`` (n, 3), each row's length, width, height, turns on the dimension check:
-    a class's examples are the median dimensions of its groups. ``C`` and ``gamma``
-    (shared by the n SVMs) are chosen by ``folds``-fold grouped cross-validation on
-    the decision's success rate (the check included, with the examples of the
-    training folds); ties go to the smaller C, then the smaller gamma. Deterministic
-    for a seed. ``on_step(done, total)`` is called after each grid point (progress).
+    ``dims_m`` (n, 3), each row's length, width, height, turns on the dimension model
+    (:mod:`models.dimensions`), learnt from one (length, width, height) per group:
+    ``group_dims_m`` (one row per row, the same within a group: the track's fused
+    dimensions), else the median of the group's rows. ``C`` and ``gamma`` (shared by
+    the n SVMs) are chosen by ``folds``-fold grouped cross-validation on the decision's
+    success rate per row (the dimension model included, learnt from the training
+    folds); ties go to the smaller C, then the smaller gamma. Then, with the chosen
+    ``C`` and ``gamma``, each held-out group's rows are fused (:func:`fuse_features`,
+    weighted by ``weights``: e.g. each row's points on the object) into one track
+    decision, and the SVM outputs of these held-out tracks calibrate the Platt maps
+    (:mod:`models.calibration`); their reliability is in ``info``. Deterministic for a
+    seed. ``on_step(done, total)`` is called after each grid point (progress).
     """
     from sklearn.model_selection import StratifiedGroupKFold
     from sklearn.svm import SVC
@@ -183,20 +227,30 @@ def train(
     if not np.all(np.isfinite(x)):
         raise ValueError("features: not all finite")
     y = np.array([names.index(s) for s in labels])
+    groups = np.asarray(groups, dtype=np.int64)
     if dims_m is not None and np.shape(dims_m) != (x.shape[0], 3):
         raise ValueError(f"dims_m: need ({x.shape[0]}, 3), got {np.shape(dims_m)}")
+    if group_dims_m is not None and np.shape(group_dims_m) != (x.shape[0], 3):
+        raise ValueError(f"group_dims_m: need ({x.shape[0]}, 3), got {np.shape(group_dims_m)}")
+    w_rows = None if weights is None else np.asarray(weights, dtype=np.float64)
+    if w_rows is not None and w_rows.shape != (x.shape[0],):
+        raise ValueError(f"weights: need ({x.shape[0]},), got {w_rows.shape}")
     dims = None if dims_m is None else np.asarray(dims_m, dtype=np.float64)
+    gdims = None if group_dims_m is None else np.asarray(group_dims_m, dtype=np.float64)
 
-    def examples(rows: NDArray[np.int64]) -> list[NDArray[np.float64]]:
-        if dims is None:
-            return []
+    def track_dims(rows: NDArray[np.int64], k: int) -> NDArray[np.float64]:
+        assert dims is not None
+        sel = rows[y[rows] == k]
         out = []
-        for k in range(len(names)):
-            sel = rows[y[rows] == k]
-            gs = np.unique(groups[sel])
-            ex = [np.median(dims[sel[groups[sel] == gg]], axis=0) for gg in gs]
-            out.append(np.array(ex).reshape(-1, 3))
-        return out
+        for gg in np.unique(groups[sel]):
+            mine = sel[groups[sel] == gg]
+            out.append(gdims[mine[0]] if gdims is not None else np.median(dims[mine], axis=0))
+        return np.array(out).reshape(-1, 3)
+
+    def dims_model(rows: NDArray[np.int64]) -> DimsModel | None:
+        if dims is None:
+            return None
+        return fit_dims_model([track_dims(rows, k) for k in range(len(names))])
 
     mean = x.mean(axis=0)
     scale = x.std(axis=0)
@@ -229,17 +283,15 @@ def train(
     k_folds = max(2, min(folds, n_groups, int(np.bincount(y).min())))
     cv = StratifiedGroupKFold(n_splits=k_folds, shuffle=True, random_state=seed)
     splits = list(cv.split(xs, y, groups))
+    fold_dims = [dims_model(tr) for tr, _ in splits]
     scores: dict[str, float] = {}
     best: tuple[float, float, float] | None = None
+    ones, zeros = np.ones(x.shape[1]), np.zeros(x.shape[1])
     for c in c_grid:
         for g in gamma_grid:
             ok = 0
-            for tr, te in splits:
-                svms = fit(xs[tr], y[tr], c, g)
-                ex = examples(tr)
-                clf = ToolClassifier(
-                    names, np.zeros(x.shape[1]), np.ones(x.shape[1]), svms, examples_dims=ex
-                )
+            for (tr, te), dm in zip(splits, fold_dims, strict=True):
+                clf = ToolClassifier(names, zeros, ones, fit(xs[tr], y[tr], c, g), dims_model=dm)
                 got = clf.predict_ids(xs[te], None if dims is None else dims[te])
                 ok += int(np.sum(got == FIRST_TOOL_ID + y[te]))
             rate = ok / x.shape[0]
@@ -250,8 +302,39 @@ def train(
                 best = (rate, c, g)
     assert best is not None
     rate, c, g = best
+    # held-out tracks with the chosen C, gamma: fused as the live system fuses a track
+    held_f: list[NDArray[np.float64]] = []
+    held_y: list[int] = []
+    held_ok: list[bool] = []
+    held_pos: list[int] = []
+    for (tr, te), dm in zip(splits, fold_dims, strict=True):
+        clf = ToolClassifier(names, zeros, ones, fit(xs[tr], y[tr], c, g), dims_model=dm)
+        for gg in np.unique(groups[te]):
+            rows = te[groups[te] == gg]
+            fx = fuse_features(x[rows], None if w_rows is None else w_rows[rows])
+            fv = clf.decision_values((fx - mean) / scale)[0]
+            td = None
+            if dims is not None:
+                td = gdims[rows[0]] if gdims is not None else np.median(dims[rows], axis=0)
+            d = clf._rule(fv, td)
+            held_f.append(fv)
+            held_y.append(int(y[rows[0]]))
+            held_ok.append(d.class_id == FIRST_TOOL_ID + int(y[rows[0]]))
+            held_pos.append(d.class_id)
+    hf, hy = np.array(held_f), np.array(held_y)
+    platt = np.array([platt_fit(hf[:, k], hy == k) for k in range(len(names))])
+    # reliability of the calibrated confidence of the held-out track decisions
+    hp = platt_apply(platt, hf)
+    named = np.array(held_pos) >= FIRST_TOOL_ID
+    conf = np.array([hp[i, p - FIRST_TOOL_ID] for i, p in enumerate(held_pos) if p >= 2])
+    rel = reliability(conf, np.array(held_ok)[named], RELIABILITY_EDGES)
     clf = ToolClassifier(
-        names, mean, scale, fit(xs, y, c, g), examples_dims=examples(np.arange(x.shape[0]))
+        names,
+        mean,
+        scale,
+        fit(xs, y, c, g),
+        dims_model=dims_model(np.arange(x.shape[0])),
+        platt=platt,
     )
     train_rate = float(np.mean(clf.predict_ids(x, dims) == FIRST_TOOL_ID + y))
     clf.info = {
@@ -260,9 +343,14 @@ def train(
         "cv_folds": k_folds,
         "cv_success": rate,
         "cv_grid": scores,
+        "cv_track_success": float(np.mean(held_ok)),
+        "cv_tracks": len(held_ok),
+        "cv_reliability": rel,
         "train_success": train_rate,
         "n_samples": int(x.shape[0]),
         "n_groups": n_groups,
         "seed": seed,
     }
+    if clf.dims_model is not None:
+        clf.info["dimension_model"] = clf.dims_model.info
     return clf

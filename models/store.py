@@ -3,8 +3,9 @@
 A model directory holds
 
 - ``model.npz``: the arrays (feature scaling, and per class the support vectors,
-  dual coefficients, intercept and gamma), read with ``allow_pickle=False``, so
-  loading a model cannot execute code;
+  dual coefficients, intercept and gamma, the dimension model's pose ranges and the
+  Platt map of its scores), read with ``allow_pickle=False``, so loading a model
+  cannot execute code;
 - ``model.json``: format and software version, class names and ids, feature
   parameters with the feature version and digest, the training data digest,
   cross-validation figures, the date, and the SHA-256 of ``model.npz``.
@@ -33,17 +34,19 @@ import numpy as np
 from tofcell.hw.files import write_all
 from tofcell.models.classifier import (
     BOX_ID,
-    DIMS_TOLERANCE,
     FIRST_TOOL_ID,
     UNKNOWN_ID,
     BinarySvm,
     ToolClassifier,
 )
+from tofcell.models.dimensions import DimsModel
 from tofcell.models.errors import ModelError
 from tofcell.models.laplacian import FEATURE_VERSION, FeatureParams
 
 FORMAT = "tofcell-model"
-FORMAT_VERSION = 1
+#: 2: the per-class dimension model (pose ranges and an open-set margin) instead of
+#: taught examples with one tolerance, and Platt maps of the SVM outputs (issue 21)
+FORMAT_VERSION = 2
 ARRAYS = "model.npz"
 META = "model.json"
 
@@ -101,8 +104,11 @@ def save_model(
         arrays[f"dual_{i}"] = s.dual_coef
         arrays[f"intercept_{i}"] = np.array([s.intercept])
         arrays[f"gamma_{i}"] = np.array([s.gamma])
-        if classifier.examples_dims:
-            arrays[f"examples_{i}"] = classifier.examples_dims[i]
+        if classifier.dims_model is not None:
+            arrays[f"dims_lo_{i}"] = classifier.dims_model.lo_m[i]
+            arrays[f"dims_hi_{i}"] = classifier.dims_model.hi_m[i]
+    if classifier.platt is not None:
+        arrays["platt"] = classifier.platt
     buf = io.BytesIO()
     np.savez(buf, allow_pickle=False, **arrays)
     blob = buf.getvalue()
@@ -123,14 +129,12 @@ def save_model(
         },
         "training": training,
         "cross_validation": classifier.info,
-        "dimension_check": (
-            {
-                "tolerance_m": classifier.dims_tolerance[0],
-                "tolerance_rel": classifier.dims_tolerance[1],
-            }
-            if classifier.examples_dims
+        "dimension_model": (
+            {"margin": classifier.dims_model.margin, **classifier.dims_model.info}
+            if classifier.dims_model is not None
             else None
         ),
+        "calibration": "platt" if classifier.platt is not None else None,
         "arrays_sha256": hashlib.sha256(blob).hexdigest(),
     }
     # both written before either is put in place: a full disk leaves the old model
@@ -177,7 +181,7 @@ def load_model(model_dir: Path | str) -> Model:
     if meta.get("format_version") != FORMAT_VERSION:
         raise ModelError(
             f"{meta_path}: field 'format_version' is {meta.get('format_version')!r}, "
-            f"this software reads {FORMAT_VERSION}"
+            f"this software reads {FORMAT_VERSION}: retrain the model"
         )
     feat = _field(meta, "features", dict, meta_path)
     if feat.get("version") != FEATURE_VERSION:
@@ -235,15 +239,29 @@ def load_model(model_dir: Path | str) -> Model:
             raise ModelError(f"{arr_path}: array sv_{i} is not (m, {n_feat})")
         if s.dual_coef.shape != (s.support_vectors.shape[0],):
             raise ModelError(f"{arr_path}: array dual_{i} does not fit sv_{i}")
-    check = meta.get("dimension_check")
-    examples: list[np.ndarray] = []
-    tolerance = DIMS_TOLERANCE
+    check = meta.get("dimension_model")
+    dims_model = None
     if check is not None:
         try:
-            tolerance = (float(check["tolerance_m"]), float(check["tolerance_rel"]))
-            examples = [arrays[f"examples_{i}"].reshape(-1, 3) for i in range(len(names))]
+            margin = float(check["margin"])
+            lo = [arrays[f"dims_lo_{i}"].reshape(-1, 3) for i in range(len(names))]
+            hi = [arrays[f"dims_hi_{i}"].reshape(-1, 3) for i in range(len(names))]
         except (KeyError, TypeError, ValueError) as e:
-            raise ModelError(f"{meta_path}: field 'dimension_check' or its arrays: {e}") from None
+            raise ModelError(f"{meta_path}: field 'dimension_model' or its arrays: {e}") from None
+        if not margin >= 0 or any(a.shape != b.shape for a, b in zip(lo, hi, strict=True)):
+            raise ModelError(
+                f"{arr_path}: dimension model arrays dims_lo_i / dims_hi_i do not fit "
+                "(or field 'dimension_model.margin' < 0)"
+            )
+        info = {k: v for k, v in check.items() if k != "margin"}
+        dims_model = DimsModel(lo, hi, margin, info)
+    platt = None
+    if meta.get("calibration") == "platt":
+        platt = arrays.get("platt")
+        if platt is None or platt.shape != (len(names), 2):
+            raise ModelError(f"{arr_path}: array platt missing or not ({len(names)}, 2)")
+    elif meta.get("calibration") is not None:
+        raise ModelError(f"{meta_path}: field 'calibration' is not 'platt' or null")
     try:
         clf = ToolClassifier(
             names,
@@ -251,8 +269,8 @@ def load_model(model_dir: Path | str) -> Model:
             scale,
             svms,
             dict(meta.get("cross_validation", {})),
-            examples_dims=examples,
-            dims_tolerance=tolerance,
+            dims_model=dims_model,
+            platt=platt,
         )
     except ModelError as e:
         raise ModelError(f"{meta_path}: field 'classes': {e}") from None

@@ -109,15 +109,17 @@ def test_decision_rule_matches_sklearn_svms() -> None:
     assert clf.class_id("a") == FIRST_TOOL_ID
 
 
-def test_dimension_check_reports_other_sizes_as_unknown() -> None:
+def test_dimension_model_reports_other_sizes_as_unknown() -> None:
     x, y, g = blobs(4)
     size = {"a": (0.40, 0.10, 0.06), "b": (0.30, 0.20, 0.01), "c": (0.23, 0.19, 0.11)}
-    dims = np.array([size[s] for s in y])
+    # each track (group) of a class 0..2 % larger than the last: a family's spread
+    dims = np.array([size[s] for s in y]) * (1 + 0.003 * (np.asarray(g)[:, None] % 8))
     clf = train(x, y, g, dims, seed=0, folds=3, c_grid=(10.0,), gamma_grid=(0.5,))
-    assert [e.shape for e in clf.examples_dims] == [(8, 3)] * 3  # one example per track
+    assert clf.dims_model is not None
+    assert [lo.shape for lo in clf.dims_model.lo_m] == [(1, 3)] * 3  # one pose per class
     row = x[0]  # a sample of class a
     assert clf.decide(row, np.array(size["a"]))[0].class_name == "a"
-    assert clf.decide(row, np.array([0.412, 0.104, 0.062]))[0].class_name == "a"  # tolerance
+    assert clf.decide(row, np.array(size["a"]) * 1.02)[0].class_name == "a"
     assert clf.decide(row, np.array([0.35, 0.09, 0.09]))[0].class_name == "unknown"
     assert clf.decide(row)[0].class_name == "a"  # no dimensions: the paper's rule alone
 
@@ -147,8 +149,11 @@ def test_model_round_trips_with_identical_predictions(
     d, x, f = saved
     m = load_model(d)
     np.testing.assert_array_equal(m.classifier.decision_values(x), f)
-    assert [e.shape for e in m.classifier.examples_dims] == [(8, 3)] * 3
+    dm = m.classifier.dims_model
+    assert dm is not None and [lo.shape for lo in dm.lo_m] == [(1, 3)] * 3
     assert m.classifier.dims_match(0, np.array([0.31, 0.21, 0.11]))
+    assert not m.classifier.dims_match(0, np.array([0.40, 0.21, 0.11]))
+    assert m.classifier.platt is not None and m.classifier.platt.shape == (3, 2)
     assert m.class_ids == {"unknown": 0, "box": 1, "a": 2, "b": 3, "c": 4}
     meta = json.loads((d / META).read_text())
     assert meta["features"]["params"]["k"] == 14 and meta["training"]["digest"] == "test"

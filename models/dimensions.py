@@ -1,0 +1,209 @@
+"""The dimension model: per class, the length, width and height its family can have.
+
+A class is taught with a few objects of one family (the same tool in several sizes,
+the simulator's +-15 %) lying in one or more stable poses. The model learns, per
+class and pose, a per-axis range [lo, hi] (m) that extrapolates the taught examples
+to the family, and one **open-set margin** chosen on held-out teaching tracks:
+
+1. **Poses**: a class's taught tracks (their fused length, width, height) grouped by
+   single linkage: two tracks are one pose when every axis differs by less than
+   ``POSE_LINK`` (relative to the smaller). 0.35: members of a +-15 % family differ by
+   at most 1.15 / 0.85 - 1 = 35 %; the poses of one tool differ by far more on at
+   least one axis (a helmet upright and on its side, a panel face up and on edge).
+2. **Family range** of a pose: per axis its mid-range (the tracks' (min + max) / 2:
+   from few draws of a uniform family a far steadier centre than either end) +- the
+   class's relative half-width times it (at least half the tracks' own range). The
+   class's half-width is the median, over its poses of n >= 2 tracks and their axes,
+   of the unbiased half-range of n uniform draws, (max - min) (n + 1) / (n - 1) / 2,
+   relative to the mid-range (a family's sizes vary by a share, not by millimetres);
+   a class without a pose seen twice gets the median over all classes, else
+   ``SINGLE_HALF_WIDTH``. (The per-pose ends themselves, from 6 tracks, scatter by a
+   third of the family's half-range: too loose a guide to its ends.)
+3. **Open-set margin**, in units of each axis's half-range (a family's spread is
+   relative: a 400 mm panel's +-15 % is 60 mm, a 40 mm height's 6 mm; at least
+   ``FLOOR_M``, the measurement's resolution), chosen by leave-one-track-out over the
+   teaching tracks: each track of a pose of at least three is held out, the model is
+   refitted without it, and its *excess* is how far it lies outside its class's
+   ranges (the worst axis, in those units); the impostors are every track of another
+   class against this class's ranges. The margin is the smallest of ``MARGIN_GRID``
+   that maximises min(held-out taught tracks accepted, ``ACCEPT_TARGET``) - impostors
+   accepted (each a share: Youden's J with the taught side capped): the smallest
+   margin that keeps ``ACCEPT_TARGET`` of the held-out taught tracks, unless
+   impostors come in first. The cap: a held-out track is judged against a range from
+   one track fewer than the final model has (leave-one-out is pessimistic), and the
+   largest of a few dozen excesses is one draw's bad luck, not the family's spread.
+   The held-out tracks carry the view-dependence of the measured extents (each track
+   was measured from other positions in the view); the impostors stand for shapes the
+   model never saw.
+
+An object is accepted for a class when, for one of its poses, every axis lies within
+[lo - m h, hi + m h], m the margin and h = max((hi - lo) / 2, ``FLOOR_M``). The
+arrays (per class (p, 3) lo and hi) and the margin are what :mod:`models.store`
+saves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+#: two tracks are one pose when every axis differs by less than this (relative)
+POSE_LINK = 0.35
+#: the relative half-width of a class when no class has a pose seen twice
+SINGLE_HALF_WIDTH = 0.15
+#: open-set margins tried (in half-ranges of an axis)
+MARGIN_GRID = tuple(i * 0.05 for i in range(0, 41))
+#: share of held-out taught tracks the margin is to keep (see the module docstring)
+ACCEPT_TARGET = 0.95
+#: the least half-range an axis is measured in (m): the measurement's resolution
+#: (the pipeline measures a box to about 2 mm at 640x480, 5 mm at 320x240)
+FLOOR_M = 0.003
+
+
+@dataclass
+class DimsModel:
+    """Per class the poses' ranges (m), and the open-set margin (in half-ranges)."""
+
+    lo_m: list[NDArray[np.float64]]  # per class (p_k, 3)
+    hi_m: list[NDArray[np.float64]]
+    margin: float
+    #: how the margin was chosen (held-out acceptance per margin, ...), for the metadata
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def excess(self, k: int, dims_m: NDArray[np.float64]) -> float:
+        """How far ``dims_m`` (length, width, height, m) lies outside the nearest pose of
+        class ``k`` on its worst axis, in that axis's half-ranges (0 inside)."""
+        return excess(self.lo_m[k], self.hi_m[k], dims_m)
+
+    def accepts(self, k: int, dims_m: NDArray[np.float64]) -> bool:
+        return self.excess(k, dims_m) <= self.margin + 1e-12
+
+
+def excess(lo: NDArray[np.float64], hi: NDArray[np.float64], d: NDArray[np.float64]) -> float:
+    """See :meth:`DimsModel.excess`; ``lo``, ``hi`` (p, 3)."""
+    if lo.shape[0] == 0:
+        return float("inf")
+    out = np.maximum(np.maximum(lo - d, d - hi), 0.0)  # (p, 3)
+    half = np.maximum(0.5 * (hi - lo), FLOOR_M)
+    return float(np.min(np.max(out / half, axis=1)))
+
+
+def poses(dims_m: NDArray[np.float64], link: float = POSE_LINK) -> list[NDArray[np.int64]]:
+    """Single-linkage groups (indices) of rows whose every axis differs by < ``link``
+    relative to the smaller; in order of their first row."""
+    n = dims_m.shape[0]
+    label = np.arange(n)
+    for i in range(n):
+        for j in range(i + 1, n):
+            a, b = dims_m[i], dims_m[j]
+            rel = np.abs(a - b) / np.maximum(np.minimum(a, b), 1e-6)
+            if np.all(rel < link) and label[i] != label[j]:
+                label[label == label[j]] = label[i]
+    out: list[NDArray[np.int64]] = []
+    for g in dict.fromkeys(label.tolist()):
+        out.append(np.flatnonzero(label == g))
+    return out
+
+
+def _half_widths(d: NDArray[np.float64]) -> list[float]:
+    """Per pose of two tracks or more and axis: the family's relative half-width, from
+    the unbiased range of n uniform draws ((max - min) (n + 1) / (n - 1))."""
+    hw: list[float] = []
+    for g in poses(d):
+        if len(g) < 2:
+            continue
+        x = d[g]
+        mn, mx = x.min(axis=0), x.max(axis=0)
+        half = 0.5 * (mx - mn) * (len(g) + 1) / (len(g) - 1)
+        hw += list(half / np.maximum(0.5 * (mn + mx), 1e-6))
+    return hw
+
+
+def pooled_half_width(per_class: list[NDArray[np.float64]]) -> float:
+    """Median relative half-width over every class's poses and axes
+    (:func:`_half_widths`); :data:`SINGLE_HALF_WIDTH` without a pose seen twice."""
+    hw = [h for d in per_class for h in _half_widths(d)]
+    return float(np.median(hw)) if hw else SINGLE_HALF_WIDTH
+
+
+def class_half_width(d: NDArray[np.float64], pooled: float) -> float:
+    """The class's relative half-width: the median over its poses and axes, else
+    ``pooled``."""
+    hw = _half_widths(d)
+    return float(np.median(hw)) if hw else pooled
+
+
+def _ranges(
+    dims_m: NDArray[np.float64], pooled: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Family ranges (lo, hi), (p, 3) each, of one class's tracks: per pose its
+    mid-range (the best centre of a uniform family from few draws) +- the class's
+    relative half-width, at least the tracks' own range."""
+    h = class_half_width(dims_m, pooled)
+    lo, hi = [], []
+    for g in poses(dims_m):
+        x = dims_m[g]
+        mn, mx = x.min(axis=0), x.max(axis=0)
+        mid = 0.5 * (mn + mx)
+        half = np.maximum(h * mid, 0.5 * (mx - mn))
+        lo.append(mid - half)
+        hi.append(mid + half)
+    return np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
+
+
+def fit_dims_model(per_class: list[NDArray[np.float64]], margin: float | None = None) -> DimsModel:
+    """The dimension model of classes taught with the tracks ``per_class[k]`` ((n_k, 3)
+    length, width, height in m). ``margin`` None: chosen by leave-one-track-out
+    (module docstring); else given (in half-ranges)."""
+    per_class = [np.asarray(d, dtype=np.float64).reshape(-1, 3) for d in per_class]
+    pooled = pooled_half_width(per_class)
+    rng = [_ranges(d, pooled) for d in per_class]
+    info: dict[str, Any] = {
+        "pose_link": POSE_LINK,
+        "half_width": [class_half_width(d, pooled) for d in per_class],
+    }
+    if margin is None:
+        margin, info["margin_choice"] = choose_margin(per_class, rng, pooled)
+    return DimsModel([r[0] for r in rng], [r[1] for r in rng], float(margin), info)
+
+
+def choose_margin(
+    per_class: list[NDArray[np.float64]],
+    rng: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+    half: float,
+) -> tuple[float, dict[str, Any]]:
+    """The open-set margin by leave-one-track-out (module docstring), with the held-out
+    and impostor acceptance at the chosen margin."""
+    held: list[float] = []
+    for d in per_class:
+        for g in poses(d):
+            if len(g) < 3:
+                continue
+            for i in g:
+                rest = np.delete(d, i, axis=0)
+                lo, hi = _ranges(rest, half)
+                held.append(excess(lo, hi, d[i]))
+    imp: list[float] = []
+    for k, (lo, hi) in enumerate(rng):
+        for j, d in enumerate(per_class):
+            if j != k:
+                imp += [excess(lo, hi, row) for row in d]
+    h, im = np.array(held), np.array(imp)
+    best_m, best_j = MARGIN_GRID[-1] if not held else 0.0, -np.inf
+    if held:
+        for m in MARGIN_GRID:
+            tpr = float(np.mean(h <= m + 1e-12))
+            fpr = float(np.mean(im <= m + 1e-12)) if im.size else 0.0
+            if min(tpr, ACCEPT_TARGET) - fpr > best_j + 1e-12:
+                best_m, best_j = m, min(tpr, ACCEPT_TARGET) - fpr
+    tpr = float(np.mean(h <= best_m + 1e-12)) if h.size else float("nan")
+    fpr = float(np.mean(im <= best_m + 1e-12)) if im.size else float("nan")
+    return best_m, {
+        "held_out_tracks": int(h.size),
+        "held_out_accepted": tpr,
+        "impostors": int(im.size),
+        "impostors_accepted": fpr,
+    }

@@ -1,0 +1,153 @@
+"""The per-class dimension model, calibrated scores and fusion over a track (issue 21)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tofcell.models.calibration import platt_apply, platt_fit, reliability
+from tofcell.models.classifier import fuse_features, train
+from tofcell.models.dimensions import fit_dims_model
+from tofcell.models.errors import ModelError
+from tofcell.models.laplacian import FeatureParams
+from tofcell.models.store import META, load_model, save_model
+
+#: a tool in two stable poses (length, width, height in m), and two other classes
+PANEL = {"face_up": (0.36, 0.26, 0.04), "on_edge": (0.36, 0.04, 0.26)}
+OTHERS = {"helmet": (0.28, 0.22, 0.16), "rod": (0.50, 0.03, 0.03)}
+
+
+def family(nominal: tuple[float, ...], n: int, rng: np.random.Generator) -> np.ndarray:
+    """n members of a +-15 % family (each axis drawn apart), measured with 1.5 mm noise:
+    what a class's taught tracks measure."""
+    s = rng.uniform(0.85, 1.15, size=(n, 3))
+    return np.asarray(nominal) * s + rng.normal(0, 0.0015, size=(n, 3))
+
+
+def taught(
+    seed: int = 0, n_per_pose: int = 6
+) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
+    """Feature rows (5 per track, well apart per class), labels, groups, track dims."""
+    rng = np.random.default_rng(seed)
+    centres = {"panel": (0.0, 0.0), "helmet": (4.0, 0.0), "rod": (0.0, 4.0)}
+    sizes = {"panel": list(PANEL.values()), "helmet": [OTHERS["helmet"]], "rod": [OTHERS["rod"]]}
+    x, y, g, d = [], [], [], []
+    track = 0
+    for name, noms in sizes.items():
+        for nom in noms:
+            for dims in family(nom, n_per_pose, rng):
+                x.append(rng.normal(centres[name], 0.3, size=(5, 2)))
+                y += [name] * 5
+                g += [track] * 5
+                d += [dims] * 5
+                track += 1
+    return np.concatenate(x), y, np.asarray(g), np.asarray(d)
+
+
+@pytest.fixture(scope="module")
+def model() -> tuple[object, np.ndarray]:
+    x, y, g, d = taught()
+    clf = train(x, y, g, d, seed=0, folds=3, c_grid=(10.0,), gamma_grid=(0.5,), group_dims_m=d)
+    return clf, x[0]  # a feature row of the panel
+
+
+def test_a_class_taught_at_15_percent_is_recognised_at_its_extremes_and_refused_20_outside(
+    model: tuple[object, np.ndarray],
+) -> None:
+    clf, row = model
+    for pose, nom in PANEL.items():
+        n = np.asarray(nom)
+        for corner in ([0.85] * 3, [1.15] * 3, [0.85, 1.15, 1.0], [1.15, 0.85, 1.15]):
+            got = clf.decide(row, n * np.asarray(corner))[0]  # type: ignore[attr-defined]
+            assert got.class_name == "panel", (pose, corner)
+        # 20 % beyond the family's ends on one axis, the others in the family
+        for axis in range(3):
+            for f in (1.15 * 1.2, 0.85 * 0.8):
+                s = np.ones(3)
+                s[axis] = f
+                got = clf.decide(row, n * s)[0]  # type: ignore[attr-defined]
+                assert got.class_name == "unknown", (pose, axis, f)
+    # and the panel's shape at the size of neither pose (its length and height alike)
+    assert clf.decide(row, np.array([0.36, 0.26, 0.26]))[0].class_name == "unknown"  # type: ignore[attr-defined]
+
+
+def test_poses_are_told_apart_and_a_pose_seen_once_gets_the_pooled_spread() -> None:
+    rng = np.random.default_rng(3)
+    up = family(PANEL["face_up"], 6, rng)
+    edge = family(PANEL["on_edge"], 1, rng)
+    dm = fit_dims_model([np.concatenate([up, edge])])
+    assert dm.lo_m[0].shape == (2, 3)
+    (half,) = dm.info["half_width"]
+    assert 0.08 < half < 0.25  # learnt from the face-up pose's six tracks (truth 0.15)
+    assert dm.accepts(0, edge[0] * (1 + 0.8 * half))
+    assert not dm.accepts(0, edge[0] * (1 + half) + 0.04)
+
+
+def test_the_margin_is_chosen_on_held_out_tracks() -> None:
+    rng = np.random.default_rng(5)
+    a = family((0.40, 0.10, 0.06), 10, rng)
+    b = family((0.30, 0.20, 0.02), 10, rng)
+    dm = fit_dims_model([a, b])
+    ch = dm.info["margin_choice"]
+    assert ch["held_out_tracks"] == 20 and ch["held_out_accepted"] >= 0.9
+    assert ch["impostors_accepted"] == 0.0
+    assert 0.0 <= dm.margin <= 2.0
+    assert fit_dims_model([a, b], margin=0.5).margin == 0.5
+
+
+def test_platt_maps_recover_a_known_probability() -> None:
+    rng = np.random.default_rng(0)
+    f = rng.normal(0.0, 2.0, 4000)
+    p_true = 1 / (1 + np.exp(-(1.5 * f - 0.5)))
+    y = rng.uniform(size=f.size) < p_true
+    a, b = platt_fit(f, y)
+    assert abs(a - 1.5) < 0.15 and abs(b + 0.5) < 0.15
+    p = platt_apply(np.array([[a, b]]), f[:, None])[:, 0]
+    rows = reliability(p, y, (0.0, 0.25, 0.5, 0.75, 1.0))
+    assert sum(r["n"] for r in rows) == f.size
+    for r in rows:
+        assert r["predicted"] is not None and r["observed"] is not None
+        assert abs(r["predicted"] - r["observed"]) < 0.05
+    # separable outputs: a finite slope (Platt's smoothed targets)
+    a2, _ = platt_fit(np.array([-3.0, -2.0, 2.0, 3.0]), np.array([False, False, True, True]))
+    assert np.isfinite(a2) and 0 < a2 < 20
+
+
+def test_confidence_is_the_calibrated_probability(model: tuple[object, np.ndarray]) -> None:
+    clf, row = model
+    dec = clf.decide(row, np.asarray(PANEL["face_up"]))[0]  # type: ignore[attr-defined]
+    f = clf.decision_values(row)  # type: ignore[attr-defined]
+    k = clf.class_names.index("panel")  # type: ignore[attr-defined]
+    assert dec.confidence == pytest.approx(float(platt_apply(clf.platt, f)[0, k]))  # type: ignore[attr-defined]
+    rel = clf.info["cv_reliability"]  # type: ignore[attr-defined]
+    assert sum(r["n"] for r in rel) > 0
+
+
+def test_fusion_weighs_views_by_how_well_they_saw_the_object() -> None:
+    x = np.array([[0.0, 0.0], [1.0, 2.0]])
+    np.testing.assert_allclose(fuse_features(x), [0.5, 1.0])
+    np.testing.assert_allclose(fuse_features(x, np.array([300.0, 100.0])), [0.25, 0.5])
+    np.testing.assert_allclose(fuse_features(x, np.zeros(2)), [0.5, 1.0])
+    with pytest.raises(ValueError, match="weights"):
+        fuse_features(x, np.array([1.0, -1.0]))
+
+
+def test_a_model_of_the_old_format_is_refused_with_retrain(tmp_path: Path) -> None:
+    x, y, g, d = taught(1, n_per_pose=4)
+    x14 = np.concatenate([x, np.random.default_rng(0).normal(0, 0.01, (x.shape[0], 12))], axis=1)
+    clf = train(x14, y, g, d, seed=0, folds=3, c_grid=(10.0,), gamma_grid=(0.1,))
+    out = save_model(tmp_path / "m", clf, FeatureParams(), {"digest": "t"})
+    m = load_model(out)
+    assert m.classifier.dims_model is not None and clf.dims_model is not None
+    for a, b in zip(m.classifier.dims_model.hi_m, clf.dims_model.hi_m, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert m.classifier.dims_model.margin == clf.dims_model.margin
+    np.testing.assert_array_equal(m.classifier.platt, clf.platt)  # type: ignore[arg-type]
+    meta = json.loads((out / META).read_text())
+    meta["format_version"] = 1  # examples with one tolerance: not this model
+    (out / META).write_text(json.dumps(meta))
+    with pytest.raises(ModelError, match=r"format_version.*retrain"):
+        load_model(out)
