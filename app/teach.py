@@ -434,7 +434,7 @@ def train_from_tracks(
     dimension_check: bool = True,
 ) -> ToolClassifier:
     """Train on labelled tracks; refuses (ModelError) a class without usable tracks.
-    ``dimension_check``: keep the tracks' dimensions as examples (see
+    ``dimension_check``: learn the dimension model from the tracks (see
     :mod:`models.classifier`); False gives the paper's rule alone."""
     require_two_classes(classes)
     require_examples(tracks, classes)

@@ -44,6 +44,7 @@ from track_cache import CellTracks, load_cell
 from tofcell.app.teach import TrackFeatures, train_from_tracks
 from tofcell.models.calibration import reliability
 from tofcell.models.classifier import RELIABILITY_EDGES, ToolClassifier, fuse_features
+from tofcell.models.dimensions import fit_dims_model
 from tofcell.models.laplacian import FeatureParams
 from tofcell.models.store import load_model, save_model
 
@@ -110,7 +111,16 @@ def trained(ct: CellTracks, work: Path, retrain: bool) -> ToolClassifier:
     """The cell's classifier, trained once and kept in ``work`` (``retrain``: again)."""
     d = work / f"model-{ct.cell}-{ct.width}"
     if d.is_dir() and not retrain:
-        return load_model(d).classifier
+        # the SVMs as trained; the dimension model refitted by this code from the
+        # tracks' dimensions, as training fits the final model's (cheap)
+        clf = load_model(d).classifier
+        clf.dims_model = fit_dims_model(
+            [
+                np.array([t.track_dims for t in ct.teach if t.class_name == n])
+                for n in clf.class_names
+            ]
+        )
+        return clf
     clf = train_from_tracks(ct.teach, TAUGHT, seed=0, dimension_check=True)
     save_model(d, clf, FeatureParams(with_dimensions=True), {"digest": f"cell {ct.cell}"})
     return clf

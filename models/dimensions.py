@@ -12,7 +12,9 @@ to the family, and one **open-set margin** chosen on held-out teaching tracks:
    least one axis (a helmet upright and on its side, a panel face up and on edge).
 2. **Family range** of a pose: per axis its mid-range (the tracks' (min + max) / 2:
    from few draws of a uniform family a far steadier centre than either end) +- the
-   class's relative half-width times it (at least half the tracks' own range). The
+   class's relative half-width times it, or the pose's own unbiased half-range
+   where that is wider (an axis whose measured extent depends on the view more than
+   the family's sizes vary: a dome on its side). The
    class's half-width is the median, over its poses of n >= 2 tracks and their axes,
    of the unbiased half-range of n uniform draws, (max - min) (n + 1) / (n - 1) / 2,
    relative to the mid-range (a family's sizes vary by a share, not by millimetres);
@@ -141,14 +143,16 @@ def _ranges(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Family ranges (lo, hi), (p, 3) each, of one class's tracks: per pose its
     mid-range (the best centre of a uniform family from few draws) +- the class's
-    relative half-width, at least the tracks' own range."""
+    relative half-width, or the pose's own unbiased half-range where that is wider
+    (an axis whose measurement depends on the view more than the family varies)."""
     h = class_half_width(dims_m, pooled)
     lo, hi = [], []
     for g in poses(dims_m):
         x = dims_m[g]
         mn, mx = x.min(axis=0), x.max(axis=0)
         mid = 0.5 * (mn + mx)
-        half = np.maximum(h * mid, 0.5 * (mx - mn))
+        own = 0.5 * (mx - mn) * ((len(g) + 1) / (len(g) - 1) if len(g) >= 2 else 1.0)
+        half = np.maximum(h * mid, own)
         lo.append(mid - half)
         hi.append(mid + half)
     return np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)

@@ -74,6 +74,28 @@ def test_a_class_taught_at_15_percent_is_recognised_at_its_extremes_and_refused_
     assert clf.decide(row, np.array([0.36, 0.26, 0.26]))[0].class_name == "unknown"  # type: ignore[attr-defined]
 
 
+def test_over_random_teaching_draws_the_family_is_kept_and_20_percent_outside_refused() -> None:
+    """The same checks over 20 teaching draws of 6 tracks per pose (dimension model
+    alone): 6 draws cannot pin a family's ends, so a share: measured 147 of 160
+    corners kept, 229 of 240 20 %-outside sizes refused."""
+    kept = refused = 0
+    for seed in range(20):
+        _, y, _, d = taught(seed)
+        lab = np.asarray(y)
+        per = [np.unique(d[lab == k], axis=0) for k in ("helmet", "panel", "rod")]
+        dm = fit_dims_model(per)
+        for nom in PANEL.values():
+            n = np.asarray(nom)
+            for corner in ([0.85] * 3, [1.15] * 3, [0.85, 1.15, 1.0], [1.15, 0.85, 1.15]):
+                kept += dm.accepts(1, n * np.asarray(corner))
+            for axis in range(3):
+                for f in (1.15 * 1.2, 0.85 * 0.8):
+                    s = np.ones(3)
+                    s[axis] = f
+                    refused += not dm.accepts(1, n * s)
+    assert kept / 160 >= 0.9 and refused / 240 >= 0.93
+
+
 def test_poses_are_told_apart_and_a_pose_seen_once_gets_the_pooled_spread() -> None:
     rng = np.random.default_rng(3)
     up = family(PANEL["face_up"], 6, rng)
