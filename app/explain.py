@@ -83,12 +83,13 @@ def _fused_mm(tr: Track, tracker: Tracker) -> tuple[float, float, float]:
 
 
 def class_scores(result: Result, classifier: Any) -> list[tuple[str, float]]:
-    """Per class, the SVM's decision value of the mean of the features the track's
-    class was averaged over (the last ``average_frames`` whole frames)."""
+    """Per class, the SVM's decision value of the features the track's class was
+    decided from (the last ``average_frames`` whole frames, weighted by their points on
+    the object: :meth:`TrackClassifier.fused`)."""
     feats = result.track.frame_features
     if classifier is None or not feats:
         return []
-    mean = np.mean(np.stack(feats[-classifier.average_frames :]), axis=0)
+    mean = classifier.fused(feats, result.track.frame_points)
     values = classifier.model.classifier.decision_values(mean)[0]
     names = classifier.model.classifier.class_names
     return [(n, float(v)) for n, v in zip(names, values, strict=True)]
@@ -121,8 +122,8 @@ def explain_text(
     )
     if scores:
         lines.append(
-            f"class scores (SVM decision values, mean features of the last {average_frames} "
-            "whole frames; the class is the one positive):"
+            f"class scores (SVM decision values, features of the last {average_frames} whole "
+            "frames weighted by their points; the class is the one positive):"
         )
         lines += [f"  {n:<20s} {v:+.3f}" for n, v in scores]
     else:

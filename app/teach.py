@@ -466,7 +466,8 @@ def train_from_tracks(
     )
     bar.close()
     per_class = {}
-    pred = clf.predict_ids(x, dims if dimension_check else None)
+    td = np.asarray(track_dims, dtype=np.float64).reshape(-1, 3)
+    pred = clf.predict_ids(x, td if dimension_check else None)
     y = np.array([clf.class_id(s) for s in labels])
     for name in clf.class_names:
         sel = y == clf.class_id(name)

@@ -90,7 +90,9 @@ class ToolClassifier:
     info: dict[str, Any] = field(default_factory=dict)
     #: the per-class dimension model; None: no dimension check (the paper's rule alone)
     dims_model: DimsModel | None = None
-    #: (n_classes, 2) Platt maps (a, b) of the SVM outputs; None: uncalibrated
+    #: (n_classes + 1, 2) Platt maps (a, b): one per SVM output (the probability of its
+    #: class), and last the decision map (of the winning SVM's output f_win onto the
+    #: probability that a named class is right); None: uncalibrated
     platt: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
@@ -139,7 +141,7 @@ class ToolClassifier:
         Platt maps."""
         if self.platt is None:
             return None
-        return platt_apply(self.platt, np.atleast_2d(f))
+        return platt_apply(self.platt[: len(self.class_names)], np.atleast_2d(f))
 
     def _rule(self, f: NDArray[np.float64], dims_m: NDArray[np.float64] | None) -> Decision:
         pos = np.flatnonzero(f > 0)
@@ -147,8 +149,8 @@ class ToolClassifier:
         p = self.probabilities(f)
         if pos.size == 1 and (dims_m is None or self.dims_match(int(pos[0]), dims_m)):
             i = int(pos[0])
-            if p is not None:
-                conf = float(p[0, i])
+            if self.platt is not None:
+                conf = float(platt_apply(self.platt[-1:], np.array([[f[i]]]))[0, 0])
             else:
                 nxt = float(f[order[1]]) if f.size > 1 else -10.0
                 conf = _sigmoid(2 * float(f[i])) * (1.0 - _sigmoid(2 * nxt))
@@ -284,6 +286,9 @@ def train(
     cv = StratifiedGroupKFold(n_splits=k_folds, shuffle=True, random_state=seed)
     splits = list(cv.split(xs, y, groups))
     fold_dims = [dims_model(tr) for tr, _ in splits]
+    # the dimensions a row is checked with: its track's (the live check sees the fused
+    # dimensions of a track, not one view's), else the row's own
+    check = gdims if gdims is not None else dims
     scores: dict[str, float] = {}
     best: tuple[float, float, float] | None = None
     ones, zeros = np.ones(x.shape[1]), np.zeros(x.shape[1])
@@ -292,7 +297,7 @@ def train(
             ok = 0
             for (tr, te), dm in zip(splits, fold_dims, strict=True):
                 clf = ToolClassifier(names, zeros, ones, fit(xs[tr], y[tr], c, g), dims_model=dm)
-                got = clf.predict_ids(xs[te], None if dims is None else dims[te])
+                got = clf.predict_ids(xs[te], None if check is None else check[te])
                 ok += int(np.sum(got == FIRST_TOOL_ID + y[te]))
             rate = ok / x.shape[0]
             scores[f"C={c:g},gamma={g:g}"] = rate
@@ -322,12 +327,18 @@ def train(
             held_ok.append(d.class_id == FIRST_TOOL_ID + int(y[rows[0]]))
             held_pos.append(d.class_id)
     hf, hy = np.array(held_f), np.array(held_y)
-    platt = np.array([platt_fit(hf[:, k], hy == k) for k in range(len(names))])
-    # reliability of the calibrated confidence of the held-out track decisions
-    hp = platt_apply(platt, hf)
+    per_class = [platt_fit(hf[:, k], hy == k) for k in range(len(names))]
+    # the decision map: the winning output of the held-out tracks given a class, onto
+    # whether that class was right (the decision also needs the others negative and
+    # the dimensions to fit: a named class is right more often than its output alone says)
     named = np.array(held_pos) >= FIRST_TOOL_ID
-    conf = np.array([hp[i, p - FIRST_TOOL_ID] for i, p in enumerate(held_pos) if p >= 2])
-    rel = reliability(conf, np.array(held_ok)[named], RELIABILITY_EDGES)
+    f_win = np.array([hf[i, p - FIRST_TOOL_ID] for i, p in enumerate(held_pos) if p >= 2])
+    ok_named = np.array(held_ok, dtype=bool)[named]
+    platt = np.array([*per_class, platt_fit(f_win, ok_named)])
+    # reliability of the calibrated confidence of the held-out track decisions (in the
+    # sample the 2-number decision map was fitted on)
+    conf = platt_apply(platt[-1:], f_win[:, None])[:, 0] if f_win.size else np.zeros(0)
+    rel = reliability(conf, ok_named, RELIABILITY_EDGES)
     clf = ToolClassifier(
         names,
         mean,
@@ -336,7 +347,7 @@ def train(
         dims_model=dims_model(np.arange(x.shape[0])),
         platt=platt,
     )
-    train_rate = float(np.mean(clf.predict_ids(x, dims) == FIRST_TOOL_ID + y))
+    train_rate = float(np.mean(clf.predict_ids(x, check) == FIRST_TOOL_ID + y))
     clf.info = {
         "C": c,
         "gamma": g,

@@ -258,8 +258,8 @@ def load_model(model_dir: Path | str) -> Model:
     platt = None
     if meta.get("calibration") == "platt":
         platt = arrays.get("platt")
-        if platt is None or platt.shape != (len(names), 2):
-            raise ModelError(f"{arr_path}: array platt missing or not ({len(names)}, 2)")
+        if platt is None or platt.shape != (len(names) + 1, 2):
+            raise ModelError(f"{arr_path}: array platt missing or not ({len(names) + 1}, 2)")
     elif meta.get("calibration") is not None:
         raise ModelError(f"{meta_path}: field 'calibration' is not 'platt' or null")
     try:

@@ -143,7 +143,9 @@ def test_confidence_is_the_calibrated_probability(model: tuple[object, np.ndarra
     dec = clf.decide(row, np.asarray(PANEL["face_up"]))[0]  # type: ignore[attr-defined]
     f = clf.decision_values(row)  # type: ignore[attr-defined]
     k = clf.class_names.index("panel")  # type: ignore[attr-defined]
-    assert dec.confidence == pytest.approx(float(platt_apply(clf.platt, f)[0, k]))  # type: ignore[attr-defined]
+    decision_map = clf.platt[-1:]  # type: ignore[attr-defined]
+    assert dec.confidence == pytest.approx(float(platt_apply(decision_map, f[:, k : k + 1])[0, 0]))
+    assert 0.5 < dec.confidence < 1.0
     rel = clf.info["cv_reliability"]  # type: ignore[attr-defined]
     assert sum(r["n"] for r in rel) > 0
 

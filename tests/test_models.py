@@ -153,7 +153,7 @@ def test_model_round_trips_with_identical_predictions(
     assert dm is not None and [lo.shape for lo in dm.lo_m] == [(1, 3)] * 3
     assert m.classifier.dims_match(0, np.array([0.31, 0.21, 0.11]))
     assert not m.classifier.dims_match(0, np.array([0.40, 0.21, 0.11]))
-    assert m.classifier.platt is not None and m.classifier.platt.shape == (3, 2)
+    assert m.classifier.platt is not None and m.classifier.platt.shape == (4, 2)
     assert m.class_ids == {"unknown": 0, "box": 1, "a": 2, "b": 3, "c": 4}
     meta = json.loads((d / META).read_text())
     assert meta["features"]["params"]["k"] == 14 and meta["training"]["digest"] == "test"
