@@ -41,12 +41,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from robustness import TAUGHT, UNTAUGHT
 from track_cache import CellTracks, load_cell
 
+from tofcell.app.classify import TrackClassifier
 from tofcell.app.teach import TrackFeatures, train_from_tracks
 from tofcell.models.calibration import reliability
 from tofcell.models.classifier import RELIABILITY_EDGES, ToolClassifier, fuse_features
 from tofcell.models.dimensions import fit_dims_model
 from tofcell.models.laplacian import FeatureParams
-from tofcell.models.store import load_model, save_model
+from tofcell.models.store import Model, load_model, save_model
 
 WINDOW = 8
 
@@ -167,6 +168,14 @@ def run_cell(ct: CellTracks, work: Path, retrain: bool) -> dict[str, Any]:
             "ok": ok,
             "misses": misses,
         }
+    # the live decision's cost per track (fusion, SVMs, dimension model, calibration)
+    tc = TrackClassifier(Model(clf, FeatureParams(with_dimensions=True), {}), WINDOW)
+    timed = [t for t in ct.test if t.features]
+    t1 = time.perf_counter()
+    for _ in range(20):
+        for t in timed:
+            tc.for_track(t.kind, t.features, np.array(t.track_dims), points=t.points)
+    out["decision_ms"] = 1000 * (time.perf_counter() - t1) / (20 * max(len(timed), 1))
     out["cv_reliability"] = clf.info["cv_reliability"]
     out["margin"] = clf.dims_model.margin if clf.dims_model is not None else None
     out["seconds"] = time.perf_counter() - t0
@@ -230,6 +239,10 @@ def main() -> None:
             f"| {tr['lo']:.2f}-{tr['hi']:.2f} | {n_cv} | {f(pred)} | {f(obs)} | {tr['n']} | "
             f"{f(tr['predicted'])} | {f(tr['observed'])} |"
         )
+    print(
+        "live decision per track (ms, median over cells): "
+        f"{np.median([u['decision_ms'] for u in units]):.2f}"
+    )
     print(
         "seconds per cell (training or loading + decisions): "
         + ", ".join(f"{u['seconds']:.0f}" for u in units)

@@ -17,13 +17,18 @@ from numpy.typing import NDArray
 
 def platt_fit(f: NDArray[np.float64], y: NDArray[np.bool_]) -> tuple[float, float]:
     """(a, b) of the Platt map from held-out outputs ``f`` and labels ``y``, by Newton's
-    method with backtracking on the smoothed-target log loss. (1, 0) without both
-    labels."""
+    method with backtracking on the smoothed-target log loss. With one label only (every
+    held-out decision right, say) a constant: a = 0 and the smoothed target's
+    probability, (n + 1) / (n + 2) or 1 / (n + 2); with none, (0, 0) (one half)."""
     f = np.asarray(f, dtype=np.float64)
     y = np.asarray(y, dtype=bool)
     n_pos, n_neg = int(y.sum()), int((~y).sum())
-    if n_pos == 0 or n_neg == 0:
-        return 1.0, 0.0
+    if n_pos == 0 and n_neg == 0:
+        return 0.0, 0.0
+    if n_neg == 0:
+        return 0.0, float(np.log(n_pos + 1.0))  # logit((n + 1) / (n + 2))
+    if n_pos == 0:
+        return 0.0, float(-np.log(n_neg + 1.0))
     t = np.where(y, (n_pos + 1.0) / (n_pos + 2.0), 1.0 / (n_neg + 2.0))
 
     def loss(a: float, b: float) -> float:
