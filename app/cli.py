@@ -1720,8 +1720,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--no-dimension-check",
         action="store_true",
-        help="the paper's decision rule alone: no check of an object's dimensions "
-        "against the taught examples (untaught shapes are then often given a class)",
+        help="the paper's decision rule alone: no dimension model (by default each "
+        "class learns the sizes of its poses and refuses an object outside them; "
+        "untaught shapes are then often given a class)",
     )
     tr.set_defaults(func=cmd_train, check=_check_train)
     te = sub.add_parser(
