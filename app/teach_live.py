@@ -5,21 +5,25 @@ The cell's own pipeline runs live (:func:`tofcell.app.cell.run`: the camera, the
 calibration, the runner and its classify stage, with the shape features on and no
 model). Each finalised track is judged as ``train`` judges a class recording's
 tracks (:func:`tofcell.app.teach.judge_tracks`: belt transit, the class's median
-time seen and top area, over the tracks of the session so far) and either accepted
-or refused with the rule's reason; a track without a whole view (no shape features)
-is refused too. The session stops when it has ``count`` accepted examples, at
-SIGINT/SIGTERM (what was accepted is kept), at its duration or when the camera's
-stream ends.
+time seen and top area) together with the examples accepted so far, all with the
+current estimate of the belt transit (:func:`settle`), and either accepted or
+refused with the rule's reason; an example accepted earlier that the rule now
+refuses is dropped, with its reason. A track without a whole view (no shape
+features) is refused too. The session saves its examples with that transit, so
+``train --session`` judges them as the session last did. The session stops when it
+has ``count`` accepted examples, at SIGINT/SIGTERM (what was accepted is kept), at its
+duration or when the camera's stream ends.
 
 A session is a folder (:data:`SESSION_JSON`, :data:`SESSION_NPZ`,
 :data:`SESSION_CALIBRATION`, and ``log/`` with the session's MCAP log if asked for),
-rewritten after every accepted example through :mod:`tofcell.hw.files` (each file
+rewritten after every example accepted or dropped, through :mod:`tofcell.hw.files` (each file
 replaced only by a complete new one): a session cut short keeps what it accepted.
 The arrays are written and read with ``allow_pickle=False``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import hashlib
 import io
@@ -80,6 +84,8 @@ class Verdict:
     track: TrackFeatures
     #: "" accepted, else why it was refused
     why: str
+    #: accepted when taken, refused later (see :func:`settle`)
+    dropped: bool = False
 
 
 class TeachSession:
@@ -140,39 +146,54 @@ class TeachSession:
         )
 
     def take(self, track: TrackResult) -> Verdict | None:
-        """Judge one finalised track (None: the session had its examples already)."""
+        """Judge one finalised track (None: the session had its examples already).
+
+        The new track is judged with the examples accepted so far, all with the
+        current estimate of the belt transit, by :func:`settle`: an example the rule
+        now refuses (a partial view accepted early, when it was the yardstick) is
+        dropped and printed with the reason. The folder is rewritten when the
+        examples changed, with each track's transit the current one: what is saved is
+        what ``train --session`` accepts as it stands."""
         if self.full:
             self.ignored_after_count += 1
             return None
         assert self.cal is not None
         self.results.append(track)
-        speed = belt_speed_m_s(self.results, self.tracker)
-        transit = belt_transit_s(self.cal, speed)
-        tracks = tracks_from_results(self.class_name, str(self.out_dir), self.results, transit)
-        kept = [v.track for v in self.verdicts if not v.why]
-        new = tracks[-1]
+        transit = self.transit_s()
+        new = tracks_from_results(self.class_name, str(self.out_dir), [track], transit)[0]
+        kept = [v for v in self.verdicts if not v.why]
+        dropped: list[Verdict] = []
         if not new.features:
-            why = "no whole view: no frame with shape features"
+            v = Verdict(new, "no whole view: no frame with shape features")
         else:
-            # judged among the examples accepted so far (as train judges a class)
-            why = judge_tracks([*_retimed(kept, transit), new], self.teach)[-1]
-        v = Verdict(new, why)
+            tracks, why = settle([*(k.track for k in kept), new], transit, self.teach)
+            for k, t, w in zip(kept, tracks, why, strict=False):
+                k.track = t
+                if w:
+                    k.why, k.dropped = w, True
+                    dropped.append(k)
+            v = Verdict(tracks[-1], why[-1])
         self.verdicts.append(v)
-        L, W, H = (1000 * d for d in new.track_dims)
-        what = (
-            f"track {new.track_id}, {new.n_frames} frames ({len(new.features)} with "
-            f"features), {new.seen_s:.2f} s, {L:.0f} x {W:.0f} x {H:.0f} mm"
-        )
-        if why:
-            self.write(f"refused: {what}: {why}\n")
+        if v.why:
+            self.write(f"refused: {_what(v.track)}: {v.why}\n")
         else:
-            self.write(f"accepted {len(self.accepted)}/{self.count}: {what}\n")
+            self.write(f"accepted {len(self.accepted)}/{self.count}: {_what(v.track)}\n")
+        for k in dropped:
+            self.write(
+                f"dropped (now {len(self.accepted)}/{self.count}): {_what(k.track)}: {k.why}\n"
+            )
+        if dropped or not v.why:
             self.save()
-            if self.full:
-                self.stopped_by = "count"
-                if self.runner is not None:
-                    self.runner.stop()
+        if self.full:
+            self.stopped_by = "count"
+            if self.runner is not None:
+                self.runner.stop()
         return v
+
+    def transit_s(self) -> float:
+        """The current estimate of the belt transit (from every track so far)."""
+        assert self.cal is not None
+        return belt_transit_s(self.cal, belt_speed_m_s(self.results, self.tracker))
 
     # -- the folder --------------------------------------------------------------------
     def save(self) -> None:
@@ -206,6 +227,7 @@ class TeachSession:
                     "seen_s": round(v.track.seen_s, 3),
                     "dims_mm": [round(1000 * d, 1) for d in v.track.track_dims],
                     "why": v.why,
+                    "dropped": v.dropped,
                 }
                 for v in self.refused
             ],
@@ -235,11 +257,36 @@ class TeachSession:
         )
 
 
+def settle(
+    tracks: Sequence[TrackFeatures], transit_s: float, config: TeachConfig
+) -> tuple[list[TrackFeatures], list[str]]:
+    """The tracks with the belt transit ``transit_s``, and why each is refused (``""``
+    kept): :func:`tofcell.app.teach.judge_tracks` over the tracks still kept, again
+    after each refusal (the class's medians move when a track leaves them) until it
+    refuses none. What it keeps, judged alone by ``judge_tracks`` as ``train`` judges a
+    session, is all kept; the order of the tracks does not matter."""
+    timed = _retimed(tracks, transit_s)
+    why = [""] * len(timed)
+    while True:
+        live = [i for i, w in enumerate(why) if not w]
+        verdicts = judge_tracks([timed[i] for i in live], config)
+        if not any(verdicts):
+            return timed, why
+        for i, w in zip(live, verdicts, strict=True):
+            why[i] = w
+
+
 def _retimed(tracks: Sequence[TrackFeatures], transit_s: float) -> list[TrackFeatures]:
     """The tracks with the current estimate of the belt transit."""
-    import dataclasses
-
     return [dataclasses.replace(t, transit_s=transit_s) for t in tracks]
+
+
+def _what(t: TrackFeatures) -> str:
+    L, W, H = (1000 * d for d in t.track_dims)
+    return (
+        f"track {t.track_id}, {t.n_frames} frames ({len(t.features)} with features), "
+        f"{t.seen_s:.2f} s, {L:.0f} x {W:.0f} x {H:.0f} mm"
+    )
 
 
 class TeachSink(Sink):
