@@ -139,7 +139,7 @@ class TeachSession:
     def opened(self, context: RunContext) -> None:
         self.cal = context.calibration
         if self.calibration_bytes is None and self.cal is not None:
-            self.calibration_bytes = (json.dumps(self.cal.to_dict(), indent=2) + "\n").encode()
+            self.calibration_bytes = self.cal.to_json_bytes()
         self.write(
             f"teaching {self.class_name!r} from {self.camera_uri}: put {self.count} "
             f"object{'s' * (self.count != 1)} on the belt, apart, in every pose it can lie in\n"

@@ -196,6 +196,11 @@ class BeltCalibration:
             **({"drift_reference": self.edges.to_dict()} if self.edges is not None else {}),
         }
 
+    def to_json_bytes(self) -> bytes:
+        """The calibration file's bytes: :meth:`to_dict` as indented JSON, UTF-8, one
+        final newline (what :meth:`save` writes, and what a teaching session keeps)."""
+        return (json.dumps(self.to_dict(), indent=2) + "\n").encode()
+
     def save(
         self,
         path: str | os.PathLike[str],
@@ -207,7 +212,7 @@ class BeltCalibration:
         put in place before all are written."""
         from tofcell.hw.files import write_all
 
-        write_all([(path, (json.dumps(self.to_dict(), indent=2) + "\n").encode()), *also])
+        write_all([(path, self.to_json_bytes()), *also])
 
 
 def load_calibration(path: str | os.PathLike[str]) -> BeltCalibration:

@@ -122,3 +122,11 @@ def test_train_accepts_what_teach_accepted(cal: BeltCalibration, tmp_path: Path)
     assert {t.transit_s for t in rt.tracks} == {s.transit_s()}
     assert rt.transit_s == pytest.approx(view_length_m(cal) / 0.25)
     assert not math.isnan(rt.speed_m_s)
+
+
+def test_the_session_keeps_the_calibration_file_as_it_is_written(
+    cal: BeltCalibration, tmp_path: Path
+) -> None:
+    s, _ = session(cal, tmp_path / "s")
+    cal.save(tmp_path / "c.json")
+    assert s.calibration_bytes == (tmp_path / "c.json").read_bytes() == cal.to_json_bytes()
