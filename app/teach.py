@@ -116,10 +116,12 @@ class TeachConfig(Checked):
     #: two whole tracks of a class are one pose seen when each of their fused length,
     #: width and height differ by less than this share of the smaller plus
     #: pose_tolerance_m (single linkage: a chain of such tracks is one pose). 0.2: on
-    #: the simulator's tool shapes, 3 or 12 members of a family (sizes +-15 %) in each
-    #: stable pose give one group per pose of distinct extents and none mixing two
-    #: poses (the closest two, an angle on its leg or apex up, differ by 42 %);
-    #: benchmarks/stable_poses.py, docs/classification.md
+    #: the simulator's tool shapes (true extents), 3 or 12 members of a family (sizes
+    #: +-15 %) in each stable pose give no group mixing two poses (the closest two, an
+    #: angle on its leg or apex up, differ by 42 %); 12 give one group per pose of
+    #: distinct extents, 3 split the plate, bowl and drum into 2 groups and the tray's
+    #: 2 poses into 4 (extra warnings); benchmarks/stable_poses.py,
+    #: docs/classification.md
     pose_link: Annotated[float, Gt(0.0)] = 0.2
     #: ... plus this (m): the measurement's own error, which a share of a thin axis
     #: cannot absorb (a 6 mm plate measured 10 to 16 mm high at 320x240)
