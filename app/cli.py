@@ -38,7 +38,7 @@ from tofcell.app.cli_checks import (
     uri_input_path,
 )
 from tofcell.hw.errors import ConfigError, InvalidSetup, TofcellError
-from tofcell.hw.files import write_text
+from tofcell.hw.files import InputPaths, write_text
 
 if TYPE_CHECKING:
     from tofcell.app.classify import TrackClassifier
@@ -1214,7 +1214,7 @@ def _written_in_place(path: str) -> bool:
     return classify_output(path)[1]
 
 
-def _model_files(model: str) -> dict[str, str]:
+def _model_files(model: str) -> dict[str, tuple[str, str]]:
     """The files of a model directory (``--model`` ``default`` or a path), as inputs."""
     from tofcell.models.errors import ModelError
     from tofcell.models.store import ARRAYS, META, model_dir_of
@@ -1223,18 +1223,17 @@ def _model_files(model: str) -> dict[str, str]:
         d = model_dir_of(model)
     except ModelError:
         return {}  # loading it names the problem
-    return {"--model": str(d / META), "--model ": str(d / ARRAYS)}
+    return {"--model": (str(d / META), str(d / ARRAYS))}
 
 
-def _class_inputs(args: argparse.Namespace) -> dict[str, str | None]:
-    """The inputs of train and evaluate: the recordings of --class, the calibration and
-    the configuration."""
-    inputs: dict[str, str | None] = {"--calibration": args.calibration, "--config": args.config}
+def _class_inputs(args: argparse.Namespace) -> dict[str, InputPaths]:
+    """The inputs of train and evaluate: the recordings of --class, the sessions' files,
+    the calibration and the configuration (keyed by the option as given)."""
+    inputs: dict[str, InputPaths] = {"--calibration": args.calibration, "--config": args.config}
     for item in args.cls:
         inputs[f"--class {item}"] = item.partition("=")[2] or None
     for d in getattr(args, "session", []):
-        inputs[f"--session {d}"] = str(Path(d) / "session.json")
-        inputs[f"--session {d} "] = str(Path(d) / "tracks.npz")
+        inputs[f"--session {d}"] = (str(Path(d) / "session.json"), str(Path(d) / "tracks.npz"))
     return inputs
 
 

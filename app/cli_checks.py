@@ -61,9 +61,7 @@ def check_output_dir(option: str, value: str) -> None:
     _check_folder_writable(option, value, existing)
 
 
-def check_not_input(
-    option: str, value: str, inputs: Mapping[str, str | os.PathLike[str] | None]
-) -> None:
+def check_not_input(option: str, value: str, inputs: Mapping[str, files.InputPaths]) -> None:
     """Refuse an output that is one of the command's inputs (``inputs``: option -> path,
     None or empty skipped), compared by resolved path and by (device, inode)."""
     files.check_not_input(option, value, inputs)

@@ -80,20 +80,25 @@ def same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
     return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
 
 
-def check_not_input(
-    option: str, value: str, inputs: Mapping[str, str | os.PathLike[str] | None]
-) -> None:
-    """Refuse an output that is one of the command's inputs (``inputs``: option ->
-    path; ``None`` or an empty path is skipped), which writing it would destroy.
+#: the input files of one option: a path, several (a folder's files), or None
+InputPaths = str | os.PathLike[str] | None | tuple[str | os.PathLike[str], ...]
+
+
+def check_not_input(option: str, value: str, inputs: Mapping[str, InputPaths]) -> None:
+    """Refuse an output that is one of the command's inputs (``inputs``: option as the
+    user gave it -> its path or paths; ``None`` or an empty path is skipped), which
+    writing it would destroy.
 
     Raises:
         ConfigError: naming the output option and the input it is the same file as.
     """
-    for other, path in inputs.items():
-        if path is None or not os.fspath(path):
-            continue
-        if same_file(value, path):
-            raise ConfigError(f"{option} {value}: is the same file as {other} {path}")
+    for other, given in inputs.items():
+        paths = given if isinstance(given, tuple) else (given,)
+        for path in paths:
+            if path is None or not os.fspath(path):
+                continue
+            if same_file(value, path):
+                raise ConfigError(f"{option} {value}: is the same file as {other} {path}")
 
 
 def descriptor_of(path: str | os.PathLike[str]) -> int | None:

@@ -118,6 +118,37 @@ def test_output_onto_a_folder_or_an_input_is_refused(
     assert rec.read_bytes() == b"a recording"
 
 
+def test_an_output_onto_a_session_or_model_file_names_the_option_exactly(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An option with two input files (a session's session.json and tracks.npz, a
+    model's model.json and model.npz) is named as given, without a stray space."""
+    session = tmp_path / "s"
+    session.mkdir()
+    (session / "session.json").write_text("{}")
+    (session / "tracks.npz").write_bytes(b"the session's tracks")
+    cal = tmp_path / "c.json"
+    cal.write_text("{}")
+    out = tmp_path / "m"
+    out.mkdir()
+    (out / "model.npz").symlink_to(session / "tracks.npz")
+    argv = ["train", "--session", str(session), "--calibration", str(cal), "--out", str(out)]
+    line = one_error(capsys, [*argv, "--overwrite"])
+    assert line == (
+        f"tofcell: error: --out {out}/model.npz: is the same file as --session {session} "
+        f"{session}/tracks.npz"
+    )
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "model.json").write_text("{}")
+    (model / "model.npz").write_bytes(b"a model's arrays")
+    res = tmp_path / "r.jsonl"
+    res.symlink_to(model / "model.npz")
+    line = one_error(capsys, ["replay", "x.mcap", "--model", str(model), "--results", str(res)])
+    assert line == f"tofcell: error: --results {res}: is the same file as --model {model}/model.npz"
+    assert (session / "tracks.npz").read_bytes() == b"the session's tracks"
+
+
 def test_report_needs_an_image_name(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     report = tmp_path / "report.txt"
     line = one_error(
