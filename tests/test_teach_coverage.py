@@ -10,15 +10,19 @@ import numpy as np
 
 from tofcell.app.coverage import (
     class_coverage,
+    confusion_of_tracks,
     missing_stable_poses,
     pose_groups,
     poses,
     track_confusion,
 )
 from tofcell.app.plots import track_confusion_png, track_confusion_size, write_png
-from tofcell.app.teach import TeachConfig
+from tofcell.app.teach import TeachConfig, TrackFeatures
 from tofcell.hw.sim.scenario import ObjectSpec, place
 from tofcell.hw.sim.shapes import TOOL_SHAPES
+from tofcell.models.classifier import train
+from tofcell.models.laplacian import FeatureParams
+from tofcell.models.store import Model
 
 #: a helmet upright and on its side (the simulator's nominal extents, m)
 UPRIGHT = (0.260, 0.220, 0.110)
@@ -152,3 +156,57 @@ def test_the_confusion_png_decodes_at_its_size(tmp_path: Path) -> None:
     y, x = 120 + 64 + 32, 210 + 64 + 50
     b, g, r = (int(v) for v in img[y, x])
     assert g == 255 and b == r < 255
+
+
+#: three taught classes of 2-D features (blobs around these centres), and a point no
+#: SVM claims
+CENTRES = {"a": (0.0, 0.0), "b": (3.0, 0.0), "c": (0.0, 3.0)}
+FAR = (20.0, -20.0)
+
+
+def blob_model() -> Model:
+    rng = np.random.default_rng(1)
+    x = np.concatenate([rng.normal(c, 0.4, size=(40, 2)) for c in CENTRES.values()])
+    y = [name for name in CENTRES for _ in range(40)]
+    groups = np.array([k * 100 + i // 5 for k in range(3) for i in range(40)])
+    clf = train(x, y, groups, seed=0, folds=3, c_grid=(10.0,), gamma_grid=(0.5,))
+    return Model(clf, FeatureParams(), {})
+
+
+def track(name: str, *at: tuple[float, float], kind: str = "object") -> TrackFeatures:
+    """A track of true class ``name`` whose frames' features are ``at`` (oldest first)."""
+    return TrackFeatures(
+        name, "constructed", 0, kind, [np.array(f) for f in at], [], (0.3, 0.2, 0.1)
+    )
+
+
+def test_the_confusion_of_tracks_decides_each_as_the_cell_does() -> None:
+    a, b, c = CENTRES.values()
+    tracks = (
+        # a: 4 right (one right by its last 5 frames only, neither by its last one
+        # nor by all), 1 as b, 1 no SVM claims, 1 box no SVM claims, 1 without a
+        # whole view
+        [track("a", a, a, a)] * 3
+        + [track("a", b, b, b, b, a, a, a, a, b), track("a", b, b, b)]
+        + [track("a", FAR), track("a", FAR, kind="box"), track("a")]
+        # b: 3 right, 1 as c; c: 3 right, one of kind box (an SVM claims it)
+        + [track("b", b)] * 3
+        + [track("b", c), track("c", c), track("c", c), track("c", c, kind="box")]
+        # d never taught: 2 unknown (one without a whole view), 1 box, 1 as a
+        + [track("d", FAR), track("d"), track("d", FAR, kind="box"), track("d", a)]
+    )
+    conf = confusion_of_tracks(blob_model(), tracks, window=5)
+    assert conf.rows == ["a", "b", "c", "d"] and conf.novel == frozenset({"d"})
+    assert conf.cols == ["a", "b", "c", "unknown", "box"]
+    assert conf.counts.tolist() == [
+        [4, 1, 0, 2, 1],
+        [0, 3, 1, 0, 0],
+        [0, 0, 3, 0, 0],
+        [1, 0, 0, 2, 1],
+    ]
+    assert [conf.recall(n) for n in "abc"] == [0.5, 0.75, 1.0]
+    assert [conf.precision(n) for n in "abc"] == [0.8, 0.75, 0.75]
+    assert conf.unknown_rate("abc") == 2 / 15 and conf.unknown_rate(["d"]) == 0.5
+    table = conf.markdown().splitlines()
+    assert table[5] == "| d (never taught) | 1 | 0 | 0 | 2 | 1 | 4 | 75.0% unknown or box |"
+    assert table[-1] == "reported unknown: taught classes 13.3%, never-taught classes 50.0%"
