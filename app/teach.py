@@ -158,6 +158,12 @@ class TrackFeatures:
     points: list[int] = field(default_factory=list)
 
 
+def view_points(t: TrackFeatures) -> list[int]:
+    """A track's points on the object per view with features (the fusion's weights;
+    1 each for a track that does not carry them)."""
+    return list(t.points) if len(t.points) == len(t.features) else [1] * len(t.features)
+
+
 def tracks_from_results(
     class_name: str, source: str, results: Sequence[TrackResult], transit_s: float = math.nan
 ) -> list[TrackFeatures]:
@@ -472,13 +478,7 @@ def train_from_tracks(
     x, labels, groups, dims = training_rows(tracks, frame_step)
     # per row: its view's points on the object (fusion weights) and its track's fused
     # dimensions (the dimension model learns one per track, as the live check sees it)
-    points = [
-        p
-        for t in tracks
-        for p in (t.points if len(t.points) == len(t.features) else [1] * len(t.features))[
-            ::frame_step
-        ]
-    ]
+    points = [p for t in tracks for p in view_points(t)[::frame_step]]
     track_dims = [t.track_dims for t in tracks for _ in t.features[::frame_step]]
     c_grid, gamma_grid = (C_GRID, GAMMA_GRID) if grids is None else grids
     bar = Progress(len(c_grid) * len(gamma_grid), "cross-validation")

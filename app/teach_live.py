@@ -51,6 +51,7 @@ from tofcell.app.teach import (
     judge_tracks,
     tracks_from_results,
     view_length_m,
+    view_points,
 )
 from tofcell.app.tracking import TrackerConfig, TrackResult
 from tofcell.calib.calibration import BeltCalibration
@@ -311,13 +312,17 @@ class TeachSink(Sink):
 
 def session_arrays(tracks: Sequence[TrackFeatures], n_features: int) -> dict[str, np.ndarray]:
     """The arrays of a session's tracks: per frame with features (``features``,
-    ``frame_dims_m``), per track (``offsets`` into them, ids, fused dimensions, frames
+    ``frame_dims_m``, ``frame_points``: the view's points on the object, the fusion's
+    weight), per track (``offsets`` into them, ids, fused dimensions, frames
     seen, seconds seen, belt transit, box or not)."""
     feats = [f for t in tracks for f in t.features]
     dims = [d for t in tracks for d in t.dims]
     return {
         "features": np.asarray(feats, dtype=np.float64).reshape(-1, n_features),
         "frame_dims_m": np.asarray(dims, dtype=np.float64).reshape(-1, 3),
+        "frame_points": np.asarray(
+            [p for t in tracks for p in view_points(t)], dtype=np.int64
+        ).reshape(-1),
         "offsets": np.cumsum([0, *(len(t.features) for t in tracks)]).astype(np.int64),
         "track_id": np.array([t.track_id for t in tracks], dtype=np.int64),
         "track_dims_m": np.array([t.track_dims for t in tracks], dtype=np.float64).reshape(-1, 3),
@@ -395,6 +400,9 @@ def _tracks(a: dict[str, Any], name: str, source: str, n_features: int) -> list[
     feats, fdims = a["features"], a["frame_dims_m"]
     if feats.ndim != 2 or feats.shape[1] != n_features or fdims.shape != (feats.shape[0], 3):
         raise ValueError(f"features are not (n, {n_features}) with (n, 3) dimensions")
+    points = a.get("frame_points")
+    if points is None or points.shape != (feats.shape[0],) or np.any(points < 1):
+        raise ValueError("frame_points: not one positive count per view with features")
     n = len(a["track_id"])
     if (
         off.shape != (n + 1,)
@@ -420,6 +428,7 @@ def _tracks(a: dict[str, Any], name: str, source: str, n_features: int) -> list[
                 int(a["n_frames"][i]),
                 float(a["seen_s"][i]),
                 float(a["transit_s"][i]),
+                points=[int(p) for p in points[lo:hi]],
             )
         )
     return out

@@ -55,6 +55,7 @@ def result(
         truncated=False,
         frame_features=tuple(rng.random(PARAMS.n_features) for _ in range(n)),
         frame_dims=tuple((L, W, H) for _ in range(n)),
+        frame_points=tuple(int(p) for p in rng.integers(50, 400, n)),
     )
 
 
@@ -120,6 +121,8 @@ def test_train_accepts_what_teach_accepted(cal: BeltCalibration, tmp_path: Path)
     assert [t.track_id for t in rt.tracks] == [t.track_id for t in s.accepted] == [2, 3]
     assert judge_tracks(rt.tracks, TeachConfig()) == ["", ""]
     assert {t.transit_s for t in rt.tracks} == {s.transit_s()}
+    # each view's points (the fusion's weights) come back as they were taken
+    assert [t.points for t in rt.tracks] == [list(r.frame_points) for r in WHOLE[:2]]
     assert rt.transit_s == pytest.approx(view_length_m(cal) / 0.25)
     assert not math.isnan(rt.speed_m_s)
 
