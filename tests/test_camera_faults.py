@@ -96,6 +96,23 @@ def test_a_stream_that_stops_is_not_streaming() -> None:
         assert causes[0] is FaultCause.TIMEOUT and FaultCause.NOT_STREAMING in causes
 
 
+def test_a_gap_between_two_grabs_is_no_stop_of_the_stream() -> None:
+    # 2.5 s without a grab, then a read that times out (the next frame comes late):
+    # a timeout of this grab, not a stream silent for RESTART_S (the gap is no silence)
+    cam = emulated()
+    with cam:
+        first = cam.grab()
+        cam.emulator.clock.sleep(2.5)
+        cam.emulator.faults.pause, cam.emulator.faults.pause_ms = 1.0, 100.0
+        with pytest.raises(FrameTimeout):
+            cam.grab(timeout_s=0.05)
+        assert cam.fault is not None and cam.fault.cause is FaultCause.TIMEOUT
+        cam.emulator.faults.pause = 0.0
+        second = cam.grab()
+    assert second.counter > first.counter
+    assert cam.reconnects == 0 and cam.fault is None
+
+
 @pytest.mark.parametrize(
     ("fault", "cause"),
     [("stall:0.05", FaultCause.STALLED), ("short:0.05", FaultCause.BAD_PAYLOAD)],

@@ -218,3 +218,40 @@ def test_devices_lists_the_emulated_nodes_with_a_uri_that_names_both() -> None:
     (denied,) = node_lines(io, ["/dev/video0"])
     assert "cannot read it: Permission denied" in denied and "group video" in denied
     assert video_nodes(Path("/nonexistent")) == []
+
+
+def test_a_gap_between_two_grabs_is_no_stop_of_the_stream() -> None:
+    # the kernel fills the queued buffers meanwhile: 2.5 s without a grab (a slow
+    # start, a command grabbing at its own pace) must not tear the stream down
+    cam = emulated()
+    with cam:
+        first = cam.grab()
+        cam.emulator.clock.sleep(2.5)
+        second = cam.grab()
+    assert second.counter > first.counter
+    assert cam.reconnects == 0 and cam.fault is None and cam.last_fault is None
+
+
+def test_a_stream_that_stops_is_not_streaming_after_two_seconds_of_waiting() -> None:
+    # grabs of 0.5 s each: timeouts first, then (2 s of waiting in all) closed and
+    # opened again, the cause not_streaming
+    cam = emulated()
+    with cam:
+        cam.grab()
+        cam.emulator.stopped = True
+        causes = []
+        for _ in range(6):
+            with pytest.raises(FrameTimeout):
+                cam.grab(timeout_s=0.5)
+            assert cam.fault is not None
+            causes.append(cam.fault.cause)
+        assert causes[:3] == [FaultCause.TIMEOUT] * 3
+        assert causes[3] is FaultCause.NOT_STREAMING
+        cam.emulator.stopped = False
+        while True:
+            try:
+                cam.grab(timeout_s=0.5)
+                break
+            except FrameTimeout:
+                pass
+    assert cam.fault is None and cam.reconnects == 1

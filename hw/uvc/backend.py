@@ -17,8 +17,9 @@ device never sent shows as a gap. A frame that is dropped (incomplete, too long,
 error bit, a bad header, a stall, an unplug, no partner) is counted once in
 :attr:`UvcCamera.drops` by its :class:`~tofcell.hw.uvc.payload.DropReason` and raised
 as :class:`~tofcell.hw.errors.FrameError` (the runner counts it as a bad frame; the
-stream goes on). A device that goes away (ENODEV), stops streaming (no payload for
-``RESTART_S``) or fails otherwise is closed and opened again with back-off (0.1 s
+stream goes on). A device that goes away (ENODEV), stops streaming (reads that
+timed out for ``RESTART_S`` in all since the last payload; the time between grabs does
+not count) or fails otherwise is closed and opened again with back-off (0.1 s
 doubling to 1 s) inside later grabs, which raise :class:`FrameTimeout` meanwhile: the
 process, its camera object and the calibration stay. A camera absent at :meth:`open`
 raises :class:`CameraError` (the main job retries the open).
@@ -194,7 +195,9 @@ class UvcCamera(Camera):
         self._z_per_range: NDArray[np.float32] | None = None
         self._backoff_s = BACKOFF_FIRST_S
         self._next_try_ns = 0
-        self._last_payload_ns = 0
+        #: time spent in reads that timed out since the last payload (ns): the time
+        #: between two grabs is no silence (a bulk device holds its newest frame)
+        self._quiet_ns = 0
         #: the stream ends after this many frames (0: never; the emulated camera's
         #: ``frames``, for runs of a fixed length)
         self.max_frames = 0
@@ -286,7 +289,7 @@ class UvcCamera(Camera):
             self._device_clock = DeviceClock(hz)
         else:
             self._device_clock.new_segment(self.clock.now_ns(), self._interval_ns)
-        self._last_payload_ns = self.clock.mono_ns()
+        self._quiet_ns = 0
         self._fault = None
         self._backoff_s = BACKOFF_FIRST_S
 
@@ -392,13 +395,15 @@ class UvcCamera(Camera):
             remaining_ms = (deadline_ns - self.clock.mono_ns()) // 1_000_000
             if remaining_ms <= 0:
                 raise FrameTimeout(f"{self.uri}: no frame within the timeout")
+            started = self.clock.mono_ns()
             try:
                 payload = self._dev.read_payload(k, int(remaining_ms))
             except UsbFault as f:
                 f.stream = k
+                if f.kind == "timeout":
+                    self._quiet_ns += self.clock.mono_ns() - started
                 raise
-            now = self.clock.mono_ns()
-            self._last_payload_ns = now
+            self._quiet_ns = 0
             self._queue(k, self._reasm[k].feed(payload, self.clock.now_ns()))
         return self._pending[k][0]
 
@@ -419,7 +424,7 @@ class UvcCamera(Camera):
 
     def _on_fault(self, f: UsbFault, deadline_ns: int) -> None:
         if f.kind == "timeout":
-            if self.clock.mono_ns() - self._last_payload_ns > RESTART_S * 1e9:
+            if self._quiet_ns >= RESTART_S * 1e9:
                 self._disconnect(
                     DropReason.TIMEOUT,
                     f"no payload for {RESTART_S:g} s ({f})",

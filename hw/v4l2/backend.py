@@ -285,7 +285,8 @@ class V4l2Camera(Camera):
         self._epoch_offset_ns = 0
         self._backoff_s = BACKOFF_FIRST_S
         self._next_try_ns = 0
-        self._last_buffer_ns = 0
+        #: time spent waiting for a buffer in vain since the last one (ns)
+        self._quiet_ns = 0
 
     @classmethod
     def from_uri(cls, uri: str, target: str, params: dict[str, str]) -> V4l2Camera:
@@ -341,7 +342,7 @@ class V4l2Camera(Camera):
         self._pending = [deque() for _ in nodes]
         self._seq_base = None
         self._epoch_offset_ns = self.clock.now_ns() - self.clock.mono_ns()
-        self._last_buffer_ns = self.clock.mono_ns()
+        self._quiet_ns = 0
         self._fault = None
         self._backoff_s = BACKOFF_FIRST_S
 
@@ -426,21 +427,30 @@ class V4l2Camera(Camera):
                 self._disconnect(cause, f"{self.uri}: {e.strerror or e}")
 
     def _head(self, k: int, deadline_ns: int) -> Captured:
+        """The oldest buffer of node ``k``, waiting for one until ``deadline_ns``.
+
+        The driver fills queued buffers while nobody grabs, so the time between two
+        grabs is no silence: the stream has stopped only when waits for a buffer came
+        back empty for :data:`RESTART_S` in all since the last buffer (the time spent
+        waiting, in this grab and the ones before it, never the time between grabs)."""
         node, q = self._nodes[k], self._pending[k]
         while not q:
             now = self.clock.mono_ns()
-            if now - self._last_buffer_ns > RESTART_S * 1e9:
-                raise _NotStreaming
             left_s = (deadline_ns - now) / 1e9
             if left_s <= 0:
                 message = f"{self.uri}: no frame within the timeout"
                 self._set_fault(FaultCause.TIMEOUT, message)
                 raise FrameTimeout(message)
-            if self.io.wait_readable([node.fd], min(left_s, RESTART_S)):
+            wait_s = min(left_s, RESTART_S - self._quiet_ns / 1e9)
+            if self.io.wait_readable([node.fd], max(wait_s, 0.0)):
                 c = node.dequeue()
                 if c is not None:
-                    self._last_buffer_ns = self.clock.mono_ns()
+                    self._quiet_ns = 0
                     q.append(c)
+                    continue
+            self._quiet_ns += self.clock.mono_ns() - now
+            if self._quiet_ns >= RESTART_S * 1e9:
+                raise _NotStreaming
         return q[0]
 
     def _next_frame(self, deadline_ns: int) -> Frame:

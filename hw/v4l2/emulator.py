@@ -11,7 +11,8 @@ capture when asked, and the clock moves to that capture's time. Faults: a node p
 that does not exist (ENOENT), no permission (EACCES at open), ``unplug()`` (ENODEV from
 every call), ``error_every`` (every n-th buffer carries V4L2_BUF_FLAG_ERROR) and
 ``short_every`` (every n-th buffer is a byte short: ``bytesused`` wrong) and
-``lose_every`` (every n-th capture lost by that node: its sequence skips).
+``lose_every`` (every n-th capture lost by that node: its sequence skips) and
+``stopped`` (the camera sends nothing: no buffer fills, the nodes stay open).
 """
 
 from __future__ import annotations
@@ -75,6 +76,8 @@ class EmulatedCamera:
         self.clock = clock or EmuClock()
         self.plugged = True
         self.denied = False
+        #: the camera sends nothing (the nodes stay open; no buffer fills)
+        self.stopped = False
         self.nodes = {
             depth_path: NodeState(depth_path, "depth", v.fourcc("Z16 "), 2),
             amplitude_path: NodeState(amplitude_path, "amplitude", v.fourcc("Y16 "), 2),
@@ -146,7 +149,7 @@ class EmulatedIo:
         for fd in fds:
             n = self._fds[fd]
             # a device gone is "readable" (POLLERR): the DQBUF says ENODEV
-            if not self.camera.plugged or (n.streaming and n.queued):
+            if not self.camera.plugged or (n.streaming and n.queued and not self.camera.stopped):
                 ready.append(fd)
         if not ready:
             self.camera.clock.sleep(timeout_s)
@@ -200,7 +203,7 @@ class EmulatedIo:
             n.queued.append(arg.index)
         elif request == v.VIDIOC_DQBUF:
             assert isinstance(arg, v.Buffer)
-            if not n.streaming or not n.queued:
+            if not n.streaming or not n.queued or cam.stopped:
                 raise _err(errno.EAGAIN)
             self._fill(n, arg)
         elif request == v.VIDIOC_STREAMON:
