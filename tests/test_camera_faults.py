@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import math
 import socket
 import threading
 from pathlib import Path
@@ -21,6 +22,7 @@ import pytest
 
 from tests.test_mcaplog import json_records_match_their_schemas, read_log
 from tests.test_sdnotify import notify_socket, receive  # noqa: F401 - the fixture
+from tests.test_v4l2 import REOPENS_IN_5_S, failing_for
 from tofcell.app.cell import RunConfig, run
 from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
 from tofcell.app.runner import RunnerConfig
@@ -111,6 +113,31 @@ def test_a_gap_between_two_grabs_is_no_stop_of_the_stream() -> None:
         second = cam.grab()
     assert second.counter > first.counter
     assert cam.reconnects == 0 and cam.fault is None
+
+
+def test_a_device_that_opens_but_fails_every_read_backs_off_and_counts_no_reconnect(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    cam = emulated()
+    with cam, caplog.at_level(logging.WARNING, logger="tofcell.uvc"):
+        cam.grab()
+        opens = cam.emulator.opens
+        cam.emulator.faults.eio = 1.0
+        failing_for(cam, cam.emulator.clock, 5.0)
+        reopens = cam.emulator.opens - opens
+        warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+        assert 3 <= reopens <= REOPENS_IN_5_S
+        assert cam.reconnects == 0
+        assert cam.fault is not None and cam.fault.cause is FaultCause.IO
+        assert len(warnings) <= math.log2(reopens + 1) + 1
+        cam.emulator.faults.eio = 0.0
+        while True:
+            try:
+                cam.grab(timeout_s=0.5)
+                break
+            except (FrameTimeout, FrameError):
+                pass
+    assert cam.reconnects == 1 and cam.fault is None
 
 
 @pytest.mark.parametrize(

@@ -9,6 +9,8 @@ each one line."""
 from __future__ import annotations
 
 import ctypes
+import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -16,13 +18,15 @@ import pytest
 
 from tests.conftest import render_frames
 from tests.test_uvc_emulated import quantised
-from tofcell.hw.camera import open_camera
+from tofcell.hw.camera import Camera, open_camera
 from tofcell.hw.errors import CameraError, ConfigError, FrameError, FrameTimeout
 from tofcell.hw.faults import FaultCause
 from tofcell.hw.sim.scenario import load_scenario
 from tofcell.hw.uvc.convert import depth_from_codes, z_per_range
+from tofcell.hw.uvc.emulator import EmuClock
 from tofcell.hw.v4l2 import ioctl as v
 from tofcell.hw.v4l2.backend import V4l2Camera, pixel_format
+from tofcell.hw.v4l2.emulator import EmulatedIo
 
 E2E = Path(__file__).parent / "data" / "e2e.toml"
 
@@ -255,3 +259,43 @@ def test_a_stream_that_stops_is_not_streaming_after_two_seconds_of_waiting() -> 
             except FrameTimeout:
                 pass
     assert cam.fault is None and cam.reconnects == 1
+
+
+def failing_for(cam: Camera, clock: EmuClock, seconds: float) -> None:
+    """Grab for ``seconds`` of emulator time, every grab failing."""
+    end = clock.now_ns() + round(seconds * 1e9)
+    while clock.now_ns() < end:
+        with pytest.raises((FrameTimeout, FrameError)):
+            cam.grab(timeout_s=0.5)
+
+
+#: opens again over 5 s of a device that opens but fails every read: the back-off
+#: doubling from 0.1 s to 1 s (log2(1 / 0.1) steps), then one a second, and margin
+REOPENS_IN_5_S = math.ceil(math.log2(5 / 0.1)) + 5
+
+
+def test_a_node_that_opens_but_fails_every_read_backs_off_and_counts_no_reconnect(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    cam = emulated()
+    io = cam.io
+    assert isinstance(io, EmulatedIo)
+    with cam, caplog.at_level(logging.WARNING, logger="tofcell.v4l2"):
+        cam.grab()
+        opens = io.opens
+        cam.emulator.failing = True
+        failing_for(cam, cam.emulator.clock, 5.0)
+        reopens = (io.opens - opens) // len(cam.paths)  # each reopen opens every node
+        warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+        assert 3 <= reopens <= REOPENS_IN_5_S
+        assert cam.reconnects == 0
+        assert cam.fault is not None and cam.fault.cause is FaultCause.IO
+        assert len(warnings) <= math.log2(reopens + 1) + 1
+        cam.emulator.failing = False
+        while True:
+            try:
+                cam.grab(timeout_s=0.5)
+                break
+            except FrameTimeout:
+                pass
+    assert cam.reconnects == 1 and cam.fault is None

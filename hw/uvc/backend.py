@@ -41,6 +41,7 @@ from tofcell.hw.errors import CameraError, ConfigError, EndOfStream, FrameError,
 from tofcell.hw.faults import FaultCause
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.reconnect import Reconnector, keeps_fault
 from tofcell.hw.uvc import device as _device
 from tofcell.hw.uvc.clock import DeviceClock
 from tofcell.hw.uvc.convert import amplitude_from_codes, depth_from_codes, z_per_range
@@ -70,8 +71,6 @@ EMULATED_PARAMS = (
     "serial",
     "frames",
 )
-BACKOFF_FIRST_S = 0.1
-BACKOFF_MAX_S = 1.0
 #: no payload for this long on an open stream: the device is opened again
 RESTART_S = 2.0
 
@@ -193,8 +192,7 @@ class UvcCamera(Camera):
         self._owed: deque[tuple[int, DropReason]] = deque()
         self._interval_ns = 1
         self._z_per_range: NDArray[np.float32] | None = None
-        self._backoff_s = BACKOFF_FIRST_S
-        self._next_try_ns = 0
+        self._reconnector = Reconnector(uri, self.clock, log)
         #: time spent in reads that timed out since the last payload (ns): the time
         #: between two grabs is no silence (a bulk device holds its newest frame)
         self._quiet_ns = 0
@@ -291,7 +289,6 @@ class UvcCamera(Camera):
             self._device_clock.new_segment(self.clock.now_ns(), self._interval_ns)
         self._quiet_ns = 0
         self._fault = None
-        self._backoff_s = BACKOFF_FIRST_S
 
     def _intrinsics(self, dev: UvcDevice, w: int, h: int) -> Intrinsics:
         p = self.profile
@@ -322,8 +319,7 @@ class UvcCamera(Camera):
             self._dev.close()
             self._dev = None
         self._set_fault(cause, why)
-        self._next_try_ns = self.clock.mono_ns() + round(self._backoff_s * 1e9)
-        log.warning("%s: %s; opening it again", self.uri, why)
+        self._reconnector.lost(why)
 
     def _flush_pending(self, reason: DropReason) -> None:
         """Frames begun but not resolved when the device went: dropped, each counted
@@ -337,32 +333,15 @@ class UvcCamera(Camera):
             q.clear()
 
     def _reconnect(self, deadline_ns: int) -> None:
-        while True:
-            now = self.clock.mono_ns()
-            if now >= self._next_try_ns:
-                try:
-                    self._connect()
-                    self.reconnects += 1
-                    log.info("%s: camera back (reconnect %d)", self.uri, self.reconnects)
-                    return
-                except CameraError as e:
-                    self._retry_failed(e)
-                    self._next_try_ns = now + round(self._backoff_s * 1e9)
-                    self._backoff_s = min(2 * self._backoff_s, BACKOFF_MAX_S)
-            if self._next_try_ns >= deadline_ns:
-                self.clock.sleep(max(0, deadline_ns - now) / 1e9)
-                why = self._fault.message if self._fault else "?"
-                raise FrameTimeout(f"{self.uri}: camera not there ({why}); retrying")
-            self.clock.sleep((self._next_try_ns - now) / 1e9)
+        self._reconnector.reopen(
+            self._connect, self._retry_failed, lambda: self._fault, deadline_ns
+        )
 
     def _retry_failed(self, e: CameraError) -> None:
         """An open again after a fault failed: the fault now, but a camera that went
         away (unplugged) and is not on the bus yet stays unplugged."""
         cause = cause_of(e)
-        was = self._fault
-        if not (
-            cause is FaultCause.ABSENT and was is not None and was.cause is FaultCause.UNPLUGGED
-        ):
+        if not keeps_fault(self._fault, cause):
             self._set_fault(cause, str(e))
 
     def _open_internal(self) -> None:
@@ -418,9 +397,13 @@ class UvcCamera(Camera):
             if self._dev is None:
                 self._reconnect(deadline)
             try:
-                return self._next_frame(deadline)
+                frame = self._next_frame(deadline)
             except UsbFault as f:
                 self._on_fault(f, deadline)
+                continue
+            if self._reconnector.good_frame():
+                self.reconnects += 1
+            return frame
 
     def _on_fault(self, f: UsbFault, deadline_ns: int) -> None:
         if f.kind == "timeout":

@@ -72,6 +72,7 @@ _LIBUSB = {
     errno.ENOENT: (-5, "Entity not found"),
     errno.EBUSY: (-6, "Resource busy"),
     errno.EACCES: (-3, "Access denied (insufficient permissions)"),
+    errno.EIO: (-1, "Input/Output Error"),
 }
 
 
@@ -200,6 +201,8 @@ class Faults:
     err: float = 0.0
     bad_header: float = 0.0
     stall: float = 0.0
+    #: a bulk read fails with EIO (the device stays on the bus and opens again)
+    eio: float = 0.0
     pause: float = 0.0
     pause_ms: float = 500.0
     #: unplugged for ``unplugged_s`` every ``unplug_every_s`` seconds (0: never)
@@ -329,6 +332,8 @@ class EmulatedDevice:
         self.exposure_100us = 10
         self.modulation_hz = 20_000_000  # the extension unit's control 2 (uint32, Hz)
         self.streaming_stopped = False
+        #: opens of the device by the host that succeeded
+        self.opens = 0
         #: the device node's permissions keep the host out (no udev rule): EACCES
         self.access_denied = False
         self.served: dict[str, list[Served]] = {"depth": [], "amplitude": []}
@@ -482,6 +487,8 @@ class EmulatedDevice:
             raise usb_error(errno.ENOENT)
         if s.halted:
             raise usb_error(errno.EPIPE)
+        if self.faults.eio and self.rng.random() < self.faults.eio:
+            raise usb_error(errno.EIO)
         deadline = self.clock.now_ns() + (timeout_ms * 1_000_000 if timeout_ms > 0 else 10**12)
         if s.committed is None or self.streaming_stopped:
             self.clock.wait_until(deadline)
@@ -746,6 +753,7 @@ class EmulatedBackend(usb.backend.IBackend):
         dev.check(dev.generation)
         if dev.access_denied:
             raise usb_error(errno.EACCES)
+        dev.opens += 1
         return _Handle(dev, dev.generation)
 
     def close_device(self, h: _Handle) -> None:

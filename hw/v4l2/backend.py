@@ -45,9 +45,8 @@ from tofcell.hw.errors import CameraError, ConfigError, FrameError, FrameTimeout
 from tofcell.hw.faults import FaultCause
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.reconnect import Reconnector, keeps_fault
 from tofcell.hw.uvc.backend import (
-    BACKOFF_FIRST_S,
-    BACKOFF_MAX_S,
     RESTART_S,
     HostClock,
     SystemClock,
@@ -283,8 +282,7 @@ class V4l2Camera(Camera):
         self._half_ns = round(0.5e9 / profile.fps) if profile.fps > 0 else 8_333_333
         self._seq_base: int | None = None
         self._epoch_offset_ns = 0
-        self._backoff_s = BACKOFF_FIRST_S
-        self._next_try_ns = 0
+        self._reconnector = Reconnector(uri, self.clock, log)
         #: time spent waiting for a buffer in vain since the last one (ns)
         self._quiet_ns = 0
 
@@ -344,7 +342,6 @@ class V4l2Camera(Camera):
         self._epoch_offset_ns = self.clock.now_ns() - self.clock.mono_ns()
         self._quiet_ns = 0
         self._fault = None
-        self._backoff_s = BACKOFF_FIRST_S
 
     def _intrinsics(self, w: int, h: int) -> Intrinsics:
         p = self.profile
@@ -386,33 +383,19 @@ class V4l2Camera(Camera):
     def _disconnect(self, cause: FaultCause, why: str) -> None:
         self._close_internal()
         self._set_fault(cause, why)
-        self._next_try_ns = self.clock.mono_ns() + round(self._backoff_s * 1e9)
-        log.warning("%s: %s; opening it again", self.uri, why)
+        self._reconnector.lost(why)
 
     def _reconnect(self, deadline_ns: int) -> None:
-        while True:
-            now = self.clock.mono_ns()
-            if now >= self._next_try_ns:
-                try:
-                    self._connect()
-                    self.reconnects += 1
-                    log.info("%s: camera back (reconnect %d)", self.uri, self.reconnects)
-                    return
-                except CameraError as e:
-                    cause, was = cause_of(e), self._fault
-                    if not (
-                        cause is FaultCause.ABSENT
-                        and was is not None
-                        and was.cause is FaultCause.UNPLUGGED
-                    ):
-                        self._set_fault(cause, str(e))
-                    self._next_try_ns = now + round(self._backoff_s * 1e9)
-                    self._backoff_s = min(2 * self._backoff_s, BACKOFF_MAX_S)
-            if self._next_try_ns >= deadline_ns:
-                self.clock.sleep(max(0, deadline_ns - now) / 1e9)
-                why = self._fault.message if self._fault else "?"
-                raise FrameTimeout(f"{self.uri}: camera not there ({why}); retrying")
-            self.clock.sleep((self._next_try_ns - now) / 1e9)
+        self._reconnector.reopen(
+            self._connect, self._retry_failed, lambda: self._fault, deadline_ns
+        )
+
+    def _retry_failed(self, e: CameraError) -> None:
+        """An open again after a fault failed: the fault now, but a camera that went
+        away (unplugged) and is not on the bus yet stays unplugged."""
+        cause = cause_of(e)
+        if not keeps_fault(self._fault, cause):
+            self._set_fault(cause, str(e))
 
     # -- frames ----------------------------------------------------------------------------
     def _grab_internal(self, timeout_s: float) -> Frame:
@@ -421,10 +404,14 @@ class V4l2Camera(Camera):
             if not self._nodes:
                 self._reconnect(deadline)
             try:
-                return self._next_frame(deadline)
+                frame = self._next_frame(deadline)
             except OSError as e:
                 cause = ERRNO_CAUSE.get(e.errno or 0, FaultCause.IO)
                 self._disconnect(cause, f"{self.uri}: {e.strerror or e}")
+                continue
+            if self._reconnector.good_frame():
+                self.reconnects += 1
+            return frame
 
     def _head(self, k: int, deadline_ns: int) -> Captured:
         """The oldest buffer of node ``k``, waiting for one until ``deadline_ns``.

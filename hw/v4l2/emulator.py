@@ -12,7 +12,8 @@ that does not exist (ENOENT), no permission (EACCES at open), ``unplug()`` (ENOD
 every call), ``error_every`` (every n-th buffer carries V4L2_BUF_FLAG_ERROR) and
 ``short_every`` (every n-th buffer is a byte short: ``bytesused`` wrong) and
 ``lose_every`` (every n-th capture lost by that node: its sequence skips) and
-``stopped`` (the camera sends nothing: no buffer fills, the nodes stay open).
+``stopped`` (the camera sends nothing: no buffer fills, the nodes stay open) and
+``failing`` (every DQBUF fails with EIO; the nodes open again fine).
 """
 
 from __future__ import annotations
@@ -78,6 +79,8 @@ class EmulatedCamera:
         self.denied = False
         #: the camera sends nothing (the nodes stay open; no buffer fills)
         self.stopped = False
+        #: every DQBUF fails with EIO (the nodes open and stream, no buffer comes)
+        self.failing = False
         self.nodes = {
             depth_path: NodeState(depth_path, "depth", v.fourcc("Z16 "), 2),
             amplitude_path: NodeState(amplitude_path, "amplitude", v.fourcc("Y16 "), 2),
@@ -114,13 +117,16 @@ class EmulatedIo:
 
     def __init__(self, camera: EmulatedCamera) -> None:
         self.camera = camera
-        self._fds: dict[int, NodeState] = {}
+        #: the open file descriptors and their nodes
+        self.fds: dict[int, NodeState] = {}
         self._next_fd = 100
+        #: opens that succeeded
+        self.opens = 0
 
     def _node(self, fd: int) -> NodeState:
         if not self.camera.plugged:
             raise _err(errno.ENODEV)
-        return self._fds[fd]
+        return self.fds[fd]
 
     def open(self, path: str) -> int:
         cam = self.camera
@@ -130,11 +136,12 @@ class EmulatedIo:
             raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), path)
         fd = self._next_fd
         self._next_fd += 1
-        self._fds[fd] = cam.nodes[path]
+        self.opens += 1
+        self.fds[fd] = cam.nodes[path]
         return fd
 
     def close(self, fd: int) -> None:
-        n = self._fds.pop(fd)
+        n = self.fds.pop(fd)
         n.streaming = False
         n.buffers.clear()
         n.queued.clear()
@@ -147,9 +154,11 @@ class EmulatedIo:
     def wait_readable(self, fds: list[int], timeout_s: float) -> list[int]:
         ready = []
         for fd in fds:
-            n = self._fds[fd]
-            # a device gone is "readable" (POLLERR): the DQBUF says ENODEV
-            if not self.camera.plugged or (n.streaming and n.queued and not self.camera.stopped):
+            n = self.fds[fd]
+            # a device gone or failing is "readable" (POLLERR): the DQBUF says why
+            cam = self.camera
+            broken = not cam.plugged or cam.failing
+            if broken or (n.streaming and n.queued and not cam.stopped):
                 ready.append(fd)
         if not ready:
             self.camera.clock.sleep(timeout_s)
@@ -203,6 +212,8 @@ class EmulatedIo:
             n.queued.append(arg.index)
         elif request == v.VIDIOC_DQBUF:
             assert isinstance(arg, v.Buffer)
+            if cam.failing:
+                raise _err(errno.EIO)
             if not n.streaming or not n.queued or cam.stopped:
                 raise _err(errno.EAGAIN)
             self._fill(n, arg)
