@@ -20,7 +20,12 @@ from tofcell.app.records import Result
 from tofcell.app.sinks.modbus import registers as rm
 from tofcell.app.sinks.modbus.config import ModbusSection
 from tofcell.app.sinks.modbus.docs import registers_markdown
-from tofcell.app.sinks.modbus.image import result_values
+from tofcell.app.sinks.modbus.image import (
+    FrameUpdate,
+    RegisterImage,
+    StatusUpdate,
+    result_values,
+)
 from tofcell.app.sinks.modbus.plc import PlcError, PlcPoller
 from tofcell.app.sinks.modbus.registers import RegType, WordOrder
 from tofcell.app.sinks.modbus.server import ModbusServer
@@ -511,3 +516,45 @@ def test_register_docs_are_generated_from_the_map() -> None:
     assert by_name["live[7].flags"]["address"] == str(rm.LIVE_SLOT.end - 1)
     assert by_name["idle_timeout_s"]["address"] == str(rm.MAP_END - 1)  # the link block last
     assert len(rows) == sum(len(b.fields) * b.slots for b in rm.BLOCKS)
+
+
+class SteppingClock:
+    """A clock for the image: ``t``, then moving by ``step_s`` after every reading."""
+
+    def __init__(self) -> None:
+        self.t, self.step_s = 0.0, 0.0
+
+    def __call__(self) -> float:
+        t = self.t
+        self.t += self.step_s
+        return t
+
+
+def block_of(img: RegisterImage, b: rm.Block) -> dict[str, int]:
+    return rm.decode(b, img.regs[b.base : b.base + b.slot_size], img.order)
+
+
+def test_camera_ok_and_the_camera_fault_agree_at_the_timeout_boundary() -> None:
+    # the clock moves between two readings: at the camera timeout's boundary the
+    # status block's CAMERA_OK and the camera block's camera_fault (and the health
+    # block's camera_state) must tell the same state of one refresh
+    timeout_s = 0.5
+    for start in (timeout_s - 0.0015, timeout_s - 0.0005, timeout_s + 0.0005):
+        clock = SteppingClock()
+        img = RegisterImage(4, camera_timeout_s=timeout_s, clock=clock)
+        img.start(model_loaded=True)
+        img.add_frame(FrameUpdate(0, 0, 1, 0, 0.0, ()))  # at t = 0
+        img.add_status(
+            StatusUpdate(
+                moved=False, drift_offset_mm=0.0, drift_tilt_deg=0.0, drift_checks=0,
+                frames_lost=0, others_ok=True, camera_fault=int(rm.CameraFaultCode.UNPLUGGED),
+            )
+        )  # fmt: skip
+        clock.t, clock.step_s = start, 0.001  # the refresh reads start, then later
+        img.refresh()
+        ok = bool(block_of(img, rm.STATUS)["status_bits"] & rm.StatusBit.CAMERA_OK)
+        fault = block_of(img, rm.CAMERA)["camera_fault"]
+        state = block_of(img, rm.HEALTH)["camera_state"]
+        assert ok == (start <= timeout_s), start
+        assert (fault == 0) == ok, (start, fault)
+        assert (state == rm.CameraCode.OPEN) == ok, (start, state)

@@ -488,10 +488,16 @@ class RegisterImage:
             return float(self.speed_plc_mm_s)
         return self._frame.belt_speed_mm_s if self._frame else 0.0
 
-    def status_values(self) -> dict[str, int]:
-        now = self._clock()
+    def camera_ok(self, now: float) -> bool:
+        """Frames come (the loop runs and the last came within ``camera_timeout_s``)
+        at ``now`` (the image's clock): one reading per refresh, so CAMERA_OK, the
+        camera block's cause and the health block's camera_state agree."""
+        return self.running and now - self._frame_t <= self.camera_timeout_s
+
+    def status_values(self, now: float | None = None) -> dict[str, int]:
+        now = self._clock() if now is None else now
         st, f = self._status, self._frame
-        camera_ok = self.running and now - self._frame_t <= self.camera_timeout_s
+        camera_ok = self.camera_ok(now)
         moved = bool(st and st.moved)
         in_doubt = bool(st and st.in_doubt)
         fault = FaultCode.NONE
@@ -551,17 +557,17 @@ class RegisterImage:
             "link_faults": _sat(b, "link_faults", self.link.faults, c),
         }
 
-    def camera_code(self) -> CameraCode:
-        """The camera's state now: while the loop runs, open or no frames (by
-        ``camera_timeout_s``); before, what the start-up told."""
+    def camera_code(self, now: float | None = None) -> CameraCode:
+        """The camera's state at ``now`` (default: the clock now): while the loop runs,
+        open or no frames (by ``camera_timeout_s``); before, what the start-up told."""
         if self.running:
-            fresh = self._clock() - self._frame_t <= self.camera_timeout_s
+            fresh = self.camera_ok(self._clock() if now is None else now)
             return CameraCode.OPEN if fresh else CameraCode.NO_FRAMES
         if self.camera is CameraState.OPEN:
             return CameraCode.OPEN
         return CameraCode[self.camera.name]
 
-    def health_values(self) -> dict[str, int]:
+    def health_values(self, now: float | None = None) -> dict[str, int]:
         """The health block: the last status's values, with the camera and the
         connections as the image knows them now (zeros before the first status)."""
         st = self._status
@@ -574,17 +580,17 @@ class RegisterImage:
         faults = self.camera_open_faults + self._camera_faults_before
         faults += st.camera_faults if st else 0
         c: list[str] = []
-        v["camera_state"] = int(self.camera_code())
+        v["camera_state"] = int(self.camera_code(now))
         v["camera_faults"] = _sat(b, "camera_faults", faults, c)
         v["connections"] = _sat(b, "connections", self.connections, c)
         return v
 
-    def camera_values(self) -> dict[str, int]:
+    def camera_values(self, now: float | None = None) -> dict[str, int]:
         """The camera block: while the loop runs, the last status's cause while
-        CAMERA_OK is clear (0 while frames come); before, the start-up's."""
+        CAMERA_OK is clear at ``now`` (0 while frames come); before, the start-up's."""
         st = self._status
         if self.running:
-            ok = self._clock() - self._frame_t <= self.camera_timeout_s
+            ok = self.camera_ok(self._clock() if now is None else now)
             fault = st.camera_fault if st is not None and not ok else 0
         else:
             fault = self.camera_open_fault
@@ -600,9 +606,10 @@ class RegisterImage:
     def refresh(self) -> None:
         """Rewrite the status, camera and health blocks (and the result block's valid
         word)."""
-        self._put(rm.STATUS, self.status_values())
-        self._put(rm.CAMERA, self.camera_values())
-        self._put(rm.HEALTH, self.health_values())
+        now = self._clock()  # one reading: the three blocks tell the same camera state
+        self._put(rm.STATUS, self.status_values(now))
+        self._put(rm.CAMERA, self.camera_values(now))
+        self._put(rm.HEALTH, self.health_values(now))
         self._put(rm.LINK, self.link.values())
 
     def _write_result(self) -> None:
