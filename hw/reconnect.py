@@ -57,13 +57,14 @@ class Reconnector:
         self.backoff_s = min(2 * self.backoff_s, BACKOFF_MAX_S)
 
     def lost(self, why: str) -> None:
-        """The device was closed after a fault: schedule the reopen, warn (rate-limited)."""
+        """The device was closed after a fault (``why``: the whole line, naming the
+        camera): schedule the reopen, warn (rate-limited)."""
         self.losses += 1
         self._later()
         n = self.losses
         if n & (n - 1) == 0:  # 1, 2, 4, 8, ...
             times = f" ({n} times since the last frame)" if n > 1 else ""
-            self.log.warning("%s: %s; opening it again%s", self.uri, why, times)
+            self.log.warning("%s; opening it again%s", why, times)
 
     def reopen(
         self,

@@ -243,14 +243,16 @@ def test_a_stream_that_stops_is_not_streaming_after_two_seconds_of_waiting() -> 
     with cam:
         cam.grab()
         cam.emulator.stopped = True
-        causes = []
+        causes, messages = [], []
         for _ in range(6):
             with pytest.raises(FrameTimeout):
                 cam.grab(timeout_s=0.5)
             assert cam.fault is not None
             causes.append(cam.fault.cause)
+            messages.append(cam.fault.message)
         assert causes[:3] == [FaultCause.TIMEOUT] * 3
         assert causes[3] is FaultCause.NOT_STREAMING
+        assert messages[3] == f"{cam.uri}: /dev/video0: no buffer for 2 s"
         cam.emulator.stopped = False
         while True:
             try:
@@ -299,3 +301,23 @@ def test_a_node_that_opens_but_fails_every_read_backs_off_and_counts_no_reconnec
             except FrameTimeout:
                 pass
     assert cam.reconnects == 1 and cam.fault is None
+
+
+@pytest.mark.parametrize(
+    ("fault", "text"), [("failing", "Input/output error"), ("unplug", "No such device")]
+)
+def test_a_lost_node_is_one_line_naming_the_uri_once_the_node_and_the_ioctl(
+    fault: str, text: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    cam = emulated()
+    with cam, caplog.at_level(logging.WARNING, logger="tofcell.v4l2"):
+        cam.grab()
+        if fault == "failing":
+            cam.emulator.failing = True
+        else:
+            cam.emulator.unplug()
+        with pytest.raises(FrameTimeout):
+            cam.grab(timeout_s=0.05)
+    line = f"{cam.uri}: /dev/video0: VIDIOC_DQBUF: {text}"
+    assert [r.getMessage() for r in caplog.records] == [f"{line}; opening it again"]
+    assert cam.last_fault is not None and cam.last_fault.message == line

@@ -319,7 +319,7 @@ class UvcCamera(Camera):
             self._dev.close()
             self._dev = None
         self._set_fault(cause, why)
-        self._reconnector.lost(why)
+        self._reconnector.lost(f"{self.uri}: {why}")
 
     def _flush_pending(self, reason: DropReason) -> None:
         """Frames begun but not resolved when the device went: dropped, each counted

@@ -127,8 +127,13 @@ class Node:
         self._maps: list[Any] = []
         self._streaming = False
 
+    def _ioctl(self, request: int, arg: ctypes.Structure | ctypes.c_int) -> None:
+        v.call(self.io, self.fd, self.path, request, arg)
+
     def _fail(self, what: str, e: OSError) -> Unavailable:
         cause = ERRNO_CAUSE.get(e.errno or 0, FaultCause.IO)
+        if isinstance(e, v.IoctlError):
+            what = f"{what}: {e.request}"
         text = f"{self.uri}: {self.path}: {what}: {e.strerror or e}"
         if cause is FaultCause.NO_PERMISSION:
             text += f" (no permission: {permission_hint(self.path)})"
@@ -162,7 +167,7 @@ class Node:
     def _setup(self, want: str, fmt_name: str, width: int, height: int) -> None:
         io, fd = self.io, self.fd
         cap = v.Capability()
-        io.ioctl(fd, v.VIDIOC_QUERYCAP, cap)
+        self._ioctl(v.VIDIOC_QUERYCAP, cap)
         self.card = cap.card.decode("utf-8", "replace")
         caps = cap.device_caps if cap.capabilities & v.CAP_DEVICE_CAPS else cap.capabilities
         if not caps & v.CAP_VIDEO_CAPTURE:
@@ -173,7 +178,7 @@ class Node:
         for i in range(64):
             d = v.FmtDesc(index=i, type=v.BUF_TYPE_VIDEO_CAPTURE)
             try:
-                io.ioctl(fd, v.VIDIOC_ENUM_FMT, d)
+                self._ioctl(v.VIDIOC_ENUM_FMT, d)
             except OSError as e:
                 if e.errno == errno.EINVAL:
                     break
@@ -184,12 +189,12 @@ class Node:
                 f"does not offer {fmt_name} ({want.strip()}); offers {', '.join(offered) or 'none'}"
             )
         f = v.Format(type=v.BUF_TYPE_VIDEO_CAPTURE)
-        io.ioctl(fd, v.VIDIOC_G_FMT, f)
+        self._ioctl(v.VIDIOC_G_FMT, f)
         p = f.fmt.pix
         if width:
             p.width, p.height = width, height
         p.pixelformat, p.field = v.fourcc(want), v.FIELD_NONE
-        io.ioctl(fd, v.VIDIOC_S_FMT, f)
+        self._ioctl(v.VIDIOC_S_FMT, f)
         got = v.fourcc_name(p.pixelformat)
         if got != want or (width and (p.width, p.height) != (width, height)):
             raise self._refuse(
@@ -202,17 +207,17 @@ class Node:
         self.width, self.height, self.bytes_per_pixel = p.width, p.height, bpp
         self.frame_bytes = p.width * p.height * bpp
         rb = v.RequestBuffers(count=BUFFERS, type=v.BUF_TYPE_VIDEO_CAPTURE, memory=v.MEMORY_MMAP)
-        io.ioctl(fd, v.VIDIOC_REQBUFS, rb)
+        self._ioctl(v.VIDIOC_REQBUFS, rb)
         if rb.count < 2:
             raise self._refuse(f"gave {rb.count} buffers (need 2)")
         for i in range(rb.count):
             b = v.Buffer(index=i, type=v.BUF_TYPE_VIDEO_CAPTURE, memory=v.MEMORY_MMAP)
-            io.ioctl(fd, v.VIDIOC_QUERYBUF, b)
+            self._ioctl(v.VIDIOC_QUERYBUF, b)
             self._maps.append(io.mmap(fd, b.length, b.m.offset))
         for i in range(rb.count):
             b = v.Buffer(index=i, type=v.BUF_TYPE_VIDEO_CAPTURE, memory=v.MEMORY_MMAP)
-            io.ioctl(fd, v.VIDIOC_QBUF, b)
-        io.ioctl(fd, v.VIDIOC_STREAMON, ctypes.c_int(v.BUF_TYPE_VIDEO_CAPTURE))
+            self._ioctl(v.VIDIOC_QBUF, b)
+        self._ioctl(v.VIDIOC_STREAMON, ctypes.c_int(v.BUF_TYPE_VIDEO_CAPTURE))
         self._streaming = True
 
     def dequeue(self) -> Captured | None:
@@ -223,11 +228,11 @@ class Node:
         """
         b = v.Buffer(type=v.BUF_TYPE_VIDEO_CAPTURE, memory=v.MEMORY_MMAP)
         try:
-            self.io.ioctl(self.fd, v.VIDIOC_DQBUF, b)
+            self._ioctl(v.VIDIOC_DQBUF, b)
         except BlockingIOError:
             return None
         data = bytes(self._maps[b.index][: b.bytesused])
-        self.io.ioctl(self.fd, v.VIDIOC_QBUF, b)
+        self._ioctl(v.VIDIOC_QBUF, b)
         ts = b.timestamp.tv_sec * 1_000_000_000 + b.timestamp.tv_usec * 1000
         return Captured(b.sequence, ts, data, b.flags)
 
@@ -405,9 +410,9 @@ class V4l2Camera(Camera):
                 self._reconnect(deadline)
             try:
                 frame = self._next_frame(deadline)
-            except OSError as e:
+            except OSError as e:  # an IoctlError names the node and the request
                 cause = ERRNO_CAUSE.get(e.errno or 0, FaultCause.IO)
-                self._disconnect(cause, f"{self.uri}: {e.strerror or e}")
+                self._disconnect(cause, f"{self.uri}: {e}")
                 continue
             if self._reconnector.good_frame():
                 self.reconnects += 1
@@ -437,14 +442,16 @@ class V4l2Camera(Camera):
                     continue
             self._quiet_ns += self.clock.mono_ns() - now
             if self._quiet_ns >= RESTART_S * 1e9:
-                raise _NotStreaming
+                raise _NotStreaming(node.path)
         return q[0]
 
     def _next_frame(self, deadline_ns: int) -> Frame:
         try:
             return self._pair(deadline_ns)
-        except _NotStreaming:
-            self._disconnect(FaultCause.NOT_STREAMING, f"{self.uri}: no buffer for {RESTART_S:g} s")
+        except _NotStreaming as e:
+            self._disconnect(
+                FaultCause.NOT_STREAMING, f"{self.uri}: {e}: no buffer for {RESTART_S:g} s"
+            )
             raise FrameTimeout(f"{self.uri}: the stream stopped; opening it again") from None
 
     def _pair(self, deadline_ns: int) -> Frame:

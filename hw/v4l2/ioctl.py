@@ -142,6 +142,20 @@ VIDIOC_DQBUF = _ioc(_IOC_READ | _IOC_WRITE, 17, ctypes.sizeof(Buffer))
 VIDIOC_STREAMON = _ioc(_IOC_WRITE, 18, ctypes.sizeof(ctypes.c_int))
 VIDIOC_STREAMOFF = _ioc(_IOC_WRITE, 19, ctypes.sizeof(ctypes.c_int))
 
+#: the requests by number, to name the one that failed
+REQUEST_NAMES = {
+    VIDIOC_QUERYCAP: "VIDIOC_QUERYCAP",
+    VIDIOC_ENUM_FMT: "VIDIOC_ENUM_FMT",
+    VIDIOC_G_FMT: "VIDIOC_G_FMT",
+    VIDIOC_S_FMT: "VIDIOC_S_FMT",
+    VIDIOC_REQBUFS: "VIDIOC_REQBUFS",
+    VIDIOC_QUERYBUF: "VIDIOC_QUERYBUF",
+    VIDIOC_QBUF: "VIDIOC_QBUF",
+    VIDIOC_DQBUF: "VIDIOC_DQBUF",
+    VIDIOC_STREAMON: "VIDIOC_STREAMON",
+    VIDIOC_STREAMOFF: "VIDIOC_STREAMOFF",
+}
+
 BUF_TYPE_VIDEO_CAPTURE = 1
 MEMORY_MMAP = 1
 FIELD_NONE = 1
@@ -191,3 +205,26 @@ class LinuxIo:
     def wait_readable(self, fds: list[int], timeout_s: float) -> list[int]:
         ready, _, _ = select.select(fds, [], [], max(0.0, timeout_s))
         return ready
+
+
+class IoctlError(OSError):
+    """An ioctl failed: its errno and strerror, the node's ``path`` and the
+    ``request``'s name (``VIDIOC_DQBUF``)."""
+
+    def __init__(self, e: OSError, path: str, request: int) -> None:
+        super().__init__(e.errno, e.strerror or str(e))
+        self.path = path
+        self.request = REQUEST_NAMES.get(request, f"ioctl 0x{request:08x}")
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.request}: {self.strerror}"
+
+
+def call(io: Io, fd: int, path: str, request: int, arg: ctypes.Structure | ctypes.c_int) -> None:
+    """``io.ioctl``; a failure (but EAGAIN, "nothing yet") as :class:`IoctlError`."""
+    try:
+        io.ioctl(fd, request, arg)
+    except BlockingIOError:
+        raise
+    except OSError as e:
+        raise IoctlError(e, path, request) from None
