@@ -9,6 +9,7 @@ each one line."""
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import logging
 import math
 from pathlib import Path
@@ -321,3 +322,48 @@ def test_a_lost_node_is_one_line_naming_the_uri_once_the_node_and_the_ioctl(
     line = f"{cam.uri}: /dev/video0: VIDIOC_DQBUF: {text}"
     assert [r.getMessage() for r in caplog.records] == [f"{line}; opening it again"]
     assert cam.last_fault is not None and cam.last_fault.message == line
+
+
+def test_a_profile_whose_formats_the_nodes_cannot_be_asked_for_is_refused_at_the_uri(
+    tmp_path: Path,
+) -> None:
+    def profile(depth: str, amplitude: str) -> Path:
+        p = tmp_path / f"p{len(list(tmp_path.iterdir()))}.toml"
+        p.write_text(f'name = "bad"\ndepth_format = "{depth}"\namplitude_format = "{amplitude}"\n')
+        return p
+
+    no_amp = profile("Z16", "")
+    with pytest.raises(ConfigError, match="profile bad has no amplitude_format, but amplitude="):
+        open_camera(f"v4l2:///dev/video2?profile={no_amp}&amplitude=/dev/video4")
+    open_camera(f"v4l2:///dev/video2?profile={no_amp}")  # no amplitude node: fine
+    with pytest.raises(ConfigError, match="profile bad: depth_format: format 'Q16'"):
+        open_camera(f"v4l2:///dev/video2?profile={profile('Q16', 'Y16')}")
+    with pytest.raises(ConfigError, match="profile bad: amplitude_format: format 'X8'"):
+        open_camera(f"v4l2:///dev/video2?profile={profile('Z16', 'X8')}&amplitude=/dev/video4")
+
+
+def test_no_node_is_left_open_after_a_refused_open_a_close_or_an_unplug() -> None:
+    cam = emulated()
+    io = cam.io
+    assert isinstance(io, EmulatedIo)
+    # a profile the URI check would refuse, given to the camera directly: the depth
+    # node is open and streaming when the amplitude node's format fails
+    for bad in (
+        dataclasses.replace(cam.profile, amplitude_format="X8"),
+        dataclasses.replace(cam.profile, width_px=cam.emulator.width + 2),  # refused size
+    ):
+        direct = V4l2Camera(cam.uri, bad, *cam.paths, io=io, clock=cam.clock, paced=False)
+        with pytest.raises((ConfigError, CameraError)):
+            direct.open()
+        assert io.fds == {}
+    with cam:
+        cam.grab()
+        assert len(io.fds) == 2
+    assert io.fds == {}
+    with cam:
+        cam.grab()
+        cam.emulator.unplug()
+        with pytest.raises(FrameTimeout):
+            cam.grab(timeout_s=0.2)
+        assert io.fds == {}  # closed at the loss, not only at the close
+    assert io.fds == {}

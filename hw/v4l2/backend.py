@@ -91,6 +91,31 @@ def pixel_format(name: str) -> str:
     return guid[:4].decode("latin-1")
 
 
+def check_profile(uri: str, profile: CameraProfile, amplitude_path: str) -> None:
+    """The profile's formats are ones the backend can ask a node for, and an amplitude
+    node has a format to be asked for: checked at the URI, before any node is opened.
+
+    Raises:
+        ConfigError: one line naming the URI, the profile and its field.
+    """
+    where = f"camera URI {uri!r}: profile {profile.name}"
+    try:
+        pixel_format(profile.depth_format)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: depth_format: {e}") from None
+    if not amplitude_path:
+        return
+    if not profile.amplitude_format:
+        raise ConfigError(
+            f"{where} has no amplitude_format, but amplitude={amplitude_path} names a node "
+            "(give the profile's amplitude format, or drop amplitude=)"
+        )
+    try:
+        pixel_format(profile.amplitude_format)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: amplitude_format: {e}") from None
+
+
 def permission_hint(path: str) -> str:
     """Who may open ``path``: its group (the service's user needs it)."""
     try:
@@ -157,7 +182,7 @@ class Node:
         except OSError as e:
             self.close()
             raise self._fail("set up", e) from None
-        except CameraError:
+        except BaseException:  # whatever it is, the node is not left open
             self.close()
             raise
 
@@ -305,6 +330,7 @@ class V4l2Camera(Camera):
         if amplitude and not amplitude.startswith("/"):
             raise ConfigError(f"camera URI {uri!r}: amplitude={amplitude!r} is not a device path")
         nominal = bool_param(params, "nominal_intrinsics", False, uri)
+        check_profile(uri, profile, amplitude)
         return cls(uri, profile, target, amplitude, nominal_intrinsics=nominal)
 
     @property
@@ -334,7 +360,7 @@ class V4l2Camera(Camera):
                     f"{self.uri}: depth {p.depth_format} is not 16-bit", FaultCause.REFUSED
                 )
             intr = self._intrinsics(d.width, d.height)
-        except CameraError:
+        except BaseException:  # whatever it is, no node is left open (streaming)
             for n in nodes:
                 n.close()
             raise
@@ -535,11 +561,14 @@ def _emulated(uri: str, params: dict[str, str]) -> V4l2Camera:
             profile, intrinsics=fixed, width_px=cam.width, height_px=cam.height, fps=cam.fps
         )
     depth_path, amp_path = list(cam.nodes)
+    if not bool_param(params, "amplitude", True, uri):
+        amp_path = ""
+    check_profile(uri, profile, amp_path)
     out = V4l2Camera(
         uri,
         profile,
         depth_path,
-        amp_path if bool_param(params, "amplitude", True, uri) else "",
+        amp_path,
         io=EmulatedIo(cam),
         clock=EmuHostClock(cam.clock, EPOCH_NS),
         paced=False,

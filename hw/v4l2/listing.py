@@ -80,7 +80,7 @@ def node_lines(io: v.Io, paths: list[str], all_nodes: bool = False) -> list[str]
         fits = [
             p
             for p in generic
-            if n.capture and pixel_format(p.depth_format) in n.formats and p.depth_format
+            if p.depth_format and n.capture and pixel_format(p.depth_format) in n.formats
         ]
         if fits:
             p = fits[0]
