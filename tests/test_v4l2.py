@@ -367,3 +367,22 @@ def test_no_node_is_left_open_after_a_refused_open_a_close_or_an_unplug() -> Non
             cam.grab(timeout_s=0.2)
         assert io.fds == {}  # closed at the loss, not only at the close
     assert io.fds == {}
+
+
+def test_query_node_is_querycap_and_enum_fmt_once_for_the_backend_and_the_listing() -> None:
+    cam = emulated()
+    io = cam.io
+    assert isinstance(io, EmulatedIo)
+    fd = io.open("/dev/video2")
+    try:
+        node = v.query_node(io, fd, "/dev/video2")
+    finally:
+        io.close(fd)
+    assert node == v.NodeCaps(
+        "Emulated ToF depth camera", "usb-0000:00:14.0-1", True, True, ("Y16 ",)
+    )
+    fd = io.open("/dev/video2")
+    cam.emulator.unplug()  # a failure other than the list's end: the request named
+    with pytest.raises(v.IoctlError, match=r"^/dev/video2: VIDIOC_QUERYCAP: No such device$"):
+        v.query_node(io, fd, "/dev/video2")
+    io.close(fd)

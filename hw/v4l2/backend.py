@@ -190,25 +190,13 @@ class Node:
         return Unavailable(f"{self.uri}: {self.path} ({self.card}): {text}", FaultCause.REFUSED)
 
     def _setup(self, want: str, fmt_name: str, width: int, height: int) -> None:
-        io, fd = self.io, self.fd
-        cap = v.Capability()
-        self._ioctl(v.VIDIOC_QUERYCAP, cap)
-        self.card = cap.card.decode("utf-8", "replace")
-        caps = cap.device_caps if cap.capabilities & v.CAP_DEVICE_CAPS else cap.capabilities
-        if not caps & v.CAP_VIDEO_CAPTURE:
+        node = v.query_node(self.io, self.fd, self.path)
+        self.card = node.card
+        if not node.capture:
             raise self._refuse("not a video capture node (a metadata node? try the next one)")
-        if not caps & v.CAP_STREAMING:
+        if not node.streaming:
             raise self._refuse("does not stream (no VIDIOC_STREAMON)")
-        offered = []
-        for i in range(64):
-            d = v.FmtDesc(index=i, type=v.BUF_TYPE_VIDEO_CAPTURE)
-            try:
-                self._ioctl(v.VIDIOC_ENUM_FMT, d)
-            except OSError as e:
-                if e.errno == errno.EINVAL:
-                    break
-                raise
-            offered.append(v.fourcc_name(d.pixelformat))
+        offered = node.formats
         if want not in offered:
             raise self._refuse(
                 f"does not offer {fmt_name} ({want.strip()}); offers {', '.join(offered) or 'none'}"
@@ -238,7 +226,7 @@ class Node:
         for i in range(rb.count):
             b = v.Buffer(index=i, type=v.BUF_TYPE_VIDEO_CAPTURE, memory=v.MEMORY_MMAP)
             self._ioctl(v.VIDIOC_QUERYBUF, b)
-            self._maps.append(io.mmap(fd, b.length, b.m.offset))
+            self._maps.append(self.io.mmap(self.fd, b.length, b.m.offset))
         for i in range(rb.count):
             b = v.Buffer(index=i, type=v.BUF_TYPE_VIDEO_CAPTURE, memory=v.MEMORY_MMAP)
             self._ioctl(v.VIDIOC_QBUF, b)

@@ -15,10 +15,12 @@ same calls as the kernel would, so the backend's code runs unchanged in tests.
 from __future__ import annotations
 
 import ctypes
+import errno
 import fcntl
 import mmap
 import os
 import select
+from dataclasses import dataclass
 from typing import Protocol
 
 _IOC_WRITE, _IOC_READ = 1, 2
@@ -228,3 +230,48 @@ def call(io: Io, fd: int, path: str, request: int, arg: ctypes.Structure | ctype
         raise
     except OSError as e:
         raise IoctlError(e, path, request) from None
+
+
+@dataclass(frozen=True)
+class NodeCaps:
+    """What a node says it is (VIDIOC_QUERYCAP) and the capture formats it offers
+    (VIDIOC_ENUM_FMT, FourCC names in its order)."""
+
+    card: str
+    bus_info: str
+    capture: bool
+    streaming: bool
+    formats: tuple[str, ...]
+
+
+#: ENUM_FMT indices asked at most (a driver ends its list with EINVAL)
+MAX_FORMATS = 64
+
+
+def query_node(io: Io, fd: int, path: str) -> NodeCaps:
+    """QUERYCAP and ENUM_FMT of an open node (the device's capabilities when the
+    driver gives the node's own, V4L2_CAP_DEVICE_CAPS).
+
+    Raises:
+        IoctlError: a request failed (ENUM_FMT's EINVAL is the list's end, not one).
+    """
+    cap = Capability()
+    call(io, fd, path, VIDIOC_QUERYCAP, cap)
+    caps = cap.device_caps if cap.capabilities & CAP_DEVICE_CAPS else cap.capabilities
+    formats = []
+    for i in range(MAX_FORMATS):
+        d = FmtDesc(index=i, type=BUF_TYPE_VIDEO_CAPTURE)
+        try:
+            call(io, fd, path, VIDIOC_ENUM_FMT, d)
+        except IoctlError as e:
+            if e.errno == errno.EINVAL:
+                break
+            raise
+        formats.append(fourcc_name(d.pixelformat))
+    return NodeCaps(
+        cap.card.decode("utf-8", "replace"),
+        cap.bus_info.decode("utf-8", "replace"),
+        bool(caps & CAP_VIDEO_CAPTURE),
+        bool(caps & CAP_STREAMING),
+        tuple(formats),
+    )

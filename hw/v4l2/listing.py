@@ -37,28 +37,10 @@ def probe(io: v.Io, path: str) -> NodeInfo:
     """What a node is (QUERYCAP, ENUM_FMT). Raises OSError."""
     fd = io.open(path)
     try:
-        cap = v.Capability()
-        io.ioctl(fd, v.VIDIOC_QUERYCAP, cap)
-        caps = cap.device_caps if cap.capabilities & v.CAP_DEVICE_CAPS else cap.capabilities
-        formats = []
-        for i in range(64):
-            d = v.FmtDesc(index=i, type=v.BUF_TYPE_VIDEO_CAPTURE)
-            try:
-                io.ioctl(fd, v.VIDIOC_ENUM_FMT, d)
-            except OSError as e:
-                if e.errno == errno.EINVAL:
-                    break
-                raise
-            formats.append(v.fourcc_name(d.pixelformat))
-        return NodeInfo(
-            path,
-            cap.card.decode("utf-8", "replace"),
-            cap.bus_info.decode("utf-8", "replace"),
-            bool(caps & v.CAP_VIDEO_CAPTURE),
-            tuple(formats),
-        )
+        node = v.query_node(io, fd, path)
     finally:
         io.close(fd)
+    return NodeInfo(path, node.card, node.bus_info, node.capture, node.formats)
 
 
 def node_lines(io: v.Io, paths: list[str], all_nodes: bool = False) -> list[str]:
