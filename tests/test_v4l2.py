@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import json
 import logging
 import math
 from pathlib import Path
@@ -19,6 +20,10 @@ import pytest
 
 from tests.conftest import render_frames
 from tests.test_uvc_emulated import quantised
+from tofcell.app.cli import main
+from tofcell.app.runner import Runner
+from tofcell.app.sinks.memory import ListSink
+from tofcell.calib.calibration import calibrate
 from tofcell.hw.camera import Camera, open_camera
 from tofcell.hw.errors import CameraError, ConfigError, FrameError, FrameTimeout
 from tofcell.hw.faults import FaultCause
@@ -386,3 +391,47 @@ def test_query_node_is_querycap_and_enum_fmt_once_for_the_backend_and_the_listin
     with pytest.raises(v.IoctlError, match=r"^/dev/video2: VIDIOC_QUERYCAP: No such device$"):
         v.query_node(io, fd, "/dev/video2")
     io.close(fd)
+
+
+def test_runner_on_v4l2_emulated_gives_the_results_of_the_quantised_simulator() -> None:
+    # the same depth, amplitude and counters; the stamps are the nodes' (a timeval:
+    # whole microseconds of CLOCK_MONOTONIC), given to the simulator's frames too
+    scenario = load_scenario(str(E2E))
+    n = scenario.n_frames
+    cam = emulated()
+    with cam:
+        frames = [cam.grab() for _ in range(n)]
+    sim = [
+        dataclasses.replace(quantised(s), device_ns=f.device_ns, host_ns=f.host_ns)
+        for s, f in zip(render_frames(scenario, 4, n), frames, strict=True)
+    ]
+    cal = calibrate(sim[:20])
+    a, b = ListSink(), ListSink()
+    Runner(cal, sinks=[a]).run(iter(sim))
+    Runner(cal, sinks=[b]).run(iter(frames))
+    assert len(a.results) >= 3
+    assert [dataclasses.asdict(r) for r in a.results] == [dataclasses.asdict(r) for r in b.results]
+
+
+def test_tofcell_run_on_v4l2_emulated_calibrates_and_writes_its_results(tmp_path: Path) -> None:
+    # the whole runner (camera open, calibration from the first frames, loop, results
+    # file) on the v4l2:// backend; frames=180: the stream ends there, not the clock
+    results = tmp_path / "run.jsonl"
+    uri = f"v4l2://emulated?scenario={E2E}&seed=4&frames=180"
+    argv = ["run", "--camera", uri, "--results", str(results), "--no-modbus", "--no-log"]
+    assert main([*argv, "--plain", "--model", "none"]) == 0
+    lines = [json.loads(x) for x in results.read_text().splitlines()]
+    assert len(lines) == 3 and all(r["length_mm"] > 0 for r in lines)
+
+
+def test_a_node_another_process_streams_from_is_busy_naming_the_ioctl() -> None:
+    cam = emulated()
+    cam.emulator.busy = True
+    with pytest.raises(CameraError) as e:
+        cam.open()
+    assert str(e.value) == (
+        f"{cam.uri}: /dev/video0: set up: VIDIOC_S_FMT: Device or resource busy"
+    )
+    assert cam.fault is not None and cam.fault.cause is FaultCause.BUSY
+    io = cam.io
+    assert isinstance(io, EmulatedIo) and io.fds == {}

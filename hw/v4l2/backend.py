@@ -19,8 +19,9 @@ with V4L2_BUF_FLAG_ERROR or the wrong ``bytesused`` is dropped, counted in
 that goes away (ENODEV) or fails is closed and opened again with back-off inside later
 grabs, as ``uvc://`` does, and the cause is :attr:`Camera.fault`.
 
-``v4l2://emulated?scenario=S&seed=N&amplitude=0|1`` drives the same code through
-:mod:`~tofcell.hw.v4l2.emulator` (virtual time). Intrinsics come from the profile (or
+``v4l2://emulated?scenario=S&seed=N&amplitude=0|1&frames=F`` drives the same code
+through :mod:`~tofcell.hw.v4l2.emulator` (virtual time; the stream ends after ``F``
+frames, 0 the default: never). Intrinsics come from the profile (or
 ``nominal_intrinsics=1``): an extension unit is not reached through V4L2 here.
 """
 
@@ -41,7 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tofcell.hw.camera import Camera, bool_param, check_params, int_param
-from tofcell.hw.errors import CameraError, ConfigError, FrameError, FrameTimeout
+from tofcell.hw.errors import CameraError, ConfigError, EndOfStream, FrameError, FrameTimeout
 from tofcell.hw.faults import FaultCause
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
@@ -60,7 +61,7 @@ from tofcell.hw.v4l2 import ioctl as v
 log = logging.getLogger("tofcell.v4l2")
 
 PARAMS = ("profile", "amplitude", "nominal_intrinsics")
-EMULATED_PARAMS = ("profile", "scenario", "seed", "amplitude")
+EMULATED_PARAMS = ("profile", "scenario", "seed", "amplitude", "frames")
 #: memory-mapped buffers per node
 BUFFERS = 4
 #: the profile's format names -> V4L2 FourCC (uvcvideo serves UVC's D16 as Z16)
@@ -301,6 +302,9 @@ class V4l2Camera(Camera):
         self._seq_base: int | None = None
         self._epoch_offset_ns = 0
         self._reconnector = Reconnector(uri, self.clock, log)
+        #: the stream ends after this many frames (0: never; the emulated camera's
+        #: ``frames``, for runs of a fixed length)
+        self.max_frames = 0
         #: time spent waiting for a buffer in vain since the last one (ns)
         self._quiet_ns = 0
 
@@ -418,6 +422,8 @@ class V4l2Camera(Camera):
 
     # -- frames ----------------------------------------------------------------------------
     def _grab_internal(self, timeout_s: float) -> Frame:
+        if self.max_frames and self.delivered >= self.max_frames:
+            raise EndOfStream(f"{self.uri}: end after {self.max_frames} frames")
         deadline = self.clock.mono_ns() + round(timeout_s * 1e9)
         while True:
             if not self._nodes:
@@ -562,4 +568,5 @@ def _emulated(uri: str, params: dict[str, str]) -> V4l2Camera:
         paced=False,
     )
     out.emulator = cam
+    out.max_frames = int_param(params, "frames", 0, uri, minimum=0)
     return out

@@ -13,7 +13,8 @@ every call), ``error_every`` (every n-th buffer carries V4L2_BUF_FLAG_ERROR) and
 ``short_every`` (every n-th buffer is a byte short: ``bytesused`` wrong) and
 ``lose_every`` (every n-th capture lost by that node: its sequence skips) and
 ``stopped`` (the camera sends nothing: no buffer fills, the nodes stay open) and
-``failing`` (every DQBUF fails with EIO; the nodes open again fine).
+``failing`` (every DQBUF fails with EIO; the nodes open again fine) and ``busy``
+(another process streams: S_FMT and REQBUFS answer EBUSY).
 """
 
 from __future__ import annotations
@@ -81,6 +82,9 @@ class EmulatedCamera:
         self.stopped = False
         #: every DQBUF fails with EIO (the nodes open and stream, no buffer comes)
         self.failing = False
+        #: another process streams from the nodes: S_FMT and REQBUFS answer EBUSY (as
+        #: uvcvideo does to a file handle that is not the stream's owner)
+        self.busy = False
         self.nodes = {
             depth_path: NodeState(depth_path, "depth", v.fourcc("Z16 "), 2),
             amplitude_path: NodeState(amplitude_path, "amplitude", v.fourcc("Y16 "), 2),
@@ -183,7 +187,7 @@ class EmulatedIo:
             assert isinstance(arg, v.Format)
             if arg.type != v.BUF_TYPE_VIDEO_CAPTURE:
                 raise _err(errno.EINVAL)
-            if request == v.VIDIOC_S_FMT and n.buffers:
+            if request == v.VIDIOC_S_FMT and (n.buffers or cam.busy):
                 raise _err(errno.EBUSY)
             p = arg.fmt.pix  # the driver answers with what it does: its one format
             p.width, p.height, p.pixelformat = cam.width, cam.height, n.pixfmt
@@ -193,6 +197,8 @@ class EmulatedIo:
             n.fmt_set = n.fmt_set or request == v.VIDIOC_S_FMT
         elif request == v.VIDIOC_REQBUFS:
             assert isinstance(arg, v.RequestBuffers)
+            if cam.busy:
+                raise _err(errno.EBUSY)
             if arg.memory != v.MEMORY_MMAP or n.streaming:
                 raise _err(errno.EINVAL if not n.streaming else errno.EBUSY)
             size = cam.width * cam.height * n.bytes_per_pixel
