@@ -22,8 +22,9 @@ so the real driver (:mod:`tofcell.hw.uvc.device`) runs unchanged. Faults on dema
 :meth:`EmulatedDevice.unplug` / :meth:`~EmulatedDevice.replug`, :meth:`~EmulatedDevice.
 stop_streaming`, and per payload (or frame) probabilities in :class:`Faults`: dropped
 and duplicated payloads, wrong payload lengths, FID glitches, error bits, malformed
-headers, stalls and pauses longer than a read's timeout. The emulator records what it
-served (:attr:`EmulatedDevice.served`) so tests can check what the driver delivered.
+headers, stalls, reads failing with EIO and pauses longer than a read's timeout.
+The emulator records what it served (:attr:`EmulatedDevice.served`) so tests can
+check what the driver delivered.
 ``transfer="iso"`` gives the isochronous variant's descriptors (streaming settings
 1-3 with isochronous endpoints); it does not stream (see ``docs/camera.md``).
 """
@@ -190,7 +191,8 @@ _DURATIONS = ("pause_ms", "unplug_every_s", "unplugged_s", "denied_s")
 @dataclass
 class Faults:
     """Probabilities of faults: per payload (``drop``, ``dup``, ``short``, ``fid``,
-    ``err``, ``bad_header``, ``stall``) and per frame (``pause``: the device sends
+    ``err``, ``bad_header``, ``stall``), per bulk read (``eio``: the read fails with
+    EIO, the device stays on the bus) and per frame (``pause``: the device sends
     nothing for ``pause_ms`` before the frame), and a schedule of unplugs. At most one
     payload fault per payload. URI form: ``drop:0.01,err:0.001,unplug_every_s:5``."""
 
