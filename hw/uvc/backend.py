@@ -20,7 +20,8 @@ as :class:`~tofcell.hw.errors.FrameError` (the runner counts it as a bad frame; 
 stream goes on). A device that goes away (ENODEV), stops streaming (reads that
 timed out for ``RESTART_S`` in all since the last payload; the time between grabs does
 not count) or fails otherwise is closed and opened again with back-off (0.1 s
-doubling to 1 s) inside later grabs, which raise :class:`FrameTimeout` meanwhile: the
+doubling to 1 s, reset at the first good frame: :mod:`tofcell.hw.reconnect`) inside
+later grabs, which raise :class:`FrameTimeout` meanwhile: the
 process, its camera object and the calibration stay. A camera absent at :meth:`open`
 raises :class:`CameraError` (the main job retries the open).
 """
