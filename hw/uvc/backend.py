@@ -17,9 +17,11 @@ device never sent shows as a gap. A frame that is dropped (incomplete, too long,
 error bit, a bad header, a stall, an unplug, no partner) is counted once in
 :attr:`UvcCamera.drops` by its :class:`~tofcell.hw.uvc.payload.DropReason` and raised
 as :class:`~tofcell.hw.errors.FrameError` (the runner counts it as a bad frame; the
-stream goes on). A device that goes away (ENODEV), stops streaming (no payload for
-``RESTART_S``) or fails otherwise is closed and opened again with back-off (0.1 s
-doubling to 1 s) inside later grabs, which raise :class:`FrameTimeout` meanwhile: the
+stream goes on). A device that goes away (ENODEV), stops streaming (reads that
+timed out for ``RESTART_S`` in all since the last payload; the time between grabs does
+not count) or fails otherwise is closed and opened again with back-off (0.1 s
+doubling to 1 s, reset at the first good frame: :mod:`tofcell.hw.reconnect`) inside
+later grabs, which raise :class:`FrameTimeout` meanwhile: the
 process, its camera object and the calibration stay. A camera absent at :meth:`open`
 raises :class:`CameraError` (the main job retries the open).
 """
@@ -40,6 +42,7 @@ from tofcell.hw.errors import CameraError, ConfigError, EndOfStream, FrameError,
 from tofcell.hw.faults import FaultCause
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.reconnect import Reconnector, keeps_fault
 from tofcell.hw.uvc import device as _device
 from tofcell.hw.uvc.clock import DeviceClock
 from tofcell.hw.uvc.convert import amplitude_from_codes, depth_from_codes, z_per_range
@@ -69,8 +72,6 @@ EMULATED_PARAMS = (
     "serial",
     "frames",
 )
-BACKOFF_FIRST_S = 0.1
-BACKOFF_MAX_S = 1.0
 #: no payload for this long on an open stream: the device is opened again
 RESTART_S = 2.0
 
@@ -192,9 +193,10 @@ class UvcCamera(Camera):
         self._owed: deque[tuple[int, DropReason]] = deque()
         self._interval_ns = 1
         self._z_per_range: NDArray[np.float32] | None = None
-        self._backoff_s = BACKOFF_FIRST_S
-        self._next_try_ns = 0
-        self._last_payload_ns = 0
+        self._reconnector = Reconnector(uri, self.clock, log)
+        #: time spent in reads that timed out since the last payload (ns): the time
+        #: between two grabs is no silence (a bulk device holds its newest frame)
+        self._quiet_ns = 0
         #: the stream ends after this many frames (0: never; the emulated camera's
         #: ``frames``, for runs of a fixed length)
         self.max_frames = 0
@@ -286,9 +288,8 @@ class UvcCamera(Camera):
             self._device_clock = DeviceClock(hz)
         else:
             self._device_clock.new_segment(self.clock.now_ns(), self._interval_ns)
-        self._last_payload_ns = self.clock.mono_ns()
+        self._quiet_ns = 0
         self._fault = None
-        self._backoff_s = BACKOFF_FIRST_S
 
     def _intrinsics(self, dev: UvcDevice, w: int, h: int) -> Intrinsics:
         p = self.profile
@@ -319,8 +320,7 @@ class UvcCamera(Camera):
             self._dev.close()
             self._dev = None
         self._set_fault(cause, why)
-        self._next_try_ns = self.clock.mono_ns() + round(self._backoff_s * 1e9)
-        log.warning("%s: %s; opening it again", self.uri, why)
+        self._reconnector.lost(f"{self.uri}: {why}")
 
     def _flush_pending(self, reason: DropReason) -> None:
         """Frames begun but not resolved when the device went: dropped, each counted
@@ -334,32 +334,15 @@ class UvcCamera(Camera):
             q.clear()
 
     def _reconnect(self, deadline_ns: int) -> None:
-        while True:
-            now = self.clock.mono_ns()
-            if now >= self._next_try_ns:
-                try:
-                    self._connect()
-                    self.reconnects += 1
-                    log.info("%s: camera back (reconnect %d)", self.uri, self.reconnects)
-                    return
-                except CameraError as e:
-                    self._retry_failed(e)
-                    self._next_try_ns = now + round(self._backoff_s * 1e9)
-                    self._backoff_s = min(2 * self._backoff_s, BACKOFF_MAX_S)
-            if self._next_try_ns >= deadline_ns:
-                self.clock.sleep(max(0, deadline_ns - now) / 1e9)
-                why = self._fault.message if self._fault else "?"
-                raise FrameTimeout(f"{self.uri}: camera not there ({why}); retrying")
-            self.clock.sleep((self._next_try_ns - now) / 1e9)
+        self._reconnector.reopen(
+            self._connect, self._retry_failed, lambda: self._fault, deadline_ns
+        )
 
     def _retry_failed(self, e: CameraError) -> None:
         """An open again after a fault failed: the fault now, but a camera that went
         away (unplugged) and is not on the bus yet stays unplugged."""
         cause = cause_of(e)
-        was = self._fault
-        if not (
-            cause is FaultCause.ABSENT and was is not None and was.cause is FaultCause.UNPLUGGED
-        ):
+        if not keeps_fault(self._fault, cause):
             self._set_fault(cause, str(e))
 
     def _open_internal(self) -> None:
@@ -392,13 +375,15 @@ class UvcCamera(Camera):
             remaining_ms = (deadline_ns - self.clock.mono_ns()) // 1_000_000
             if remaining_ms <= 0:
                 raise FrameTimeout(f"{self.uri}: no frame within the timeout")
+            started = self.clock.mono_ns()
             try:
                 payload = self._dev.read_payload(k, int(remaining_ms))
             except UsbFault as f:
                 f.stream = k
+                if f.kind == "timeout":
+                    self._quiet_ns += self.clock.mono_ns() - started
                 raise
-            now = self.clock.mono_ns()
-            self._last_payload_ns = now
+            self._quiet_ns = 0
             self._queue(k, self._reasm[k].feed(payload, self.clock.now_ns()))
         return self._pending[k][0]
 
@@ -413,13 +398,17 @@ class UvcCamera(Camera):
             if self._dev is None:
                 self._reconnect(deadline)
             try:
-                return self._next_frame(deadline)
+                frame = self._next_frame(deadline)
             except UsbFault as f:
                 self._on_fault(f, deadline)
+                continue
+            if self._reconnector.good_frame():
+                self.reconnects += 1
+            return frame
 
     def _on_fault(self, f: UsbFault, deadline_ns: int) -> None:
         if f.kind == "timeout":
-            if self.clock.mono_ns() - self._last_payload_ns > RESTART_S * 1e9:
+            if self._quiet_ns >= RESTART_S * 1e9:
                 self._disconnect(
                     DropReason.TIMEOUT,
                     f"no payload for {RESTART_S:g} s ({f})",

@@ -22,8 +22,9 @@ so the real driver (:mod:`tofcell.hw.uvc.device`) runs unchanged. Faults on dema
 :meth:`EmulatedDevice.unplug` / :meth:`~EmulatedDevice.replug`, :meth:`~EmulatedDevice.
 stop_streaming`, and per payload (or frame) probabilities in :class:`Faults`: dropped
 and duplicated payloads, wrong payload lengths, FID glitches, error bits, malformed
-headers, stalls and pauses longer than a read's timeout. The emulator records what it
-served (:attr:`EmulatedDevice.served`) so tests can check what the driver delivered.
+headers, stalls, reads failing with EIO and pauses longer than a read's timeout.
+The emulator records what it served (:attr:`EmulatedDevice.served`) so tests can
+check what the driver delivered.
 ``transfer="iso"`` gives the isochronous variant's descriptors (streaming settings
 1-3 with isochronous endpoints); it does not stream (see ``docs/camera.md``).
 """
@@ -72,6 +73,7 @@ _LIBUSB = {
     errno.ENOENT: (-5, "Entity not found"),
     errno.EBUSY: (-6, "Resource busy"),
     errno.EACCES: (-3, "Access denied (insufficient permissions)"),
+    errno.EIO: (-1, "Input/Output Error"),
 }
 
 
@@ -189,7 +191,8 @@ _DURATIONS = ("pause_ms", "unplug_every_s", "unplugged_s", "denied_s")
 @dataclass
 class Faults:
     """Probabilities of faults: per payload (``drop``, ``dup``, ``short``, ``fid``,
-    ``err``, ``bad_header``, ``stall``) and per frame (``pause``: the device sends
+    ``err``, ``bad_header``, ``stall``), per bulk read (``eio``: the read fails with
+    EIO, the device stays on the bus) and per frame (``pause``: the device sends
     nothing for ``pause_ms`` before the frame), and a schedule of unplugs. At most one
     payload fault per payload. URI form: ``drop:0.01,err:0.001,unplug_every_s:5``."""
 
@@ -200,6 +203,8 @@ class Faults:
     err: float = 0.0
     bad_header: float = 0.0
     stall: float = 0.0
+    #: a bulk read fails with EIO (the device stays on the bus and opens again)
+    eio: float = 0.0
     pause: float = 0.0
     pause_ms: float = 500.0
     #: unplugged for ``unplugged_s`` every ``unplug_every_s`` seconds (0: never)
@@ -329,6 +334,8 @@ class EmulatedDevice:
         self.exposure_100us = 10
         self.modulation_hz = 20_000_000  # the extension unit's control 2 (uint32, Hz)
         self.streaming_stopped = False
+        #: opens of the device by the host that succeeded
+        self.opens = 0
         #: the device node's permissions keep the host out (no udev rule): EACCES
         self.access_denied = False
         self.served: dict[str, list[Served]] = {"depth": [], "amplitude": []}
@@ -482,6 +489,8 @@ class EmulatedDevice:
             raise usb_error(errno.ENOENT)
         if s.halted:
             raise usb_error(errno.EPIPE)
+        if self.faults.eio and self.rng.random() < self.faults.eio:
+            raise usb_error(errno.EIO)
         deadline = self.clock.now_ns() + (timeout_ms * 1_000_000 if timeout_ms > 0 else 10**12)
         if s.committed is None or self.streaming_stopped:
             self.clock.wait_until(deadline)
@@ -746,6 +755,7 @@ class EmulatedBackend(usb.backend.IBackend):
         dev.check(dev.generation)
         if dev.access_denied:
             raise usb_error(errno.EACCES)
+        dev.opens += 1
         return _Handle(dev, dev.generation)
 
     def close_device(self, h: _Handle) -> None:

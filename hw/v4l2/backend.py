@@ -19,8 +19,9 @@ with V4L2_BUF_FLAG_ERROR or the wrong ``bytesused`` is dropped, counted in
 that goes away (ENODEV) or fails is closed and opened again with back-off inside later
 grabs, as ``uvc://`` does, and the cause is :attr:`Camera.fault`.
 
-``v4l2://emulated?scenario=S&seed=N&amplitude=0|1`` drives the same code through
-:mod:`~tofcell.hw.v4l2.emulator` (virtual time). Intrinsics come from the profile (or
+``v4l2://emulated?scenario=S&seed=N&amplitude=0|1&frames=F`` drives the same code
+through :mod:`~tofcell.hw.v4l2.emulator` (virtual time; the stream ends after ``F``
+frames, 0 the default: never). Intrinsics come from the profile (or
 ``nominal_intrinsics=1``): an extension unit is not reached through V4L2 here.
 """
 
@@ -41,13 +42,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tofcell.hw.camera import Camera, bool_param, check_params, int_param
-from tofcell.hw.errors import CameraError, ConfigError, FrameError, FrameTimeout
+from tofcell.hw.errors import CameraError, ConfigError, EndOfStream, FrameError, FrameTimeout
 from tofcell.hw.faults import FaultCause
 from tofcell.hw.frame import Frame
 from tofcell.hw.intrinsics import Intrinsics
+from tofcell.hw.reconnect import Reconnector, keeps_fault
 from tofcell.hw.uvc.backend import (
-    BACKOFF_FIRST_S,
-    BACKOFF_MAX_S,
     RESTART_S,
     HostClock,
     SystemClock,
@@ -61,7 +61,7 @@ from tofcell.hw.v4l2 import ioctl as v
 log = logging.getLogger("tofcell.v4l2")
 
 PARAMS = ("profile", "amplitude", "nominal_intrinsics")
-EMULATED_PARAMS = ("profile", "scenario", "seed", "amplitude")
+EMULATED_PARAMS = ("profile", "scenario", "seed", "amplitude", "frames")
 #: memory-mapped buffers per node
 BUFFERS = 4
 #: the profile's format names -> V4L2 FourCC (uvcvideo serves UVC's D16 as Z16)
@@ -90,6 +90,31 @@ def pixel_format(name: str) -> str:
     if len(guid) != 16:
         raise ConfigError(f"format {name!r}: Z16, D16, Y16, Y8, GREY or a 32-hex-digit GUID")
     return guid[:4].decode("latin-1")
+
+
+def check_profile(uri: str, profile: CameraProfile, amplitude_path: str) -> None:
+    """The profile's formats are ones the backend can ask a node for, and an amplitude
+    node has a format to be asked for: checked at the URI, before any node is opened.
+
+    Raises:
+        ConfigError: one line naming the URI, the profile and its field.
+    """
+    where = f"camera URI {uri!r}: profile {profile.name}"
+    try:
+        pixel_format(profile.depth_format)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: depth_format: {e}") from None
+    if not amplitude_path:
+        return
+    if not profile.amplitude_format:
+        raise ConfigError(
+            f"{where} has no amplitude_format, but amplitude={amplitude_path} names a node "
+            "(give the profile's amplitude format, or drop amplitude=)"
+        )
+    try:
+        pixel_format(profile.amplitude_format)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: amplitude_format: {e}") from None
 
 
 def permission_hint(path: str) -> str:
@@ -128,8 +153,13 @@ class Node:
         self._maps: list[Any] = []
         self._streaming = False
 
+    def _ioctl(self, request: int, arg: ctypes.Structure | ctypes.c_int) -> None:
+        v.call(self.io, self.fd, self.path, request, arg)
+
     def _fail(self, what: str, e: OSError) -> Unavailable:
         cause = ERRNO_CAUSE.get(e.errno or 0, FaultCause.IO)
+        if isinstance(e, v.IoctlError):
+            what = f"{what}: {e.request}"
         text = f"{self.uri}: {self.path}: {what}: {e.strerror or e}"
         if cause is FaultCause.NO_PERMISSION:
             text += f" (no permission: {permission_hint(self.path)})"
@@ -153,7 +183,7 @@ class Node:
         except OSError as e:
             self.close()
             raise self._fail("set up", e) from None
-        except CameraError:
+        except BaseException:  # whatever it is, the node is not left open
             self.close()
             raise
 
@@ -161,36 +191,24 @@ class Node:
         return Unavailable(f"{self.uri}: {self.path} ({self.card}): {text}", FaultCause.REFUSED)
 
     def _setup(self, want: str, fmt_name: str, width: int, height: int) -> None:
-        io, fd = self.io, self.fd
-        cap = v.Capability()
-        io.ioctl(fd, v.VIDIOC_QUERYCAP, cap)
-        self.card = cap.card.decode("utf-8", "replace")
-        caps = cap.device_caps if cap.capabilities & v.CAP_DEVICE_CAPS else cap.capabilities
-        if not caps & v.CAP_VIDEO_CAPTURE:
+        node = v.query_node(self.io, self.fd, self.path)
+        self.card = node.card
+        if not node.capture:
             raise self._refuse("not a video capture node (a metadata node? try the next one)")
-        if not caps & v.CAP_STREAMING:
+        if not node.streaming:
             raise self._refuse("does not stream (no VIDIOC_STREAMON)")
-        offered = []
-        for i in range(64):
-            d = v.FmtDesc(index=i, type=v.BUF_TYPE_VIDEO_CAPTURE)
-            try:
-                io.ioctl(fd, v.VIDIOC_ENUM_FMT, d)
-            except OSError as e:
-                if e.errno == errno.EINVAL:
-                    break
-                raise
-            offered.append(v.fourcc_name(d.pixelformat))
+        offered = node.formats
         if want not in offered:
             raise self._refuse(
                 f"does not offer {fmt_name} ({want.strip()}); offers {', '.join(offered) or 'none'}"
             )
         f = v.Format(type=v.BUF_TYPE_VIDEO_CAPTURE)
-        io.ioctl(fd, v.VIDIOC_G_FMT, f)
+        self._ioctl(v.VIDIOC_G_FMT, f)
         p = f.fmt.pix
         if width:
             p.width, p.height = width, height
         p.pixelformat, p.field = v.fourcc(want), v.FIELD_NONE
-        io.ioctl(fd, v.VIDIOC_S_FMT, f)
+        self._ioctl(v.VIDIOC_S_FMT, f)
         got = v.fourcc_name(p.pixelformat)
         if got != want or (width and (p.width, p.height) != (width, height)):
             raise self._refuse(
@@ -203,17 +221,17 @@ class Node:
         self.width, self.height, self.bytes_per_pixel = p.width, p.height, bpp
         self.frame_bytes = p.width * p.height * bpp
         rb = v.RequestBuffers(count=BUFFERS, type=v.BUF_TYPE_VIDEO_CAPTURE, memory=v.MEMORY_MMAP)
-        io.ioctl(fd, v.VIDIOC_REQBUFS, rb)
+        self._ioctl(v.VIDIOC_REQBUFS, rb)
         if rb.count < 2:
             raise self._refuse(f"gave {rb.count} buffers (need 2)")
         for i in range(rb.count):
             b = v.Buffer(index=i, type=v.BUF_TYPE_VIDEO_CAPTURE, memory=v.MEMORY_MMAP)
-            io.ioctl(fd, v.VIDIOC_QUERYBUF, b)
-            self._maps.append(io.mmap(fd, b.length, b.m.offset))
+            self._ioctl(v.VIDIOC_QUERYBUF, b)
+            self._maps.append(self.io.mmap(self.fd, b.length, b.m.offset))
         for i in range(rb.count):
             b = v.Buffer(index=i, type=v.BUF_TYPE_VIDEO_CAPTURE, memory=v.MEMORY_MMAP)
-            io.ioctl(fd, v.VIDIOC_QBUF, b)
-        io.ioctl(fd, v.VIDIOC_STREAMON, ctypes.c_int(v.BUF_TYPE_VIDEO_CAPTURE))
+            self._ioctl(v.VIDIOC_QBUF, b)
+        self._ioctl(v.VIDIOC_STREAMON, ctypes.c_int(v.BUF_TYPE_VIDEO_CAPTURE))
         self._streaming = True
 
     def dequeue(self) -> Captured | None:
@@ -224,11 +242,11 @@ class Node:
         """
         b = v.Buffer(type=v.BUF_TYPE_VIDEO_CAPTURE, memory=v.MEMORY_MMAP)
         try:
-            self.io.ioctl(self.fd, v.VIDIOC_DQBUF, b)
+            self._ioctl(v.VIDIOC_DQBUF, b)
         except BlockingIOError:
             return None
         data = bytes(self._maps[b.index][: b.bytesused])
-        self.io.ioctl(self.fd, v.VIDIOC_QBUF, b)
+        self._ioctl(v.VIDIOC_QBUF, b)
         ts = b.timestamp.tv_sec * 1_000_000_000 + b.timestamp.tv_usec * 1000
         return Captured(b.sequence, ts, data, b.flags)
 
@@ -283,9 +301,12 @@ class V4l2Camera(Camera):
         self._half_ns = round(0.5e9 / profile.fps) if profile.fps > 0 else 8_333_333
         self._seq_base: int | None = None
         self._epoch_offset_ns = 0
-        self._backoff_s = BACKOFF_FIRST_S
-        self._next_try_ns = 0
-        self._last_buffer_ns = 0
+        self._reconnector = Reconnector(uri, self.clock, log)
+        #: the stream ends after this many frames (0: never; the emulated camera's
+        #: ``frames``, for runs of a fixed length)
+        self.max_frames = 0
+        #: time spent waiting for a buffer in vain since the last one (ns)
+        self._quiet_ns = 0
 
     @classmethod
     def from_uri(cls, uri: str, target: str, params: dict[str, str]) -> V4l2Camera:
@@ -301,6 +322,7 @@ class V4l2Camera(Camera):
         if amplitude and not amplitude.startswith("/"):
             raise ConfigError(f"camera URI {uri!r}: amplitude={amplitude!r} is not a device path")
         nominal = bool_param(params, "nominal_intrinsics", False, uri)
+        check_profile(uri, profile, amplitude)
         return cls(uri, profile, target, amplitude, nominal_intrinsics=nominal)
 
     @property
@@ -330,7 +352,7 @@ class V4l2Camera(Camera):
                     f"{self.uri}: depth {p.depth_format} is not 16-bit", FaultCause.REFUSED
                 )
             intr = self._intrinsics(d.width, d.height)
-        except CameraError:
+        except BaseException:  # whatever it is, no node is left open (streaming)
             for n in nodes:
                 n.close()
             raise
@@ -341,9 +363,8 @@ class V4l2Camera(Camera):
         self._pending = [deque() for _ in nodes]
         self._seq_base = None
         self._epoch_offset_ns = self.clock.now_ns() - self.clock.mono_ns()
-        self._last_buffer_ns = self.clock.mono_ns()
+        self._quiet_ns = 0
         self._fault = None
-        self._backoff_s = BACKOFF_FIRST_S
 
     def _intrinsics(self, w: int, h: int) -> Intrinsics:
         p = self.profile
@@ -385,69 +406,72 @@ class V4l2Camera(Camera):
     def _disconnect(self, cause: FaultCause, why: str) -> None:
         self._close_internal()
         self._set_fault(cause, why)
-        self._next_try_ns = self.clock.mono_ns() + round(self._backoff_s * 1e9)
-        log.warning("%s: %s; opening it again", self.uri, why)
+        self._reconnector.lost(why)
 
     def _reconnect(self, deadline_ns: int) -> None:
-        while True:
-            now = self.clock.mono_ns()
-            if now >= self._next_try_ns:
-                try:
-                    self._connect()
-                    self.reconnects += 1
-                    log.info("%s: camera back (reconnect %d)", self.uri, self.reconnects)
-                    return
-                except CameraError as e:
-                    cause, was = cause_of(e), self._fault
-                    if not (
-                        cause is FaultCause.ABSENT
-                        and was is not None
-                        and was.cause is FaultCause.UNPLUGGED
-                    ):
-                        self._set_fault(cause, str(e))
-                    self._next_try_ns = now + round(self._backoff_s * 1e9)
-                    self._backoff_s = min(2 * self._backoff_s, BACKOFF_MAX_S)
-            if self._next_try_ns >= deadline_ns:
-                self.clock.sleep(max(0, deadline_ns - now) / 1e9)
-                why = self._fault.message if self._fault else "?"
-                raise FrameTimeout(f"{self.uri}: camera not there ({why}); retrying")
-            self.clock.sleep((self._next_try_ns - now) / 1e9)
+        self._reconnector.reopen(
+            self._connect, self._retry_failed, lambda: self._fault, deadline_ns
+        )
+
+    def _retry_failed(self, e: CameraError) -> None:
+        """An open again after a fault failed: the fault now, but a camera that went
+        away (unplugged) and is not on the bus yet stays unplugged."""
+        cause = cause_of(e)
+        if not keeps_fault(self._fault, cause):
+            self._set_fault(cause, str(e))
 
     # -- frames ----------------------------------------------------------------------------
     def _grab_internal(self, timeout_s: float) -> Frame:
+        if self.max_frames and self.delivered >= self.max_frames:
+            raise EndOfStream(f"{self.uri}: end after {self.max_frames} frames")
         deadline = self.clock.mono_ns() + round(timeout_s * 1e9)
         while True:
             if not self._nodes:
                 self._reconnect(deadline)
             try:
-                return self._next_frame(deadline)
-            except OSError as e:
+                frame = self._next_frame(deadline)
+            except OSError as e:  # an IoctlError names the node and the request
                 cause = ERRNO_CAUSE.get(e.errno or 0, FaultCause.IO)
-                self._disconnect(cause, f"{self.uri}: {e.strerror or e}")
+                self._disconnect(cause, f"{self.uri}: {e}")
+                continue
+            if self._reconnector.good_frame():
+                self.reconnects += 1
+            return frame
 
     def _head(self, k: int, deadline_ns: int) -> Captured:
+        """The oldest buffer of node ``k``, waiting for one until ``deadline_ns``.
+
+        The driver fills queued buffers while nobody grabs, so the time between two
+        grabs is no silence: the stream has stopped only when waits for a buffer came
+        back empty for :data:`RESTART_S` in all since the last buffer (the time spent
+        waiting, in this grab and the ones before it, never the time between grabs)."""
         node, q = self._nodes[k], self._pending[k]
         while not q:
             now = self.clock.mono_ns()
-            if now - self._last_buffer_ns > RESTART_S * 1e9:
-                raise _NotStreaming
             left_s = (deadline_ns - now) / 1e9
             if left_s <= 0:
                 message = f"{self.uri}: no frame within the timeout"
                 self._set_fault(FaultCause.TIMEOUT, message)
                 raise FrameTimeout(message)
-            if self.io.wait_readable([node.fd], min(left_s, RESTART_S)):
+            wait_s = min(left_s, RESTART_S - self._quiet_ns / 1e9)
+            if self.io.wait_readable([node.fd], max(wait_s, 0.0)):
                 c = node.dequeue()
                 if c is not None:
-                    self._last_buffer_ns = self.clock.mono_ns()
+                    self._quiet_ns = 0
                     q.append(c)
+                    continue
+            self._quiet_ns += self.clock.mono_ns() - now
+            if self._quiet_ns >= RESTART_S * 1e9:
+                raise _NotStreaming(node.path)
         return q[0]
 
     def _next_frame(self, deadline_ns: int) -> Frame:
         try:
             return self._pair(deadline_ns)
-        except _NotStreaming:
-            self._disconnect(FaultCause.NOT_STREAMING, f"{self.uri}: no buffer for {RESTART_S:g} s")
+        except _NotStreaming as e:
+            self._disconnect(
+                FaultCause.NOT_STREAMING, f"{self.uri}: {e}: no buffer for {RESTART_S:g} s"
+            )
             raise FrameTimeout(f"{self.uri}: the stream stopped; opening it again") from None
 
     def _pair(self, deadline_ns: int) -> Frame:
@@ -531,14 +555,18 @@ def _emulated(uri: str, params: dict[str, str]) -> V4l2Camera:
             profile, intrinsics=fixed, width_px=cam.width, height_px=cam.height, fps=cam.fps
         )
     depth_path, amp_path = list(cam.nodes)
+    if not bool_param(params, "amplitude", True, uri):
+        amp_path = ""
+    check_profile(uri, profile, amp_path)
     out = V4l2Camera(
         uri,
         profile,
         depth_path,
-        amp_path if bool_param(params, "amplitude", True, uri) else "",
+        amp_path,
         io=EmulatedIo(cam),
         clock=EmuHostClock(cam.clock, EPOCH_NS),
         paced=False,
     )
     out.emulator = cam
+    out.max_frames = int_param(params, "frames", 0, uri, minimum=0)
     return out

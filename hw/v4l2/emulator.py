@@ -11,7 +11,10 @@ capture when asked, and the clock moves to that capture's time. Faults: a node p
 that does not exist (ENOENT), no permission (EACCES at open), ``unplug()`` (ENODEV from
 every call), ``error_every`` (every n-th buffer carries V4L2_BUF_FLAG_ERROR) and
 ``short_every`` (every n-th buffer is a byte short: ``bytesused`` wrong) and
-``lose_every`` (every n-th capture lost by that node: its sequence skips).
+``lose_every`` (every n-th capture lost by that node: its sequence skips) and
+``stopped`` (the camera sends nothing: no buffer fills, the nodes stay open) and
+``failing`` (every DQBUF fails with EIO; the nodes open again fine) and ``busy``
+(another process streams: S_FMT and REQBUFS answer EBUSY).
 """
 
 from __future__ import annotations
@@ -75,6 +78,13 @@ class EmulatedCamera:
         self.clock = clock or EmuClock()
         self.plugged = True
         self.denied = False
+        #: the camera sends nothing (the nodes stay open; no buffer fills)
+        self.stopped = False
+        #: every DQBUF fails with EIO (the nodes open and stream, no buffer comes)
+        self.failing = False
+        #: another process streams from the nodes: S_FMT and REQBUFS answer EBUSY (as
+        #: uvcvideo does to a file handle that is not the stream's owner)
+        self.busy = False
         self.nodes = {
             depth_path: NodeState(depth_path, "depth", v.fourcc("Z16 "), 2),
             amplitude_path: NodeState(amplitude_path, "amplitude", v.fourcc("Y16 "), 2),
@@ -111,13 +121,16 @@ class EmulatedIo:
 
     def __init__(self, camera: EmulatedCamera) -> None:
         self.camera = camera
-        self._fds: dict[int, NodeState] = {}
+        #: the open file descriptors and their nodes
+        self.fds: dict[int, NodeState] = {}
         self._next_fd = 100
+        #: opens that succeeded
+        self.opens = 0
 
     def _node(self, fd: int) -> NodeState:
         if not self.camera.plugged:
             raise _err(errno.ENODEV)
-        return self._fds[fd]
+        return self.fds[fd]
 
     def open(self, path: str) -> int:
         cam = self.camera
@@ -127,11 +140,12 @@ class EmulatedIo:
             raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), path)
         fd = self._next_fd
         self._next_fd += 1
-        self._fds[fd] = cam.nodes[path]
+        self.opens += 1
+        self.fds[fd] = cam.nodes[path]
         return fd
 
     def close(self, fd: int) -> None:
-        n = self._fds.pop(fd)
+        n = self.fds.pop(fd)
         n.streaming = False
         n.buffers.clear()
         n.queued.clear()
@@ -144,9 +158,11 @@ class EmulatedIo:
     def wait_readable(self, fds: list[int], timeout_s: float) -> list[int]:
         ready = []
         for fd in fds:
-            n = self._fds[fd]
-            # a device gone is "readable" (POLLERR): the DQBUF says ENODEV
-            if not self.camera.plugged or (n.streaming and n.queued):
+            n = self.fds[fd]
+            # a device gone or failing is "readable" (POLLERR): the DQBUF says why
+            cam = self.camera
+            broken = not cam.plugged or cam.failing
+            if broken or (n.streaming and n.queued and not cam.stopped):
                 ready.append(fd)
         if not ready:
             self.camera.clock.sleep(timeout_s)
@@ -171,7 +187,7 @@ class EmulatedIo:
             assert isinstance(arg, v.Format)
             if arg.type != v.BUF_TYPE_VIDEO_CAPTURE:
                 raise _err(errno.EINVAL)
-            if request == v.VIDIOC_S_FMT and n.buffers:
+            if request == v.VIDIOC_S_FMT and (n.buffers or cam.busy):
                 raise _err(errno.EBUSY)
             p = arg.fmt.pix  # the driver answers with what it does: its one format
             p.width, p.height, p.pixelformat = cam.width, cam.height, n.pixfmt
@@ -181,6 +197,8 @@ class EmulatedIo:
             n.fmt_set = n.fmt_set or request == v.VIDIOC_S_FMT
         elif request == v.VIDIOC_REQBUFS:
             assert isinstance(arg, v.RequestBuffers)
+            if cam.busy:
+                raise _err(errno.EBUSY)
             if arg.memory != v.MEMORY_MMAP or n.streaming:
                 raise _err(errno.EINVAL if not n.streaming else errno.EBUSY)
             size = cam.width * cam.height * n.bytes_per_pixel
@@ -200,7 +218,9 @@ class EmulatedIo:
             n.queued.append(arg.index)
         elif request == v.VIDIOC_DQBUF:
             assert isinstance(arg, v.Buffer)
-            if not n.streaming or not n.queued:
+            if cam.failing:
+                raise _err(errno.EIO)
+            if not n.streaming or not n.queued or cam.stopped:
                 raise _err(errno.EAGAIN)
             self._fill(n, arg)
         elif request == v.VIDIOC_STREAMON:

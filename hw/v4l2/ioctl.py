@@ -15,10 +15,12 @@ same calls as the kernel would, so the backend's code runs unchanged in tests.
 from __future__ import annotations
 
 import ctypes
+import errno
 import fcntl
 import mmap
 import os
 import select
+from dataclasses import dataclass
 from typing import Protocol
 
 _IOC_WRITE, _IOC_READ = 1, 2
@@ -142,6 +144,20 @@ VIDIOC_DQBUF = _ioc(_IOC_READ | _IOC_WRITE, 17, ctypes.sizeof(Buffer))
 VIDIOC_STREAMON = _ioc(_IOC_WRITE, 18, ctypes.sizeof(ctypes.c_int))
 VIDIOC_STREAMOFF = _ioc(_IOC_WRITE, 19, ctypes.sizeof(ctypes.c_int))
 
+#: the requests by number, to name the one that failed
+REQUEST_NAMES = {
+    VIDIOC_QUERYCAP: "VIDIOC_QUERYCAP",
+    VIDIOC_ENUM_FMT: "VIDIOC_ENUM_FMT",
+    VIDIOC_G_FMT: "VIDIOC_G_FMT",
+    VIDIOC_S_FMT: "VIDIOC_S_FMT",
+    VIDIOC_REQBUFS: "VIDIOC_REQBUFS",
+    VIDIOC_QUERYBUF: "VIDIOC_QUERYBUF",
+    VIDIOC_QBUF: "VIDIOC_QBUF",
+    VIDIOC_DQBUF: "VIDIOC_DQBUF",
+    VIDIOC_STREAMON: "VIDIOC_STREAMON",
+    VIDIOC_STREAMOFF: "VIDIOC_STREAMOFF",
+}
+
 BUF_TYPE_VIDEO_CAPTURE = 1
 MEMORY_MMAP = 1
 FIELD_NONE = 1
@@ -191,3 +207,71 @@ class LinuxIo:
     def wait_readable(self, fds: list[int], timeout_s: float) -> list[int]:
         ready, _, _ = select.select(fds, [], [], max(0.0, timeout_s))
         return ready
+
+
+class IoctlError(OSError):
+    """An ioctl failed: its errno and strerror, the node's ``path`` and the
+    ``request``'s name (``VIDIOC_DQBUF``)."""
+
+    def __init__(self, e: OSError, path: str, request: int) -> None:
+        super().__init__(e.errno, e.strerror or str(e))
+        self.path = path
+        self.request = REQUEST_NAMES.get(request, f"ioctl 0x{request:08x}")
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.request}: {self.strerror}"
+
+
+def call(io: Io, fd: int, path: str, request: int, arg: ctypes.Structure | ctypes.c_int) -> None:
+    """``io.ioctl``; a failure (but EAGAIN, "nothing yet") as :class:`IoctlError`."""
+    try:
+        io.ioctl(fd, request, arg)
+    except BlockingIOError:
+        raise
+    except OSError as e:
+        raise IoctlError(e, path, request) from None
+
+
+@dataclass(frozen=True)
+class NodeCaps:
+    """What a node says it is (VIDIOC_QUERYCAP) and the capture formats it offers
+    (VIDIOC_ENUM_FMT, FourCC names in its order)."""
+
+    card: str
+    bus_info: str
+    capture: bool
+    streaming: bool
+    formats: tuple[str, ...]
+
+
+#: ENUM_FMT indices asked at most (a driver ends its list with EINVAL)
+MAX_FORMATS = 64
+
+
+def query_node(io: Io, fd: int, path: str) -> NodeCaps:
+    """QUERYCAP and ENUM_FMT of an open node (the device's capabilities when the
+    driver gives the node's own, V4L2_CAP_DEVICE_CAPS).
+
+    Raises:
+        IoctlError: a request failed (ENUM_FMT's EINVAL is the list's end, not one).
+    """
+    cap = Capability()
+    call(io, fd, path, VIDIOC_QUERYCAP, cap)
+    caps = cap.device_caps if cap.capabilities & CAP_DEVICE_CAPS else cap.capabilities
+    formats = []
+    for i in range(MAX_FORMATS):
+        d = FmtDesc(index=i, type=BUF_TYPE_VIDEO_CAPTURE)
+        try:
+            call(io, fd, path, VIDIOC_ENUM_FMT, d)
+        except IoctlError as e:
+            if e.errno == errno.EINVAL:
+                break
+            raise
+        formats.append(fourcc_name(d.pixelformat))
+    return NodeCaps(
+        cap.card.decode("utf-8", "replace"),
+        cap.bus_info.decode("utf-8", "replace"),
+        bool(caps & CAP_VIDEO_CAPTURE),
+        bool(caps & CAP_STREAMING),
+        tuple(formats),
+    )
