@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tofcell.models.dimensions import poses as dimension_poses
+
 if TYPE_CHECKING:
     from tofcell.app.teach import RecordingTracks, TeachConfig, TrackFeatures
     from tofcell.models.store import Model
@@ -46,17 +48,9 @@ def poses(ex: NDArray[np.float64], link: float, abs_m: float = 0.0) -> list[NDAr
 def pose_groups(
     ex: NDArray[np.float64], link: float, abs_m: float = 0.0
 ) -> list[NDArray[np.int64]]:
-    """The row indices of each group of :func:`poses`."""
-    n = ex.shape[0]
-    label = list(range(n))
-    for i in range(n):
-        for j in range(i + 1, n):
-            near = np.abs(ex[i] - ex[j]) < link * np.minimum(ex[i], ex[j]) + abs_m
-            if np.all(near):
-                a, b = label[i], label[j]
-                label = [a if v == b else v for v in label]
-    order = sorted(set(label), key=label.index)
-    return [np.array([k for k in range(n) if label[k] == g], dtype=np.int64) for g in order]
+    """The row indices of each group of :func:`poses` (the dimension model's grouping,
+    :func:`tofcell.models.dimensions.poses`, with this link and tolerance)."""
+    return dimension_poses(np.asarray(ex, dtype=np.float64).reshape(-1, 3), link, abs_m)
 
 
 @dataclass(frozen=True)

@@ -93,16 +93,20 @@ def excess(lo: NDArray[np.float64], hi: NDArray[np.float64], d: NDArray[np.float
     return float(np.min(np.max(out / half, axis=1)))
 
 
-def poses(dims_m: NDArray[np.float64], link: float = POSE_LINK) -> list[NDArray[np.int64]]:
-    """Single-linkage groups (indices) of rows whose every axis differs by < ``link``
-    relative to the smaller; in order of their first row."""
+def poses(
+    dims_m: NDArray[np.float64], link: float = POSE_LINK, abs_m: float = 0.0
+) -> list[NDArray[np.int64]]:
+    """Single-linkage groups (indices) of rows whose every axis differs by less than
+    ``link`` times the smaller of the two plus ``abs_m`` (m); in order of their first
+    row. The dimension model groups with ``link`` alone; the teaching coverage
+    (:mod:`tofcell.app.coverage`) with its own finer link and a measurement tolerance."""
     n = dims_m.shape[0]
     label = np.arange(n)
     for i in range(n):
         for j in range(i + 1, n):
             a, b = dims_m[i], dims_m[j]
-            rel = np.abs(a - b) / np.maximum(np.minimum(a, b), 1e-6)
-            if np.all(rel < link) and label[i] != label[j]:
+            near = np.abs(a - b) < link * np.maximum(np.minimum(a, b), 1e-6) + abs_m
+            if np.all(near) and label[i] != label[j]:
                 label[label == label[j]] = label[i]
     out: list[NDArray[np.int64]] = []
     for g in dict.fromkeys(label.tolist()):
