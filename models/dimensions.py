@@ -14,8 +14,9 @@ to the family, and one **open-set margin** chosen on held-out teaching tracks:
    from few draws of a uniform family a far steadier centre than either end) +- the
    class's relative half-width times it, or the pose's own unbiased half-range
    where that is wider (an axis whose measured extent depends on the view more than
-   the family's sizes vary: a dome on its side). The
-   class's half-width is the median, over its poses of n >= 2 tracks and their axes,
+   the family's sizes vary: a dome on its side), and never less than ``FLOOR_M`` (a
+   class taught at one size would else get its measurement scatter). The class's
+   half-width is the median, over its poses of n >= 2 tracks and their axes,
    of the unbiased half-range of n uniform draws, (max - min) (n + 1) / (n - 1) / 2,
    relative to the mid-range (a family's sizes vary by a share, not by millimetres);
    a class without a pose seen twice gets the median over all classes, else
@@ -60,8 +61,9 @@ SINGLE_HALF_WIDTH = 0.15
 MARGIN_GRID = tuple(i * 0.05 for i in range(0, 41))
 #: share of held-out taught tracks the margin is to keep (see the module docstring)
 ACCEPT_TARGET = 0.95
-#: the least half-range an axis is measured in (m): the measurement's resolution
-#: (the pipeline measures a box to about 2 mm at 640x480, 5 mm at 320x240)
+#: the least half-range of a pose's range on any axis (m), and the least unit the margin
+#: counts in: the measurement's resolution (the pipeline measures a box to about 2 mm
+#: at 640x480, 5 mm at 320x240); a pose taught at one size gets at least +-3 mm
 FLOOR_M = 0.003
 
 
@@ -156,7 +158,9 @@ def _ranges(
         mn, mx = x.min(axis=0), x.max(axis=0)
         mid = 0.5 * (mn + mx)
         own = 0.5 * (mx - mn) * ((len(g) + 1) / (len(g) - 1) if len(g) >= 2 else 1.0)
-        half = np.maximum(h * mid, own)
+        # never narrower than the measurement: a class taught with one object (or one
+        # size) would otherwise get its measurement scatter as its range
+        half = np.maximum(np.maximum(h * mid, own), FLOOR_M)
         lo.append(mid - half)
         hi.append(mid + half)
     return np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
@@ -207,11 +211,13 @@ def choose_margin(
             fpr = float(np.mean(im <= m + 1e-12)) if im.size else 0.0
             if min(tpr, ACCEPT_TARGET) - fpr > best_j + 1e-12:
                 best_m, best_j = m, min(tpr, ACCEPT_TARGET) - fpr
-    tpr = float(np.mean(h <= best_m + 1e-12)) if h.size else float("nan")
-    fpr = float(np.mean(im <= best_m + 1e-12)) if im.size else float("nan")
+    # None, not NaN, where there is nothing to count: the figures go into model.json
+    # (NaN is no JSON). Without a pose of three tracks nothing is held out, and the
+    # margin is the grid's widest, 2 half-ranges (nothing held out says how far a
+    # taught track may lie outside its pose's range; the coverage warns of such a class)
     return best_m, {
         "held_out_tracks": int(h.size),
-        "held_out_accepted": tpr,
+        "held_out_accepted": float(np.mean(h <= best_m + 1e-12)) if h.size else None,
         "impostors": int(im.size),
-        "impostors_accepted": fpr,
+        "impostors_accepted": float(np.mean(im <= best_m + 1e-12)) if im.size else None,
     }

@@ -175,3 +175,32 @@ def test_a_model_of_the_old_format_is_refused_with_retrain(tmp_path: Path) -> No
     (out / META).write_text(json.dumps(meta))
     with pytest.raises(ModelError, match=r"format_version.*retrain"):
         load_model(out)
+
+
+def test_a_class_taught_at_one_size_accepts_the_measurements_scatter() -> None:
+    """One physical tool shown ten times: its tracks differ by the measurement's
+    scatter only (0.3 mm here). The range must still hold a measurement 2.5 mm off on
+    any axis (the pipeline measures to about 2 mm at 640x480), and refuse 20 % off.
+    Before the floor on the range, the tolerance was the scatter plus 0.15 mm."""
+    rng = np.random.default_rng(5)
+    one = np.array([0.300, 0.200, 0.012])
+    other = np.array([0.450, 0.090, 0.060])
+    taught = [one + rng.normal(0, 0.0003, (10, 3)), other + rng.normal(0, 0.0003, (10, 3))]
+    m = fit_dims_model(taught)
+    for axis in range(3):
+        for sign in (-1, 1):
+            d = one.copy()
+            d[axis] += sign * 0.0025
+            assert m.accepts(0, d), (axis, sign)
+            far = one.copy()
+            far[axis] *= 1 + sign * 0.2
+            assert not m.accepts(0, far) or one[axis] * 0.2 < 0.003, (axis, sign)
+
+
+def test_a_model_without_a_pose_of_three_tracks_has_valid_json_figures() -> None:
+    """Two tracks per pose (a short teaching session): nothing can be held out. The
+    figures of the margin's choice go into model.json and must be JSON (NaN is not)."""
+    taught = [np.array([[0.30, 0.20, 0.01], [0.31, 0.21, 0.01]]), np.array([[0.45, 0.09, 0.06]])]
+    m = fit_dims_model(taught)
+    assert m.margin == 2.0
+    json.dumps(m.info, allow_nan=False)
