@@ -400,8 +400,10 @@ def _tracks(a: dict[str, Any], name: str, source: str, n_features: int) -> list[
     feats, fdims = a["features"], a["frame_dims_m"]
     if feats.ndim != 2 or feats.shape[1] != n_features or fdims.shape != (feats.shape[0], 3):
         raise ValueError(f"features are not (n, {n_features}) with (n, 3) dimensions")
+    # a session written before the fusion weighed views has none: every view weighs
+    # the same (TrackFeatures.points empty), and nothing it accepted is lost
     points = a.get("frame_points")
-    if points is None or points.shape != (feats.shape[0],) or np.any(points < 1):
+    if points is not None and (points.shape != (feats.shape[0],) or np.any(points < 1)):
         raise ValueError("frame_points: not one positive count per view with features")
     n = len(a["track_id"])
     if (
@@ -428,7 +430,7 @@ def _tracks(a: dict[str, Any], name: str, source: str, n_features: int) -> list[
                 int(a["n_frames"][i]),
                 float(a["seen_s"][i]),
                 float(a["transit_s"][i]),
-                points=[int(p) for p in points[lo:hi]],
+                points=[] if points is None else [int(p) for p in points[lo:hi]],
             )
         )
     return out
