@@ -31,12 +31,13 @@ run-config:
 	printf '# written by make run: logs/ under LOG_MAX_MB\n[log]\nmax_total_mb = %s\nmax_file_mb = %s\n' \
 	  $(LOG_MAX_MB) $$(( $(LOG_MAX_MB) / 4 > 0 ? $(LOG_MAX_MB) / 4 : 1 )) > $(RUN_CONFIG)
 
-## test: lint (ruff), types (mypy) and the whole test suite
+## test: lint (ruff), types (mypy) and the whole test suite (two pytest processes:
+## pytest-xdist -n 2; one file alone: .venv/bin/pytest -q tests/FILE)
 test: $(STAMP) typecheck-tree
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n 2
 
 ## typecheck-tree: the tofcell namespace as links to the folders, for mypy (which cannot
 ## follow the editable install's import hook)
