@@ -146,6 +146,37 @@ def labelled_tracks(
     return tracks, len(sc.missed), len(sc.phantoms)
 
 
+def empty_calibration(s0: Scenario, config: CellConfig) -> BeltCalibration:
+    """The cell's calibration from CAL_FRAMES frames of its empty belt (raises
+    :class:`CalibrationError` as ``tofcell calibrate`` refuses)."""
+    empty = SimCell(dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None)), 0)
+    return calibrate([empty.frame(i) for i in range(CAL_FRAMES)], params=config.calibration.fit)
+
+
+def taught_tracks(
+    s0: Scenario, cal: BeltCalibration, config: CellConfig, seed: int, n_teach: int
+) -> tuple[list[TrackFeatures], int, Any]:
+    """Teaching as ``tofcell train`` does, on one mixed run of ``n_teach`` objects per
+    taught class (object seed ``seed``) whose tracks are labelled with the kind of the
+    object they match (the ground truth): per class, the teaching rule drops fragment
+    tracks. The kept tracks, how many were dropped, and the run's score."""
+    s = with_stream(s0, stream(TAUGHT, n_teach * len(TAUGHT)), seed)
+    results, cell = run(s, seed, cal, config, True)
+    transit = belt_transit_s(cal, belt_speed_m_s([r.track for r in results], config.tracker))
+    dicts = [r.to_dict() for r in results]
+    sc = score(dicts, cell.ground_truth(), CAL_FRAMES / s.fps, s.duration_s)
+    kind_of = {id(r): o["kind"] for r, o in sc.matched}
+    teach: list[TrackFeatures] = []
+    dropped = 0
+    for k in TAUGHT:
+        mine = [r.track for r, d in zip(results, dicts, strict=True) if kind_of.get(id(d)) == k]
+        tracks = tracks_from_results(k, f"{s.name}-{k}", mine, transit)
+        why = judge_tracks(tracks, TeachConfig())
+        dropped += sum(map(bool, why))
+        teach += [t for t, w in zip(tracks, why, strict=True) if not w]
+    return teach, dropped, sc
+
+
 def tools_part(
     s0: Scenario,
     cal: BeltCalibration,
@@ -160,21 +191,7 @@ def tools_part(
     drops fragment tracks (:func:`tofcell.app.teach.judge_tracks`), and a result that
     matches no object is counted, not taught."""
     teach_seed, test_seed = seeds[0], seeds[-1]
-    s = with_stream(s0, stream(TAUGHT, n_teach * len(TAUGHT)), teach_seed)
-    results, cell = run(s, teach_seed, cal, config, True)
-    tr = [r.track for r in results]
-    transit = belt_transit_s(cal, belt_speed_m_s(tr, config.tracker))
-    dicts = [r.to_dict() for r in results]
-    sc = score(dicts, cell.ground_truth(), CAL_FRAMES / s.fps, s.duration_s)
-    kind_of = {id(r): o["kind"] for r, o in sc.matched}
-    teach: list[TrackFeatures] = []
-    dropped = 0
-    for k in TAUGHT:
-        mine = [r.track for r, d in zip(results, dicts, strict=True) if kind_of.get(id(d)) == k]
-        tracks = tracks_from_results(k, f"{s.name}-{k}", mine, transit)
-        why = judge_tracks(tracks, TeachConfig())
-        dropped += sum(map(bool, why))
-        teach += [t for t, w in zip(tracks, why, strict=True) if not w]
+    teach, dropped, sc = taught_tracks(s0, cal, config, teach_seed, n_teach)
     try:
         clf = train_from_tracks(teach, TAUGHT, seed=0, dimension_check=True)
     except ModelError as e:  # teaching refused (a class the camera cannot see): a failure
@@ -220,9 +237,8 @@ def unit(args: tuple[int, int, list[int], list[str], int, int, int]) -> dict[str
     s0 = random_cell(cell_id, width)
     config = CellConfig()
     out: dict[str, Any] = {"cell": cell_id, "width": width, **describe(s0)}
-    empty = SimCell(dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None)), 0)
     try:
-        cal = calibrate([empty.frame(i) for i in range(CAL_FRAMES)], params=config.calibration.fit)
+        cal = empty_calibration(s0, config)
     except CalibrationError as e:
         out["calibration"] = str(e)
         return out

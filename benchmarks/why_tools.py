@@ -44,7 +44,6 @@ from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import dataclasses
 
 import numpy as np
 
@@ -54,24 +53,20 @@ from robustness import (
     CAL_FRAMES,
     TAUGHT,
     UNTAUGHT,
+    empty_calibration,
     run,
     stream,
+    taught_tracks,
     with_stream,
 )
 
 from tofcell.app.classify import TrackClassifier
 from tofcell.app.config import CellConfig
 from tofcell.app.teach import (
-    TeachConfig,
     TrackFeatures,
-    belt_speed_m_s,
-    belt_transit_s,
-    judge_tracks,
     tracks_from_results,
     train_from_tracks,
 )
-from tofcell.calib.calibration import calibrate
-from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, random_cell
 from tofcell.hw.sim.score import score, truth_xy
 from tofcell.models.laplacian import FeatureParams
@@ -168,21 +163,9 @@ def cell_unit(
     t0 = time.perf_counter()
     s0 = random_cell(cell_id, width)
     config = CellConfig()
-    empty = SimCell(dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None)), 0)
-    cal = calibrate([empty.frame(i) for i in range(CAL_FRAMES)], params=config.calibration.fit)
+    cal = empty_calibration(s0, config)
     teach_seed, test_seed = seeds[0], seeds[-1]
-    s = with_stream(s0, stream(TAUGHT, n_teach * len(TAUGHT)), teach_seed)
-    results, cell = run(s, teach_seed, cal, config, True)
-    transit = belt_transit_s(cal, belt_speed_m_s([r.track for r in results], config.tracker))
-    dicts = [r.to_dict() for r in results]
-    sc = score(dicts, cell.ground_truth(), CAL_FRAMES / s.fps, s.duration_s)
-    kind_of = {id(r): o["kind"] for r, o in sc.matched}
-    teach: list[TrackFeatures] = []
-    for k in TAUGHT:
-        mine = [r.track for r, d in zip(results, dicts, strict=True) if kind_of.get(id(d)) == k]
-        tracks = tracks_from_results(k, f"{s.name}-{k}", mine, transit)
-        why = judge_tracks(tracks, TeachConfig())
-        teach += [t for t, w in zip(tracks, why, strict=True) if not w]
+    teach, _, _ = taught_tracks(s0, cal, config, teach_seed, n_teach)
     clf = train_from_tracks(teach, TAUGHT, seed=0, dimension_check=True)
     model = Model(clf, FeatureParams(with_dimensions=True), {})
     kinds = (*TAUGHT, *UNTAUGHT)
