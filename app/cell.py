@@ -71,7 +71,7 @@ from tofcell.hw.faults import CameraFault, FaultCause
 from tofcell.hw.frame import Frame
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import load_scenario, scaled
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 
 log = logging.getLogger("tofcell.cell")
 

@@ -30,7 +30,7 @@ from tofcell.app.records import Result
 from tofcell.app.tracking import TrackResult
 from tofcell.hw.errors import ConfigError
 from tofcell.models.classifier import BOX_ID, FIRST_TOOL_ID, UNKNOWN_ID, Decision, fuse_features
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model
 
 
@@ -58,13 +58,16 @@ class TrackClassifier:
         features: Sequence[NDArray[np.float64]],
         dims_m: NDArray[np.float64] | None,
         points: Sequence[int] = (),
+        single_view: bool = False,
     ) -> Decision:
         """The class of a track from its per-frame features (oldest first) and its
         length, width, height (m; None: no dimension check); ``points``: see
-        :meth:`fused`."""
+        :meth:`fused`; ``single_view``: ``dims_m`` are one view's own, not the track's
+        (evaluation of single frames: :meth:`ToolClassifier.decide`)."""
         if not features:
             return Decision(UNKNOWN_ID, "unknown", 0.0)
-        return self.model.classifier.decide(self.fused(features, points), dims_m)[0]
+        fused = self.fused(features, points)
+        return self.model.classifier.decide(fused, dims_m, single_view)[0]
 
     def for_track(
         self,
@@ -73,11 +76,12 @@ class TrackClassifier:
         dims_m: NDArray[np.float64] | None,
         box_confidence: float = 1.0,
         points: Sequence[int] = (),
+        single_view: bool = False,
     ) -> Decision:
         """A trained class if the SVMs (and the dimension model) say so; else box for
         a box (the cuboid test's kind; confidence ``box_confidence``, e.g. the
         measurement's quality), else unknown."""
-        d = self.classify(features, dims_m, points)
+        d = self.classify(features, dims_m, points, single_view)
         if d.class_id == UNKNOWN_ID and kind == "box":
             return Decision(BOX_ID, "box", box_confidence)
         return d

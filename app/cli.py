@@ -47,6 +47,7 @@ if TYPE_CHECKING:
     from tofcell.app.sinks.base import Sink
     from tofcell.app.sinks.modbus.config import ModbusSection
     from tofcell.calib.calibration import BeltCalibration
+    from tofcell.models.features import FeatureParams
 
 # one BLAS thread (set before numpy loads): the eigen-solves of the shape features are
 # small, and a fixed thread count keeps replays byte-identical
@@ -519,6 +520,14 @@ def _replay_classifier(args: argparse.Namespace, rec: Path) -> TrackClassifier |
     return None
 
 
+def _feature_params(args: argparse.Namespace) -> FeatureParams:
+    """The features of ``--features`` and ``--with-dimensions`` (train, teach)."""
+    from tofcell.models.features import FeatureParams
+
+    sets = tuple(s.strip() for s in args.features.split(","))
+    return FeatureParams(with_dimensions=args.with_dimensions, sets=sets)  # checked before
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from tofcell.app.coverage import coverage_of
     from tofcell.app.teach import (
@@ -535,12 +544,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     from tofcell.app.teach_live import SESSION_NPZ, load_session
     from tofcell.calib.calibration import load_calibration
     from tofcell.models.errors import ModelError
-    from tofcell.models.laplacian import FeatureParams
     from tofcell.models.store import save_model
 
     recs = parse_class_args(args.cls) if args.cls or not args.session else []
     cal = load_calibration(args.calibration)
-    params = FeatureParams(with_dimensions=args.with_dimensions)
+    params = _feature_params(args)
     # the sessions first: one recorded with another calibration or feature version is
     # refused before the replays, which take long
     cal_bytes = Path(args.calibration).read_bytes()
@@ -582,6 +590,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         frame_step=args.frame_step,
         dimension_check=not args.no_dimension_check,
+        average_frames=tree.classify.average_frames,
     )
     digest = hashlib.sha256(
         json.dumps(sorted(sources, key=lambda s: (s["class"], s["sha256"]))).encode()
@@ -626,7 +635,6 @@ def cmd_teach(args: argparse.Namespace) -> int:
     from tofcell.app.sinks.modbus.config import ModbusSection
     from tofcell.app.teach_live import TeachSession, TeachSink
     from tofcell.calib.calibration import load_calibration
-    from tofcell.models.laplacian import FeatureParams
 
     limit_threads(1)
     cal = load_calibration(args.calibration) if args.calibration else None
@@ -648,7 +656,7 @@ def cmd_teach(args: argparse.Namespace) -> int:
         args.camera,
         args.count,
         out,
-        FeatureParams(with_dimensions=args.with_dimensions),
+        _feature_params(args),
         tree.teach,
         tree.tracker,
         _print_now,
@@ -1237,10 +1245,23 @@ def _class_inputs(args: argparse.Namespace) -> dict[str, InputPaths]:
     return inputs
 
 
+def _check_features(args: argparse.Namespace) -> None:
+    """``--features``: known set names, each once (train, teach)."""
+    from tofcell.models.feature_names import FEATURE_SETS
+
+    sets = [s.strip() for s in args.features.split(",")]
+    if not sets or any(s not in FEATURE_SETS for s in sets) or len(set(sets)) != len(sets):
+        raise ConfigError(
+            f"--features {args.features!r}: need one or more of {', '.join(FEATURE_SETS)}, "
+            "comma-separated, each once"
+        )
+
+
 def _check_train(args: argparse.Namespace) -> None:
     from tofcell.models.errors import ModelError
     from tofcell.models.store import ARRAYS, META, default_model_dir
 
+    _check_features(args)
     check_output_dir("--out", args.out)
     out = Path(args.out)
     try:
@@ -1284,6 +1305,7 @@ def _check_teach(args: argparse.Namespace) -> None:
     from tofcell.hw.camera import open_camera
 
     check_class_name("--class", args.class_name)
+    _check_features(args)
     check_not_empty("--camera", args.camera)
     check_int_range("--count", args.count, 1)
     check_min_float("--duration", args.duration, 0.0)
@@ -1383,6 +1405,7 @@ def _cell_address_args(p: argparse.ArgumentParser, mb: ModbusSection) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from tofcell.app.config import CellConfig
     from tofcell.calib.calibration import MAX_SURFACE_DEGREE
+    from tofcell.models.feature_names import DEFAULT_SETS
 
     defaults = CellConfig()  # the defaults quoted in the help, defined once in the tree
     p = _Parser(
@@ -1712,9 +1735,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="use every N-th whole frame of a track for training, N >= 1 (default 3)",
     )
     tr.add_argument(
+        "--features",
+        default=",".join(DEFAULT_SETS),
+        metavar="SET[,SET]",
+        help="the shape features: profile (height profile and top outline) or laplacian "
+        "(the conveyor paper's graph-Laplacian eigenvalues), or both comma-separated "
+        f"(default {','.join(DEFAULT_SETS)}; docs/classification.md compares them)",
+    )
+    tr.add_argument(
         "--with-dimensions",
         action="store_true",
-        help="add length, width and height to the eigenvalues as features",
+        help="add length, width and height to the shape features",
     )
     tr.add_argument(
         "--no-dimension-check",
@@ -1774,6 +1805,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="TOML configuration: its teach (fragments), pipeline, tracker, calibration "
         "and camera sections (default: the defaults)",
+    )
+    te.add_argument(
+        "--features",
+        default=",".join(DEFAULT_SETS),
+        metavar="SET[,SET]",
+        help="the shape features, as train --features (a session is taught only by a "
+        f"train with the same features; default {','.join(DEFAULT_SETS)})",
     )
     te.add_argument(
         "--with-dimensions",

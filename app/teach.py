@@ -43,7 +43,7 @@ from tofcell.hw.settings import SHARE, Checked, Ge, Gt
 from tofcell.hw.sim.score import score
 from tofcell.models.classifier import C_GRID, GAMMA_GRID, ToolClassifier, train
 from tofcell.models.errors import ModelError
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model
 
 #: averaging windows of the paper's Table 2 (frames)
@@ -469,10 +469,14 @@ def train_from_tracks(
     folds: int = 5,
     grids: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
     dimension_check: bool = True,
+    average_frames: int = 8,
 ) -> ToolClassifier:
     """Train on labelled tracks; refuses (ModelError) a class without usable tracks.
     ``dimension_check``: learn the dimension model from the tracks (see
-    :mod:`models.classifier`); False gives the paper's rule alone."""
+    :mod:`models.classifier`); False gives the paper's rule alone. The
+    cross-validation's held-out tracks are decided as the live system decides a track
+    (its last ``average_frames`` whole views weighted by their points), and calibrate
+    the confidence so."""
     require_two_classes(classes)
     require_examples(tracks, classes)
     x, labels, groups, dims = training_rows(tracks, frame_step)
@@ -480,6 +484,14 @@ def train_from_tracks(
     # dimensions (the dimension model learns one per track, as the live check sees it)
     points = [p for t in tracks for p in view_points(t)[::frame_step]]
     track_dims = [t.track_dims for t in tracks for _ in t.features[::frame_step]]
+    views = {
+        g: (
+            np.stack(t.features[-average_frames:]),
+            np.asarray(view_points(t)[-average_frames:], float),
+        )
+        for g, t in enumerate(tracks)
+        if t.features
+    }
     c_grid, gamma_grid = (C_GRID, GAMMA_GRID) if grids is None else grids
     bar = Progress(len(c_grid) * len(gamma_grid), "cross-validation")
     clf = train(
@@ -494,6 +506,7 @@ def train_from_tracks(
         on_step=lambda done, _total: bar.update(done),
         weights=np.asarray(points, dtype=np.float64),
         group_dims_m=np.asarray(track_dims, dtype=np.float64).reshape(-1, 3),
+        group_views=views,
     )
     bar.close()
     per_class = {}
@@ -562,7 +575,7 @@ def evaluate_tracks(
             continue
         feats[t.class_name].extend(t.features)
         for f, d in zip(t.features, t.dims, strict=True):
-            got = single.for_track(t.kind, [f], np.array(d)).class_name
+            got = single.for_track(t.kind, [f], np.array(d), single_view=True).class_name
             conf[t.class_name][got] = conf[t.class_name].get(got, 0) + 1
             r.frames_ok += got in right
         r.n_frames += len(t.features)

@@ -57,7 +57,7 @@ from tofcell.app.tracking import TrackerConfig, TrackResult
 from tofcell.calib.calibration import BeltCalibration
 from tofcell.hw.files import read_input, write_all
 from tofcell.models.errors import ModelError
-from tofcell.models.laplacian import FEATURE_VERSION, FeatureParams
+from tofcell.models.features import FEATURE_VERSION, FeatureParams
 from tofcell.models.store import software_version
 
 log = logging.getLogger("tofcell.teach")

@@ -12,11 +12,13 @@ keeps class box. ``--seed-offset 1000`` moves every seed by 1000: the held-out r
 default model and its constants were chosen on seeds < 1000). Every run goes through the
 real pipeline and tracker (as a replay of its recording would: replay is bit-exact);
 every object the tracker missed or split (matched against the simulator's ground truth)
-counts as a failed track. Four variants from the same runs: the paper's eigenvalues
-alone or with the object's length, width and height, each with the paper's decision rule
-alone or with the dimension check. Prints them, the Table 2 layout of the default
+counts as a failed track. The runs compute both feature sets (``RUN_FEATURES``); the
+variants taught and tested on the same tracks: the paper's eigenvalues alone or with
+the object's length, width and height, each with the paper's decision rule alone or
+with the dimension check; the profile set (``models.profile``) and both sets, each with
+the dimensions and the dimension check. Prints them, the Table 2 layout of the default
 configuration beside the paper's figures (86.3 % single-frame test, 98.3 % with 8-frame
-averaging), and the feature cost per object-frame.
+averaging), and each set's feature cost per object-frame.
 
 ``--cache DIR`` keeps each run's track features as a JSON file, named by the run
 (label, seed, duration, count), the feature settings (``FeatureParams.digest``) and
@@ -67,7 +69,7 @@ from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import RandomStream, Scenario, load_scenario
 from tofcell.hw.sim.score import score
 from tofcell.hw.sim.shapes import TOOL_SHAPES, TRAINED_TOOLS
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model
 
 NOVEL = tuple(k for k in TOOL_SHAPES if k not in TRAINED_TOOLS)
@@ -162,6 +164,7 @@ def run_tracks(
                 [np.array(f) for f in t["f"]],
                 [tuple(x) for x in t["d"]],
                 tuple(t["td"]),
+                points=[int(v) for v in t.get("p", [])],
             )
             for t in d["tracks"]
         ]
@@ -176,6 +179,7 @@ def run_tracks(
                 "f": [f.tolist() for f in t.features],
                 "d": t.dims,
                 "td": t.track_dims,
+                "p": t.points,
             }
             for t in tracks
         ]
@@ -202,15 +206,25 @@ def _run_tracks(
     ) + len(sc.phantoms)
 
 
-def with_dims(tracks: list[TrackFeatures]) -> list[TrackFeatures]:
-    """The same tracks with length, width, height appended to each frame's features
-    (what ``FeatureParams(with_dimensions=True)`` computes in the pipeline)."""
-    return [
-        dataclasses.replace(
-            t, features=[np.concatenate([f, d]) for f, d in zip(t.features, t.dims, strict=True)]
-        )
-        for t in tracks
-    ]
+#: what the runs compute: both feature sets, so that each is taught and tested on the
+#: same tracks (:func:`features_of`)
+RUN_FEATURES = FeatureParams(sets=("laplacian", "profile"))
+
+
+def features_of(
+    tracks: list[TrackFeatures], sets: tuple[str, ...], with_dims: bool
+) -> list[TrackFeatures]:
+    """The same tracks with the features of ``sets`` alone and, ``with_dims``, length,
+    width, height appended to each frame's (what ``FeatureParams(sets=...,
+    with_dimensions=...)`` computes in the pipeline)."""
+    cols = RUN_FEATURES.columns(sets, with_dimensions=False)
+    out = []
+    for t in tracks:
+        fs = [f[cols] for f in t.features]
+        if with_dims:
+            fs = [np.concatenate([f, d]) for f, d in zip(fs, t.dims, strict=True)]
+        out.append(dataclasses.replace(t, features=fs))
+    return out
 
 
 def main() -> None:
@@ -226,7 +240,7 @@ def main() -> None:
         help="added to every seed (development: 0; held out: 1000)",
     )
     args = ap.parse_args()
-    eig = FeatureParams()
+    eig = RUN_FEATURES  # (the graph's parameters are the paper's set's)
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
         f"{platform.python_version()}; {args.duration:.0f} s runs with {args.count} objects "
@@ -273,17 +287,22 @@ def main() -> None:
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     main_table = ""
-    for feat_name, params, tr_tracks, te_tracks, bx_tracks in (
-        ("eigenvalues (paper)", eig, train_tracks, test_tracks, box_tracks),
-        (
-            "eigenvalues + L, W, H",
-            FeatureParams(with_dimensions=True),
-            with_dims(train_tracks),
-            with_dims(test_tracks),
-            with_dims(box_tracks),
-        ),
+    default = FeatureParams(with_dimensions=True)
+    both_rules = (("paper's rule", False), ("+ dimension check", True))
+    check_only = (("+ dimension check", True),)
+    for feat_name, sets, dims, rules in (
+        ("eigenvalues (paper)", ("laplacian",), False, both_rules),
+        ("eigenvalues + L, W, H", ("laplacian",), True, both_rules),
+        ("profile + L, W, H", ("profile",), True, check_only),
+        ("eigenvalues + profile + L, W, H", ("laplacian", "profile"), True, check_only),
     ):
-        for rule, check in (("paper's rule", False), ("+ dimension check", True)):
+        params = FeatureParams(with_dimensions=dims, sets=sets)
+        tr_tracks, te_tracks, bx_tracks = (
+            features_of(t, sets, dims) for t in (train_tracks, test_tracks, box_tracks)
+        )
+        if params == default:
+            feat_name += " (default)"
+        for rule, check in rules:
             t0 = time.perf_counter()
             clf = train_from_tracks(tr_tracks, TRAINED_TOOLS, seed=0, dimension_check=check)
             t_train = time.perf_counter() - t0
@@ -306,18 +325,22 @@ def main() -> None:
                 + f" | {unk:.1%} | {kept:.1%} | {clf.info['C']:g}, {clf.info['gamma']:g} "
                 f"| {t_train:.0f} |"
             )
-            if params.with_dimensions and check:  # the shipped model's configuration
+            if params == default and check:  # the shipped model's configuration
                 main_table = table2(model, ev, novel=NOVEL)
     print(f"\n{len(train_tracks)} training tracks, {len(test_tracks)} test tracks\n")
     print("\n".join(summary))
-    print("\nTable 2 layout, eigenvalues + L, W, H with the dimension check (the default model):\n")
+    print(
+        f"\nTable 2 layout, {' + '.join(default.sets)} + L, W, H with the dimension check "
+        "(the default model):\n"
+    )
     print(main_table)
     print(
         "\nthe paper (Table 2, total): train 95.9 %, test 86.3 %, total 91.2 %, av 3 90.7 %, "
         "av 5 94.1 %, av 8 98.3 %"
     )
     print()
-    print(feature_cost(cal, eig))
+    for sets in (("laplacian",), ("profile",)):
+        print(feature_cost(cal, FeatureParams(sets=sets)))
 
 
 def feature_cost(cal: BeltCalibration, params: FeatureParams) -> str:
@@ -344,7 +367,8 @@ def feature_cost(cal: BeltCalibration, params: FeatureParams) -> str:
             t_feat.append(time.perf_counter() - t)
     per_obj = (sum(t_feat) - sum(t_plain)) / (3 * n_obj) * 1000
     return (
-        f"feature cost: {per_obj:.2f} ms per object-frame (budget {params.max_points} points; "
+        f"feature cost, {'+'.join(params.sets)}: {per_obj:.2f} ms per object-frame "
+        f"(graph budget {params.max_points} points; "
         f"{n_obj} objects in {len(frames)} frames; pipeline {1000 * np.median(t_plain):.1f} ms "
         f"median per frame without features, {1000 * np.median(t_feat):.1f} ms with)"
     )

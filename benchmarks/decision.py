@@ -3,7 +3,8 @@
     python benchmarks/decision.py --work DIR [--cells 1,2,3] [--widths 320]
 
 Reads the labelled tracks ``benchmarks/track_cache.py --work DIR`` kept (development
-cells, teaching on object seed 1, test stream on seed 2), trains the classifier on
+cells, teaching on object seed 1, test stream on seed 2; the features of ``--sets``,
+default the default set's, of a cache holding both), trains the classifier on
 each cell's teaching tracks as ``tofcell train`` does (``train_from_tracks``: the
 dimension model and the Platt maps included) and decides every test track with:
 
@@ -38,15 +39,15 @@ from numpy.typing import NDArray
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from robustness import TAUGHT, UNTAUGHT
-from track_cache import CellTracks, load_cell
+from cell_tracks import CellTracks, load_cell
+from robustness import BOTH_SETS, TAUGHT, UNTAUGHT, features_of, with_columns
 
 from tofcell.app.classify import TrackClassifier
 from tofcell.app.teach import TrackFeatures, train_from_tracks
 from tofcell.models.calibration import reliability
 from tofcell.models.classifier import RELIABILITY_EDGES, ToolClassifier, fuse_features
 from tofcell.models.dimensions import fit_dims_model
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model, load_model, save_model
 
 WINDOW = 8
@@ -108,9 +109,9 @@ VARIANTS = (
 )
 
 
-def trained(ct: CellTracks, work: Path, retrain: bool) -> ToolClassifier:
+def trained(ct: CellTracks, work: Path, retrain: bool, sets: tuple[str, ...]) -> ToolClassifier:
     """The cell's classifier, trained once and kept in ``work`` (``retrain``: again)."""
-    d = work / f"model-{ct.cell}-{ct.width}"
+    d = work / f"model-{ct.cell}-{ct.width}-{'+'.join(sets)}"
     if d.is_dir() and not retrain:
         # the SVMs as trained; the dimension model refitted by this code from the
         # tracks' dimensions, as training fits the final model's (cheap)
@@ -123,13 +124,15 @@ def trained(ct: CellTracks, work: Path, retrain: bool) -> ToolClassifier:
         )
         return clf
     clf = train_from_tracks(ct.teach, TAUGHT, seed=0, dimension_check=True)
-    save_model(d, clf, FeatureParams(with_dimensions=True), {"digest": f"cell {ct.cell}"})
+    save_model(d, clf, features_of(sets), {"digest": f"cell {ct.cell}"})
     return clf
 
 
-def run_cell(ct: CellTracks, work: Path, retrain: bool) -> dict[str, Any]:
+def run_cell(ct: CellTracks, work: Path, retrain: bool, sets: tuple[str, ...]) -> dict[str, Any]:
     t0 = time.perf_counter()
-    clf = trained(ct, work, retrain)
+    if ct.teach and ct.teach[0].features and ct.teach[0].features[0].size == BOTH_SETS.n_features:
+        ct.teach, ct.test = with_columns(ct.teach, sets), with_columns(ct.test, sets)
+    clf = trained(ct, work, retrain, sets)
     ex = old_examples(ct.teach, clf.class_names)
     out: dict[str, Any] = {"cell": ct.cell, "width": ct.width, "extras": ct.extras}
     for dims, fusion in VARIANTS:
@@ -169,7 +172,7 @@ def run_cell(ct: CellTracks, work: Path, retrain: bool) -> dict[str, Any]:
             "misses": misses,
         }
     # the live decision's cost per track (fusion, SVMs, dimension model, calibration)
-    tc = TrackClassifier(Model(clf, FeatureParams(with_dimensions=True), {}), WINDOW)
+    tc = TrackClassifier(Model(clf, features_of(sets), {}), WINDOW)
     timed = [t for t in ct.test if t.features]
     t1 = time.perf_counter()
     for _ in range(20):
@@ -188,13 +191,19 @@ def main() -> None:
     ap.add_argument("--cells", default="")
     ap.add_argument("--widths", default="320")
     ap.add_argument("--retrain", action="store_true", help="train again (models kept in --work)")
+    ap.add_argument(
+        "--sets",
+        default=",".join(FeatureParams().sets),
+        help="feature sets of a cache that holds them all (robustness.BOTH_SETS)",
+    )
     a = ap.parse_args()
     paths = sorted(a.work.glob("tracks-*.npz"))
     if a.cells:
         want = {(int(c), int(w)) for c in a.cells.split(",") for w in a.widths.split(",")}
         paths = [p for p in paths if tuple(int(v) for v in p.stem.split("-")[1:]) in want]
     t0 = time.perf_counter()
-    units = [run_cell(load_cell(p), a.work, a.retrain) for p in paths]
+    sets = tuple(a.sets.split(","))
+    units = [run_cell(load_cell(p), a.work, a.retrain, sets) for p in paths]
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores (shared), python "
         f"{platform.python_version()}; {time.perf_counter() - t0:.0f} s; cells "

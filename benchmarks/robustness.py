@@ -42,8 +42,9 @@ from typing import Any
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
+from cell_tracks import CellTracks, cell_path, load_cell, save_cell, truth_dims
 
-from tofcell.app.classify import ClassifyStage
+from tofcell.app.classify import ClassifyStage, TrackClassifier
 from tofcell.app.config import CellConfig
 from tofcell.app.runner import Runner
 from tofcell.app.sinks.memory import ListSink
@@ -52,7 +53,6 @@ from tofcell.app.teach import (
     TrackFeatures,
     belt_speed_m_s,
     belt_transit_s,
-    evaluate_tracks,
     judge_tracks,
     tracks_from_results,
     train_from_tracks,
@@ -65,18 +65,27 @@ from tofcell.hw.sim.scenario import RandomStream, Scenario
 from tofcell.hw.sim.score import score
 from tofcell.hw.sim.shapes import TRAINED_TOOLS
 from tofcell.models.errors import ModelError
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model
 
 #: taught tool classes: the default model's seven and a thin-walled open shape
 TAUGHT = (*TRAINED_TOOLS, "open_crate")
 #: never taught: must come out unknown (or box)
-UNTAUGHT = ("pipe", "bowl", "t_bar", "tray", "clamp")
+UNTAUGHT = ("pipe", "bowl", "t_bar", "tray", "clamp", "drum")
 CAL_FRAMES = 20
 #: the targets of issue 9
 TARGET_P95_MM = {640: 2.5, 320: 5.0}
 TARGET_TOOLS_RIGHT = 0.95
 TARGET_UNKNOWN = 0.90
+#: the features the tools part computes: both sets and the dimensions, so that each
+#: set's model is taught and tested on the same tracks (:func:`with_columns`)
+BOTH_SETS = FeatureParams(with_dimensions=True, sets=("laplacian", "profile"))
+#: the feature sets compared (each with the dimensions)
+SET_CHOICES: dict[str, tuple[str, ...]] = {
+    "laplacian": ("laplacian",),
+    "profile": ("profile",),
+    "both": ("laplacian", "profile"),
+}
 
 
 def stream(kinds: tuple[str, ...], count: int) -> RandomStream:
@@ -95,7 +104,7 @@ def run(
 ) -> tuple[list[Any], SimCell]:
     cell = SimCell(s, seed)
     out = ListSink()
-    classify = ClassifyStage(features=FeatureParams(with_dimensions=True)) if features else None
+    classify = ClassifyStage(features=BOTH_SETS) if features else None
     runner = Runner(
         cal,
         pipeline_config=config.pipeline,
@@ -106,6 +115,17 @@ def run(
     )
     runner.run(cell.frame(i) for i in range(CAL_FRAMES, s.n_frames))
     return out.results, cell
+
+
+def with_columns(tracks: list[TrackFeatures], sets: tuple[str, ...]) -> list[TrackFeatures]:
+    """The tracks with the features of ``sets`` (and the dimensions) alone, as a run
+    computing only those would have given them (:data:`BOTH_SETS` holds them all)."""
+    cols = BOTH_SETS.columns(sets, with_dimensions=True)
+    return [dataclasses.replace(t, features=[f[cols] for f in t.features]) for t in tracks]
+
+
+def features_of(sets: tuple[str, ...]) -> FeatureParams:
+    return dataclasses.replace(BOTH_SETS, sets=sets)
 
 
 def boxes_part(
@@ -127,23 +147,6 @@ def boxes_part(
     a = np.abs(np.asarray(errors, dtype=np.float64).reshape(-1, 3))
     p95 = [float(np.percentile(a[:, k], 95)) if len(a) else float("nan") for k in range(3)]
     return {"missed": missed, "extra": extra, "measured": len(a), "p95_mm": p95}
-
-
-def labelled_tracks(
-    s: Scenario, seed: int, cal: BeltCalibration, config: CellConfig
-) -> tuple[list[TrackFeatures], int, int]:
-    """Tracks of a run labelled with the kind of the object they match, and the missed
-    objects and extra results of the run."""
-    results, cell = run(s, seed, cal, config, True)
-    truth = cell.ground_truth()
-    dicts = [r.to_dict() for r in results]
-    sc = score(dicts, truth, CAL_FRAMES / s.fps, s.duration_s)
-    kind_of = {id(r): o["kind"] for r, o in sc.matched}
-    tracks = []
-    for r, d in zip(results, dicts, strict=True):
-        if id(d) in kind_of:
-            tracks += tracks_from_results(kind_of[id(d)], s.name, [r.track])
-    return tracks, len(sc.missed), len(sc.phantoms)
 
 
 def empty_calibration(s0: Scenario, config: CellConfig) -> BeltCalibration:
@@ -177,45 +180,140 @@ def taught_tracks(
     return teach, dropped, sc
 
 
-def tools_part(
+#: never-taught round shapes (an upright drum, a dome, a bowl upside down, a lying
+#: pipe): their results must never be of kind box
+ROUND = ("drum", "helmet", "bowl", "pipe")
+
+
+def score_tools(
+    teach: list[TrackFeatures],
+    test: list[TrackFeatures],
+    sets: tuple[str, ...],
+    average_frames: int,
+) -> dict[str, Any]:
+    """Teach a model on ``teach`` with the features of ``sets`` (and the dimensions) and
+    decide the ``test`` tracks as the live system does: taught tracks named right,
+    never-taught tracks unknown (or box), round shapes reported as boxes."""
+    teach_s, test_s = with_columns(teach, sets), with_columns(test, sets)
+    try:
+        clf = train_from_tracks(teach_s, TAUGHT, seed=0, dimension_check=True)
+    except ModelError as e:  # teaching refused (a class the camera cannot see): a failure
+        return {"refused": str(e)}
+    model = Model(clf, features_of(sets), {})
+    tc = TrackClassifier(model, average_frames)
+    right = unknown = round_box = n_round = 0
+    misses = []
+    for t in test_s:
+        d = tc.for_track(t.kind, t.features, np.array(t.track_dims), points=t.points)
+        if t.class_name in TAUGHT:
+            ok = d.class_name == t.class_name
+            right += ok
+        else:
+            ok = d.class_name in ("unknown", "box")
+            unknown += ok
+        if not ok:
+            misses.append(f"{t.class_name} -> {d.class_name}")
+        if t.class_name in ROUND:
+            n_round += 1
+            round_box += d.class_name == "box"
+    return {
+        "cv": float(clf.info.get("cv_success", float("nan"))),
+        "right": right,
+        "taught_tracks": sum(t.class_name in TAUGHT for t in test_s),
+        "unknown": unknown,
+        "untaught_tracks": sum(t.class_name not in TAUGHT for t in test_s),
+        "round_box": round_box,
+        "round_tracks": n_round,
+        "misses": misses,
+    }
+
+
+def collect_tracks(
+    cell_id: int,
+    width: int,
     s0: Scenario,
     cal: BeltCalibration,
     config: CellConfig,
     seeds: list[int],
     n_teach: int,
     n_test: int,
-) -> dict[str, Any]:
-    """Teach on the first seed, test on the last. Teaching is what ``tofcell train``
-    does with a recording per class, on one mixed run whose tracks are labelled with
-    the kind of the object they match (the ground truth): per class, the teaching rule
-    drops fragment tracks (:func:`tofcell.app.teach.judge_tracks`), and a result that
-    matches no object is counted, not taught."""
+) -> CellTracks:
+    """The cell's labelled tracks: teaching on the first seed (:func:`taught_tracks`),
+    then a mixed test stream of taught and never-taught shapes on the last, each result
+    labelled with the kind, pose and true dimensions of the object it matches."""
+    t0 = time.perf_counter()
     teach_seed, test_seed = seeds[0], seeds[-1]
-    teach, dropped, sc = taught_tracks(s0, cal, config, teach_seed, n_teach)
-    try:
-        clf = train_from_tracks(teach, TAUGHT, seed=0, dimension_check=True)
-    except ModelError as e:  # teaching refused (a class the camera cannot see): a failure
-        return {"refused": str(e), "teach_fragments_dropped": dropped}
-    model = Model(clf, FeatureParams(with_dimensions=True), {})
+    teach, dropped, sc_teach = taught_tracks(s0, cal, config, teach_seed, n_teach)
     kinds = (*TAUGHT, *UNTAUGHT)
     s = with_stream(s0, stream(kinds, n_test * len(kinds)), test_seed)
-    test, missed, extra = labelled_tracks(s, test_seed, cal, config)
-    ev = evaluate_tracks(model, test, novel=UNTAUGHT)
-    w = config.classify.average_frames
-    known = [ev.classes[k] for k in TAUGHT if k in ev.classes]
-    nov = [ev.classes[k] for k in UNTAUGHT if k in ev.classes]
+    results, cell = run(s, test_seed, cal, config, True)
+    dicts = [r.to_dict() for r in results]
+    sc = score(dicts, cell.ground_truth(), CAL_FRAMES / s.fps, s.duration_s)
+    test: list[TrackFeatures] = []
+    poses: list[str] = []
+    truths: list[tuple[float, float, float]] = []
+    for rd, o in sc.matched:
+        r = next(r for r, d in zip(results, dicts, strict=True) if d is rd)
+        test += tracks_from_results(o["kind"], s.name, [r.track])
+        poses.append(str(o["pose"]))
+        truths.append(truth_dims(o))
+    ct = CellTracks(
+        cell=cell_id,
+        width=width,
+        teach=teach,
+        test=test,
+        test_pose=poses,
+        test_truth_m=truths,
+        missed=sum(o["kind"] in TAUGHT for o in sc.missed),
+        extras=len(sc.phantoms),
+        seconds=time.perf_counter() - t0,
+        missed_untaught=sum(o["kind"] not in TAUGHT for o in sc.missed),
+        teach_missed=len(sc_teach.missed),
+        teach_extras=len(sc_teach.phantoms),
+        teach_dropped=dropped,
+    )
+    return ct
+
+
+def default_set_name() -> str:
+    """The name in :data:`SET_CHOICES` of the default feature set."""
+    return next(n for n, v in SET_CHOICES.items() if v == FeatureParams().sets)
+
+
+def with_default_set(u: dict[str, Any]) -> dict[str, Any]:
+    """A cell's figures (as kept in ``--work``) with the top-level tools figures those
+    of today's default feature set (each set's are in ``by_set``)."""
+    t = u.get("tools")
+    name = default_set_name()
+    if t and name in t.get("by_set", {}) and t.get("default_set") != name:
+        t = {**t, **t["by_set"][name], "default_set": name}
+        u = {**u, "tools": t}
+    return u
+
+
+def tools_figures(ct: CellTracks, average_frames: int) -> dict[str, Any]:
+    """Each feature set of :data:`SET_CHOICES` taught and tested on the cell's tracks
+    (:func:`score_tools`); the top-level figures are the default set's
+    (:class:`FeatureParams`), ``by_set`` has each. A missed taught object counts as a
+    taught track named wrong, a missed never-taught one as one not reported unknown."""
+    by_set = {}
+    for name, sets in SET_CHOICES.items():
+        v = score_tools(ct.teach, ct.test, sets, average_frames)
+        if "right" in v:
+            v["untaught_tracks"] += ct.missed_untaught
+        by_set[name] = v
+    default = default_set_name()
     return {
-        "teach_tracks": len(teach),
-        "teach_fragments_dropped": dropped,
-        "teach_missed": len(sc.missed),
-        "teach_extra": len(sc.phantoms),
-        "cv": float(clf.info.get("cv_success", float("nan"))),
-        "test_missed": missed,
-        "test_extra": extra,
-        "right": sum(r.tracks_ok.get(w, 0) for r in known),
-        "taught_tracks": sum(r.n_tracks for r in known),
-        "unknown": sum(r.tracks_ok.get(w, 0) for r in nov),
-        "untaught_tracks": sum(r.n_tracks for r in nov),
+        "teach_tracks": len(ct.teach),
+        "teach_fragments_dropped": ct.teach_dropped,
+        "teach_missed": ct.teach_missed,
+        "teach_extra": ct.teach_extras,
+        "test_missed": ct.missed,
+        "test_missed_untaught": ct.missed_untaught,
+        "test_extra": ct.extras,
+        "default_set": default,
+        **by_set[default],
+        "by_set": by_set,
     }
 
 
@@ -231,8 +329,12 @@ def describe(s: Scenario) -> dict[str, Any]:
     }
 
 
-def unit(args: tuple[int, int, list[int], list[str], int, int, int]) -> dict[str, Any]:
-    cell_id, width, seeds, parts, n_boxes, n_teach, n_test = args
+def unit(
+    args: tuple[int, int, list[int], list[str], int, int, int, Path | None],
+) -> dict[str, Any]:
+    """One cell at one width. With a work folder, the tools part's tracks are kept
+    there (:mod:`cell_tracks`) and, when already there, scored again without a run."""
+    cell_id, width, seeds, parts, n_boxes, n_teach, n_test, work = args
     t0 = time.perf_counter()
     s0 = random_cell(cell_id, width)
     config = CellConfig()
@@ -246,7 +348,14 @@ def unit(args: tuple[int, int, list[int], list[str], int, int, int]) -> dict[str
     if "boxes" in parts:
         out["boxes"] = boxes_part(s0, cal, config, seeds, n_boxes)
     if "tools" in parts:
-        out["tools"] = tools_part(s0, cal, config, seeds, n_teach, n_test)
+        path = None if work is None else cell_path(work, cell_id, width)
+        if path is not None and path.is_file():
+            ct = load_cell(path)
+        else:
+            ct = collect_tracks(cell_id, width, s0, cal, config, seeds, n_teach, n_test)
+            if path is not None:
+                save_cell(ct, path)
+        out["tools"] = tools_figures(ct, config.classify.average_frames)
     out["seconds"] = time.perf_counter() - t0
     return out
 
@@ -275,6 +384,8 @@ def verdict(u: dict[str, Any]) -> list[str]:
             bad.append(f"tools {t['test_extra']} extra")
         if t["untaught_tracks"] and t["unknown"] / t["untaught_tracks"] < TARGET_UNKNOWN:
             bad.append(f"untaught unknown {t['unknown']}/{t['untaught_tracks']}")
+        if t.get("round_box"):
+            bad.append(f"round shapes as box {t['round_box']}/{t['round_tracks']}")
     return bad
 
 
@@ -282,8 +393,8 @@ def table(units: list[dict[str, Any]]) -> str:
     rows = [
         "| cell | px | height m | tilt across/along/roll deg | noise mm | guides mm | boxes "
         "missed / extra | box p95 L/W/H mm | tools right | tools extra | untaught unknown "
-        "| teach fragments dropped | verdict |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| round as box | right per feature set | teach fragments dropped | verdict |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for u in units:
         tilt = "/".join(f"{v:+.0f}" for v in u["tilt_deg"][:2]) + f"/{u['tilt_deg'][2]:+.1f}"
@@ -292,7 +403,7 @@ def table(units: list[dict[str, Any]]) -> str:
             f"{u['noise_mm']:.1f} | {u['rail_mm']:.0f} |"
         )
         if u["calibration"]:
-            rows.append(head + " - | - | - | - | - | - | " + "; ".join(verdict(u)) + " |")
+            rows.append(head + " - | - | - | - | - | - | - | - | " + "; ".join(verdict(u)) + " |")
             continue
         b, t = u.get("boxes"), u.get("tools")
         bs = (
@@ -301,18 +412,53 @@ def table(units: list[dict[str, Any]]) -> str:
             else " - | - |"
         )
         if t and "refused" in t:
-            ts = " refused | - | - | - |"
+            ts = " refused | - | - | - | - | - |"
         elif t:
             n = t["taught_tracks"] + t["test_missed"]
+            per = ", ".join(
+                f"{name} {v['right']}/{n}" if "right" in v else f"{name} refused"
+                for name, v in t.get("by_set", {}).items()
+            )
             ts = (
                 f" {t['right']}/{n} | {t['test_extra']} | {t['unknown']}/{t['untaught_tracks']} |"
+                f" {t.get('round_box', '-')}/{t.get('round_tracks', '-')} | {per or '-'} |"
                 f" {t['teach_fragments_dropped']} |"
             )
         else:
-            ts = " - | - | - | - |"
+            ts = " - | - | - | - | - | - |"
         v = verdict(u)
         rows.append(head + bs + ts + f" {'; '.join(v) if v else 'met'} |")
     return "\n".join(rows)
+
+
+def tools_totals(units: list[dict[str, Any]]) -> list[str]:
+    """Per feature set, the tools figures summed over cells (a refused teaching counts
+    its cell's test objects as wrong)."""
+    tools = [u["tools"] for u in units if u.get("tools")]
+    out = []
+    for name in SET_CHOICES:
+        right = n = unk = n_unk = rb = n_rb = refused = 0
+        for t in tools:
+            v = t.get("by_set", {}).get(name)
+            if v is None:
+                continue
+            if "right" not in v:
+                refused += 1
+                continue
+            right += v["right"]
+            n += v["taught_tracks"] + t["test_missed"]
+            unk += v["unknown"]
+            n_unk += v["untaught_tracks"]
+            rb += v["round_box"]
+            n_rb += v["round_tracks"]
+        extra = sum(t.get("test_extra", 0) for t in tools)
+        if n or refused:
+            out.append(
+                f"{name}: taught right {right}/{n} ({100 * right / max(n, 1):.1f} %), "
+                f"never-taught unknown {unk}/{n_unk} ({100 * unk / max(n_unk, 1):.1f} %), "
+                f"round as box {rb}/{n_rb}, extra {extra}, teaching refused in {refused} cells"
+            )
+    return out
 
 
 def badness(u: dict[str, Any]) -> float:
@@ -337,7 +483,12 @@ def main() -> None:
     ap.add_argument("--teach", type=int, default=12, help="objects per taught class")
     ap.add_argument("--test", type=int, default=2, help="test objects per kind")
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--work", type=Path, help="keep each cell's figures here (JSON)")
+    ap.add_argument(
+        "--work",
+        type=Path,
+        help="keep each cell's figures (JSON) and tools tracks (npz) here; a cell whose "
+        "JSON is there is not run again, one whose tracks are is scored again",
+    )
     ap.add_argument("--out", type=Path, help="write the tables here (markdown)")
     ap.add_argument("--foreign", help="folder of the foreign recordings")
     a = ap.parse_args()
@@ -349,9 +500,9 @@ def main() -> None:
         for w in widths:
             path = a.work / f"cell-{c}-{w}.json" if a.work else None
             if path is not None and path.is_file():
-                done.append(json.loads(path.read_text()))
+                done.append(with_default_set(json.loads(path.read_text())))
             else:
-                todo.append((c, w, seeds, parts, a.boxes, a.teach, a.test))
+                todo.append((c, w, seeds, parts, a.boxes, a.teach, a.test, a.work))
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         for u in pool.map(unit, todo):
@@ -380,6 +531,7 @@ def main() -> None:
             f"{w} px: {len(ok)} of {len(units)} cells meet every target; worst cell "
             f"{worst['cell']} ({'; '.join(verdict(worst)) or 'met'})"
         )
+        lines += [f"{w} px tools, summed over its cells: {s}" for s in tools_totals(units)]
     text = "\n".join(lines)
     print(text)
     if a.out:

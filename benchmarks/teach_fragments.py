@@ -35,7 +35,7 @@ from tofcell.app.teach import (
     tracks_of_recording,
 )
 from tofcell.calib.calibration import load_calibration
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 
 #: a whole track matches a foreign object whose centre passes x = 0 within this time
 #: of the track's centre (the two belt frames' origins differ by a few centimetres) ...

@@ -69,7 +69,7 @@ from tofcell.app.teach import (
 )
 from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, random_cell
 from tofcell.hw.sim.score import score, truth_xy
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model
 
 ROUND = ("pipe", "bowl")
@@ -159,7 +159,7 @@ def diagnose(
 def cell_unit(
     cell_id: int, width: int, seeds: list[int], n_teach: int, n_test: int
 ) -> dict[str, Any]:
-    """Teach and test in one cell as ``robustness.tools_part``, with a row per track."""
+    """Teach and test in one cell as ``robustness.collect_tracks``, with a row per track."""
     t0 = time.perf_counter()
     s0 = random_cell(cell_id, width)
     config = CellConfig()

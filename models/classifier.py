@@ -72,9 +72,7 @@ class BinarySvm:
 
     def decision(self, xs: NDArray[np.float64]) -> NDArray[np.float64]:
         """f for each row of ``xs`` (n, d), already scaled."""
-        sv = self.support_vectors
-        d2 = np.sum(xs * xs, axis=1)[:, None] + np.sum(sv * sv, axis=1)[None, :] - 2.0 * xs @ sv.T
-        k = np.exp(-self.gamma * np.maximum(d2, 0.0))
+        k = rbf_kernel(xs, self.support_vectors, self.gamma)
         return np.asarray(k @ self.dual_coef + self.intercept, dtype=np.float64)
 
 
@@ -119,22 +117,28 @@ class ToolClassifier:
         return np.stack([s.decision(xs) for s in self.svms], axis=1)
 
     def decide(
-        self, features: NDArray[np.float64], dims_m: NDArray[np.float64] | None = None
+        self,
+        features: NDArray[np.float64],
+        dims_m: NDArray[np.float64] | None = None,
+        single_view: bool = False,
     ) -> list[Decision]:
         """The paper's rule for each feature row, then the dimension check for rows
-        with ``dims_m`` (n, 3) or (3,): length, width, height in m."""
+        with ``dims_m`` (n, 3) or (3,): length, width, height in m, a track's fused
+        ones, or with ``single_view`` one view's own (:class:`DimsModel`)."""
         f = self.decision_values(features)
         d = None if dims_m is None else np.atleast_2d(np.asarray(dims_m, dtype=np.float64))
         if d is not None and d.shape != (f.shape[0], 3):
             raise ValueError(f"dims_m: need ({f.shape[0]}, 3), got {d.shape}")
-        return [self._rule(row, None if d is None else d[i]) for i, row in enumerate(f)]
+        return [
+            self._rule(row, None if d is None else d[i], single_view) for i, row in enumerate(f)
+        ]
 
-    def dims_match(self, k: int, dims_m: NDArray[np.float64]) -> bool:
+    def dims_match(self, k: int, dims_m: NDArray[np.float64], single_view: bool = False) -> bool:
         """Whether ``dims_m`` lies within the dimension model of class index ``k`` (True
-        without a dimension model: no check)."""
+        without a dimension model: no check); ``single_view``: see :meth:`decide`."""
         if self.dims_model is None:
             return True
-        return self.dims_model.accepts(k, np.asarray(dims_m, dtype=np.float64))
+        return self.dims_model.accepts(k, np.asarray(dims_m, dtype=np.float64), single_view)
 
     def probabilities(self, f: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """Calibrated class probabilities (n, k) of SVM outputs (n, k); None without
@@ -143,11 +147,13 @@ class ToolClassifier:
             return None
         return platt_apply(self.platt[: len(self.class_names)], np.atleast_2d(f))
 
-    def _rule(self, f: NDArray[np.float64], dims_m: NDArray[np.float64] | None) -> Decision:
+    def _rule(
+        self, f: NDArray[np.float64], dims_m: NDArray[np.float64] | None, single_view: bool = False
+    ) -> Decision:
         pos = np.flatnonzero(f > 0)
         order = np.argsort(-f)
         p = self.probabilities(f)
-        if pos.size == 1 and (dims_m is None or self.dims_match(int(pos[0]), dims_m)):
+        if pos.size == 1 and (dims_m is None or self.dims_match(int(pos[0]), dims_m, single_view)):
             i = int(pos[0])
             if self.platt is not None:
                 conf = float(platt_apply(self.platt[-1:], np.array([[f[i]]]))[0, 0])
@@ -163,6 +169,13 @@ class ToolClassifier:
         self, features: NDArray[np.float64], dims_m: NDArray[np.float64] | None = None
     ) -> NDArray[np.int64]:
         return np.array([d.class_id for d in self.decide(features, dims_m)], dtype=np.int64)
+
+
+def rbf_kernel(a: NDArray[np.float64], b: NDArray[np.float64], gamma: float) -> NDArray[np.float64]:
+    """``exp(-gamma |a_i - b_j|^2)`` (n, m) of rows ``a`` (n, d) and ``b`` (m, d), as
+    :meth:`BinarySvm.decision` evaluates it."""
+    d2 = np.sum(a * a, axis=1)[:, None] + np.sum(b * b, axis=1)[None, :] - 2.0 * a @ b.T
+    return np.asarray(np.exp(-gamma * np.maximum(d2, 0.0)), dtype=np.float64)
 
 
 def _sigmoid(x: float) -> float:
@@ -198,6 +211,7 @@ def train(
     on_step: Callable[[int, int], None] | None = None,
     weights: NDArray[np.float64] | None = None,
     group_dims_m: NDArray[np.float64] | None = None,
+    group_views: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None,
 ) -> ToolClassifier:
     """Train the one-vs-rest SVMs on feature rows with their class names.
 
@@ -212,8 +226,12 @@ def train(
     ``C`` and ``gamma``, each held-out group's rows are fused (:func:`fuse_features`,
     weighted by ``weights``: e.g. each row's points on the object) into one track
     decision, and the SVM outputs of these held-out tracks calibrate the Platt maps
-    (:mod:`models.calibration`); their reliability is in ``info``. Deterministic for a
-    seed. ``on_step(done, total)`` is called after each grid point (progress).
+    (:mod:`models.calibration`); their reliability is in ``info``. ``group_views``
+    gives, per group, the views the live decision fuses (features (n, d) and weights
+    (n,): a track's last ``average_frames`` whole views and their points), so that the
+    maps describe the live decision; without it a group's training rows are fused.
+    Deterministic for a seed. ``on_step(done, total)`` is called after each grid point
+    (progress).
     """
     from sklearn.model_selection import StratifiedGroupKFold
     from sklearn.svm import SVC
@@ -252,7 +270,10 @@ def train(
     def dims_model(rows: NDArray[np.int64]) -> DimsModel | None:
         if dims is None:
             return None
-        return fit_dims_model([track_dims(rows, k) for k in range(len(names))])
+        dev = None
+        if gdims is not None:  # each view's dimensions against its track's
+            dev = [dims[rows[y[rows] == k]] - gdims[rows[y[rows] == k]] for k in range(len(names))]
+        return fit_dims_model([track_dims(rows, k) for k in range(len(names))], None, dev)
 
     mean = x.mean(axis=0)
     scale = x.std(axis=0)
@@ -260,26 +281,39 @@ def train(
     xs = (x - mean) / scale
 
     def fit(
-        xtr: NDArray[np.float64], ytr: NDArray[np.int64], c: float, g: float
-    ) -> list[BinarySvm]:
+        xtr: NDArray[np.float64],
+        ytr: NDArray[np.int64],
+        c: float,
+        g: float,
+        k_tr: NDArray[np.float64] | None = None,
+        k_te: NDArray[np.float64] | None = None,
+    ) -> tuple[list[BinarySvm], NDArray[np.float64] | None]:
+        """The n SVMs on rows ``xtr``; ``k_tr``: their kernel matrix, if computed (the
+        n SVMs and every C of a fold share it: libsvm is given it precomputed); with
+        ``k_te``, the kernel of test rows against ``xtr``, also their outputs (m, n)."""
+        kern = rbf_kernel(xtr, xtr, g) if k_tr is None else k_tr
         out = []
+        f_te = None if k_te is None else np.empty((k_te.shape[0], len(names)))
         for k in range(len(names)):
             pos = ytr == k
             if pos.all() or not pos.any():  # (a fold without this class: constant answer)
                 none = np.zeros((0, xtr.shape[1]))
                 out.append(BinarySvm(none, np.zeros(0), 1.0 if pos.all() else -1.0, float(g)))
+                if f_te is not None:
+                    f_te[:, k] = out[-1].intercept
                 continue
-            svc = SVC(kernel="rbf", C=c, gamma=g)
-            svc.fit(xtr, (ytr == k).astype(int))
-            out.append(
-                BinarySvm(
-                    np.array(svc.support_vectors_, dtype=np.float64),
-                    np.array(svc.dual_coef_[0], dtype=np.float64),
-                    float(svc.intercept_[0]),
-                    float(g),
-                )
+            svc = SVC(kernel="precomputed", C=c)
+            svc.fit(kern, pos.astype(int))
+            svm = BinarySvm(
+                np.array(xtr[svc.support_], dtype=np.float64),
+                np.array(svc.dual_coef_[0], dtype=np.float64),
+                float(svc.intercept_[0]),
+                float(g),
             )
-        return out
+            out.append(svm)
+            if f_te is not None and k_te is not None:
+                f_te[:, k] = k_te[:, svc.support_] @ svm.dual_coef + svm.intercept
+        return out, f_te
 
     n_groups = len(set(groups.tolist()))
     k_folds = max(2, min(folds, n_groups, int(np.bincount(y).min())))
@@ -292,17 +326,33 @@ def train(
     scores: dict[str, float] = {}
     best: tuple[float, float, float] | None = None
     ones, zeros = np.ones(x.shape[1]), np.zeros(x.shape[1])
+    rates: dict[tuple[float, float], float] = {}
+    for g in gamma_grid:
+        kernels = [
+            (rbf_kernel(xs[tr], xs[tr], g), rbf_kernel(xs[te], xs[tr], g)) for tr, te in splits
+        ]
+        for c in c_grid:
+            ok = 0
+            for (tr, te), dm, (k_tr, k_te) in zip(splits, fold_dims, kernels, strict=True):
+                svms, f_te = fit(xs[tr], y[tr], c, g, k_tr, k_te)
+                assert f_te is not None
+                clf = ToolClassifier(names, zeros, ones, svms, dims_model=dm)
+                got = np.array(
+                    [
+                        clf._rule(row, None if check is None else check[te[i]]).class_id
+                        for i, row in enumerate(f_te)
+                    ]
+                )
+                ok += int(np.sum(got == FIRST_TOOL_ID + y[te]))
+            rates[(c, g)] = ok / x.shape[0]
+            if on_step is not None:
+                on_step(len(rates), len(c_grid) * len(gamma_grid))
+        del kernels
+    # in grid order: ties go to the smaller C, then the smaller gamma
     for c in c_grid:
         for g in gamma_grid:
-            ok = 0
-            for (tr, te), dm in zip(splits, fold_dims, strict=True):
-                clf = ToolClassifier(names, zeros, ones, fit(xs[tr], y[tr], c, g), dims_model=dm)
-                got = clf.predict_ids(xs[te], None if check is None else check[te])
-                ok += int(np.sum(got == FIRST_TOOL_ID + y[te]))
-            rate = ok / x.shape[0]
+            rate = rates[(c, g)]
             scores[f"C={c:g},gamma={g:g}"] = rate
-            if on_step is not None:
-                on_step(len(scores), len(c_grid) * len(gamma_grid))
             if best is None or rate > best[0] + 1e-12:
                 best = (rate, c, g)
     assert best is not None
@@ -313,10 +363,13 @@ def train(
     held_ok: list[bool] = []
     held_pos: list[int] = []
     for (tr, te), dm in zip(splits, fold_dims, strict=True):
-        clf = ToolClassifier(names, zeros, ones, fit(xs[tr], y[tr], c, g), dims_model=dm)
+        clf = ToolClassifier(names, zeros, ones, fit(xs[tr], y[tr], c, g)[0], dims_model=dm)
         for gg in np.unique(groups[te]):
             rows = te[groups[te] == gg]
-            fx = fuse_features(x[rows], None if w_rows is None else w_rows[rows])
+            if group_views is not None and int(gg) in group_views:
+                fx = fuse_features(*group_views[int(gg)])
+            else:
+                fx = fuse_features(x[rows], None if w_rows is None else w_rows[rows])
             fv = clf.decision_values((fx - mean) / scale)[0]
             td = None
             if dims is not None:
@@ -334,7 +387,15 @@ def train(
     named = np.array(held_pos) >= FIRST_TOOL_ID
     f_win = np.array([hf[i, p - FIRST_TOOL_ID] for i, p in enumerate(held_pos) if p >= 2])
     ok_named = np.array(held_ok, dtype=bool)[named]
-    platt = np.array([*per_class, platt_fit(f_win, ok_named)])
+    if 0 < int(ok_named.sum()) < ok_named.size:
+        decision_map = platt_fit(f_win, ok_named)
+    else:
+        # every held-out named track right (or every one wrong): one label says nothing
+        # of how the probability falls with the output (the fit is a constant). The map
+        # pooled over the classes instead: each class's output on every held-out track,
+        # labelled whether the track is of that class (both labels always occur)
+        decision_map = platt_fit(hf.ravel(), (hy[:, None] == np.arange(len(names))).ravel())
+    platt = np.array([*per_class, decision_map])
     # reliability of the calibrated confidence of the held-out track decisions (in the
     # sample the 2-number decision map was fitted on)
     conf = platt_apply(platt[-1:], f_win[:, None])[:, 0] if f_win.size else np.zeros(0)
@@ -343,7 +404,7 @@ def train(
         names,
         mean,
         scale,
-        fit(xs, y, c, g),
+        fit(xs, y, c, g)[0],
         dims_model=dims_model(np.arange(x.shape[0])),
         platt=platt,
     )

@@ -40,9 +40,13 @@ to the family, and one **open-set margin** chosen on held-out teaching tracks:
    model never saw.
 
 An object is accepted for a class when, for one of its poses, every axis lies within
-[lo - m h, hi + m h], m the margin and h = max((hi - lo) / 2, ``FLOOR_M``). The
-arrays (per class (p, 3) lo and hi) and the margin are what :mod:`models.store`
-saves.
+[lo - m h, hi + m h], m the margin and h = max((hi - lo) / 2, ``FLOOR_M``). The live
+system checks a track's dimensions, fused over its views. One view's own dimensions
+scatter more (a single frame's extents, an edge half in a pixel): for a check of one
+view the ranges are first widened by the class's **view spread**, per axis the
+``VIEW_QUANTILE`` of how far its teaching views' dimensions lay from their track's.
+The arrays (per class (p, 3) lo and hi, (3,) view spread) and the margin are what
+:mod:`models.store` saves.
 """
 
 from __future__ import annotations
@@ -65,6 +69,8 @@ ACCEPT_TARGET = 0.95
 #: counts in: the measurement's resolution (the pipeline measures a box to about 2 mm
 #: at 640x480, 5 mm at 320x240); a pose taught at one size gets at least +-3 mm
 FLOOR_M = 0.003
+#: the quantile of a view's |dimensions - its track's| that makes a class's view spread
+VIEW_QUANTILE = 0.95
 
 
 @dataclass
@@ -76,14 +82,22 @@ class DimsModel:
     margin: float
     #: how the margin was chosen (held-out acceptance per margin, ...), for the metadata
     info: dict[str, Any] = field(default_factory=dict)
+    #: per class (3,) the view spread (m): how far one view's dimensions may lie from
+    #: its track's (module docstring); None: zeros (a model without it)
+    view_m: list[NDArray[np.float64]] | None = None
 
-    def excess(self, k: int, dims_m: NDArray[np.float64]) -> float:
+    def excess(self, k: int, dims_m: NDArray[np.float64], single_view: bool = False) -> float:
         """How far ``dims_m`` (length, width, height, m) lies outside the nearest pose of
-        class ``k`` on its worst axis, in that axis's half-ranges (0 inside)."""
-        return excess(self.lo_m[k], self.hi_m[k], dims_m)
+        class ``k`` on its worst axis, in that axis's half-ranges (0 inside);
+        ``single_view``: dimensions of one view, checked against ranges widened by the
+        class's view spread."""
+        lo, hi = self.lo_m[k], self.hi_m[k]
+        if single_view and self.view_m is not None:
+            lo, hi = lo - self.view_m[k], hi + self.view_m[k]
+        return excess(lo, hi, dims_m)
 
-    def accepts(self, k: int, dims_m: NDArray[np.float64]) -> bool:
-        return self.excess(k, dims_m) <= self.margin + 1e-12
+    def accepts(self, k: int, dims_m: NDArray[np.float64], single_view: bool = False) -> bool:
+        return self.excess(k, dims_m, single_view) <= self.margin + 1e-12
 
 
 def excess(lo: NDArray[np.float64], hi: NDArray[np.float64], d: NDArray[np.float64]) -> float:
@@ -166,10 +180,25 @@ def _ranges(
     return np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
 
 
-def fit_dims_model(per_class: list[NDArray[np.float64]], margin: float | None = None) -> DimsModel:
+def view_spread(deviations_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A class's view spread (3,) from its views' |dimensions - their track's| (n, 3):
+    the :data:`VIEW_QUANTILE` per axis (zeros without views)."""
+    d = np.abs(np.asarray(deviations_m, dtype=np.float64).reshape(-1, 3))
+    if d.shape[0] == 0:
+        return np.zeros(3)
+    return np.asarray(np.quantile(d, VIEW_QUANTILE, axis=0), dtype=np.float64)
+
+
+def fit_dims_model(
+    per_class: list[NDArray[np.float64]],
+    margin: float | None = None,
+    view_deviations_m: list[NDArray[np.float64]] | None = None,
+) -> DimsModel:
     """The dimension model of classes taught with the tracks ``per_class[k]`` ((n_k, 3)
     length, width, height in m). ``margin`` None: chosen by leave-one-track-out
-    (module docstring); else given (in half-ranges)."""
+    (module docstring); else given (in half-ranges). ``view_deviations_m[k]`` (n, 3):
+    class k's teaching views' dimensions minus their track's (the view spread; None:
+    none)."""
     per_class = [np.asarray(d, dtype=np.float64).reshape(-1, 3) for d in per_class]
     pooled = pooled_half_width(per_class)
     rng = [_ranges(d, pooled) for d in per_class]
@@ -179,7 +208,8 @@ def fit_dims_model(per_class: list[NDArray[np.float64]], margin: float | None = 
     }
     if margin is None:
         margin, info["margin_choice"] = choose_margin(per_class, rng, pooled)
-    return DimsModel([r[0] for r in rng], [r[1] for r in rng], float(margin), info)
+    view = None if view_deviations_m is None else [view_spread(d) for d in view_deviations_m]
+    return DimsModel([r[0] for r in rng], [r[1] for r in rng], float(margin), info, view)
 
 
 def choose_margin(

@@ -32,75 +32,21 @@ a shape has smaller low eigenvalues (its graph is "longer"); for objects that ne
 coarser voxel, the sampling adapts to their size and part of the scale information
 goes; their point count at the budget and the coarser graph still differ. The
 classifier can add the object's dimensions as features where this matters
-(:class:`FeatureParams` ``with_dimensions``).
+(:class:`models.features.FeatureParams` ``with_dimensions``).
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-from dataclasses import asdict, dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from tofcell.models import _features
-from tofcell.models.errors import FeatureError, ModelError
+from tofcell.models.errors import FeatureError
 
-
-class SupportsDimensions(Protocol):
-    """What :func:`feature_vector` reads of a measurement."""
-
-    @property
-    def length_m(self) -> float: ...
-    @property
-    def width_m(self) -> float: ...
-    @property
-    def height_m(self) -> float: ...
-
-
-#: bump when a change to this module changes the features of the same input
-FEATURE_VERSION = 2
-
-
-@dataclass(frozen=True)
-class FeatureParams:
-    """How features are computed; stored with a model and checked when it is loaded."""
-
-    #: eigenvalues kept after the zero one (the paper: 14)
-    k: int = 14
-    #: point budget after down-sampling (bounds the cost: a dense solve of this size)
-    max_points: int = 150
-    #: base voxel of the down-sampling (m)
-    voxel_m: float = 0.012
-    #: heat-kernel scale in voxels
-    sigma_voxels: float = 1.0
-    #: also use length, width, height (m) of the object as features (not the paper)
-    with_dimensions: bool = False
-
-    def to_dict(self) -> dict[str, float | int | bool]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, object], where: str) -> FeatureParams:
-        known = set(cls.__dataclass_fields__)
-        unknown = set(d) - known
-        if unknown:
-            raise ModelError(f"{where}: unknown feature parameters {sorted(unknown)}")
-        try:
-            return cls(**d)  # type: ignore[arg-type]
-        except TypeError as e:
-            raise ModelError(f"{where}: {e}") from None
-
-    def digest(self) -> str:
-        """Short digest of the parameters and the feature version (for metadata)."""
-        blob = json.dumps({"v": FEATURE_VERSION, **self.to_dict()}, sort_keys=True)
-        return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-    @property
-    def n_features(self) -> int:
-        return self.k + (3 if self.with_dimensions else 0)
+if TYPE_CHECKING:
+    from tofcell.models.features import FeatureParams
 
 
 def downsample(
@@ -138,7 +84,11 @@ def laplacian_eigenvalues(
 ) -> NDArray[np.float64]:
     """The ``k`` smallest non-zero eigenvalues of ``L phi = beta D phi`` of the
     object's point cloud (N, 3), in metres (see the module docstring)."""
-    prm = params or FeatureParams()
+    if params is None:
+        from tofcell.models.features import FeatureParams
+
+        params = FeatureParams()
+    prm = params
     u, voxel = downsample(points_m, prm)
     n = u.shape[0]
     if n < prm.k + 1:
@@ -162,14 +112,3 @@ def laplacian_eigenvalues(
     vals = np.clip(beta[1 : prm.k + 1], 0.0, 2.0)
     out[: vals.size] = vals
     return out
-
-
-def feature_vector(
-    points_m: NDArray[np.float64], dims: SupportsDimensions, params: FeatureParams
-) -> NDArray[np.float64]:
-    """The classifier's features of one object: its Laplacian eigenvalues, and its
-    length, width and height (m) with ``params.with_dimensions``."""
-    ev = laplacian_eigenvalues(points_m, params)
-    if not params.with_dimensions:
-        return ev
-    return np.concatenate([ev, [dims.length_m, dims.width_m, dims.height_m]])

@@ -41,7 +41,7 @@ from tofcell.models.classifier import (
 )
 from tofcell.models.dimensions import DimsModel
 from tofcell.models.errors import ModelError
-from tofcell.models.laplacian import FEATURE_VERSION, FeatureParams
+from tofcell.models.features import FEATURE_VERSION, FeatureParams
 
 FORMAT = "tofcell-model"
 #: 2: the per-class dimension model (pose ranges and an open-set margin) instead of
@@ -107,6 +107,8 @@ def save_model(
         if classifier.dims_model is not None:
             arrays[f"dims_lo_{i}"] = classifier.dims_model.lo_m[i]
             arrays[f"dims_hi_{i}"] = classifier.dims_model.hi_m[i]
+            if classifier.dims_model.view_m is not None:
+                arrays[f"dims_view_{i}"] = classifier.dims_model.view_m[i]
     if classifier.platt is not None:
         arrays["platt"] = classifier.platt
     buf = io.BytesIO()
@@ -254,7 +256,14 @@ def load_model(model_dir: Path | str) -> Model:
                 "(or field 'dimension_model.margin' < 0)"
             )
         info = {k: v for k, v in check.items() if k != "margin"}
-        dims_model = DimsModel(lo, hi, margin, info)
+        # the view spread: written since 2026-12-22 (absent: one view is checked as a
+        # track, the model's behaviour before)
+        view = None
+        if all(f"dims_view_{i}" in arrays for i in range(len(names))):
+            view = [arrays[f"dims_view_{i}"].reshape(-1) for i in range(len(names))]
+            if any(v.shape != (3,) or not np.all(v >= 0) for v in view):
+                raise ModelError(f"{arr_path}: arrays dims_view_i must be 3 values >= 0 each")
+        dims_model = DimsModel(lo, hi, margin, info, view)
     platt = None
     if meta.get("calibration") == "platt":
         platt = arrays.get("platt")

@@ -258,6 +258,9 @@ def test_train_values_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[
     base = ["train", "--class", "a=x", "--calibration", "c", "--out", str(tmp_path / "m")]
     assert "--frame-step 0: need >= 1" in one_error(capsys, [*base, "--frame-step", "0"])
     assert "--seed -2: need >= 0" in one_error(capsys, [*base, "--seed", "-2"])
+    for bad in ("zernike", "profile,profile", "profile,"):
+        line = one_error(capsys, [*base, "--features", bad])
+        assert f"--features {bad!r}: need one or more of laplacian, profile" in line
 
 
 @pytest.mark.parametrize(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 from pathlib import Path
 
@@ -12,8 +14,8 @@ from tofcell.models.calibration import platt_apply, platt_fit, reliability
 from tofcell.models.classifier import fuse_features, train
 from tofcell.models.dimensions import fit_dims_model
 from tofcell.models.errors import ModelError
-from tofcell.models.laplacian import FeatureParams
-from tofcell.models.store import META, load_model, save_model
+from tofcell.models.features import FeatureParams
+from tofcell.models.store import ARRAYS, META, load_model, save_model
 
 #: a tool in two stable poses (length, width, height in m), and two other classes
 PANEL = {"face_up": (0.36, 0.26, 0.04), "on_edge": (0.36, 0.04, 0.26)}
@@ -204,3 +206,68 @@ def test_a_model_without_a_pose_of_three_tracks_has_valid_json_figures() -> None
     m = fit_dims_model(taught)
     assert m.margin == 2.0
     json.dumps(m.info, allow_nan=False)
+
+
+def test_one_views_dimensions_are_checked_with_the_classes_view_spread() -> None:
+    """A single frame's extents scatter more than a track's fused ones. Before the view
+    spread, one view 8 mm off (within what the teaching views showed) was refused, and
+    the single-frame figure of the fixed cell fell from 99.8 % to 76.7 %."""
+    rng = np.random.default_rng(3)
+    one = np.array([0.300, 0.200, 0.050])
+    other = np.array([0.450, 0.090, 0.060])
+    taught = [one + rng.normal(0, 0.0003, (10, 3)), other + rng.normal(0, 0.0003, (10, 3))]
+    views = [rng.normal(0, 0.005, (200, 3)), rng.normal(0, 0.001, (200, 3))]
+    m = fit_dims_model(taught, None, views)
+    assert m.view_m is not None
+    assert 0.007 < float(m.view_m[0][0]) < 0.012  # |N(0, 5 mm)|'s 95th percentile: 9.8 mm
+    off = one + np.array([0.008, 0.0, 0.0])
+    assert not m.accepts(0, off)  # a track this far off is not the class
+    assert m.accepts(0, off, single_view=True)  # one view this far off is its scatter
+    assert not m.accepts(0, one * np.array([1.2, 1.0, 1.0]), single_view=True)
+    # the spread is the class's own: the other class's views scatter by 1 mm
+    assert not m.accepts(1, other + np.array([0.008, 0.0, 0.0]), single_view=True)
+
+
+def test_the_view_spread_is_saved_and_a_model_without_it_still_loads(tmp_path: Path) -> None:
+    x, y, g, d = taught(2, n_per_pose=4)
+    x14 = np.concatenate([x, np.random.default_rng(0).normal(0, 0.01, (x.shape[0], 12))], axis=1)
+    rows_d = d + np.random.default_rng(1).normal(0, 0.004, d.shape)  # each view's own
+    clf = train(
+        x14, y, g, rows_d, seed=0, folds=3, c_grid=(10.0,), gamma_grid=(0.1,), group_dims_m=d
+    )
+    assert clf.dims_model is not None and clf.dims_model.view_m is not None
+    out = save_model(tmp_path / "m", clf, FeatureParams(), {"digest": "t"})
+    m = load_model(out).classifier.dims_model
+    assert m is not None and m.view_m is not None
+    for a, b in zip(m.view_m, clf.dims_model.view_m, strict=True):
+        np.testing.assert_array_equal(a, b)
+        assert 0.004 < float(a.max()) < 0.012
+    # a model written before the view spread: its arrays without dims_view_i
+    with np.load(out / ARRAYS, allow_pickle=False) as z:
+        kept = {k: z[k] for k in z.files if not k.startswith("dims_view_")}
+    buf = io.BytesIO()
+    np.savez(buf, **kept)
+    (out / ARRAYS).write_bytes(buf.getvalue())
+    meta = json.loads((out / META).read_text())
+    meta["arrays_sha256"] = hashlib.sha256(buf.getvalue()).hexdigest()
+    (out / META).write_text(json.dumps(meta))
+    old = load_model(out).classifier.dims_model
+    assert old is not None and old.view_m is None
+
+
+def test_confidence_follows_the_svm_output_when_every_held_out_track_was_right(
+    model: tuple[object, np.ndarray],
+) -> None:
+    """Before: with no wrong named track held out, the decision map was a constant and
+    the shipped model gave every named track 0.986. Now the map pooled over the
+    classes: a weaker output gives a lower confidence."""
+    clf, _ = model
+    assert clf.info["cv_track_success"] == 1.0  # type: ignore[attr-defined]
+    assert clf.platt[-1, 0] > 0  # type: ignore[attr-defined]
+    k = clf.class_names.index("panel")  # type: ignore[attr-defined]
+    centre = np.array([0.0, 0.0])
+    edge = np.array([1.2, 0.0])  # towards the helmet's features, still the panel
+    fc, fe = clf.decision_values(np.stack([centre, edge]))[:, k]  # type: ignore[attr-defined]
+    dc, de = clf.decide(np.stack([centre, edge]), np.stack([PANEL["face_up"]] * 2))  # type: ignore[attr-defined]
+    assert fe < fc and dc.class_name == de.class_name == "panel"
+    assert de.confidence < dc.confidence

@@ -10,12 +10,8 @@ import pytest
 
 from tofcell.models.classifier import FIRST_TOOL_ID, UNKNOWN_ID, train
 from tofcell.models.errors import FeatureError, ModelError
-from tofcell.models.laplacian import (
-    FEATURE_VERSION,
-    FeatureParams,
-    downsample,
-    laplacian_eigenvalues,
-)
+from tofcell.models.features import FEATURE_VERSION, FeatureParams
+from tofcell.models.laplacian import downsample, laplacian_eigenvalues
 from tofcell.models.store import ARRAYS, META, load_model, save_model
 
 NDArrayLike = list[float] | tuple[float, ...] | np.ndarray

@@ -21,7 +21,7 @@ from tofcell.app.teach import TeachConfig, TrackFeatures
 from tofcell.hw.sim.scenario import ObjectSpec, place
 from tofcell.hw.sim.shapes import TOOL_SHAPES
 from tofcell.models.classifier import train
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model
 
 #: a helmet upright and on its side (the simulator's nominal extents, m)

@@ -17,7 +17,7 @@ from tofcell.app.teach_live import TeachSession, load_session
 from tofcell.app.tracking import TrackerConfig, TrackResult
 from tofcell.calib.calibration import BeltCalibration, calibrate
 from tofcell.hw.sim.scenario import load_scenario
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 
 PARAMS = FeatureParams()
 

@@ -7,7 +7,7 @@ the camera sees (it touches a cell out of view, the grid's edge, comes within
 ``edge_px`` of the image border, or more than ``max_unseen_border`` of the pixels
 around it have no valid depth), and it is measured
 (:func:`tofcell.app.vision.measure.measure_points`). The classifier's shape features
-(:func:`tofcell.models.laplacian.feature_vector`) are computed for whole objects
+(:func:`tofcell.models.features.feature_vector`) are computed for whole objects
 when asked for.
 """
 
@@ -28,7 +28,7 @@ from tofcell.app.vision.measure import ObjectCells, ObjectMeasurement, ObjectPoi
 from tofcell.app.vision.scene import Scene
 from tofcell.app.vision.segment import label_bounds
 from tofcell.models.errors import FeatureError
-from tofcell.models.laplacian import FeatureParams, feature_vector
+from tofcell.models.features import FeatureParams, feature_vector
 
 log = logging.getLogger("tofcell.pipeline")
 
@@ -100,16 +100,22 @@ def measure_objects(
             log.debug("object %d of a frame could not be measured", k, exc_info=True)
             continue
         if features is not None and not m.truncated:
-            m = _with_features(m, pts, features, out)
+            m = _with_features(m, pts, scene.camera_height_m, features, out)
         out.objects.append(m)
     return out
 
 
 def _with_features(
-    m: ObjectMeasurement, pts: ObjectPoints, features: FeatureParams, out: MeasuredObjects
+    m: ObjectMeasurement,
+    pts: ObjectPoints,
+    camera_height_m: float,
+    features: FeatureParams,
+    out: MeasuredObjects,
 ) -> ObjectMeasurement:
+    # each pixel's footprint on a plane parallel to the belt at its own height
+    area = pts.area_coef * np.square(np.maximum(camera_height_m - pts.h_m, 0.0))
     try:
-        f = feature_vector(np.stack([pts.x_m, pts.y_m, pts.h_m], axis=1), m, features)
+        f = feature_vector(np.stack([pts.x_m, pts.y_m, pts.h_m], axis=1), m, features, area)
     except FeatureError:  # too few points for the graph: no features, still an object
         out.feature_errors += 1
         return m

@@ -35,7 +35,7 @@ from tofcell.app.vision.voxels import voxel_objects
 from tofcell.calib.calibration import BeltCalibration
 from tofcell.hw.errors import ConfigError
 from tofcell.hw.frame import Frame
-from tofcell.models.laplacian import FeatureParams
+from tofcell.models.features import FeatureParams
 
 __all__ = ["FrameObjects", "Pipeline", "PipelineConfig"]
 
@@ -64,7 +64,7 @@ class Pipeline:
         features: FeatureParams | None = None,
     ) -> None:
         """``features``: compute the classifier's shape features (see
-        :func:`models.laplacian.feature_vector`) of every whole object."""
+        :func:`models.features.feature_vector`) of every whole object."""
         self.cal = cal
         self.features = features
         self.config = c = config or PipelineConfig()

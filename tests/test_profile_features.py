@@ -1,0 +1,175 @@
+"""The second feature set (issue 21, item 7): height-profile and outline descriptors,
+and the feature parameters that name the sets."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tofcell.models.errors import FeatureError, ModelError
+from tofcell.models.features import FeatureParams, feature_vector
+from tofcell.models.laplacian import laplacian_eigenvalues
+from tofcell.models.profile import ELLIPSE_RADII, HEIGHT_BINS, N_PROFILE, profile_features
+from tofcell.models.store import load_model
+
+ROOT = Path(__file__).resolve().parents[1]
+#: where the roundness shares sit in the profile vector (after hist, profiles, map)
+ROUND_AT = HEIGHT_BINS + 2 * 5 + 2 * 9
+
+
+@dataclass(frozen=True)
+class Rect:
+    length_m: float
+    width_m: float
+    height_m: float
+    yaw_deg: float = 0.0
+    centre_m: tuple[float, float] = (0.0, 0.0)
+
+
+def grid_points(inside, half: float, height, step: float = 0.004) -> np.ndarray:
+    """Points on a regular grid of ``step`` where ``inside(x, y)``, at ``height(x, y)``."""
+    g = np.arange(-half + step / 2, half, step)  # cell centres: no point on a bin edge
+    x, y = np.meshgrid(g, g, indexing="ij")
+    x, y = x.ravel(), y.ravel()
+    keep = inside(x, y)
+    return np.stack([x[keep], y[keep], height(x[keep], y[keep])], axis=1)
+
+
+def turned(p: np.ndarray, deg: float, shift: tuple[float, float]) -> np.ndarray:
+    t = math.radians(deg)
+    c, s = math.cos(t), math.sin(t)
+    q = p.copy()
+    q[:, 0] = c * p[:, 0] - s * p[:, 1] + shift[0]
+    q[:, 1] = s * p[:, 0] + c * p[:, 1] + shift[1]
+    return q
+
+
+def slab(length: float, width: float, h: float) -> np.ndarray:
+    return grid_points(
+        lambda x, y: (np.abs(x) <= length / 2) & (np.abs(y) <= width / 2),
+        max(length, width) / 2,
+        lambda x, y: np.full_like(x, h),
+    )
+
+
+def disc(diameter: float, h: float) -> np.ndarray:
+    r = diameter / 2
+    return grid_points(lambda x, y: x * x + y * y <= r * r, r, lambda x, y: np.full_like(x, h))
+
+
+def test_the_profile_does_not_depend_on_where_the_object_lies_or_how_it_is_turned() -> None:
+    p = slab(0.30, 0.12, 0.05)
+    a = profile_features(p, Rect(0.30, 0.12, 0.05))
+    b = profile_features(turned(p, 37.0, (0.4, -0.2)), Rect(0.30, 0.12, 0.05, 37.0, (0.4, -0.2)))
+    assert a.shape == (N_PROFILE,)
+    np.testing.assert_allclose(a, b, atol=0.02)
+    # turned by half a turn: the same object, the same features (folded coordinates)
+    c = profile_features(turned(p, 180.0, (0.0, 0.0)), Rect(0.30, 0.12, 0.05, 0.0))
+    np.testing.assert_allclose(a, c, atol=1e-9)
+
+
+def test_a_round_outline_is_told_from_a_square_one_whatever_its_size() -> None:
+    """The corner shares: about 1 for a square top, about 0 for a disc, at any size."""
+    for size in (0.12, 0.25, 0.40):
+        sq = profile_features(slab(size, size, 0.1), Rect(size, size, 0.1))
+        dc = profile_features(disc(size, 0.1), Rect(size, size, 0.1))
+        corners_sq = sq[ROUND_AT : ROUND_AT + len(ELLIPSE_RADII)]
+        corners_dc = dc[ROUND_AT : ROUND_AT + len(ELLIPSE_RADII)]
+        assert np.all(corners_sq > 0.8), (size, corners_sq)
+        assert np.all(corners_dc < 0.1), (size, corners_dc)
+
+
+def test_a_dome_spreads_its_heights_where_a_flat_top_holds_them_in_one_bin() -> None:
+    r, h = 0.12, 0.10
+    dome = grid_points(
+        lambda x, y: x * x + y * y <= r * r,
+        r,
+        lambda x, y: h * np.sqrt(np.maximum(1 - (x * x + y * y) / (r * r), 0.0)),
+    )
+    d = profile_features(dome, Rect(2 * r, 2 * r, h))
+    f = profile_features(disc(2 * r, h), Rect(2 * r, 2 * r, h))
+    assert f[HEIGHT_BINS - 1] == pytest.approx(1.0)
+    assert d[HEIGHT_BINS - 1] < 0.5
+    assert np.count_nonzero(d[:HEIGHT_BINS] > 0.02) >= 4
+
+
+def test_points_weighed_by_their_area_count_the_top_view_not_the_sampling() -> None:
+    """Half a U-channel sampled twice as densely (nearer the camera, say): with each
+    point's area the profile is that of the even sampling; without, it tilts."""
+    length, width, h, wall = 0.30, 0.12, 0.06, 0.024  # the wall from rb 0.6, a bin edge
+
+    def u_height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.where(np.abs(y) > width / 2 - wall, h, 0.006)
+
+    def inside(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return (np.abs(x) <= length / 2) & (np.abs(y) <= width / 2)
+
+    even = grid_points(inside, length / 2, u_height, step=0.002)
+    fine = grid_points(inside, length / 2, u_height, step=0.001)
+    dense = np.concatenate([even[even[:, 1] < 0], fine[fine[:, 1] >= 0]])
+    area = np.where(dense[:, 1] < 0, 0.002**2, 0.001**2)
+    rect = Rect(length, width, h)
+    ref = profile_features(even, rect)
+    np.testing.assert_allclose(profile_features(dense, rect, area), ref, atol=0.03)
+    assert np.max(np.abs(profile_features(dense, rect) - ref)) > 0.1
+    with pytest.raises(ValueError, match="area_m2"):
+        profile_features(dense, rect, area[:-1])
+
+
+def test_too_few_points_and_a_bad_array_are_refused() -> None:
+    with pytest.raises(FeatureError, match="at least"):
+        profile_features(np.zeros((5, 3)), Rect(0.1, 0.1, 0.1))
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        profile_features(np.zeros((50, 2)), Rect(0.1, 0.1, 0.1))
+
+
+def test_the_feature_vector_holds_the_sets_in_order_and_columns_select_one() -> None:
+    p = slab(0.30, 0.12, 0.05)
+    m = Rect(0.30, 0.12, 0.05)
+    both = FeatureParams(with_dimensions=True, sets=("laplacian", "profile"))
+    v = feature_vector(p, m, both)
+    assert v.shape == (both.n_features,) == (14 + N_PROFILE + 3,)
+    for sets in (("laplacian",), ("profile",)):
+        alone = FeatureParams(with_dimensions=True, sets=sets)
+        np.testing.assert_array_equal(v[both.columns(sets, True)], feature_vector(p, m, alone))
+    np.testing.assert_array_equal(v[:14], laplacian_eigenvalues(p, both))
+    with pytest.raises(ValueError, match="sets"):
+        FeatureParams(sets=("laplacian", "laplacian"))
+    with pytest.raises(ValueError, match="sets"):
+        FeatureParams(sets=("zernike",))
+
+
+def test_parameters_round_trip_and_a_model_without_sets_is_the_papers() -> None:
+    for sets in (("laplacian",), ("profile",), ("profile", "laplacian")):
+        p = FeatureParams(with_dimensions=True, sets=sets)
+        d = json.loads(json.dumps(p.to_dict()))
+        assert FeatureParams.from_dict(d, "x") == p
+    legacy = {"k": 14, "max_points": 150, "sigma_voxels": 1.0, "voxel_m": 0.012}
+    assert FeatureParams.from_dict(legacy, "x").sets == ("laplacian",)
+    assert "sets" not in FeatureParams(sets=("laplacian",)).to_dict()
+    assert FeatureParams(sets=("profile",)).to_dict()["sets"] == ["profile"]
+    with pytest.raises(ModelError, match=r"model.json: field 'features.params'.*sets"):
+        FeatureParams.from_dict({"sets": ["fourier"]}, "model.json: field 'features.params'")
+    with pytest.raises(ModelError, match="list of names"):
+        FeatureParams.from_dict({"sets": "profile"}, "model.json")
+
+
+def test_a_model_written_before_the_sets_existed_still_loads() -> None:
+    """tests/data holds no such model; the shipped one may be either: write one."""
+    import shutil
+    import tempfile
+
+    src = ROOT / "models" / "default"
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp) / "m"
+        shutil.copytree(src, d)
+        meta = json.loads((d / "model.json").read_text())
+        if "sets" in meta["features"]["params"]:
+            pytest.skip("the shipped model names its sets")
+        m = load_model(d)
+        assert m.features.sets == ("laplacian",)
