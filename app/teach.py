@@ -477,6 +477,8 @@ def train_from_tracks(
     cross-validation's held-out tracks are decided as the live system decides a track
     (its last ``average_frames`` whole views weighted by their points), and calibrate
     the confidence so."""
+    if average_frames < 1:
+        raise ValueError(f"average_frames: need >= 1, got {average_frames}")
     require_two_classes(classes)
     require_examples(tracks, classes)
     x, labels, groups, dims = training_rows(tracks, frame_step)

@@ -360,7 +360,7 @@ def load_session(
         raise ModelError(
             f"--session {folder}: recorded with features version {feat.get('version')!r} "
             f"digest {feat.get('digest')!r}, train computes version {FEATURE_VERSION} digest "
-            f"{params.digest()} (--with-dimensions as at the session?): not taught"
+            f"{params.digest()} (--features and --with-dimensions as at the session?): not taught"
         )
     if meta.get("calibration_sha256") != calibration_sha256(calibration_bytes):
         raise ModelError(

@@ -130,8 +130,14 @@ def trained(ct: CellTracks, work: Path, retrain: bool, sets: tuple[str, ...]) ->
 
 def run_cell(ct: CellTracks, work: Path, retrain: bool, sets: tuple[str, ...]) -> dict[str, Any]:
     t0 = time.perf_counter()
-    if ct.teach and ct.teach[0].features and ct.teach[0].features[0].size == BOTH_SETS.n_features:
+    n = {f.size for t in (*ct.teach, *ct.test) for f in t.features}
+    if n == {BOTH_SETS.n_features}:
         ct.teach, ct.test = with_columns(ct.teach, sets), with_columns(ct.test, sets)
+    elif sets != ("laplacian",) or n != {FeatureParams(with_dimensions=True).n_features}:
+        sys.exit(
+            f"decision: cell {ct.cell}@{ct.width}: {sorted(n)} features per view fit neither "
+            f"both sets ({BOTH_SETS.n_features}) nor --sets {','.join(sets)}"
+        )
     clf = trained(ct, work, retrain, sets)
     ex = old_examples(ct.teach, clf.class_names)
     out: dict[str, Any] = {"cell": ct.cell, "width": ct.width, "extras": ct.extras}

@@ -31,12 +31,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from cell_tracks import load_cell
-from robustness import ROUND, SET_CHOICES, TAUGHT, score_tools
+from robustness import ROUND, TAUGHT, score_tools
 
 from tofcell.hw.sim.random_cell import HELD_OUT_FIRST
 
 #: the sets compared: each with the dimensions
-SETS = SET_CHOICES
+SETS: dict[str, tuple[str, ...]] = {
+    "laplacian": ("laplacian",),
+    "profile": ("profile",),
+    "both": ("laplacian", "profile"),
+}
 
 
 def main() -> None:
@@ -60,7 +64,10 @@ def main() -> None:
             sys.exit(f"feature_sets: {p} is a held-out cell: development cells only")
         for n in names:
             t1 = time.perf_counter()
-            r = score_tools(ct.teach, ct.test, SETS[n], a.window)
+            try:
+                r = score_tools(ct.teach, ct.test, SETS[n], a.window)
+            except ValueError as e:  # a cache of older code (other features per view)
+                sys.exit(f"feature_sets: {p}: {e}")
             r.update(cell=ct.cell, width=ct.width, seconds=time.perf_counter() - t1)
             rows[n].append(r)
             print(f"cell {ct.cell}@{ct.width} {n}: {r}", file=sys.stderr)

@@ -80,11 +80,11 @@ TARGET_UNKNOWN = 0.90
 #: the features the tools part computes: both sets and the dimensions, so that each
 #: set's model is taught and tested on the same tracks (:func:`with_columns`)
 BOTH_SETS = FeatureParams(with_dimensions=True, sets=("laplacian", "profile"))
-#: the feature sets compared (each with the dimensions)
+#: the feature sets compared (each with the dimensions; both together did worst on the
+#: development cells, benchmarks/feature_sets.py, and are not taught here)
 SET_CHOICES: dict[str, tuple[str, ...]] = {
     "laplacian": ("laplacian",),
     "profile": ("profile",),
-    "both": ("laplacian", "profile"),
 }
 
 
@@ -118,8 +118,17 @@ def run(
 
 
 def with_columns(tracks: list[TrackFeatures], sets: tuple[str, ...]) -> list[TrackFeatures]:
-    """The tracks with the features of ``sets`` (and the dimensions) alone, as a run
-    computing only those would have given them (:data:`BOTH_SETS` holds them all)."""
+    """The tracks with the features of ``sets`` (and the dimensions) alone
+    (:data:`BOTH_SETS` holds them all). Each view's columns are what a run computing only
+    those sets gives, but a run of both keeps a view only when every set could be
+    computed: a view too small for the Laplacian's graph (fewer than k + 1 voxels) has
+    no profile here either, where a profile-only run would keep it."""
+    n = {f.size for t in tracks for f in t.features}
+    if n - {BOTH_SETS.n_features}:
+        raise ValueError(
+            f"tracks with {sorted(n)} features per view, not {BOTH_SETS.n_features} "
+            "(robustness.BOTH_SETS): a cache of older code"
+        )
     cols = BOTH_SETS.columns(sets, with_dimensions=True)
     return [dataclasses.replace(t, features=[f[cols] for f in t.features]) for t in tracks]
 
@@ -180,8 +189,9 @@ def taught_tracks(
     return teach, dropped, sc
 
 
-#: never-taught round shapes (an upright drum, a dome, a bowl upside down, a lying
-#: pipe): their results must never be of kind box
+#: round shapes, taught or not (an upright drum, a helmet's dome, a bowl upside down, a
+#: lying pipe): their results must never be of kind box (a taught helmet reported as a
+#: box is a taught track named wrong as well)
 ROUND = ("drum", "helmet", "bowl", "pipe")
 
 
@@ -193,10 +203,13 @@ def score_tools(
 ) -> dict[str, Any]:
     """Teach a model on ``teach`` with the features of ``sets`` (and the dimensions) and
     decide the ``test`` tracks as the live system does: taught tracks named right,
-    never-taught tracks unknown (or box), round shapes reported as boxes."""
+    never-taught tracks unknown (or box), round shapes (:data:`ROUND`) reported as
+    boxes."""
     teach_s, test_s = with_columns(teach, sets), with_columns(test, sets)
     try:
-        clf = train_from_tracks(teach_s, TAUGHT, seed=0, dimension_check=True)
+        clf = train_from_tracks(
+            teach_s, TAUGHT, seed=0, dimension_check=True, average_frames=average_frames
+        )
     except ModelError as e:  # teaching refused (a class the camera cannot see): a failure
         return {"refused": str(e)}
     model = Model(clf, features_of(sets), {})
@@ -286,8 +299,9 @@ def with_default_set(u: dict[str, Any]) -> dict[str, Any]:
     t = u.get("tools")
     name = default_set_name()
     if t and name in t.get("by_set", {}) and t.get("default_set") != name:
-        t = {**t, **t["by_set"][name], "default_set": name}
-        u = {**u, "tools": t}
+        per_set = set().union(*(v.keys() for v in t["by_set"].values()))
+        kept = {k: v for k, v in t.items() if k not in per_set}
+        u = {**u, "tools": {**kept, **t["by_set"][name], "default_set": name}}
     return u
 
 
@@ -297,6 +311,8 @@ def tools_figures(ct: CellTracks, average_frames: int) -> dict[str, Any]:
     (:class:`FeatureParams`), ``by_set`` has each. A missed taught object counts as a
     taught track named wrong, a missed never-taught one as one not reported unknown."""
     by_set = {}
+    n_taught = sum(t.class_name in TAUGHT for t in ct.test)
+    n_untaught = len(ct.test) - n_taught + ct.missed_untaught
     for name, sets in SET_CHOICES.items():
         v = score_tools(ct.teach, ct.test, sets, average_frames)
         if "right" in v:
@@ -310,6 +326,8 @@ def tools_figures(ct: CellTracks, average_frames: int) -> dict[str, Any]:
         "teach_extra": ct.teach_extras,
         "test_missed": ct.missed,
         "test_missed_untaught": ct.missed_untaught,
+        "test_taught_tracks": n_taught,
+        "test_untaught_tracks": n_untaught,
         "test_extra": ct.extras,
         "default_set": default,
         **by_set[default],
@@ -440,10 +458,14 @@ def tools_totals(units: list[dict[str, Any]]) -> list[str]:
         right = n = unk = n_unk = rb = n_rb = refused = 0
         for t in tools:
             v = t.get("by_set", {}).get(name)
+            if v is None and "refused" in t:  # (figures of before the sets)
+                v = {"refused": t["refused"]}
             if v is None:
                 continue
-            if "right" not in v:
+            if "right" not in v:  # its test objects count as wrong
                 refused += 1
+                n += t.get("test_taught_tracks", 0) + t.get("test_missed", 0)
+                n_unk += t.get("test_untaught_tracks", 0)
                 continue
             right += v["right"]
             n += v["taught_tracks"] + t["test_missed"]

@@ -49,14 +49,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from cell_tracks import truth_dims
 from robustness import (
     CAL_FRAMES,
     TAUGHT,
     UNTAUGHT,
     empty_calibration,
+    features_of,
     run,
     stream,
     taught_tracks,
+    with_columns,
     with_stream,
 )
 
@@ -85,12 +88,6 @@ STAGES = (
     "cuboid decision",
     "open-set rule",
 )
-
-
-def truth_dims(o: dict[str, Any]) -> tuple[float, float, float]:
-    """Length >= width, height (m) of a placed object's posed extents."""
-    x, y, z = o["size_m"]
-    return (max(x, y), min(x, y), z)
 
 
 def dims_off(got: tuple[float, float, float], want: tuple[float, float, float]) -> bool:
@@ -166,8 +163,10 @@ def cell_unit(
     cal = empty_calibration(s0, config)
     teach_seed, test_seed = seeds[0], seeds[-1]
     teach, _, _ = taught_tracks(s0, cal, config, teach_seed, n_teach)
+    sets = FeatureParams().sets  # the default set's columns of the runs' both sets
+    teach = with_columns(teach, sets)
     clf = train_from_tracks(teach, TAUGHT, seed=0, dimension_check=True)
-    model = Model(clf, FeatureParams(with_dimensions=True), {})
+    model = Model(clf, features_of(sets), {})
     kinds = (*TAUGHT, *UNTAUGHT)
     s = with_stream(s0, stream(kinds, n_test * len(kinds)), test_seed)
     results, cell = run(s, test_seed, cal, config, True)
@@ -177,7 +176,7 @@ def cell_unit(
     rows = []
     for rd, o in sc.matched:
         r = next(r for r, d in zip(results, dicts, strict=True) if d is rd)
-        (t,) = tracks_from_results(o["kind"], s.name, [r.track])
+        (t,) = with_columns(tracks_from_results(o["kind"], s.name, [r.track]), sets)
         rows.append(diagnose(model, t, o, config.classify.average_frames, o["kind"] in UNTAUGHT))
     for o in sc.missed:
         rows.append(

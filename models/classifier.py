@@ -230,7 +230,7 @@ def train(
     gives, per group, the views the live decision fuses (features (n, d) and weights
     (n,): a track's last ``average_frames`` whole views and their points), so that the
     maps describe the live decision; without it a group's training rows are fused.
-    Deterministic for a seed. ``on_step(done, total)`` is called after each grid point
+    Deterministic for a seed. ``on_step(done, total)`` is called after each gamma's grid points
     (progress).
     """
     from sklearn.model_selection import StratifiedGroupKFold
@@ -326,14 +326,13 @@ def train(
     scores: dict[str, float] = {}
     best: tuple[float, float, float] | None = None
     ones, zeros = np.ones(x.shape[1]), np.zeros(x.shape[1])
-    rates: dict[tuple[float, float], float] = {}
-    for g in gamma_grid:
-        kernels = [
-            (rbf_kernel(xs[tr], xs[tr], g), rbf_kernel(xs[te], xs[tr], g)) for tr, te in splits
-        ]
-        for c in c_grid:
-            ok = 0
-            for (tr, te), dm, (k_tr, k_te) in zip(splits, fold_dims, kernels, strict=True):
+    # per gamma and fold one kernel matrix (train x train, test x train), shared by every
+    # C and class: one fold's at a time
+    hits: dict[tuple[float, float], int] = {(c, g): 0 for c in c_grid for g in gamma_grid}
+    for gi, g in enumerate(gamma_grid):
+        for (tr, te), dm in zip(splits, fold_dims, strict=True):
+            k_tr, k_te = rbf_kernel(xs[tr], xs[tr], g), rbf_kernel(xs[te], xs[tr], g)
+            for c in c_grid:
                 svms, f_te = fit(xs[tr], y[tr], c, g, k_tr, k_te)
                 assert f_te is not None
                 clf = ToolClassifier(names, zeros, ones, svms, dims_model=dm)
@@ -343,11 +342,11 @@ def train(
                         for i, row in enumerate(f_te)
                     ]
                 )
-                ok += int(np.sum(got == FIRST_TOOL_ID + y[te]))
-            rates[(c, g)] = ok / x.shape[0]
-            if on_step is not None:
-                on_step(len(rates), len(c_grid) * len(gamma_grid))
-        del kernels
+                hits[(c, g)] += int(np.sum(got == FIRST_TOOL_ID + y[te]))
+            del k_tr, k_te
+        if on_step is not None:
+            on_step(len(c_grid) * (gi + 1), len(c_grid) * len(gamma_grid))
+    rates = {cg: h / x.shape[0] for cg, h in hits.items()}
     # in grid order: ties go to the smaller C, then the smaller gamma
     for c in c_grid:
         for g in gamma_grid:
@@ -387,17 +386,17 @@ def train(
     named = np.array(held_pos) >= FIRST_TOOL_ID
     f_win = np.array([hf[i, p - FIRST_TOOL_ID] for i, p in enumerate(held_pos) if p >= 2])
     ok_named = np.array(held_ok, dtype=bool)[named]
-    if 0 < int(ok_named.sum()) < ok_named.size:
-        decision_map = platt_fit(f_win, ok_named)
-    else:
-        # every held-out named track right (or every one wrong): one label says nothing
-        # of how the probability falls with the output (the fit is a constant). The map
+    if ok_named.size and ok_named.all():
+        # every held-out named track right: one label says nothing of how the
+        # probability falls with the output (the fit would be a constant). The map
         # pooled over the classes instead: each class's output on every held-out track,
         # labelled whether the track is of that class (both labels always occur)
         decision_map = platt_fit(hf.ravel(), (hy[:, None] == np.arange(len(names))).ravel())
+    else:  # (every one wrong: the constant, low, is the honest answer)
+        decision_map = platt_fit(f_win, ok_named)
     platt = np.array([*per_class, decision_map])
     # reliability of the calibrated confidence of the held-out track decisions (in the
-    # sample the 2-number decision map was fitted on)
+    # sample the decision map was fitted on, or, pooled, a superset of its outputs)
     conf = platt_apply(platt[-1:], f_win[:, None])[:, 0] if f_win.size else np.zeros(0)
     rel = reliability(conf, ok_named, RELIABILITY_EDGES)
     clf = ToolClassifier(

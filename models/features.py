@@ -120,9 +120,10 @@ class FeatureParams:
         missing = [s for s in sets if s not in self.sets]
         if missing or (with_dimensions and not self.with_dimensions):
             raise ValueError(f"columns: {missing or 'dimensions'} not in these features")
+        if list(sets) != [s for s in self.sets if s in sets]:
+            raise ValueError(f"columns: {list(sets)} not in this vector's order {list(self.sets)}")
         if with_dimensions:
             out += [start, start + 1, start + 2]
-        # in this vector's order, which is the subset's when its sets keep this order
         return np.asarray(out, dtype=np.int64)
 
 

@@ -259,10 +259,16 @@ def load_model(model_dir: Path | str) -> Model:
         # the view spread: written since 2026-12-22 (absent: one view is checked as a
         # track, the model's behaviour before)
         view = None
-        if all(f"dims_view_{i}" in arrays for i in range(len(names))):
+        have = [f"dims_view_{i}" in arrays for i in range(len(names))]
+        if any(have) and not all(have):
+            raise ModelError(
+                f"{arr_path}: array dims_view_{have.index(False)} missing (the others are there)"
+            )
+        if all(have):
             view = [arrays[f"dims_view_{i}"].reshape(-1) for i in range(len(names))]
-            if any(v.shape != (3,) or not np.all(v >= 0) for v in view):
-                raise ModelError(f"{arr_path}: arrays dims_view_i must be 3 values >= 0 each")
+            for i, v in enumerate(view):
+                if v.shape != (3,) or not np.all(v >= 0):
+                    raise ModelError(f"{arr_path}: array dims_view_{i} is not 3 values >= 0")
         dims_model = DimsModel(lo, hi, margin, info, view)
     platt = None
     if meta.get("calibration") == "platt":

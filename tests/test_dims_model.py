@@ -253,6 +253,15 @@ def test_the_view_spread_is_saved_and_a_model_without_it_still_loads(tmp_path: P
     (out / META).write_text(json.dumps(meta))
     old = load_model(out).classifier.dims_model
     assert old is not None and old.view_m is None
+    # one of them alone: refused, naming the missing array
+    kept["dims_view_1"] = np.zeros(3)
+    buf = io.BytesIO()
+    np.savez(buf, **kept)
+    (out / ARRAYS).write_bytes(buf.getvalue())
+    meta["arrays_sha256"] = hashlib.sha256(buf.getvalue()).hexdigest()
+    (out / META).write_text(json.dumps(meta))
+    with pytest.raises(ModelError, match=r"model.npz: array dims_view_0 missing"):
+        load_model(out)
 
 
 def test_confidence_follows_the_svm_output_when_every_held_out_track_was_right(

@@ -138,6 +138,8 @@ def test_the_feature_vector_holds_the_sets_in_order_and_columns_select_one() -> 
         alone = FeatureParams(with_dimensions=True, sets=sets)
         np.testing.assert_array_equal(v[both.columns(sets, True)], feature_vector(p, m, alone))
     np.testing.assert_array_equal(v[:14], laplacian_eigenvalues(p, both))
+    with pytest.raises(ValueError, match="order"):
+        both.columns(("profile", "laplacian"), True)
     with pytest.raises(ValueError, match="sets"):
         FeatureParams(sets=("laplacian", "laplacian"))
     with pytest.raises(ValueError, match="sets"):
