@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import asdict, dataclass
-from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,25 +27,10 @@ from numpy.typing import NDArray
 from tofcell.models.errors import ModelError
 from tofcell.models.feature_names import DEFAULT_SETS, FEATURE_SETS, LEGACY_SETS
 from tofcell.models.laplacian import laplacian_eigenvalues
-from tofcell.models.profile import N_PROFILE, profile_features
+from tofcell.models.profile import N_PROFILE, SupportsRectangle, profile_features
 
 #: bump when a change to the feature code changes the features of the same input
 FEATURE_VERSION = 2
-
-
-class SupportsMeasurement(Protocol):
-    """What :func:`feature_vector` reads of a measurement."""
-
-    @property
-    def length_m(self) -> float: ...
-    @property
-    def width_m(self) -> float: ...
-    @property
-    def height_m(self) -> float: ...
-    @property
-    def yaw_deg(self) -> float: ...
-    @property
-    def centre_m(self) -> tuple[float, float]: ...
 
 
 @dataclass(frozen=True)
@@ -129,7 +113,7 @@ class FeatureParams:
 
 def feature_vector(
     points_m: NDArray[np.float64],
-    m: SupportsMeasurement,
+    m: SupportsRectangle,
     params: FeatureParams,
     area_m2: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:

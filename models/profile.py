@@ -55,7 +55,8 @@ MIN_POINTS = 16
 
 
 class SupportsRectangle(Protocol):
-    """What :func:`profile_features` reads of a measurement."""
+    """What :func:`profile_features` (and :func:`models.features.feature_vector`) reads
+    of a measurement."""
 
     @property
     def length_m(self) -> float: ...
