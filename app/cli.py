@@ -55,6 +55,9 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 log = logging.getLogger("tofcell")
+#: tofcell evaluate's plot of the features per class (the paper's Figure 10 for the
+#: eigenvalues)
+FEATURES_PNG = "features.png"
 
 #: environment variables read by ``tofcell run`` as the defaults of its options (the
 #: systemd unit's environment file sets them); unset or empty: the built-in default
@@ -693,7 +696,7 @@ def _print_now(text: str) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from tofcell.app.coverage import TRACK_CONFUSION_PNG, confusion_of_tracks
-    from tofcell.app.plots import confusion_png, eigenvalue_png, track_confusion_png, write_png
+    from tofcell.app.plots import confusion_png, feature_png, track_confusion_png, write_png
     from tofcell.app.teach import (
         evaluate_tracks,
         judge_recordings,
@@ -735,7 +738,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     cols = ["unknown", "box", *model.classifier.class_names]
     write_png(out_dir / "confusion.png", confusion_png(ev.confusion, cols))
-    write_png(out_dir / "eigenvalues.png", eigenvalue_png(ev.features, model.features.k))
+    first = model.features.sets[0]  # its first set's features, as they come
+    if first == "laplacian":
+        title, start = "eigenvalue index (beta_2 ...): mean +- std per class", 2
+    else:
+        title, start = "profile feature index (models/profile.py): mean +- std per class", 1
+    n = model.features.set_size(first)
+    write_png(out_dir / FEATURES_PNG, feature_png(ev.features, n, title, start))
     window = tree.classify.average_frames
     conf = confusion_of_tracks(model, tracks, window)
     sys.stdout.write(
@@ -745,7 +754,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     write_png(out_dir / TRACK_CONFUSION_PNG, track_confusion_png(conf))
     sys.stdout.write(
         f"wrote {out_dir / 'confusion.png'}, {out_dir / TRACK_CONFUSION_PNG} and "
-        f"{out_dir / 'eigenvalues.png'}\n"
+        f"{out_dir / FEATURES_PNG}\n"
     )
     return 0
 
@@ -1330,7 +1339,7 @@ def _check_teach(args: argparse.Namespace) -> None:
 def _check_evaluate(args: argparse.Namespace) -> None:
     check_output_dir("--out-dir", args.out_dir)
     inputs = {**_class_inputs(args), **_model_files(args.model)}
-    for name in ("confusion.png", "confusion_tracks.png", "eigenvalues.png"):
+    for name in ("confusion.png", "confusion_tracks.png", FEATURES_PNG):
         check_not_input("--out-dir", str(Path(args.out_dir) / name), inputs)
     check_text_file("--calibration", args.calibration)
     _check_sessions(args)
@@ -1839,7 +1848,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Replay each recording, classify every whole frame and every track "
         "(features averaged over its last 3, 5 and 8 frames), print the success rates "
         "per class in the layout of the paper's Table 2, and write a confusion matrix "
-        "and a plot of the eigenvalue means and standard deviations per class as PNG. "
+        "and features.png, the means and standard deviations per class of the model's "
+        "first feature set (the eigenvalues: the paper's Figure 10). "
         "A class the model does not know is scored on being reported unknown. Then the "
         "per-track confusion matrix (each track decided as the cell decides it, over "
         "classify.average_frames frames: rows the true classes, never-taught ones "

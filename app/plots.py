@@ -164,8 +164,12 @@ def _vertical_text(img: NDArray[np.uint8], text: str, org: tuple[int, int]) -> N
     img[y0 : y0 + rot.shape[0], x : x + rot.shape[1]] = rot[: y - y0]
 
 
-def eigenvalue_png(features: dict[str, list[NDArray[np.float64]]], k: int) -> NDArray[np.uint8]:
-    """The paper's Figure 10: mean and standard deviation of each eigenvalue per class."""
+def feature_png(
+    features: dict[str, list[NDArray[np.float64]]], k: int, title: str, first_index: int
+) -> NDArray[np.uint8]:
+    """Mean and standard deviation per class of each of the first ``k`` features (for
+    the Laplacian eigenvalues the paper's Figure 10), the axis numbered from
+    ``first_index`` under ``title``."""
     W, H, left, bottom, top = 760, 420, 60, 40, 30
     img = np.full((H, W + 170, 3), 255, np.uint8)
     stats = {
@@ -187,10 +191,19 @@ def eigenvalue_png(features: dict[str, list[NDArray[np.float64]]], k: int) -> ND
         cv2.putText(img, f"{t:.2f}", (6, y + 4), FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     for i in range(k):
         x, _ = xy(i, 0)
-        cv2.putText(img, str(i + 2), (x - 6, H - bottom + 16), FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            str(i + first_index),
+            (x - 6, H - bottom + 16),
+            FONT,
+            0.4,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
     cv2.putText(
         img,
-        "eigenvalue index (beta_2 ...): mean +- std per class",
+        title,
         (left, 20),
         FONT,
         0.5,

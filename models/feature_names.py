@@ -10,4 +10,4 @@ FEATURE_SETS = ("laplacian", "profile")
 #: the sets of a model whose parameters name none (written before the sets existed)
 LEGACY_SETS = ("laplacian",)
 #: the sets a new model is taught with unless told otherwise
-DEFAULT_SETS = ("laplacian",)
+DEFAULT_SETS = ("profile",)

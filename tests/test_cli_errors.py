@@ -512,7 +512,7 @@ def readme_outputs() -> list[str]:
     evaluate's PNGs."""
     text = (ROOT / "README.md").read_text(encoding="utf-8")
     names = re.findall(r"--(?:out|results|report) (\S+)", text.split("Example, from a fresh")[1])
-    return sorted({*names, "confusion.png", "eigenvalues.png"})
+    return sorted({*names, "confusion.png", "features.png"})
 
 
 def test_gitignore_covers_the_readme_examples() -> None:

@@ -165,7 +165,7 @@ def test_a_model_of_the_old_format_is_refused_with_retrain(tmp_path: Path) -> No
     x, y, g, d = taught(1, n_per_pose=4)
     x14 = np.concatenate([x, np.random.default_rng(0).normal(0, 0.01, (x.shape[0], 12))], axis=1)
     clf = train(x14, y, g, d, seed=0, folds=3, c_grid=(10.0,), gamma_grid=(0.1,))
-    out = save_model(tmp_path / "m", clf, FeatureParams(), {"digest": "t"})
+    out = save_model(tmp_path / "m", clf, FeatureParams(sets=("laplacian",)), {"digest": "t"})
     m = load_model(out)
     assert m.classifier.dims_model is not None and clf.dims_model is not None
     for a, b in zip(m.classifier.dims_model.hi_m, clf.dims_model.hi_m, strict=True):
@@ -236,7 +236,7 @@ def test_the_view_spread_is_saved_and_a_model_without_it_still_loads(tmp_path: P
         x14, y, g, rows_d, seed=0, folds=3, c_grid=(10.0,), gamma_grid=(0.1,), group_dims_m=d
     )
     assert clf.dims_model is not None and clf.dims_model.view_m is not None
-    out = save_model(tmp_path / "m", clf, FeatureParams(), {"digest": "t"})
+    out = save_model(tmp_path / "m", clf, FeatureParams(sets=("laplacian",)), {"digest": "t"})
     m = load_model(out).classifier.dims_model
     assert m is not None and m.view_m is not None
     for a, b in zip(m.view_m, clf.dims_model.view_m, strict=True):

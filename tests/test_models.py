@@ -135,7 +135,13 @@ def saved(tmp_path: Path) -> tuple[Path, np.ndarray, np.ndarray]:
     x14[:, 2:] = np.random.default_rng(0).normal(size=(x.shape[0], 12)) * 0.01
     dims = np.tile([0.3, 0.2, 0.1], (x.shape[0], 1)) + (np.asarray(g)[:, None] % 3) * 0.01
     clf = train(x14, y, g, dims, seed=0, folds=3, c_grid=(10.0,), gamma_grid=(0.1,))
-    d = save_model(tmp_path / "m", clf, FeatureParams(), {"digest": "test"}, date="2026-12-14")
+    d = save_model(
+        tmp_path / "m",
+        clf,
+        FeatureParams(sets=("laplacian",)),
+        {"digest": "test"},
+        date="2026-12-14",
+    )
     return d, x14, clf.decision_values(x14)
 
 

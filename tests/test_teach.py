@@ -170,7 +170,7 @@ def test_evaluate_prints_table_2_and_writes_the_figures(
     assert row.split("|")[5].strip() == "100.0%"  # av 3: both tracks right
     # per recording: tracks, fragments, objects matched, phantoms, missed (ground truth)
     assert f"| {rec.name} | plate | 2 | 0 | 2 | 0 | 0 |" in out.splitlines()
-    for png in ("confusion.png", "confusion_tracks.png", "eigenvalues.png"):
+    for png in ("confusion.png", "confusion_tracks.png", "features.png"):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # per track, as the cell decides: rows the true classes, columns the model's
     # classes, unknown and box

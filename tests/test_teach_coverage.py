@@ -170,7 +170,7 @@ def blob_model() -> Model:
     y = [name for name in CENTRES for _ in range(40)]
     groups = np.array([k * 100 + i // 5 for k in range(3) for i in range(40)])
     clf = train(x, y, groups, seed=0, folds=3, c_grid=(10.0,), gamma_grid=(0.5,))
-    return Model(clf, FeatureParams(), {})
+    return Model(clf, FeatureParams(sets=("laplacian",)), {})
 
 
 def track(name: str, *at: tuple[float, float], kind: str = "object") -> TrackFeatures:
