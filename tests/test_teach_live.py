@@ -18,6 +18,7 @@ import pytest
 
 from tofcell.app.cli import main
 from tofcell.calib.calibration import load_calibration
+from tofcell.models.profile import N_PROFILE
 from tofcell.models.store import load_model
 
 #: the cell of tests/test_teach.py (320x240, 15 fps); ``{objects}``: the stream
@@ -114,7 +115,8 @@ def test_teach_prints_each_example_and_writes_a_session(sessions: dict[str, obje
     assert (folder / "calibration.json").read_bytes() == cal_bytes  # the file it ran with
     with np.load(folder / "tracks.npz", allow_pickle=False) as z:
         assert z["track_id"].shape == (2,) and z["offsets"][-1] == z["features"].shape[0]
-        assert z["features"].shape[1] == 14 and z["track_dims_m"].shape == (2, 3)
+        # the default features (the profile set's 45, without the dimensions)
+        assert z["features"].shape[1] == N_PROFILE and z["track_dims_m"].shape == (2, 3)
         assert np.all(np.abs(z["track_dims_m"][:, 0] - 0.4) < 0.01)  # a 400 mm channel
 
 
@@ -196,7 +198,7 @@ def test_a_session_of_other_features_is_refused(
     assert main([*args, "--calibration", str(sessions["cal"]), "--with-dimensions"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"tofcell: error: --session {s_uch}: recorded ")
-    assert err[0].endswith("(--with-dimensions as at the session?): not taught")
+    assert err[0].endswith("(--features and --with-dimensions as at the session?): not taught")
 
 
 def test_a_session_folder_is_not_overwritten(
