@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,9 +14,7 @@ from tofcell.models.errors import FeatureError, ModelError
 from tofcell.models.features import FeatureParams, feature_vector
 from tofcell.models.laplacian import laplacian_eigenvalues
 from tofcell.models.profile import ELLIPSE_RADII, HEIGHT_BINS, N_PROFILE, profile_features
-from tofcell.models.store import load_model
 
-ROOT = Path(__file__).resolve().parents[1]
 #: where the roundness shares sit in the profile vector (after hist, profiles, map)
 ROUND_AT = HEIGHT_BINS + 2 * 5 + 2 * 9
 
@@ -162,16 +159,11 @@ def test_parameters_round_trip_and_a_model_without_sets_is_the_papers() -> None:
 
 
 def test_a_model_written_before_the_sets_existed_still_loads() -> None:
-    """tests/data holds no such model; the shipped one may be either: write one."""
-    import shutil
-    import tempfile
-
-    src = ROOT / "models" / "default"
-    with tempfile.TemporaryDirectory() as tmp:
-        d = Path(tmp) / "m"
-        shutil.copytree(src, d)
-        meta = json.loads((d / "model.json").read_text())
-        if "sets" in meta["features"]["params"]:
-            pytest.skip("the shipped model names its sets")
-        m = load_model(d)
-        assert m.features.sets == ("laplacian",)
+    """The shipped model of before the sets (its parameters without 'sets', digest
+    836c791ddf138b75, in git at 7051be2): its parameters load as the paper's set and
+    give the same digest, so its model.json still checks."""
+    legacy = {"k": 14, "max_points": 150, "sigma_voxels": 1.0, "voxel_m": 0.012}
+    p = FeatureParams.from_dict({**legacy, "with_dimensions": True}, "model.json")
+    assert p.sets == ("laplacian",)
+    assert p.digest() == "836c791ddf138b75"
+    assert "sets" not in p.to_dict()
