@@ -528,7 +528,7 @@ def _feature_params(args: argparse.Namespace) -> FeatureParams:
     from tofcell.models.features import FeatureParams
 
     sets = tuple(s.strip() for s in args.features.split(","))
-    return FeatureParams(with_dimensions=args.with_dimensions, sets=sets)  # checked before
+    return FeatureParams(with_dimensions=args.with_dimensions, sets=sets)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -1255,15 +1255,16 @@ def _class_inputs(args: argparse.Namespace) -> dict[str, InputPaths]:
 
 
 def _check_features(args: argparse.Namespace) -> None:
-    """``--features``: known set names, each once (train, teach)."""
+    """``--features``: known set names, each once (train, teach; FeatureParams checks)."""
     from tofcell.models.feature_names import FEATURE_SETS
 
-    sets = [s.strip() for s in args.features.split(",")]
-    if not sets or any(s not in FEATURE_SETS for s in sets) or len(set(sets)) != len(sets):
+    try:
+        _feature_params(args)
+    except ValueError:
         raise ConfigError(
             f"--features {args.features!r}: need one or more of {', '.join(FEATURE_SETS)}, "
             "comma-separated, each once"
-        )
+        ) from None
 
 
 def _check_train(args: argparse.Namespace) -> None:

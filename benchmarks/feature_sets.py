@@ -31,16 +31,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from cell_tracks import load_cell
-from robustness import ROUND, TAUGHT, score_tools
+from robustness import BOTH_SETS, ROUND, SET_CHOICES, TAUGHT, score_tools
 
 from tofcell.hw.sim.random_cell import HELD_OUT_FIRST
 
-#: the sets compared: each with the dimensions
-SETS: dict[str, tuple[str, ...]] = {
-    "laplacian": ("laplacian",),
-    "profile": ("profile",),
-    "both": ("laplacian", "profile"),
-}
+#: the sets compared: each with the dimensions (robustness' and both together)
+SETS: dict[str, tuple[str, ...]] = {**SET_CHOICES, "both": BOTH_SETS.sets}
 
 
 def main() -> None:

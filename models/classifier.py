@@ -125,7 +125,16 @@ class ToolClassifier:
         """The paper's rule for each feature row, then the dimension check for rows
         with ``dims_m`` (n, 3) or (3,): length, width, height in m, a track's fused
         ones, or with ``single_view`` one view's own (:class:`DimsModel`)."""
-        f = self.decision_values(features)
+        return self.decide_outputs(self.decision_values(features), dims_m, single_view)
+
+    def decide_outputs(
+        self,
+        f: NDArray[np.float64],
+        dims_m: NDArray[np.float64] | None = None,
+        single_view: bool = False,
+    ) -> list[Decision]:
+        """:meth:`decide` on SVM outputs already evaluated (n, n_classes)."""
+        f = np.atleast_2d(np.asarray(f, dtype=np.float64))
         d = None if dims_m is None else np.atleast_2d(np.asarray(dims_m, dtype=np.float64))
         if d is not None and d.shape != (f.shape[0], 3):
             raise ValueError(f"dims_m: need ({f.shape[0]}, 3), got {d.shape}")
@@ -336,12 +345,8 @@ def train(
                 svms, f_te = fit(xs[tr], y[tr], c, g, k_tr, k_te)
                 assert f_te is not None
                 clf = ToolClassifier(names, zeros, ones, svms, dims_model=dm)
-                got = np.array(
-                    [
-                        clf._rule(row, None if check is None else check[te[i]]).class_id
-                        for i, row in enumerate(f_te)
-                    ]
-                )
+                decided = clf.decide_outputs(f_te, None if check is None else check[te])
+                got = np.array([dd.class_id for dd in decided])
                 hits[(c, g)] += int(np.sum(got == FIRST_TOOL_ID + y[te]))
             del k_tr, k_te
         if on_step is not None:
@@ -373,7 +378,7 @@ def train(
             td = None
             if dims is not None:
                 td = gdims[rows[0]] if gdims is not None else np.median(dims[rows], axis=0)
-            d = clf._rule(fv, td)
+            d = clf.decide_outputs(fv, td)[0]
             held_f.append(fv)
             held_y.append(int(y[rows[0]]))
             held_ok.append(d.class_id == FIRST_TOOL_ID + int(y[rows[0]]))
@@ -392,7 +397,7 @@ def train(
         # pooled over the classes instead: each class's output on every held-out track,
         # labelled whether the track is of that class (both labels always occur)
         decision_map = platt_fit(hf.ravel(), (hy[:, None] == np.arange(len(names))).ravel())
-    else:  # (every one wrong: the constant, low, is the honest answer)
+    else:  # both labels; or every one wrong, where the fitted constant (low) is honest
         decision_map = platt_fit(f_win, ok_named)
     platt = np.array([*per_class, decision_map])
     # reliability of the calibrated confidence of the held-out track decisions (in the

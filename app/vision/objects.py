@@ -112,8 +112,9 @@ def _with_features(
     features: FeatureParams,
     out: MeasuredObjects,
 ) -> ObjectMeasurement:
-    # each pixel's footprint on a plane parallel to the belt at its own height
-    area = pts.area_coef * np.square(np.maximum(camera_height_m - pts.h_m, 0.0))
+    area = None  # the profile's point weights: each pixel's footprint on a plane
+    if "profile" in features.sets:  # parallel to the belt at its own height
+        area = pts.area_coef * np.square(np.maximum(camera_height_m - pts.h_m, 0.0))
     try:
         f = feature_vector(np.stack([pts.x_m, pts.y_m, pts.h_m], axis=1), m, features, area)
     except FeatureError:  # too few points for the graph: no features, still an object
