@@ -400,7 +400,10 @@ def run(
             return start.ended()
         if plc_link is not None:
             return _run(config, sinks, plc_link, start)
-        start.progress("plc", "starting the PLC interface")
+        if config.cell.modbus.mode == "off":
+            start.progress("plc", "no PLC interface (modbus.mode off)")
+        else:
+            start.progress("plc", "starting the PLC interface")
         link = open_plc_link(config.cell.modbus)
         try:
             return _run(config, sinks, link, start)

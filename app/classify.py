@@ -1,9 +1,13 @@
 """Tool classes per track: the model's decision on features averaged over frames.
 
-As the conveyor paper, a track's class comes from its shape features averaged over
-its last ``average_frames`` whole frames (3, 5 or 8 in the paper), fed to the
-one-vs-rest SVMs (:mod:`models.classifier`). The class is decided once, when the
-track's result is finalised, so what reaches the PLC never flickers.
+A track's class comes from its shape features averaged over every frame in which it
+was whole, weighted by the points each saw on the object (``average_frames`` 0, the
+default), or over its last ``average_frames`` whole frames as the conveyor paper
+(3, 5 or 8), fed to the one-vs-rest SVMs (:mod:`models.classifier`). The whole
+transit is the default: the last frames are the object leaving the view, seen from
+one side, and a tool whose last views were unlike its teaching was called unknown
+(``docs/classification.md``, "Fusion over the whole track"). The class is decided
+once, when the track's result is finalised, so what reaches the PLC never flickers.
 
 Boxes: an object the cuboid test calls a box gets class "box" (id 1) unless exactly
 one SVM claims it for a trained class. Seen from above, some tools are cuboids (a
@@ -29,7 +33,15 @@ from numpy.typing import NDArray
 from tofcell.app.records import Result
 from tofcell.app.tracking import TrackResult
 from tofcell.hw.errors import ConfigError
-from tofcell.models.classifier import BOX_ID, FIRST_TOOL_ID, UNKNOWN_ID, Decision, fuse_features
+from tofcell.models.classifier import (
+    ALL_VIEWS,
+    BOX_ID,
+    FIRST_TOOL_ID,
+    UNKNOWN_ID,
+    Decision,
+    fuse_features,
+    last_views,
+)
 from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model
 
@@ -37,21 +49,26 @@ from tofcell.models.store import Model
 class TrackClassifier:
     """A loaded model and the averaging window."""
 
-    def __init__(self, model: Model, average_frames: int) -> None:
-        if average_frames < 1:
-            raise ConfigError(f"average_frames: need >= 1, got {average_frames}")
+    def __init__(self, model: Model, average_frames: int = ALL_VIEWS) -> None:
+        if average_frames < 0:
+            raise ConfigError(
+                f"average_frames: need >= 0 (0: every whole view), got {average_frames}"
+            )
         self.model = model
         self.average_frames = average_frames
 
     def fused(
         self, features: Sequence[NDArray[np.float64]], points: Sequence[int] = ()
     ) -> NDArray[np.float64]:
-        """The track's feature vector: its last ``average_frames`` views' features,
-        weighted by their points on the object (``points``, one per view; empty: equal
-        weights)."""
+        """The track's feature vector: the features of its views that the decision
+        fuses (:func:`~tofcell.models.classifier.last_views`: every one, or the last
+        ``average_frames``), weighted by their points on the object (``points``, one
+        per view; empty: equal weights)."""
         n = self.average_frames
-        w = np.asarray(points[-n:], dtype=np.float64) if len(points) == len(features) else None
-        return fuse_features(np.stack(features[-n:]), w)
+        w = None
+        if len(points) == len(features):
+            w = np.asarray(last_views(points, n), dtype=np.float64)
+        return fuse_features(np.stack(last_views(features, n)), w)
 
     def classify(
         self,

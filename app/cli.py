@@ -500,18 +500,19 @@ def _replay_classifier(args: argparse.Namespace, rec: Path) -> TrackClassifier |
     --average-frames, else what the log recorded, else the configuration's."""
     from tofcell.app.classify import TrackClassifier
     from tofcell.app.offline import recorded_average_frames, recorded_model
+    from tofcell.models.classifier import views_text
 
     recorded = rec.is_file()  # a missing file: the replay names it
     average = args.average_frames
+    if average is None and recorded:
+        average = recorded_average_frames(rec)
     if average is None:
-        average = (recorded_average_frames(rec) if recorded else None) or (
-            args.tree.classify.average_frames
-        )
+        average = args.tree.classify.average_frames
     if args.model is not None:
         return _classifier(args.model, average)
     model = recorded_model(rec) if recorded else None
     if model is not None:
-        log.info("model: the one recorded in %s (average over %d frames)", rec, average)
+        log.info("model: the one recorded in %s (features of %s)", rec, views_text(average))
         return TrackClassifier(model, average)
     if args.config:
         return _classifier(args.tree.classify.model, average)  # as that run did
@@ -707,6 +708,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     )
     from tofcell.app.teach_live import load_session
     from tofcell.calib.calibration import load_calibration
+    from tofcell.models.classifier import views_text
     from tofcell.models.store import load_model
 
     recs = parse_class_args(args.cls) if args.cls or not args.session else []
@@ -748,8 +750,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     window = tree.classify.average_frames
     conf = confusion_of_tracks(model, tracks, window)
     sys.stdout.write(
-        f"\nper track ({window}-frame average, as the cell decides; classify.average_frames):"
-        "\n" + conf.markdown() + "\n"
+        f"\nper track (features of {views_text(window)}, as the cell decides; "
+        "classify.average_frames):\n" + conf.markdown() + "\n"
     )
     write_png(out_dir / TRACK_CONFUSION_PNG, track_confusion_png(conf))
     sys.stdout.write(
@@ -989,7 +991,7 @@ def _check_model_args(args: argparse.Namespace, average_default: int) -> None:
             f"--average-frames {args.average_frames}: no model whose classes it would "
             "average (give --model)"
         )
-    check_int_range("--average-frames", args.average_frames, 1)
+    check_int_range("--average-frames", args.average_frames, 0)
 
 
 def _origin(args: argparse.Namespace, option_value: str | None, env: str, key: str) -> str:
@@ -1219,7 +1221,7 @@ def _check_replay(args: argparse.Namespace) -> None:
                 f"--average-frames {args.average_frames}: no model whose classes it would "
                 "average (--model none)"
             )
-        check_int_range("--average-frames", args.average_frames, 1)
+        check_int_range("--average-frames", args.average_frames, 0)
     if args.results is not None and args.model not in (None, "none"):
         check_not_input("--results", args.results, _model_files(args.model))
 
@@ -1359,7 +1361,8 @@ def _model_args(p: argparse.ArgumentParser, model_help: str, average_default: st
     p.add_argument(
         "--average-frames",
         type=int,
-        help="frames whose features are averaged for a track's class, at least 1 "
+        help="frames whose features are averaged for a track's class: 0 every frame in "
+        "which the track was whole, else its last N (the paper: 3, 5, 8) "
         f"(default {average_default}; only with a model)",
     )
 

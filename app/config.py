@@ -92,8 +92,10 @@ class ClassifySection(Checked):
 
     #: model directory; "default" the model shipped in the package, "none" no classes
     model: str = DEFAULT_MODEL
-    #: frames whose shape features are averaged for a track's class (the paper: 3, 5, 8)
-    average_frames: Annotated[int, Ge(1)] = 8
+    #: frames whose shape features are averaged for a track's class: 0 every frame in
+    #: which the track was whole (its whole transit), else its last N (the paper: 3,
+    #: 5, 8)
+    average_frames: Annotated[int, Ge(0)] = 0
 
 
 @dataclass(frozen=True)

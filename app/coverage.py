@@ -277,9 +277,10 @@ def coverage_of(
 
 
 def confusion_of_tracks(model: Model, tracks: Sequence[TrackFeatures], window: int) -> Confusion:
-    """Each track decided as the cell decides it (its last ``window`` whole frames,
-    :meth:`TrackClassifier.for_track`: a box no SVM claims is a box, a track without
-    a whole view unknown), against its true class."""
+    """Each track decided as the cell decides it (the features of its whole frames,
+    or of its last ``window`` (``classify.average_frames``), weighted by their points
+    on the object, :meth:`TrackClassifier.for_track`: a box no SVM claims is a box, a
+    track without a whole view unknown), against its true class."""
     from tofcell.app.classify import TrackClassifier
 
     tc = TrackClassifier(model, window)
@@ -287,7 +288,10 @@ def confusion_of_tracks(model: Model, tracks: Sequence[TrackFeatures], window: i
     taught = list(model.classifier.class_names)
     rows = [r for r in taught if r in rows] + [r for r in rows if r not in taught]
     pairs = [
-        (t.class_name, tc.for_track(t.kind, t.features, np.array(t.track_dims)).class_name)
+        (
+            t.class_name,
+            tc.for_track(t.kind, t.features, np.array(t.track_dims), points=t.points).class_name,
+        )
         for t in tracks
     ]
     return track_confusion(rows, taught, pairs)

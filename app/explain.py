@@ -23,6 +23,7 @@ import numpy as np
 from tofcell.app.records import FrameReport, Result
 from tofcell.app.sinks.base import Sink
 from tofcell.app.tracking import Track, Tracker, footprint_of, fuse
+from tofcell.models.classifier import views_text
 
 
 @dataclass(frozen=True)
@@ -84,8 +85,8 @@ def _fused_mm(tr: Track, tracker: Tracker) -> tuple[float, float, float]:
 
 def class_scores(result: Result, classifier: Any) -> list[tuple[str, float]]:
     """Per class, the SVM's decision value of the features the track's class was
-    decided from (the last ``average_frames`` whole frames, weighted by their points on
-    the object: :meth:`TrackClassifier.fused`)."""
+    decided from (every whole frame, or the last ``average_frames``, weighted by their
+    points on the object: :meth:`TrackClassifier.fused`)."""
     feats = result.track.frame_features
     if classifier is None or not feats:
         return []
@@ -122,8 +123,8 @@ def explain_text(
     )
     if scores:
         lines.append(
-            f"class scores (SVM decision values, features of the last {average_frames} whole "
-            "frames weighted by their points; the class is the one positive):"
+            f"class scores (SVM decision values, features of {views_text(average_frames)} "
+            "weighted by their points; the class is the one positive):"
         )
         lines += [f"  {n:<20s} {v:+.3f}" for n, v in scores]
     else:

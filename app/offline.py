@@ -168,7 +168,7 @@ def recorded_model(path: Path) -> Model | None:
 
 def recorded_average_frames(path: Path) -> int | None:
     """The frames the run averaged each track's class over (metadata ``tofcell``,
-    ``average_frames``; None: not recorded)."""
+    ``average_frames``; 0 every whole frame; None: not recorded)."""
     from mcap.reader import make_reader
 
     try:
@@ -182,7 +182,7 @@ def recorded_average_frames(path: Path) -> int | None:
     except Exception:  # noqa: BLE001 - no summary to find metadata by (a cut file): none
         return None
     v = meta.get("average_frames")
-    return int(v) if v is not None and v.isdigit() and int(v) >= 1 else None
+    return int(v) if v is not None and v.isdigit() else None
 
 
 def recorded_first_result_id(path: Path) -> int:

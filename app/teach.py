@@ -41,13 +41,20 @@ from tofcell.hw.errors import ConfigError
 from tofcell.hw.recording import ground_truth
 from tofcell.hw.settings import SHARE, Checked, Ge, Gt
 from tofcell.hw.sim.score import score
-from tofcell.models.classifier import C_GRID, GAMMA_GRID, ToolClassifier, train
+from tofcell.models.classifier import (
+    ALL_VIEWS,
+    C_GRID,
+    GAMMA_GRID,
+    ToolClassifier,
+    last_views,
+    train,
+)
 from tofcell.models.errors import ModelError
 from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model
 
 #: averaging windows of the paper's Table 2 (frames)
-WINDOWS = (3, 5, 8)
+WINDOWS = (3, 5, 8, ALL_VIEWS)
 _NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_\-]{0,39}$")
 
 
@@ -469,16 +476,17 @@ def train_from_tracks(
     folds: int = 5,
     grids: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
     dimension_check: bool = True,
-    average_frames: int = 8,
+    average_frames: int = ALL_VIEWS,
 ) -> ToolClassifier:
     """Train on labelled tracks; refuses (ModelError) a class without usable tracks.
     ``dimension_check``: learn the dimension model from the tracks (see
     :mod:`models.classifier`); False gives the paper's rule alone. The
     cross-validation's held-out tracks are decided as the live system decides a track
-    (its last ``average_frames`` whole views weighted by their points), and calibrate
-    the confidence so."""
-    if average_frames < 1:
-        raise ValueError(f"average_frames: need >= 1, got {average_frames}")
+    (its whole views, or its last ``average_frames`` of them, weighted by their
+    points: :func:`~tofcell.models.classifier.last_views`), and calibrate the
+    confidence so."""
+    if average_frames < 0:
+        raise ValueError(f"average_frames: need >= 0 (0: every whole view), got {average_frames}")
     require_two_classes(classes)
     require_examples(tracks, classes)
     x, labels, groups, dims = training_rows(tracks, frame_step)
@@ -488,8 +496,8 @@ def train_from_tracks(
     track_dims = [t.track_dims for t in tracks for _ in t.features[::frame_step]]
     views = {
         g: (
-            np.stack(t.features[-average_frames:]),
-            np.asarray(view_points(t)[-average_frames:], float),
+            np.stack(last_views(t.features, average_frames)),
+            np.asarray(last_views(view_points(t), average_frames), float),
         )
         for g, t in enumerate(tracks)
         if t.features
@@ -531,7 +539,8 @@ class ClassReport:
     n_tracks: int = 0
     n_frames: int = 0
     frames_ok: int = 0
-    #: window -> tracks classified right from the average of their last N frames
+    #: window -> tracks classified right from the average of their last N frames (0:
+    #: every whole frame, the cell's default)
     tracks_ok: dict[int, int] = field(default_factory=lambda: {w: 0 for w in WINDOWS})
     #: tracks counted as failures besides (missed objects, fragments: benchmark only)
     extra_failures: int = 0
@@ -591,17 +600,18 @@ def evaluate_tracks(
 def table2(model: Model, ev: Evaluation, novel: Sequence[str] = ()) -> str:
     """The paper's Table 2 layout: success per class for train (the model's own
     training rows), test (single frames here), total, and per track with 3/5/8-frame
-    averaging. Classes in ``novel`` are shapes the model never learnt (evaluated with
-    the same ``novel``): their rows, after the total, give the share reported as
-    unknown."""
+    averaging and over the whole track (the cell's default). Classes in ``novel`` are
+    shapes the model never learnt (evaluated with the same ``novel``): their rows,
+    after the total, give the share reported as unknown."""
     info = model.classifier.info
     train_pc = info.get("train_success_per_class", {})
     train_n = info.get("train_rows_per_class", {})
     assert isinstance(train_pc, dict) and isinstance(train_n, dict)
     lines = [
         "| Class | Success Rate (Train) | Success Rate (Test) | Success Rate (Total) "
-        "| Success Rate (av 3) | Success Rate (av 5) | Success Rate (av 8) | tracks | frames |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| Success Rate (av 3) | Success Rate (av 5) | Success Rate (av 8) "
+        "| Success Rate (whole track) | tracks | frames |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     tot = ClassReport()
     tr_ok = tr_n = 0.0

@@ -69,6 +69,7 @@ from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.scenario import RandomStream, Scenario, load_scenario
 from tofcell.hw.sim.score import score
 from tofcell.hw.sim.shapes import TOOL_SHAPES, TRAINED_TOOLS
+from tofcell.models.classifier import ALL_VIEWS
 from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model
 
@@ -282,9 +283,10 @@ def main() -> None:
         box_tracks += [t for t in tr if t.kind == "box"]
     print(f"  boxes: {len(box_tracks)} box tracks", file=sys.stderr)
     summary = [
-        "| features | decision | single-frame test | per track av 3 | av 5 | av 8 "
-        "| untaught shapes unknown (av 8) | boxes kept as box (av 8) | C, gamma | train s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| features | decision | single-frame test | per track av 3 | av 5 | av 8 | whole track "
+        "| untaught shapes unknown (whole track) | boxes kept as box (whole track) "
+        "| C, gamma | train s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     main_table = ""
     default = FeatureParams(with_dimensions=True)
@@ -317,8 +319,10 @@ def main() -> None:
                 ok = sum(r.tracks_ok[w] for r in known)
                 rates.append(ok / sum(r.n_tracks + r.extra_failures for r in known))
             nov = [ev.classes[k] for k in NOVEL]
-            unk = sum(r.tracks_ok[8] for r in nov) / sum(r.n_tracks + r.extra_failures for r in nov)
-            kept = evaluate_tracks(model, bx_tracks).classes["box"].track_rate(8)
+            unk = sum(r.tracks_ok[ALL_VIEWS] for r in nov) / sum(
+                r.n_tracks + r.extra_failures for r in nov
+            )
+            kept = evaluate_tracks(model, bx_tracks).classes["box"].track_rate(ALL_VIEWS)
             summary.append(
                 f"| {feat_name} | {rule} | {frames:.1%} | "
                 + " | ".join(f"{x:.1%}" for x in rates)

@@ -305,15 +305,20 @@ def with_default_set(u: dict[str, Any]) -> dict[str, Any]:
     return u
 
 
-def tools_figures(ct: CellTracks, average_frames: int) -> dict[str, Any]:
-    """Each feature set of :data:`SET_CHOICES` taught and tested on the cell's tracks
-    (:func:`score_tools`); the top-level figures are the default set's
-    (:class:`FeatureParams`), ``by_set`` has each. A missed taught object counts as a
-    taught track named wrong, a missed never-taught one as one not reported unknown."""
+def tools_figures(
+    ct: CellTracks, average_frames: int, names: tuple[str, ...] = tuple(SET_CHOICES)
+) -> dict[str, Any]:
+    """Each feature set of :data:`SET_CHOICES` named in ``names`` (the default set among
+    them) taught and tested on the cell's tracks (:func:`score_tools`); the top-level
+    figures are the default set's (:class:`FeatureParams`), ``by_set`` has each. A
+    missed taught object counts as a taught track named wrong, a missed never-taught one
+    as one not reported unknown."""
     by_set = {}
     n_taught = sum(t.class_name in TAUGHT for t in ct.test)
     n_untaught = len(ct.test) - n_taught + ct.missed_untaught
     for name, sets in SET_CHOICES.items():
+        if name not in names:
+            continue
         v = score_tools(ct.teach, ct.test, sets, average_frames)
         if "right" in v:
             v["untaught_tracks"] += ct.missed_untaught
@@ -348,11 +353,11 @@ def describe(s: Scenario) -> dict[str, Any]:
 
 
 def unit(
-    args: tuple[int, int, list[int], list[str], int, int, int, Path | None],
+    args: tuple[int, int, list[int], list[str], int, int, int, Path | None, tuple[str, ...]],
 ) -> dict[str, Any]:
     """One cell at one width. With a work folder, the tools part's tracks are kept
     there (:mod:`cell_tracks`) and, when already there, scored again without a run."""
-    cell_id, width, seeds, parts, n_boxes, n_teach, n_test, work = args
+    cell_id, width, seeds, parts, n_boxes, n_teach, n_test, work, set_names = args
     t0 = time.perf_counter()
     s0 = random_cell(cell_id, width)
     config = CellConfig()
@@ -373,7 +378,7 @@ def unit(
             ct = collect_tracks(cell_id, width, s0, cal, config, seeds, n_teach, n_test)
             if path is not None:
                 save_cell(ct, path)
-        out["tools"] = tools_figures(ct, config.classify.average_frames)
+        out["tools"] = tools_figures(ct, config.classify.average_frames, set_names)
     out["seconds"] = time.perf_counter() - t0
     return out
 
@@ -513,7 +518,16 @@ def main() -> None:
     )
     ap.add_argument("--out", type=Path, help="write the tables here (markdown)")
     ap.add_argument("--foreign", help="folder of the foreign recordings")
+    ap.add_argument(
+        "--sets",
+        default=",".join(SET_CHOICES),
+        help="feature sets each cell's tools are taught with, of "
+        f"{', '.join(SET_CHOICES)} (the default set, {default_set_name()}, among them)",
+    )
     a = ap.parse_args()
+    set_names = tuple(a.sets.split(","))
+    if set(set_names) - set(SET_CHOICES) or default_set_name() not in set_names:
+        ap.error(f"--sets {a.sets}: of {', '.join(SET_CHOICES)}, {default_set_name()} among them")
     seeds = [int(x) for x in a.seeds.split(",")]
     parts = a.parts.split(",")
     widths = [int(w) for w in a.widths.split(",")]
@@ -524,7 +538,7 @@ def main() -> None:
             if path is not None and path.is_file():
                 done.append(with_default_set(json.loads(path.read_text())))
             else:
-                todo.append((c, w, seeds, parts, a.boxes, a.teach, a.test, a.work))
+                todo.append((c, w, seeds, parts, a.boxes, a.teach, a.test, a.work, set_names))
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         for u in pool.map(unit, todo):

@@ -24,9 +24,9 @@ scaler, dimension ranges, Platt maps): the decision function is evaluated here, 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,6 +34,8 @@ from numpy.typing import NDArray
 from tofcell.models.calibration import platt_apply, platt_fit, reliability
 from tofcell.models.dimensions import DimsModel, fit_dims_model
 from tofcell.models.errors import ModelError
+
+T = TypeVar("T")
 
 #: class id of "none of the trained classes"
 UNKNOWN_ID = 0
@@ -191,6 +193,26 @@ def _sigmoid(x: float) -> float:
     return 1.0 / (1.0 + math.exp(-max(min(x, 50.0), -50.0)))
 
 
+#: ``average_frames`` that fuses every whole view of a track (the default)
+ALL_VIEWS = 0
+
+
+def last_views(views: Sequence[T], average_frames: int) -> Sequence[T]:
+    """The views a track's decision fuses: its last ``average_frames`` (oldest first),
+    or all of them for :data:`ALL_VIEWS`."""
+    if average_frames < 0:
+        raise ValueError(f"average_frames: need >= 0 (0: every view), got {average_frames}")
+    return views if average_frames == ALL_VIEWS else views[-average_frames:]
+
+
+def views_text(average_frames: int) -> str:
+    """What :func:`last_views` fuses, in words: "every whole frame" or "the last 8
+    whole frames"."""
+    if average_frames == ALL_VIEWS:
+        return "every whole frame"
+    return f"the last {average_frames} whole frame" + ("s" if average_frames != 1 else "")
+
+
 def fuse_features(
     features: NDArray[np.float64], weights: NDArray[np.float64] | None = None
 ) -> NDArray[np.float64]:
@@ -237,7 +259,8 @@ def train(
     decision, and the SVM outputs of these held-out tracks calibrate the Platt maps
     (:mod:`models.calibration`); their reliability is in ``info``. ``group_views``
     gives, per group, the views the live decision fuses (features (n, d) and weights
-    (n,): a track's last ``average_frames`` whole views and their points), so that the
+    (n,): the whole views of a track the live decision fuses, :func:`last_views`,
+    and their points), so that the
     maps describe the live decision; without it a group's training rows are fused.
     Deterministic for a seed. ``on_step(done, total)`` is called after each gamma's grid points
     (progress).

@@ -39,6 +39,15 @@ to the family, and one **open-set margin** chosen on held-out teaching tracks:
    was measured from other positions in the view); the impostors stand for shapes the
    model never saw.
 
+4. **The family's ends**: leave-one-track-out keeps *random* members of a family;
+   its ends lie further out than a handful of draws reaches, and a class taught at
+   +-15 % sizes must be recognised at its extremes. So a class's ranges are widened
+   until they reach, with the margin, what its ends need for its tracks per pose
+   (:func:`edge_margin`, a seeded simulation of this very fit: 0.47 half-ranges for
+   two poses of five tracks, 0.29 for two of eight, 0.23 for one of ten), short of
+   the nearest impostor (another class's track) beyond the margin. A class whose
+   margin already reaches that is not widened.
+
 An object is accepted for a class when, for one of its poses, every axis lies within
 [lo - m h, hi + m h], m the margin and h = max((hi - lo) / 2, ``FLOOR_M``). The live
 system checks a track's dimensions, fused over its views. One view's own dimensions
@@ -51,6 +60,7 @@ The arrays (per class (p, 3) lo and hi, (3,) view spread) and the margin are wha
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -71,6 +81,8 @@ ACCEPT_TARGET = 0.95
 FLOOR_M = 0.003
 #: the quantile of a view's |dimensions - its track's| that makes a class's view spread
 VIEW_QUANTILE = 0.95
+#: draws of the family simulation that gives the margin its ends need (:func:`edge_margin`)
+EDGE_DRAWS = 4000
 
 
 @dataclass
@@ -208,8 +220,71 @@ def fit_dims_model(
     }
     if margin is None:
         margin, info["margin_choice"] = choose_margin(per_class, rng, pooled)
+    rng, info["ends_margin"] = _widen_for_ends(per_class, rng, float(margin))
     view = None if view_deviations_m is None else [view_spread(d) for d in view_deviations_m]
     return DimsModel([r[0] for r in rng], [r[1] for r in rng], float(margin), info, view)
+
+
+def _widen_for_ends(
+    per_class: list[NDArray[np.float64]],
+    rng: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+    margin: float,
+) -> tuple[list[tuple[NDArray[np.float64], NDArray[np.float64]]], list[float]]:
+    """Each class's ranges widened so that with ``margin`` they accept up to what its
+    family's ends need (:func:`edge_margin` of its tracks per pose), short of the
+    nearest impostor beyond ``margin`` (module docstring, 4); and per class the excess
+    it now accepts up to (in its unwidened half-ranges)."""
+    out, reach = [], []
+    for k, (lo, hi) in enumerate(rng):
+        target = max(margin, edge_margin(tuple(len(g) for g in poses(per_class[k]))))
+        imp = np.array(
+            [excess(lo, hi, row) for j, d in enumerate(per_class) if j != k for row in d]
+        )
+        beyond = imp[imp > margin + 1e-12]
+        if beyond.size:  # stop halfway to the nearest impostor
+            target = min(target, 0.5 * (margin + float(beyond.min())))
+        target = max(target, margin)
+        # a range widened by delta half-ranges h has half-range h (1 + delta): with the
+        # margin m it reaches delta + m (1 + delta) = target
+        delta = (target - margin) / (1.0 + margin)
+        h = np.maximum(0.5 * (hi - lo), FLOOR_M)
+        out.append((lo - delta * h, hi + delta * h))
+        reach.append(float(target))
+    return out, reach
+
+
+@functools.lru_cache(maxsize=256)
+def edge_margin(pose_sizes: tuple[int, ...]) -> float:
+    """How far (in half-ranges) the **ends** of a uniform family lie outside the
+    unwidened fit of a class taught with ``pose_sizes`` tracks per pose, at the
+    :data:`ACCEPT_TARGET` quantile: the family simulated :data:`EDGE_DRAWS` times
+    (seeded: deterministic) and fitted as :func:`_ranges` fits it before it widens
+    (each pose's mid-range +- the class's median unbiased relative half-width, or the
+    pose's own where wider); each axis's ends, 1 - s and 1 + s, against their pose's
+    range. :func:`_ranges` widens each half-range by 1 + this.
+
+    n draws of a family rarely reach its ends: from two poses of five tracks, an end
+    lies 0.47 half-ranges out (95th percentile), from two of eight 0.29, from ten 0.23;
+    and a class taught at +-15 % sizes must be recognised at its extremes. Scale-free
+    (the excess is in units of the class's own spread); 0 without a pose of two."""
+    ns = [n for n in pose_sizes if n >= 2]
+    if not ns:
+        return 0.0
+    g = np.random.default_rng(0)
+    s = 0.15  # any share: the excess is in units of it
+    draws = [1.0 + s * g.uniform(-1.0, 1.0, size=(EDGE_DRAWS, n, 3)) for n in ns]
+    mid = [0.5 * (d.min(axis=1) + d.max(axis=1)) for d in draws]  # (R, 3) per pose
+    own = [
+        0.5 * (d.max(axis=1) - d.min(axis=1)) * (n + 1) / (n - 1)
+        for d, n in zip(draws, ns, strict=True)
+    ]
+    h = np.median(np.concatenate([o / m for o, m in zip(own, mid, strict=True)], axis=1), axis=1)
+    out = []
+    for m, o in zip(mid, own, strict=True):
+        half = np.maximum(h[:, None] * m, o)
+        for end in (1.0 - s, 1.0 + s):
+            out.append(np.maximum(np.abs(end - m) - half, 0.0) / half)
+    return float(np.quantile(np.concatenate(out, axis=1), ACCEPT_TARGET))
 
 
 def choose_margin(

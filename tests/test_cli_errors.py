@@ -235,7 +235,7 @@ def test_surface_degree_range(capsys: pytest.CaptureFixture[str], tmp_path: Path
     [
         (["run", "--duration", "-1"], "--duration -1: need a finite number >= 0"),
         (["run", "--calibration-frames", "0"], "--calibration-frames 0: need >= 1"),
-        (["run", "--average-frames", "0"], "--average-frames 0: need >= 1"),
+        (["run", "--average-frames", "-1"], "--average-frames -1: need >= 0"),
         (["sim", "--duration", "-1"], "--duration -1: need a finite number > 0"),
         (["sim", "--duration", "0"], "--duration 0: need a finite number > 0"),
         (["sim", "--scenario", "tools", "--count", "-1"], "--count -1: need >= 0"),

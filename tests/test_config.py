@@ -60,7 +60,7 @@ def test_values_are_set_and_converted(tmp_path: Path) -> None:
         ("[calibration.fit]\ndownstream = 'up'\n", "calibration.fit.downstream = 'up'"),
         ("[pipeline.seam]\nmin_fill = 1.5\n", "pipeline.seam: min_fill = 1.5: need in [0, 1]"),
         ("[runner.drift]\nmin_belt_share = 2\n", "min_belt_share = 2.0: need in [0, 1]"),
-        ("[classify]\naverage_frames = 0\n", "classify: average_frames = 0: need >= 1"),
+        ("[classify]\naverage_frames = -1\n", "classify: average_frames = -1: need >= 0"),
         ("[pipeline.mask]\nlow_m = 0.01\n", "low_m 0.01 is above high_m 0.005"),
         (
             "[log]\nraw_frames = 'with_objects'\nraw_margin_frames = 3\n",

@@ -15,7 +15,7 @@ import pytest
 
 from tests.conftest import ANY_PORT, NO_LOG, render_frames, run_without_camera
 from tofcell.app.cell import RunConfig, run
-from tofcell.app.config import CalibrationSection, CameraSection, CellConfig
+from tofcell.app.config import CalibrationSection, CameraSection, CellConfig, ModbusSection
 from tofcell.app.reasons import Reason
 from tofcell.app.records import FrameReport
 from tofcell.app.runner import RunnerConfig
@@ -87,6 +87,26 @@ def test_a_start_held_busy_calibrates_on_the_empty_belt(caplog: pytest.LogCaptur
     assert stats.starting_frames > 0
     order = [s for s in steps.steps if s in ("plc", "camera", "calibrating", "warm-up", "ready")]
     assert order == ["warm-up", "plc", "camera", "calibrating", "ready"]  # the issue's order
+
+
+def test_a_cell_without_a_plc_does_not_say_it_starts_one() -> None:
+    """modbus.mode off: the start-up's PLC step says there is no PLC interface (it said
+    "starting the PLC interface", and started none)."""
+    steps = Steps()
+    run(
+        RunConfig(
+            CellConfig(
+                camera=CameraSection(f"sim://{BUSY}?frames=40&seed=2"),
+                calibration=CalibrationSection(frames=10),
+                modbus=ModbusSection(mode="off"),
+                log=NO_LOG,
+            ),
+            duration_s=0.5,
+            on_progress=steps.progress,
+        )
+    )
+    line = steps.lines[steps.steps.index("plc")]
+    assert "no PLC interface" in line and "modbus.mode off" in line, line
 
 
 def test_the_simulated_empty_belt_is_measured_in_frames_delivered() -> None:

@@ -10,12 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tofcell.app.classify import TrackClassifier
+from tofcell.app.config import ClassifySection
 from tofcell.models.calibration import platt_apply, platt_fit, reliability
-from tofcell.models.classifier import fuse_features, train
-from tofcell.models.dimensions import fit_dims_model
+from tofcell.models.classifier import ALL_VIEWS, fuse_features, last_views, train
+from tofcell.models.dimensions import edge_margin, fit_dims_model
 from tofcell.models.errors import ModelError
 from tofcell.models.features import FeatureParams
-from tofcell.models.store import ARRAYS, META, load_model, save_model
+from tofcell.models.store import ARRAYS, META, Model, load_model, save_model
 
 #: a tool in two stable poses (length, width, height in m), and two other classes
 PANEL = {"face_up": (0.36, 0.26, 0.04), "on_edge": (0.36, 0.04, 0.26)}
@@ -78,8 +80,10 @@ def test_a_class_taught_at_15_percent_is_recognised_at_its_extremes_and_refused_
 
 def test_over_random_teaching_draws_the_family_is_kept_and_20_percent_outside_refused() -> None:
     """The same checks over 20 teaching draws of 6 tracks per pose (dimension model
-    alone): 6 draws cannot pin a family's ends, so a share: measured 147 of 160
-    corners kept, 229 of 240 20 %-outside sizes refused."""
+    alone): 6 draws cannot pin a family's ends, so a share: measured 153 of 160
+    corners kept, 230 of 240 20 %-outside sizes refused (with the margin of
+    leave-one-track-out alone, before the ranges were widened for the family's ends:
+    147 and 230)."""
     kept = refused = 0
     for seed in range(20):
         _, y, _, d = taught(seed)
@@ -95,7 +99,7 @@ def test_over_random_teaching_draws_the_family_is_kept_and_20_percent_outside_re
                     s = np.ones(3)
                     s[axis] = f
                     refused += not dm.accepts(1, n * s)
-    assert kept / 160 >= 0.9 and refused / 240 >= 0.93
+    assert kept / 160 >= 0.95 and refused / 240 >= 0.93
 
 
 def test_poses_are_told_apart_and_a_pose_seen_once_gets_the_pooled_spread() -> None:
@@ -119,6 +123,14 @@ def test_the_margin_is_chosen_on_held_out_tracks() -> None:
     assert ch["held_out_tracks"] == 20 and ch["held_out_accepted"] >= 0.9
     assert ch["impostors_accepted"] == 0.0
     assert 0.0 <= dm.margin <= 2.0
+    # ten tracks of one pose per class: the ends need about a quarter of a half-range;
+    # each class's ranges reach that with the margin (or the margin itself if wider)
+    need = edge_margin((10,))
+    assert 0.2 < need < 0.35 and edge_margin((5, 5)) > edge_margin((8, 8)) > need
+    assert dm.info["ends_margin"] == [max(need, dm.margin)] * 2
+    widened = fit_dims_model([a, b], margin=0.0)
+    assert widened.info["ends_margin"] == [need, need]
+    assert widened.accepts(0, a.max(axis=0) * 1.02) and not widened.accepts(0, a.max(axis=0) * 1.2)
     assert fit_dims_model([a, b], margin=0.5).margin == 0.5
 
 
@@ -159,6 +171,29 @@ def test_fusion_weighs_views_by_how_well_they_saw_the_object() -> None:
     np.testing.assert_allclose(fuse_features(x, np.zeros(2)), [0.5, 1.0])
     with pytest.raises(ValueError, match="weights"):
         fuse_features(x, np.array([1.0, -1.0]))
+
+
+def test_a_track_is_decided_from_its_whole_transit_not_its_last_frames(
+    model: tuple[object, np.ndarray],
+) -> None:
+    """A panel seen like its teaching for most of its transit, and like no taught class
+    in its last frames (it leaves the view: seen from one side): the default decision
+    (every whole view, weighted by points) names it; the paper's last 8 frames do not
+    (what the cell did before, ``classify.average_frames`` 8)."""
+    clf, _ = model
+    rng = np.random.default_rng(3)
+    views = [rng.normal((0.0, 0.0), 0.3, 2) for _ in range(24)]
+    views += [rng.normal((2.0, 2.0), 0.3, 2) for _ in range(6)]  # between the classes
+    points = [400] * 30
+    dims = np.asarray(PANEL["face_up"])
+    m = Model(clf, FeatureParams(sets=("laplacian",)), {})  # type: ignore[arg-type]
+    default = ClassifySection().average_frames
+    assert default == ALL_VIEWS
+    assert TrackClassifier(m, default).classify(views, dims, points).class_name == "panel"
+    assert TrackClassifier(m, 8).classify(views, dims, points).class_name == "unknown"
+    assert last_views(views, 8) == views[-8:] and last_views(views, ALL_VIEWS) is views
+    with pytest.raises(ValueError, match="average_frames: need >= 0"):
+        last_views(views, -1)
 
 
 def test_a_model_of_the_old_format_is_refused_with_retrain(tmp_path: Path) -> None:
