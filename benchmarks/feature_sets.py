@@ -2,18 +2,18 @@
 eigenvalues against the height-profile and outline descriptors (issue 21, item 7).
 
     python benchmarks/feature_sets.py --work DIR [--cells 1,2,3] [--widths 320]
-                                      [--sets laplacian,profile,both]
+                                      [--sets laplacian,profile,both] [--window 0]
 
 Reads the labelled tracks ``benchmarks/track_cache.py --work DIR`` kept (development
 cells; every view carries both sets and the dimensions, ``robustness.BOTH_SETS``),
 and per cell and feature set trains the classifier on the teaching tracks with that
 set's columns alone, as ``tofcell train`` does, and decides every test track as the
-live system does (:class:`TrackClassifier`: the last 8 whole views weighted by their
-points, exactly one SVM positive, the dimension model; a box no SVM claims is a
-box). Prints per set: taught tracks named right, never-taught tracks unknown (or
-box), round never-taught shapes reported as box, the cross-validation's share, and
-the misses. Development cells only: the choice of the default set is made here; the
-held-out figures come from ``benchmarks/robustness.py``.
+live system does (:class:`TrackClassifier`: every whole view, or the last
+``--window``, weighted by their points, exactly one SVM positive, the dimension
+model; a box no SVM claims is a box). Prints per set: taught tracks named right,
+never-taught tracks unknown (or box), round never-taught shapes reported as box, the
+cross-validation's share, and the misses. Development cells only: the choice of the
+default set is made here; the held-out figures come from ``benchmarks/robustness.py``.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from cell_tracks import load_cell
 from robustness import BOTH_SETS, ROUND, SET_CHOICES, TAUGHT, score_tools
 
+from tofcell.app.config import ClassifySection
 from tofcell.hw.sim.random_cell import HELD_OUT_FIRST
 
 #: the sets compared: each with the dimensions (robustness' and both together)
@@ -45,7 +46,12 @@ def main() -> None:
     ap.add_argument("--cells", default="")
     ap.add_argument("--widths", default="320")
     ap.add_argument("--sets", default=",".join(SETS))
-    ap.add_argument("--window", type=int, default=8, help="views fused (average_frames)")
+    ap.add_argument(
+        "--window",
+        type=int,
+        default=ClassifySection().average_frames,
+        help="views fused (classify.average_frames: 0 every whole view, the default)",
+    )
     a = ap.parse_args()
     paths = sorted(a.work.glob("tracks-*.npz"))
     if a.cells:
