@@ -1850,7 +1850,8 @@ def build_parser() -> argparse.ArgumentParser:
         parents=[verbose],
         help="success rates of a model on labelled recordings (the paper's Table 2)",
         description="Replay each recording, classify every whole frame and every track "
-        "(features averaged over its last 3, 5 and 8 frames), print the success rates "
+        "(features averaged over its last 3, 5 and 8 frames and over all of them), print the "
+        "success rates "
         "per class in the layout of the paper's Table 2, and write a confusion matrix "
         "and features.png, the means and standard deviations per class of the model's "
         "first feature set (the eigenvalues: the paper's Figure 10). "
