@@ -95,6 +95,15 @@ def main() -> None:
             f"{100 * cv:.1f} % | {len(rows[n]) - len(ok)} |"
         )
     for n in names:
+        cost = [r["decide_ms_per_track"] for r in rows[n] if r.get("decide_ms_per_track")]
+        views = [r["views_per_track"] for r in rows[n] if r.get("views_per_track")]
+        if cost:
+            print(
+                f"decision {n}: median {sorted(cost)[len(cost) // 2]:.2f} ms per track over the "
+                f"cells' medians ({min(cost):.2f}-{max(cost):.2f}), {sum(views) / len(views):.0f} "
+                "views fused per track on average"
+            )
+    for n in names:
         ms = [f"cell {r['cell']}: {m}" for r in rows[n] if "misses" in r for m in r["misses"]]
         print(f"misses {n}: " + ("; ".join(ms) or "none"))
     print(f"round kinds: {', '.join(ROUND)}; taught: {', '.join(TAUGHT)}")

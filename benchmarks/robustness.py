@@ -216,8 +216,11 @@ def score_tools(
     tc = TrackClassifier(model, average_frames)
     right = unknown = round_box = n_round = 0
     misses = []
+    decide_s: list[float] = []
     for t in test_s:
+        t0 = time.perf_counter()
         d = tc.for_track(t.kind, t.features, np.array(t.track_dims), points=t.points)
+        decide_s.append(time.perf_counter() - t0)
         if t.class_name in TAUGHT:
             ok = d.class_name == t.class_name
             right += ok
@@ -238,6 +241,10 @@ def score_tools(
         "round_box": round_box,
         "round_tracks": n_round,
         "misses": misses,
+        # the decision's cost, once per track (fusion of its views, SVMs, dimension
+        # model, calibration): median ms, and the views fused
+        "decide_ms_per_track": 1e3 * float(np.median(decide_s)) if decide_s else None,
+        "views_per_track": float(np.mean([len(t.features) for t in test_s])) if test_s else None,
     }
 
 
