@@ -49,7 +49,7 @@ def rotated(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from tofcell.models.store import load_model, model_dir_of
 
     d = tmp_path_factory.mktemp("rotated")
-    model = TrackClassifier(load_model(model_dir_of("default")), 8)
+    model = TrackClassifier(load_model(model_dir_of("default")))  # every whole view
     run(RunConfig(cell(LogSection(dir=str(d), max_file_mb=MAX_FILE_MB)), classifier=model))
     return d
 
@@ -78,6 +78,11 @@ def test_every_file_of_a_run_names_its_run_its_place_and_the_file_before(rotated
     assert len({m["run_id"] for m in metas}) == 1 and metas[0]["run_id"]
     assert [int(m["file_seq"]) for m in metas] == list(range(1, len(files) + 1))
     assert [m["prev_file"] for m in metas] == ["", *(p.name for p in files[:-1])]
+    # the decision's window as the replay reads it back: 0 (every whole view) is a
+    # window, not "not recorded" (a replay then took the configuration's)
+    from tofcell.app.offline import recorded_average_frames
+
+    assert metas[0]["average_frames"] == "0" and recorded_average_frames(files[0]) == 0
     # and an index of what it holds, written when it completed: a folder is listed
     # and a result found from the files' summaries
     for p in files:
