@@ -35,22 +35,30 @@ def load(folders: list[Path], width: int) -> dict[int, dict[str, Any]]:
     return out
 
 
-def figures(t: dict[str, Any] | None, missed: int) -> tuple[int, int, int, int, int, int] | None:
-    """(right, taught, unknown, untaught, round as box, round) of one set's figures."""
-    if t is None or "right" not in t:
+def figures(v: dict[str, Any] | None, cell: dict[str, Any]) -> tuple[int, ...] | None:
+    """(right, taught, unknown, untaught, round as box, round) of one set's figures
+    ``v`` in a cell's tools figures ``cell``; a refused teaching: every test object of
+    the cell wrong (as ``robustness.tools_totals`` counts it); None: not run."""
+    if v is None:
         return None
+    missed = cell.get("test_missed", 0)
+    if "right" not in v:
+        taught = cell.get("test_taught_tracks", 0) + missed
+        return (0, taught, 0, cell.get("test_untaught_tracks", 0), 0, 0)
     return (
-        t["right"],
-        t["taught_tracks"] + missed,
-        t["unknown"],
-        t["untaught_tracks"],
-        t["round_box"],
-        t["round_tracks"],
+        v["right"],
+        v["taught_tracks"] + missed,
+        v["unknown"],
+        v["untaught_tracks"],
+        v["round_box"],
+        v["round_tracks"],
     )
 
 
-def cell_text(f: tuple[int, ...] | None) -> str:
-    return "-" if f is None else f"{f[0]}/{f[1]} / {f[2]}/{f[3]} / {f[4]}"
+def cell_text(f: tuple[int, ...] | None, refused: bool = False) -> str:
+    if f is None:
+        return "-"
+    return ("refused: " if refused else "") + f"{f[0]}/{f[1]} / {f[2]}/{f[3]} / {f[4]}"
 
 
 def total_text(fs: list[tuple[int, ...]]) -> str:
@@ -88,12 +96,13 @@ def main() -> None:
             b, af = before.get(c, {}).get("tools"), after.get(c, {}).get("tools")
             row = [str(c)]
             for n in names:
-                f = figures((b or {}).get("by_set", {}).get(n), (b or {}).get("test_missed", 0))
-                row.append(cell_text(f))
+                v = (b or {}).get("by_set", {}).get(n)
+                f = figures(v, b or {})
+                row.append(cell_text(f, v is not None and "right" not in v))
                 if f is not None and af is not None:
                     tot[n].append(f)
-            fa = figures(af, (af or {}).get("test_missed", 0))
-            row.append(cell_text(fa))
+            fa = figures(af, af or {})
+            row.append(cell_text(fa, af is not None and "right" not in af))
             if fa is not None:
                 tot["after"].append(fa)
             row.append("-" if b is None else str(b.get("test_extra", 0)))

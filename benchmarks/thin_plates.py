@@ -1,0 +1,67 @@
+"""Thin plates in noisy cells at both widths: found, missed, extra, and views with
+shape features (the teaching of a class needs them).
+
+    python benchmarks/thin_plates.py [--cells 100] [--widths 640,320] [--count 6] [--seed 1]
+
+Per cell and width: the cell's empty-belt calibration, then a stream of ``--count``
+plates of the simulator's family (random stable poses, +-15 % sizes; the tools
+part's stream of ``benchmarks/robustness.py``) through the pipeline, tracker and
+the features' stage, scored against the ground truth. Development cells only (below
+1000): it is for finding out why (issue 21: held-out cell 1004 at 640x480 refused to
+teach plates, "no object with shape features tracked").
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from robustness import CAL_FRAMES, empty_calibration, run, stream, with_stream
+
+from tofcell.app.config import CellConfig
+from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, random_cell
+from tofcell.hw.sim.score import score
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cells", default="100")
+    ap.add_argument("--widths", default="640,320")
+    ap.add_argument("--count", type=int, default=6)
+    ap.add_argument("--seed", type=int, default=1)
+    a = ap.parse_args()
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}"
+    )
+    print(
+        "| cell | px | plates | results | missed | extra | views with features per result "
+        "| heights mm |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for c in (int(x) for x in a.cells.split(",")):
+        if c >= HELD_OUT_FIRST:
+            sys.exit(f"thin_plates: cell {c} is held out: development cells only")
+        for w in (int(x) for x in a.widths.split(",")):
+            s0, config = random_cell(c, w), CellConfig()
+            cal = empty_calibration(s0, config)
+            s = with_stream(s0, stream(("plate",), a.count), a.seed)
+            results, cell = run(s, a.seed, cal, config, True)
+            dicts = [r.to_dict() for r in results]
+            sc = score(dicts, cell.ground_truth(), CAL_FRAMES / s.fps, s.duration_s)
+            views = [len(r.track.frame_features) for r in results]
+            heights = [round(1e3 * r.track.height_m) for r in results]
+            print(
+                f"| {c} | {w} | {a.count} | {len(results)} | {len(sc.missed)} | "
+                f"{len(sc.phantoms)} | {views or '-'} | {heights or '-'} |"
+            )
+
+
+if __name__ == "__main__":
+    main()
