@@ -153,8 +153,14 @@ def test_rotation_and_retention_keep_the_folder_under_its_cap(tmp_path: Path) ->
     stats = run(RunConfig(cell(log)))
     files = sorted(tmp_path.glob("*.mcap"))
     assert not list(tmp_path.glob("*" + ACTIVE))
-    total_mb = sum(p.stat().st_size for p in files) / 1e6
-    assert total_mb <= 1.0 + 0.35  # the cap, and the last file completed after the check
+    sizes_mb = [p.stat().st_size / 1e6 for p in files]
+    # the retention's rule, checked when the last file opened: the files kept before it,
+    # with room for it at max_file_mb, within the cap. (Not the total: a file completes
+    # on the write that takes it past max_file_mb, a whole frame of a few hundred kB
+    # here, and which frame that is depends on where the status records fell, every
+    # 0.5 s of wall time: the total reached 1.36 MB on a loaded machine, 0.95 on a
+    # quiet one.)
+    assert sum(sizes_mb[:-1]) + 0.3 <= 1.0 + 1e-9, sizes_mb
     assert len(files) >= 2
     # every kept file is complete and replays on its own: its own calibration and,
     # before its first frame, the camera's intrinsics and the belt frame
