@@ -2,18 +2,23 @@
 shape features (the teaching of a class needs them).
 
     python benchmarks/thin_plates.py [--cells 100] [--widths 640,320] [--count 6] [--seed 1]
+                                     [--kind plate] [--smooth-max-pixels N]
 
 Per cell and width: the cell's empty-belt calibration, then a stream of ``--count``
 plates of the simulator's family (random stable poses, +-15 % sizes; the tools
 part's stream of ``benchmarks/robustness.py``) through the pipeline, tracker and
 the features' stage, scored against the ground truth. Development cells only (below
 1000): it is for finding out why (issue 21: held-out cell 1004 at 640x480 refused to
-teach plates, "no object with shape features tracked").
+teach plates, "no object with shape features tracked"). ``--kind box`` streams boxes
+instead, and ``--smooth-max-pixels`` overrides ``pipeline.mask.smooth_max_pixels`` (the
+cells the 5 x 5 mean test of a thin object applies to): the trade-off between thin
+plates found at 640x480 and boxes bridged (development cell 16).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import sys
@@ -36,12 +41,20 @@ def main() -> None:
     ap.add_argument("--widths", default="640,320")
     ap.add_argument("--count", type=int, default=6)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--kind", default="plate")
+    ap.add_argument("--smooth-max-pixels", type=int)
     a = ap.parse_args()
+    config = CellConfig()
+    if a.smooth_max_pixels is not None:
+        p = config.pipeline
+        mask = dataclasses.replace(p.mask, smooth_max_pixels=a.smooth_max_pixels)
+        config = dataclasses.replace(config, pipeline=dataclasses.replace(p, mask=mask))
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}"
     )
+    print(f"kind {a.kind}, mask.smooth_max_pixels {config.pipeline.mask.smooth_max_pixels}")
     print(
-        "| cell | px | plates | results | missed | extra | views with features per result "
+        "| cell | px | objects | results | missed | extra | views with features per result "
         "| heights mm |"
     )
     print("|---|---|---|---|---|---|---|---|")
@@ -49,9 +62,9 @@ def main() -> None:
         if c >= HELD_OUT_FIRST:
             sys.exit(f"thin_plates: cell {c} is held out: development cells only")
         for w in (int(x) for x in a.widths.split(",")):
-            s0, config = random_cell(c, w), CellConfig()
+            s0 = random_cell(c, w)
             cal = empty_calibration(s0, config)
-            s = with_stream(s0, stream(("plate",), a.count), a.seed)
+            s = with_stream(s0, stream((a.kind,), a.count), a.seed)
             results, cell = run(s, a.seed, cal, config, True)
             dicts = [r.to_dict() for r in results]
             sc = score(dicts, cell.ground_truth(), CAL_FRAMES / s.fps, s.duration_s)
