@@ -91,7 +91,7 @@ def main() -> None:
             + " | after (default) | extra before | extra after |"
         )
         print("|---" * (len(names) + 4) + "|")
-        tot: dict[str, list[tuple[int, ...]]] = {n: [] for n in [*names, "after"]}
+        tot: dict[str, list[tuple[int, ...]]] = {n: [] for n in [*names, "after", "both"]}
         for c in cells:
             b, af = before.get(c, {}).get("tools"), after.get(c, {}).get("tools")
             row = [str(c)]
@@ -105,6 +105,8 @@ def main() -> None:
             row.append(cell_text(fa, af is not None and "right" not in af))
             if fa is not None:
                 tot["after"].append(fa)
+                if b is not None:
+                    tot["both"].append(fa)
             row.append("-" if b is None else str(b.get("test_extra", 0)))
             row.append("-" if af is None else str(af.get("test_extra", 0)))
             print("| " + " | ".join(row) + " |")
@@ -116,6 +118,13 @@ def main() -> None:
             + f"{sum(before[c]['tools'].get('test_extra', 0) for c in before if c in after)} | "
             + f"{sum(u['tools'].get('test_extra', 0) for u in after.values())} |"
         )
+        if len(tot["both"]) < len(tot["after"]):
+            print(
+                f"| after, on the {n_both} cells in both | "
+                + " | ".join("" for _ in names)
+                + f" | {total_text(tot['both'])} | | "
+                + f"{sum(after[c]['tools'].get('test_extra', 0) for c in after if c in before)} |"
+            )
 
 
 if __name__ == "__main__":

@@ -470,7 +470,7 @@ def tools_totals(units: list[dict[str, Any]]) -> list[str]:
         right = n = unk = n_unk = rb = n_rb = refused = 0
         for t in tools:
             v = t.get("by_set", {}).get(name)
-            if v is None and "refused" in t:  # (figures of before the sets)
+            if v is None and "refused" in t and not t.get("by_set"):  # (before the sets)
                 v = {"refused": t["refused"]}
             if v is None:
                 continue
