@@ -1856,8 +1856,8 @@ def build_parser() -> argparse.ArgumentParser:
         "and features.png, the means and standard deviations per class of the model's "
         "first feature set (the eigenvalues: the paper's Figure 10). "
         "A class the model does not know is scored on being reported unknown. Then the "
-        "per-track confusion matrix (each track decided as the cell decides it, over "
-        "classify.average_frames frames: rows the true classes, never-taught ones "
+        "per-track confusion matrix (each track decided as the cell decides it, from the "
+        "views classify.average_frames fuses, 0 all: rows the true classes, never-taught ones "
         "included; columns each class, unknown, box), per-class precision and recall and "
         "the unknown rate, as a table and as confusion_tracks.png.",
     )

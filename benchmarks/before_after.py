@@ -55,6 +55,11 @@ def figures(v: dict[str, Any] | None, cell: dict[str, Any]) -> tuple[int, ...] |
     )
 
 
+def extra(u: dict[str, Any]) -> int:
+    """A cell's extra results in its tools run (0 without one)."""
+    return int((u.get("tools") or {}).get("test_extra", 0))
+
+
 def cell_text(f: tuple[int, ...] | None, refused: bool = False) -> str:
     if f is None:
         return "-"
@@ -115,15 +120,15 @@ def main() -> None:
             f"| total ({len(tot['after'])} cells after; before: the {n_both} cells in both) | "
             + " | ".join(total_text(tot[n]) for n in names)
             + f" | {total_text(tot['after'])} | "
-            + f"{sum(before[c]['tools'].get('test_extra', 0) for c in before if c in after)} | "
-            + f"{sum(u['tools'].get('test_extra', 0) for u in after.values())} |"
+            + f"{sum(extra(before[c]) for c in before if c in after)} | "
+            + f"{sum(extra(u) for u in after.values())} |"
         )
         if len(tot["both"]) < len(tot["after"]):
             print(
                 f"| after, on the {n_both} cells in both | "
                 + " | ".join("" for _ in names)
                 + f" | {total_text(tot['both'])} | | "
-                + f"{sum(after[c]['tools'].get('test_extra', 0) for c in after if c in before)} |"
+                + f"{sum(extra(after[c]) for c in after if c in before)} |"
             )
 
 

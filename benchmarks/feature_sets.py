@@ -57,6 +57,8 @@ def main() -> None:
     if a.cells:
         want = {(int(c), int(w)) for c in a.cells.split(",") for w in a.widths.split(",")}
         paths = [p for p in paths if tuple(int(v) for v in p.stem.split("-")[1:]) in want]
+    if a.window < 0:
+        ap.error(f"--window {a.window}: need >= 0 (0: every whole view)")
     names = a.sets.split(",")
     t0 = time.perf_counter()
     rows: dict[str, list[dict[str, Any]]] = {n: [] for n in names}

@@ -64,6 +64,7 @@ from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, duration_for, random_cell
 from tofcell.hw.sim.scenario import RandomStream, Scenario
 from tofcell.hw.sim.score import score
 from tofcell.hw.sim.shapes import TRAINED_TOOLS
+from tofcell.models.classifier import last_views
 from tofcell.models.errors import ModelError
 from tofcell.models.features import FeatureParams
 from tofcell.models.store import Model
@@ -244,7 +245,11 @@ def score_tools(
         # the decision's cost, once per track (fusion of its views, SVMs, dimension
         # model, calibration): median ms, and the views fused
         "decide_ms_per_track": 1e3 * float(np.median(decide_s)) if decide_s else None,
-        "views_per_track": float(np.mean([len(t.features) for t in test_s])) if test_s else None,
+        "views_per_track": (
+            float(np.mean([len(last_views(t.features, average_frames)) for t in test_s]))
+            if test_s
+            else None
+        ),
     }
 
 

@@ -44,7 +44,7 @@ to the family, and one **open-set margin** chosen on held-out teaching tracks:
    +-15 % sizes must be recognised at its extremes. So a class's ranges are widened
    until they reach, with the margin, what its ends need for its tracks per pose
    (:func:`edge_margin`, a seeded simulation of this very fit: 0.47 half-ranges for
-   two poses of five tracks, 0.29 for two of eight, 0.23 for one of ten), short of
+   two poses of five tracks, 0.29 for two of eight, 0.28 for one of ten), short of
    the nearest impostor (another class's track) beyond the margin. A class whose
    margin already reaches that is not widened.
 
@@ -261,10 +261,10 @@ def edge_margin(pose_sizes: tuple[int, ...]) -> float:
     (seeded: deterministic) and fitted as :func:`_ranges` fits it before it widens
     (each pose's mid-range +- the class's median unbiased relative half-width, or the
     pose's own where wider); each axis's ends, 1 - s and 1 + s, against their pose's
-    range. :func:`_ranges` widens each half-range by 1 + this.
+    range. :func:`_widen_for_ends` widens a class's ranges so that they reach it.
 
     n draws of a family rarely reach its ends: from two poses of five tracks, an end
-    lies 0.47 half-ranges out (95th percentile), from two of eight 0.29, from ten 0.23;
+    lies 0.47 half-ranges out (95th percentile), from two of eight 0.29, from ten 0.28;
     and a class taught at +-15 % sizes must be recognised at its extremes. Scale-free
     (the excess is in units of the class's own spread); 0 without a pose of two."""
     ns = [n for n in pose_sizes if n >= 2]
@@ -293,7 +293,8 @@ def choose_margin(
     half: float,
 ) -> tuple[float, dict[str, Any]]:
     """The open-set margin by leave-one-track-out (module docstring), with the held-out
-    and impostor acceptance at the chosen margin."""
+    and impostor acceptance at the chosen margin (of the ranges ``rng`` as given: before
+    :func:`_widen_for_ends`)."""
     held: list[float] = []
     for d in per_class:
         for g in poses(d):

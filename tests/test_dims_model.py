@@ -14,7 +14,7 @@ from tofcell.app.classify import TrackClassifier
 from tofcell.app.config import ClassifySection
 from tofcell.models.calibration import platt_apply, platt_fit, reliability
 from tofcell.models.classifier import ALL_VIEWS, fuse_features, last_views, train
-from tofcell.models.dimensions import edge_margin, fit_dims_model
+from tofcell.models.dimensions import _ranges, edge_margin, fit_dims_model, pooled_half_width
 from tofcell.models.errors import ModelError
 from tofcell.models.features import FeatureParams
 from tofcell.models.store import ARRAYS, META, Model, load_model, save_model
@@ -131,6 +131,18 @@ def test_the_margin_is_chosen_on_held_out_tracks() -> None:
     widened = fit_dims_model([a, b], margin=0.0)
     assert widened.info["ends_margin"] == [need, need]
     assert widened.accepts(0, a.max(axis=0) * 1.02) and not widened.accepts(0, a.max(axis=0) * 1.2)
+    # with a margin m below the need, the widened ranges and m reach the need exactly,
+    # in half-ranges of the unwidened fit
+    m = fit_dims_model([a, b], margin=0.1)
+    lo, hi = _ranges(a, pooled_half_width([a, b]))
+    h = 0.5 * (hi[0] - lo[0])
+    for axis in range(3):
+        at = 0.5 * (lo[0] + hi[0])
+        for end, sign in ((hi[0], 1.0), (lo[0], -1.0)):
+            inside, beyond = at.copy(), at.copy()
+            inside[axis] = end[axis] + sign * (need - 0.01) * h[axis]
+            beyond[axis] = end[axis] + sign * (need + 0.01) * h[axis]
+            assert m.accepts(0, inside) and not m.accepts(0, beyond), (axis, sign)
     assert fit_dims_model([a, b], margin=0.5).margin == 0.5
 
 
