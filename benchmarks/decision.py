@@ -123,9 +123,7 @@ def trained(ct: CellTracks, work: Path, retrain: bool, sets: tuple[str, ...]) ->
             ]
         )
         return clf
-    clf = train_from_tracks(
-        ct.teach, TAUGHT, seed=0, dimension_check=True, average_frames=WINDOW
-    )
+    clf = train_from_tracks(ct.teach, TAUGHT, seed=0, dimension_check=True, average_frames=WINDOW)
     save_model(d, clf, features_of(sets), {"digest": f"cell {ct.cell}"})
     return clf
 
