@@ -218,17 +218,31 @@ def fit_dims_model(
         "pose_link": POSE_LINK,
         "half_width": [class_half_width(d, pooled) for d in per_class],
     }
+    imp = impostor_excesses(per_class, rng)
     if margin is None:
-        margin, info["margin_choice"] = choose_margin(per_class, rng, pooled)
-    rng, info["ends_margin"] = _widen_for_ends(per_class, rng, float(margin))
+        margin, info["margin_choice"] = choose_margin(per_class, pooled, imp)
+    rng, info["ends_margin"] = _widen_for_ends(per_class, rng, float(margin), imp)
     view = None if view_deviations_m is None else [view_spread(d) for d in view_deviations_m]
     return DimsModel([r[0] for r in rng], [r[1] for r in rng], float(margin), info, view)
+
+
+def impostor_excesses(
+    per_class: list[NDArray[np.float64]],
+    rng: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+) -> list[NDArray[np.float64]]:
+    """Per class k, the excess against its ranges ``rng[k]`` of every other class's
+    track: the impostors of the margin's choice and of the widening for the ends."""
+    return [
+        np.array([excess(lo, hi, row) for j, d in enumerate(per_class) if j != k for row in d])
+        for k, (lo, hi) in enumerate(rng)
+    ]
 
 
 def _widen_for_ends(
     per_class: list[NDArray[np.float64]],
     rng: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
     margin: float,
+    impostors: list[NDArray[np.float64]],
 ) -> tuple[list[tuple[NDArray[np.float64], NDArray[np.float64]]], list[float]]:
     """Each class's ranges widened so that with ``margin`` they accept up to what its
     family's ends need (:func:`edge_margin` of its tracks per pose), short of the
@@ -237,9 +251,7 @@ def _widen_for_ends(
     out, reach = [], []
     for k, (lo, hi) in enumerate(rng):
         target = max(margin, edge_margin(tuple(len(g) for g in poses(per_class[k]))))
-        imp = np.array(
-            [excess(lo, hi, row) for j, d in enumerate(per_class) if j != k for row in d]
-        )
+        imp = impostors[k]
         beyond = imp[imp > margin + 1e-12]
         if beyond.size:  # stop halfway to the nearest impostor
             target = min(target, 0.5 * (margin + float(beyond.min())))
@@ -289,12 +301,12 @@ def edge_margin(pose_sizes: tuple[int, ...]) -> float:
 
 def choose_margin(
     per_class: list[NDArray[np.float64]],
-    rng: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
     half: float,
+    impostors: list[NDArray[np.float64]],
 ) -> tuple[float, dict[str, Any]]:
     """The open-set margin by leave-one-track-out (module docstring), with the held-out
-    and impostor acceptance at the chosen margin (of the ranges ``rng`` as given: before
-    :func:`_widen_for_ends`)."""
+    and impostor acceptance at the chosen margin; ``impostors``: per class,
+    :func:`impostor_excesses` against its ranges before :func:`_widen_for_ends`."""
     held: list[float] = []
     for d in per_class:
         for g in poses(d):
@@ -304,12 +316,8 @@ def choose_margin(
                 rest = np.delete(d, i, axis=0)
                 lo, hi = _ranges(rest, half)
                 held.append(excess(lo, hi, d[i]))
-    imp: list[float] = []
-    for k, (lo, hi) in enumerate(rng):
-        for j, d in enumerate(per_class):
-            if j != k:
-                imp += [excess(lo, hi, row) for row in d]
-    h, im = np.array(held), np.array(imp)
+    h = np.array(held)
+    im = np.concatenate(impostors) if impostors else np.zeros(0)
     best_m, best_j = MARGIN_GRID[-1] if not held else 0.0, -np.inf
     if held:
         for m in MARGIN_GRID:
