@@ -2,7 +2,7 @@
 shape features (the teaching of a class needs them).
 
     python benchmarks/thin_plates.py [--cells 100] [--widths 640,320] [--count 6] [--seed 1]
-                                     [--kind plate] [--smooth-max-pixels N]
+                                     [--kind plate] [--smooth-max-pixels N] [--detail]
 
 Per cell and width: the cell's empty-belt calibration, then a stream of ``--count``
 plates of the simulator's family (random stable poses, +-15 % sizes; the tools
@@ -11,8 +11,9 @@ the features' stage, scored against the ground truth. Development cells only (be
 1000): it is for finding out why (issue 21: held-out cell 1004 at 640x480 refused to
 teach plates, "no object with shape features tracked"). ``--kind box`` streams boxes
 instead, and ``--smooth-max-pixels`` overrides ``pipeline.mask.smooth_max_pixels`` (the
-cells the 5 x 5 mean test of a thin object applies to): the trade-off between thin
-plates found at 640x480 and boxes bridged (development cell 16).
+cells the 5 x 5 mean test of a thin object applies to; 0 = every cell, the default).
+``--detail`` prints each missed object and each extra result (with the object nearest
+it then).
 """
 
 from __future__ import annotations
@@ -28,11 +29,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import numpy as np
 from robustness import CAL_FRAMES, empty_calibration, run, stream, with_stream
 
 from tofcell.app.config import CellConfig
 from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, random_cell
-from tofcell.hw.sim.score import score
+from tofcell.hw.sim.score import score, truth_xy
 
 
 def main() -> None:
@@ -43,6 +45,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--kind", default="plate")
     ap.add_argument("--smooth-max-pixels", type=int)
+    ap.add_argument("--detail", action="store_true", help="print the missed and extra")
     a = ap.parse_args()
     config = CellConfig()
     if a.smooth_max_pixels is not None:
@@ -74,6 +77,25 @@ def main() -> None:
                 f"| {c} | {w} | {a.count} | {len(results)} | {len(sc.missed)} | "
                 f"{len(sc.phantoms)} | {views or '-'} | {heights or '-'} |"
             )
+            if a.detail:
+                for o in sc.missed:
+                    size = [round(1e3 * v) for v in o["size_m"]]
+                    print(f"  missed: {o['kind']} {size} mm, entered {o['t_enter_s']:.1f} s")
+                truth = cell.ground_truth()
+                for r in sc.phantoms:
+                    t = r["t_last_ns"] * 1e-9
+                    at = (r["x_mm"] / 1e3, r["y_mm"] / 1e3)
+                    near = min(
+                        truth["objects"],
+                        key=lambda o: float(np.hypot(*np.subtract(truth_xy(o, t, truth), at))),
+                    )
+                    nx, ny = truth_xy(near, t, truth)
+                    print(
+                        f"  extra: {r['length_mm']:.0f} x {r['width_mm']:.0f} x "
+                        f"{r['height_mm']:.0f} mm at x {r['x_mm']:.0f} y {r['y_mm']:.0f} mm, "
+                        f"{t:.1f} s, first {r['t_first_ns'] * 1e-9:.1f} s; nearest object "
+                        f"{near['id']} {near['kind']} at x {1e3 * nx:.0f} y {1e3 * ny:.0f} mm"
+                    )
 
 
 if __name__ == "__main__":

@@ -6,10 +6,12 @@ Each gives one result."""
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import cv2
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from tofcell.app.runner import Runner
 from tofcell.app.sinks.memory import ListSink
@@ -121,3 +123,93 @@ def test_long_objects_at_the_far_end_of_a_tilted_low_resolution_view_give_one_re
     sc = score(results, cell.ground_truth(), CAL_FRAMES / s.fps, s.duration_s)
     assert not sc.missed and not sc.phantoms
     assert len(sc.matched) == 2
+
+
+def test_thin_plates_at_640x480_in_a_noisy_cell_give_one_result_each() -> None:
+    """Development cell 100 at 640x480 (issue 21: held-out cells 1004 and 1014 refused
+    to teach plates at 640x480, none was tracked): cells hold 3-6 pixels, so the
+    square's mean ran almost nowhere and a 5-7 mm plate under 7-9 mm of noise per cell
+    was not found (0 of 6 before the guarded square)."""
+    s = random_cell(100, 640)
+    empty = SimCell(dataclasses.replace(s, stream=dataclasses.replace(s.stream, random=None)), 0)
+    cal = calibrate([empty.frame(i) for i in range(CAL_FRAMES)])
+    stream = RandomStream(count=2, kinds=("plate",), gap_m=(0.25, 0.3), shape_variation=0.15)
+    s = dataclasses.replace(s, stream=dataclasses.replace(s.stream, random=stream))
+    s = dataclasses.replace(s, duration_s=duration_for(s, 3))
+    truth = SimCell(s, 3).ground_truth()["objects"]
+    assert [o["kind"] for o in truth] == ["plate", "plate"]
+    assert max(o["size_m"][2] for o in truth) < 0.008
+    sc = run(s, cal, PipelineConfig())
+    assert not sc.missed and not sc.phantoms
+    for r, _ in sc.matched:
+        assert r["n_frames"] > 30 and r["length_mm"] > 200
+
+
+def _noisy_belt(shape: tuple[int, int], sigma_m: float, seed: int) -> NDArray[np.float64]:
+    return np.random.default_rng(seed).normal(0.0, sigma_m, shape)
+
+
+#: a dense grid (640x480: 4 pixels a cell) with 6 mm of noise per cell's mean
+DENSE_PX = 4
+SIGMA_M = 0.006
+
+
+def _guarded(h: NDArray[np.float64], **kw: Any) -> NDArray[np.uint8]:
+    noise = np.full(h.shape, SIGMA_M)
+    px = np.full(h.size, DENSE_PX, dtype=np.int32)
+    count = kw.pop("count", px.reshape(h.shape))
+    return object_mask(h, MaskConfig(), noise, px, count, **kw)
+
+
+def _plain(h: NDArray[np.float64]) -> NDArray[np.uint8]:
+    """The square over every cell (what the cells of one or two pixels take)."""
+    noise = np.full(h.shape, SIGMA_M)
+    return object_mask(h, MaskConfig(smooth_max_pixels=DENSE_PX), noise, np.full(h.size, DENSE_PX))
+
+
+def test_the_guarded_square_finds_a_plate_under_the_noise_of_a_dense_grid() -> None:
+    h = _noisy_belt((80, 80), SIGMA_M, 1)
+    h[20:60, 25:55] += 0.005  # a 5 mm plate, 200 x 150 mm
+    per_cell = object_mask(h, MaskConfig(smooth_cells=1), np.full(h.shape, SIGMA_M))
+    assert per_cell[20:60, 25:55].mean() < 0.1
+    mask = _guarded(h, empty_height_m=np.zeros(h.shape), thin_usable=np.ones(h.shape, bool))
+    n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    assert n - 1 == 1  # one object, the plate's extent
+    x, y, w, hh, _ = stats[1]
+    assert abs(y - 20) <= 2 and abs(y + hh - 60) <= 2 and abs(x - 25) <= 2 and abs(x + w - 55) <= 2
+
+
+def test_a_belt_edge_above_the_surface_model_is_not_an_object() -> None:
+    """Development cell 16 at 640x480: the belt's outer 2-3 cm stand 8 mm above the
+    surface model on the empty belt (the calibration's static scene says so, see
+    ``Scene.empty_height_m``); the square's mean found the strip as an object."""
+    h = _noisy_belt((120, 80), SIGMA_M, 2)
+    empty = np.zeros(h.shape)
+    empty[:, 74:] = 0.008
+    h += empty
+    assert _plain(h)[:, 74:].mean() > 0.5
+    per_cell = object_mask(h, MaskConfig(smooth_cells=1), np.full(h.shape, SIGMA_M))
+    np.testing.assert_array_equal(_guarded(h, empty_height_m=empty), per_cell)
+
+
+def test_the_square_beside_a_tall_box_grows_nothing() -> None:
+    """A 200 mm box with a one-cell shadow beside it and its mixed pixels beyond: the
+    plain square's mean over the belt there takes the box's cells and grows a strip
+    beyond what the per-cell test finds; the guarded one leaves out the cells the
+    per-cell test found and their neighbours, and the cells seen by fewer pixels than
+    the empty belt gave them (the shadow, the mixed pixels): the strip is not grown."""
+    h = _noisy_belt((80, 80), SIGMA_M, 3)
+    h[20:50, 20:40] = 0.2
+    h[20:50, 40] = np.nan  # the box's shadow: no points
+    count = np.full(h.shape, DENSE_PX, dtype=np.int32)
+    count[20:50, 40] = 0
+    count[20:50, 41] = 1  # the box's mixed pixels fall here, at any height below its top
+    h[20:50, 41] = np.random.default_rng(4).uniform(0.005, 0.05, 30)
+    box = np.zeros(h.shape, dtype=bool)
+    box[20:50, 20:40] = True
+    per_cell = object_mask(h, MaskConfig(smooth_cells=1), np.full(h.shape, SIGMA_M))
+    grown = _plain(h).astype(bool) & ~per_cell.astype(bool)
+    assert grown[:, 41:].sum() > 20
+    guarded = _guarded(h, count=count, empty_height_m=np.zeros(h.shape))
+    assert (guarded.astype(bool) & ~per_cell.astype(bool))[:, 41:].sum() <= 2  # of 58
+    np.testing.assert_array_equal(guarded[box], per_cell[box])  # the box as it was

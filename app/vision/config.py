@@ -58,11 +58,14 @@ class MaskConfig(Checked):
     #: its area; a cell needs a mean above the belt of its own too (no ring around tall
     #: objects); 1 = off
     smooth_cells: Annotated[int, Ge(1)] = 5
-    #: ... for the cells that hold at most this many pixels of the empty belt (where a
-    #: cell is one or two pixels, its mean has about one pixel's noise: 320x240, far out
-    #: in a tilted view); where cells hold more, the square's mean bridged the belt
-    #: between boxes at 640x480 (development cell 16: a 208 mm box measured 1.1 m long;
-    #: chosen on development cells 4 and 16)
+    #: ... over every cell with points where a cell holds at most this many pixels of the
+    #: empty belt (320x240, far out in a tilted view: a thin plate is at the limit of the
+    #: square there); where cells hold more, guarded: the height above the empty scene,
+    #: without the cells found by the per-cell test and their neighbours, cells in a
+    #: shadow and cells where the empty scene is not the belt (see
+    #: :func:`~tofcell.app.vision.segment.object_mask`; unguarded, the square's mean
+    #: bridged the belt between boxes at 640x480, development cell 16, and found belt
+    #: edges)
     smooth_max_pixels: Annotated[int, Ge(0)] = 2
     #: smooth the mask with a 3x3 majority filter (a cell is set when 5 of 9 are, or, if
     #: it has points, when most of the 9 that have points are)

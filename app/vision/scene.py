@@ -9,6 +9,7 @@ the belt, :func:`belt_depth_bounds`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -60,6 +61,14 @@ class Scene:
     #: (H*W,) a depth within [d_lo, d_hi] is the belt (see :func:`belt_depth_bounds`)
     d_lo: NDArray[np.float32]
     d_hi: NDArray[np.float32]
+    #: (nx, ny) the mean height each cell is expected to have on the empty belt, from
+    #: the calibration's static scene (see :func:`_empty_height`; a belt edge the
+    #: surface model does not follow shows here); None without a static scene
+    empty_height_m: NDArray[np.float64] | None = None
+    #: (nx, ny) cells where the empty scene is the belt as its noise model says, fit
+    #: for the thin-object test on a square's mean height (see :func:`_thin_usable`);
+    #: None without a static scene
+    thin_usable: NDArray[np.bool_] | None = None
 
     @property
     def n_cells(self) -> int:
@@ -105,8 +114,21 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
     on = static_cell[static_cell >= 0]
     static_count = np.bincount(on, minlength=nx * ny).astype(np.int32)
     cell_noise = None if cal.static is None else _cell_noise(cal, static_cell, static_count)
+    empty_height = usable = None
     if cell_noise is not None:
         cell_noise = cell_noise.reshape(nx, ny)
+        empty_height = _empty_height(
+            cal,
+            ray_flat,
+            t_belt,
+            static_cell,
+            static_count,
+            surface,
+            d_lo,
+            d_hi,
+            (x0, y0, c, belt_cells),
+        ).reshape(nx, ny)
+        usable = _thin_usable(cal, static_cell, empty_height, cell_noise, belt_cells, config)
     arrays = (
         ray_belt,
         ray_flat,
@@ -119,6 +141,7 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
         static_count,
         d_lo,
         d_hi,
+        *(a for a in (cell_noise, empty_height, usable) if a is not None),
     )
     for a in arrays:
         a.flags.writeable = False
@@ -142,6 +165,8 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
         cell_noise_m=cell_noise,
         d_lo=d_lo,
         d_hi=d_hi,
+        empty_height_m=empty_height,
+        thin_usable=usable,
     )
 
 
@@ -297,3 +322,113 @@ def _pixel_jacobian(rays: NDArray[np.float64]) -> NDArray[np.float64]:
     dy_du = np.gradient(rays[..., 1], axis=1)
     dy_dv = np.gradient(rays[..., 1], axis=0)
     return np.abs(dx_du * dy_dv - dx_dv * dy_du)
+
+
+def _normal_cdf(z: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The standard normal's cumulative distribution (vectorised ``math.erf``)."""
+    erf = np.vectorize(math.erf, otypes=[np.float64])
+    return np.asarray(0.5 * (1.0 + erf(np.clip(z, -40.0, 40.0) / math.sqrt(2.0))))
+
+
+def _empty_height(
+    cal: BeltCalibration,
+    ray_flat: NDArray[np.float32],
+    t_belt: NDArray[np.float64],
+    static_cell: NDArray[np.int32],
+    static_count: NDArray[np.int32],
+    surface: NDArray[np.float64],
+    d_lo: NDArray[np.float32],
+    d_hi: NDArray[np.float32],
+    grid: tuple[float, float, float, NDArray[np.bool_]],
+) -> NDArray[np.float64]:
+    """(n_cells,) the mean height each belt cell is expected to have on the empty belt,
+    from the calibration's static scene, as :func:`~tofcell.app.vision.grid.project`
+    makes it: each pixel's depth normal about its mean depth there with its noise; a
+    pixel within the belt's depth interval ``[d_lo, d_hi]`` counts 0 in its belt cell,
+    one outside it leaves that cell and adds its height to the belt cell its point falls
+    in (taken at its mean depth). Its expected share of that cell's sum is ``m (1 -
+    Phi(z_hi) + Phi(z_lo)) + s (phi(z_hi) - phi(z_lo))`` (m, s: the height of its mean
+    depth and its noise in height; z: the interval's ends in height, standardised), of
+    the counts its chance to be outside. 0 where no pixel is expected.
+    ``grid``: (x0, y0, cell, belt cells (nx, ny))."""
+    assert cal.static is not None
+    st = cal.static
+    x0, y0, c, belt_cells = grid
+    nx, ny = belt_cells.shape
+    mu = st.mean_m.ravel().astype(np.float64)
+    sig = np.nan_to_num(st.noise_m.ravel().astype(np.float64), nan=0.0)
+    p = np.flatnonzero(np.isfinite(mu) & (mu > 0))
+    r = ray_flat[p].astype(np.float64)
+    d = mu[p]
+    i = np.floor((d * r[:, 0] + t_belt[0] - x0) / c)
+    j = np.floor((d * r[:, 1] + t_belt[1] - y0) / c)
+    inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+    cell = np.where(inside, i * ny + j, 0).astype(np.int64)
+    lands = inside & belt_cells.ravel()[cell]  # its point at the mean depth: a belt cell
+    rz = r[:, 2]
+    s_at = surface.ravel()[cell]
+
+    def height(dd: NDArray[np.float64]) -> NDArray[np.float64]:
+        with np.errstate(invalid="ignore", over="ignore"):
+            return np.asarray(dd * rz + float(t_belt[2]) - s_at)
+
+    m = height(d)
+    s = np.maximum(sig[p] * np.abs(rz), 1e-6)
+    lo, hi = d_lo[p].astype(np.float64), d_hi[p].astype(np.float64)
+    z_hi = (height(lo) - m) / s  # nearer than d_lo: above this height
+    z_lo = np.where(np.isfinite(hi), (height(np.where(np.isfinite(hi), hi, 0.0)) - m) / s, -np.inf)
+
+    def pdf(z: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.where(np.isfinite(z), np.exp(-0.5 * np.minimum(z * z, 1e4)), 0.0) / math.sqrt(
+            2 * math.pi
+        )
+
+    p_out = 1.0 - _normal_cdf(z_hi) + _normal_cdf(z_lo)
+    share = m * p_out + s * (pdf(z_hi) - pdf(z_lo))
+    n = static_count.size
+    total = np.bincount(cell[lands], weights=share[lands], minlength=n)
+    count = static_count.astype(np.float64)
+    home = static_cell[p]
+    count -= np.bincount(home[home >= 0], weights=p_out[home >= 0], minlength=n)
+    count += np.bincount(cell[lands], weights=p_out[lands], minlength=n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0.5, total / np.maximum(count, 1e-9), 0.0)
+
+
+def _thin_usable(
+    cal: BeltCalibration,
+    static_cell: NDArray[np.int32],
+    empty_height_m: NDArray[np.float64],
+    cell_noise_m: NDArray[np.float64],
+    belt_cells: NDArray[np.bool_],
+    config: PipelineConfig,
+) -> NDArray[np.bool_]:
+    """(nx, ny) belt cells fit for the thin-object test (see
+    :func:`tofcell.app.vision.segment.object_mask`): the empty scene there is the belt
+    as its noise model has it. A cell is not fit, nor are its 8 neighbours, where its
+    expected empty height is off the surface model by more than ``mask.high_sigmas``
+    of its noise (a gap beside the belt, the floor seen through it), or where one of
+    its belt pixels is unstable: its mean depth in the empty frames further than
+    ``UNSTABLE_SIGMAS`` of its noise from the nearest it saw (a mixed pixel that jumps
+    between two surfaces; for a steady pixel the gap is about 2 sigma in 20 frames).
+    The per-cell test does not need this: its heights stand above the noise of one
+    cell, where a square's mean would show a few millimetres of such a bias as an
+    object."""
+    assert cal.static is not None
+    st = cal.static
+    mu = st.mean_m.ravel().astype(np.float64)
+    near = st.near_m.ravel().astype(np.float64)
+    sig = np.nan_to_num(st.noise_m.ravel().astype(np.float64), nan=0.0)
+    on = (static_cell >= 0) & np.isfinite(mu) & np.isfinite(near)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        jumpy = on & (mu - near > UNSTABLE_SIGMAS * np.maximum(sig, 1e-6))
+    n_jumpy = np.bincount(static_cell[jumpy], minlength=belt_cells.size).reshape(belt_cells.shape)
+    se = config.scene.static_sigmas * cell_noise_m / math.sqrt(max(1, st.n_frames))
+    off = (np.abs(empty_height_m) > se) | (n_jumpy > 0)
+    off = cv2.dilate(off.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    return np.asarray(belt_cells & ~off)
+
+
+#: a belt pixel whose mean depth in the empty frames is further than this many sigma of
+#: its noise from the nearest it saw jumps between surfaces (see :func:`_thin_usable`)
+UNSTABLE_SIGMAS = 8.0

@@ -34,21 +34,42 @@ def object_mask(
     config: MaskConfig,
     cell_noise_m: NDArray[np.float64] | None = None,
     cell_pixels: NDArray[np.int32] | None = None,
+    count: NDArray[np.int32] | None = None,
+    empty_height_m: NDArray[np.float64] | None = None,
+    thin_usable: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.uint8]:
     """Stage 3: cells that belong to objects (uint8 0/1, same shape as the grid).
 
     Hysteresis: components of cells above ``low_m`` that hold a cell above
     ``high_m``; then a 3x3 majority filter (:func:`majority`: over the cells that have
-    points) and hole filling. With
-    ``cell_noise_m`` (the noise of each cell's mean height, see
-    :class:`~tofcell.app.vision.scene.Scene`), the two heights rise per cell to
-    ``low_sigmas`` / ``high_sigmas`` times it where that is more, and (with
-    ``smooth_cells`` k > 1) a cell also passes when the mean height of the k x k cells
-    about it passes the same test with the noise of that mean (``sqrt(sum sigma^2) /
-    n`` over its n cells with points): a thin object (a plate a few mm high under a
-    cell's noise of 5-10 mm) is found by its area, not cell by cell. A weak cell
-    found that way must have a mean height above the belt itself (> 0), so the
-    square's mean does not grow a ring of belt cells (height 0) around tall objects.
+    points) and hole filling. With ``cell_noise_m`` (the noise of each cell's mean
+    height, see :class:`~tofcell.app.vision.scene.Scene`), the two heights rise per
+    cell to ``low_sigmas`` / ``high_sigmas`` times it where that is more.
+
+    The thin-object test (with ``cell_noise_m`` and ``smooth_cells`` k > 1): a cell
+    also passes when the mean height of the k x k cells about it passes the same test
+    with the noise of that mean (``sqrt(sum sigma^2) / n`` over its n cells with
+    points): a thin object (a plate a few mm high under a cell's noise of 5-10 mm) is
+    found by its area, not cell by cell; a cell found that way must be above the belt
+    itself (> 0), so the square's mean does not grow a ring of belt cells around an
+    object. Where a cell holds at most ``smooth_max_pixels`` of the empty belt's pixels
+    (``cell_pixels``; without it every cell) the square takes every cell with points.
+    Where cells hold more (640x480) it is guarded, and takes only the cells that are
+    what the empty belt was:
+
+    - the height above the empty scene (``height_m - empty_height_m``: a belt edge the
+      surface model does not follow stands a few mm above it);
+    - not found by the per-cell test nor next to such a cell (a tall object's cells
+      would lift its neighbours' means: pieces beside tall boxes);
+    - seen by at least half the pixels the empty belt gave them (``count`` of
+      ``cell_pixels``; fewer: in a tall object's shadow, where its mixed pixels fall);
+    - fit for it in the empty scene (``thin_usable``: no gap beside the belt, no pixel
+      that jumps between surfaces);
+
+    and a cell it finds must be such a cell. At one or two pixels a cell (320x240) a
+    thin plate is at the limit of the square's mean, and every cell the guards leave
+    out raises its noise: the plain square finds more plates there (development cells
+    16 and 100).
     """
     h = np.ascontiguousarray(height_m, dtype=np.float64)
     if cell_noise_m is None:
@@ -61,19 +82,11 @@ def object_mask(
         weak = h > low  # NaN (no points) is not
         strong = h > high
     if cell_noise_m is not None and config.smooth_cells > 1:
-        mean, noise = square_mean(h, cell_noise_m, config.smooth_cells)
-        # where a cell holds at most smooth_max_pixels of the belt's pixels (cell_pixels,
-        # the static scene's count; without it every cell)
-        sparse = (
-            np.ones(h.shape, dtype=np.bool_)
-            if cell_pixels is None
-            else np.asarray(cell_pixels).reshape(h.shape) <= config.smooth_max_pixels
+        weak_t, strong_t = _thin_test(
+            h, strong, config, cell_noise_m, cell_pixels, count, empty_height_m, thin_usable
         )
-        with np.errstate(invalid="ignore"):
-            weak |= (
-                sparse & (h > 0.0) & (mean > np.maximum(config.low_m, config.low_sigmas * noise))
-            )
-            strong |= sparse & (mean > np.maximum(config.high_m, config.high_sigmas * noise))
+        weak |= weak_t
+        strong |= strong_t
     n, lab = cv2.connectedComponents(weak.astype(np.uint8), connectivity=8)
     # keep_strong compares with high_m: a strong cell is given a height above it
     h_strong = np.where(strong, config.high_m + 1.0, 0.0)
@@ -81,6 +94,46 @@ def object_mask(
     if config.majority:
         mask = majority(mask, np.isfinite(h))
     return fill_holes(mask)
+
+
+def _thin_test(
+    h: NDArray[np.float64],
+    strong: NDArray[np.bool_],
+    config: MaskConfig,
+    cell_noise_m: NDArray[np.float64],
+    cell_pixels: NDArray[np.int32] | None,
+    count: NDArray[np.int32] | None,
+    empty_height_m: NDArray[np.float64] | None,
+    thin_usable: NDArray[np.bool_] | None,
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """The (weak, strong) cells of the thin-object test of :func:`object_mask`: the
+    plain square where cells hold at most ``smooth_max_pixels`` of the empty belt's
+    pixels (or without ``cell_pixels``), the guarded one elsewhere."""
+    k = config.smooth_cells
+    has = np.isfinite(h)
+    plain = np.ones(h.shape, dtype=np.bool_)
+    if cell_pixels is not None:
+        plain = np.asarray(cell_pixels).reshape(h.shape) <= config.smooth_max_pixels
+    use = has & ~plain & ~(cv2.dilate(strong.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+    if thin_usable is not None:
+        use &= thin_usable
+    if cell_pixels is not None and count is not None:
+        use &= 2 * np.asarray(count).reshape(h.shape) >= np.asarray(cell_pixels).reshape(h.shape)
+    above = h if empty_height_m is None else h - empty_height_m
+    weak = np.zeros(h.shape, dtype=np.bool_)
+    strong_t = np.zeros(h.shape, dtype=np.bool_)
+    for cells, heights, inputs in ((plain & has, h, has), (use, above, use)):
+        if not cells.any():
+            continue
+        mean, noise = square_mean(np.where(inputs, heights, np.nan), cell_noise_m, k)
+        with np.errstate(invalid="ignore"):
+            weak |= (
+                cells
+                & (heights > 0.0)
+                & (mean > np.maximum(config.low_m, config.low_sigmas * noise))
+            )
+            strong_t |= cells & (mean > np.maximum(config.high_m, config.high_sigmas * noise))
+    return weak, strong_t
 
 
 def majority(mask: NDArray[np.uint8], seen: NDArray[np.bool_]) -> NDArray[np.uint8]:
@@ -230,7 +283,15 @@ def segment(
         return touch_counts(parts, n, fg, scene, c.join_step_m)
 
     return label_objects(
-        object_mask(grid.height_m, mask_config, scene.cell_noise_m, scene.static_count),
+        object_mask(
+            grid.height_m,
+            mask_config,
+            scene.cell_noise_m,
+            scene.static_count,
+            grid.count,
+            scene.empty_height_m,
+            scene.thin_usable,
+        ),
         c.min_area_m2,
         grid.cell_m,
         grid.count > 0,
