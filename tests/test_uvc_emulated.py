@@ -78,6 +78,18 @@ def test_kernel_driver_detached_while_open_and_attached_again_at_close() -> None
     assert all(dev.kernel_driver.values()) and not dev.claimed
 
 
+def test_a_camera_whose_intrinsics_control_is_unprogrammed_is_refused_and_given_back() -> None:
+    """An extension unit that returns zeros (a unit nobody calibrated): the error names
+    the camera and the control, and the device goes back to its kernel driver (it was
+    left detached, a ConfigError of the lens that named no camera)."""
+    cam = emulated()
+    dev = cam.emulator
+    dev.intrinsics_bytes = lambda: bytes(72)  # the emulated device's control, all zeros
+    with pytest.raises(CameraError, match=r"1209:7d01.*intrinsics control holds no lens"), cam:
+        cam.grab()
+    assert all(dev.kernel_driver.values()) and not dev.claimed
+
+
 def test_probe_commit_through_the_device() -> None:
     cam = emulated("payload_bytes=8000")
     with cam:

@@ -270,7 +270,7 @@ class UvcCamera(Camera):
                         f"is not depth's {w}x{h}"
                     )
             intr = self._intrinsics(dev, w, h)
-        except CameraError:
+        except BaseException:  # whatever it was, the device is given back to the system
             dev.close()
             raise
         if self.intrinsics is not None and intr != self.intrinsics:

@@ -34,7 +34,7 @@ from typing import Any
 import usb.core
 import usb.util
 
-from tofcell.hw.errors import CameraError
+from tofcell.hw.errors import CameraError, ConfigError
 from tofcell.hw.intrinsics import Intrinsics
 from tofcell.hw.uvc import spec
 from tofcell.hw.uvc.descriptors import (
@@ -367,7 +367,10 @@ class UvcDevice:
             raise CameraError(f"{self.name}: intrinsics control of {len(raw)} bytes, need 72")
         fx, fy, cx, cy, *dist = struct.unpack("<9d", raw)
         k1, k2, p1, p2, k3 = dist
-        return Intrinsics(width, height, fx, fy, cx, cy, (k1, k2, p1, p2, k3))
+        try:
+            return Intrinsics(width, height, fx, fy, cx, cy, (k1, k2, p1, p2, k3))
+        except ConfigError as e:  # an unprogrammed unit: zeros, NaN
+            raise CameraError(f"{self.name}: the intrinsics control holds no lens: {e}") from None
 
     # -- streaming ---------------------------------------------------------------------------
     def read_payload(self, k: int, timeout_ms: int) -> memoryview:
