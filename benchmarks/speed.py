@@ -130,7 +130,15 @@ def stages(pipe: Pipeline, ws: GridWorkspace, f: Frame) -> dict[str, float]:
     t0 = time.perf_counter()
     g, fg = project(f, sc, ws)
     t1 = time.perf_counter()
-    m = object_mask(g.height_m, cfg.mask)
+    m = object_mask(  # as segment() calls it: noise-scaled, with the thin-object square
+        g.height_m,
+        cfg.mask,
+        sc.cell_noise_m,
+        sc.static_count,
+        g.count,
+        sc.empty_height_m,
+        sc.thin_usable,
+    )
     t2 = time.perf_counter()
 
     def touch(parts: np.ndarray, n: int, fg: Foreground = fg) -> np.ndarray:
