@@ -7,8 +7,8 @@ Per development cell and width: the calibration on 20 empty frames (as
 ``benchmarks/robustness.py``), then ``--frames`` other empty frames (another seed).
 Prints
 
-- the belt cells fit for the guarded square (``Scene.thin_usable``);
-- the expected empty height (``Scene.empty_height_m``, from the static scene alone)
+- the belt cells fit for the guarded square (``Scene.empty.usable``);
+- the expected empty height (``Scene.empty.height_m``, from the static scene alone)
   against the mean height the frames gave, over the belt's outer 3 cm on either side
   and over the rest (median of the cells' means, and the median |difference| per
   cell), where the surface model may not follow the belt;
@@ -73,7 +73,8 @@ def row(cell_id: int, width: int, n_frames: int) -> str:
     pc = config.pipeline
     s0 = random_cell(cell_id, width)
     sc = build_scene(empty_calibration(s0, config), pc)
-    assert sc.empty_height_m is not None and sc.thin_usable is not None
+    empty_sc = sc.empty
+    assert empty_sc is not None
     empty = SimCell(dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None)), 7)
     plain = dataclasses.replace(pc.mask, smooth_max_pixels=1 << 30)
     per_cell = dataclasses.replace(pc.mask, smooth_cells=1)
@@ -89,8 +90,7 @@ def row(cell_id: int, width: int, n_frames: int) -> str:
                 sc.cell_noise_m,
                 sc.static_count,
                 g.count,
-                sc.empty_height_m,
-                sc.thin_usable,
+                sc.empty,
             ).sum(),
             object_mask(g.height_m, plain, sc.cell_noise_m, sc.static_count).sum(),
             object_mask(g.height_m, per_cell, sc.cell_noise_m).sum(),
@@ -104,9 +104,9 @@ def row(cell_id: int, width: int, n_frames: int) -> str:
     ok = sc.belt_cells & np.isfinite(measured)
     parts = []
     for where in (ok & edge_cols[None, :], ok & ~edge_cols[None, :]):
-        m, e = 1e3 * measured[where], 1e3 * sc.empty_height_m[where]
+        m, e = 1e3 * measured[where], 1e3 * empty_sc.height_m[where]
         parts.append(f"{np.median(m):.1f} / {np.median(e):.1f}, {np.median(np.abs(m - e)):.1f}")
-    fit = f"{sc.thin_usable.sum()} of {sc.belt_cells.sum()}"
+    fit = f"{empty_sc.usable.sum()} of {sc.belt_cells.sum()}"
     per = masked / n_frames
     return (
         f"| {cell_id} | {width} | {fit} | {parts[0]} | {parts[1]} | "

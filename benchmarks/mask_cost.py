@@ -61,8 +61,7 @@ def main() -> None:
             sc.cell_noise_m,
             sc.static_count,
             g.count,
-            sc.empty_height_m,
-            sc.thin_usable,
+            sc.empty,
         ),
         "plain square everywhere": lambda g: object_mask(g.height_m, mask, sc.cell_noise_m),
         "per-cell test alone": lambda g: object_mask(

@@ -136,8 +136,7 @@ def stages(pipe: Pipeline, ws: GridWorkspace, f: Frame) -> dict[str, float]:
         sc.cell_noise_m,
         sc.static_count,
         g.count,
-        sc.empty_height_m,
-        sc.thin_usable,
+        sc.empty,
     )
     t2 = time.perf_counter()
 

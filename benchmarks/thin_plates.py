@@ -11,7 +11,8 @@ the features' stage, scored against the ground truth. Development cells only (be
 1000): it is for finding out why (issue 21: held-out cell 1004 at 640x480 refused to
 teach plates, "no object with shape features tracked"). ``--kind box`` streams boxes
 instead, and ``--smooth-max-pixels`` overrides ``pipeline.mask.smooth_max_pixels`` (the
-cells the 5 x 5 mean test of a thin object applies to; 0 = every cell, the default).
+cells that hold at most this many of the empty belt's pixels take the plain 5 x 5 mean
+test of a thin object, the others the guarded one; default 2).
 ``--detail`` prints each missed object and each extra result (with the object nearest
 it then).
 """

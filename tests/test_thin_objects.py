@@ -6,7 +6,6 @@ Each gives one result."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import cv2
 import numpy as np
@@ -16,6 +15,7 @@ from numpy.typing import NDArray
 from tofcell.app.runner import Runner
 from tofcell.app.sinks.memory import ListSink
 from tofcell.app.vision.config import MaskConfig, PipelineConfig
+from tofcell.app.vision.scene import EmptyScene
 from tofcell.app.vision.segment import object_mask
 from tofcell.calib.calibration import BeltCalibration, calibrate
 from tofcell.hw.errors import ConfigError
@@ -141,6 +141,7 @@ def test_thin_plates_at_640x480_in_a_noisy_cell_give_one_result_each() -> None:
     assert max(o["size_m"][2] for o in truth) < 0.008
     sc = run(s, cal, PipelineConfig())
     assert not sc.missed and not sc.phantoms
+    assert len(sc.matched) == 2
     for r, _ in sc.matched:
         assert r["n_frames"] > 30 and r["length_mm"] > 200
 
@@ -154,11 +155,21 @@ DENSE_PX = 4
 SIGMA_M = 0.006
 
 
-def _guarded(h: NDArray[np.float64], **kw: Any) -> NDArray[np.uint8]:
+def _guarded(
+    h: NDArray[np.float64],
+    empty_height_m: NDArray[np.float64] | None = None,
+    count: NDArray[np.int32] | None = None,
+) -> NDArray[np.uint8]:
+    """The mask with the guarded square: every cell of 4 pixels, all fit for it."""
     noise = np.full(h.shape, SIGMA_M)
     px = np.full(h.size, DENSE_PX, dtype=np.int32)
-    count = kw.pop("count", px.reshape(h.shape))
-    return object_mask(h, MaskConfig(), noise, px, count, **kw)
+    empty = EmptyScene(
+        np.zeros(h.shape) if empty_height_m is None else empty_height_m,
+        np.full(h.shape, float(DENSE_PX)),
+        np.ones(h.shape, dtype=bool),
+    )
+    seen = px.reshape(h.shape) if count is None else count
+    return object_mask(h, MaskConfig(), noise, px, seen, empty)
 
 
 def _plain(h: NDArray[np.float64]) -> NDArray[np.uint8]:
@@ -172,7 +183,7 @@ def test_the_guarded_square_finds_a_plate_under_the_noise_of_a_dense_grid() -> N
     h[20:60, 25:55] += 0.005  # a 5 mm plate, 200 x 150 mm
     per_cell = object_mask(h, MaskConfig(smooth_cells=1), np.full(h.shape, SIGMA_M))
     assert per_cell[20:60, 25:55].mean() < 0.1
-    mask = _guarded(h, empty_height_m=np.zeros(h.shape), thin_usable=np.ones(h.shape, bool))
+    mask = _guarded(h)
     n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     assert n - 1 == 1  # one object, the plate's extent
     x, y, w, hh, _ = stats[1]
@@ -182,7 +193,7 @@ def test_the_guarded_square_finds_a_plate_under_the_noise_of_a_dense_grid() -> N
 def test_a_belt_edge_above_the_surface_model_is_not_an_object() -> None:
     """Development cell 16 at 640x480: the belt's outer 2-3 cm stand 8 mm above the
     surface model on the empty belt (the calibration's static scene says so, see
-    ``Scene.empty_height_m``); the square's mean found the strip as an object."""
+    ``Scene.empty``); the square's mean found the strip as an object."""
     h = _noisy_belt((120, 80), SIGMA_M, 2)
     empty = np.zeros(h.shape)
     empty[:, 74:] = 0.008
@@ -210,6 +221,6 @@ def test_the_square_beside_a_tall_box_grows_nothing() -> None:
     per_cell = object_mask(h, MaskConfig(smooth_cells=1), np.full(h.shape, SIGMA_M))
     grown = _plain(h).astype(bool) & ~per_cell.astype(bool)
     assert grown[:, 41:].sum() > 20
-    guarded = _guarded(h, count=count, empty_height_m=np.zeros(h.shape))
+    guarded = _guarded(h, count=count)
     assert (guarded.astype(bool) & ~per_cell.astype(bool))[:, 41:].sum() <= 2  # of 58
     np.testing.assert_array_equal(guarded[box], per_cell[box])  # the box as it was

@@ -21,6 +21,22 @@ from tofcell.calib.calibration import BeltCalibration
 
 
 @dataclass(frozen=True, eq=False)
+class EmptyScene:
+    """What the empty belt gives each grid cell, expected from the calibration's static
+    scene alone (see :func:`empty_scene`). Arrays (nx, ny), read-only."""
+
+    #: mean height above the surface model (m): 0 where the belt is where the model
+    #: says; a belt edge the model does not follow stands a few mm above it
+    height_m: NDArray[np.float64]
+    #: pixels the cell gets (those that stay the belt, and those whose points fall in
+    #: it; a pixel never valid leaves it)
+    count: NDArray[np.float64]
+    #: fit for the thin-object test on a square's mean height: the empty scene is the
+    #: belt there as its noise model says (see :func:`_thin_usable`)
+    usable: NDArray[np.bool_]
+
+
+@dataclass(frozen=True, eq=False)
 class Scene:
     """The known scene of one calibration (belt frame, metres). Arrays are read-only.
 
@@ -61,14 +77,9 @@ class Scene:
     #: (H*W,) a depth within [d_lo, d_hi] is the belt (see :func:`belt_depth_bounds`)
     d_lo: NDArray[np.float32]
     d_hi: NDArray[np.float32]
-    #: (nx, ny) the mean height each cell is expected to have on the empty belt, from
-    #: the calibration's static scene (see :func:`_empty_height`; a belt edge the
-    #: surface model does not follow shows here); None without a static scene
-    empty_height_m: NDArray[np.float64] | None = None
-    #: (nx, ny) cells where the empty scene is the belt as its noise model says, fit
-    #: for the thin-object test on a square's mean height (see :func:`_thin_usable`);
-    #: None without a static scene
-    thin_usable: NDArray[np.bool_] | None = None
+    #: what the empty belt gives each cell, expected from the calibration's static
+    #: scene (see :func:`empty_scene`); None without a static scene
+    empty: EmptyScene | None = None
 
     @property
     def n_cells(self) -> int:
@@ -114,10 +125,10 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
     on = static_cell[static_cell >= 0]
     static_count = np.bincount(on, minlength=nx * ny).astype(np.int32)
     cell_noise = None if cal.static is None else _cell_noise(cal, static_cell, static_count)
-    empty_height = usable = None
+    empty = None
     if cell_noise is not None:
         cell_noise = cell_noise.reshape(nx, ny)
-        empty_height = _empty_height(
+        empty = empty_scene(
             cal,
             ray_flat,
             t_belt,
@@ -126,9 +137,10 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
             surface,
             d_lo,
             d_hi,
+            cell_noise,
             (x0, y0, c, belt_cells),
-        ).reshape(nx, ny)
-        usable = _thin_usable(cal, static_cell, empty_height, cell_noise, belt_cells, config)
+            config,
+        )
     arrays = (
         ray_belt,
         ray_flat,
@@ -141,7 +153,7 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
         static_count,
         d_lo,
         d_hi,
-        *(a for a in (cell_noise, empty_height, usable) if a is not None),
+        *(a for a in (cell_noise,) if a is not None),
     )
     for a in arrays:
         a.flags.writeable = False
@@ -165,8 +177,7 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
         cell_noise_m=cell_noise,
         d_lo=d_lo,
         d_hi=d_hi,
-        empty_height_m=empty_height,
-        thin_usable=usable,
+        empty=empty,
     )
 
 
@@ -330,7 +341,7 @@ def _normal_cdf(z: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.asarray(0.5 * (1.0 + erf(np.clip(z, -40.0, 40.0) / math.sqrt(2.0))))
 
 
-def _empty_height(
+def empty_scene(
     cal: BeltCalibration,
     ray_flat: NDArray[np.float32],
     t_belt: NDArray[np.float64],
@@ -339,25 +350,29 @@ def _empty_height(
     surface: NDArray[np.float64],
     d_lo: NDArray[np.float32],
     d_hi: NDArray[np.float32],
+    cell_noise_m: NDArray[np.float64],
     grid: tuple[float, float, float, NDArray[np.bool_]],
-) -> NDArray[np.float64]:
-    """(n_cells,) the mean height each belt cell is expected to have on the empty belt,
-    from the calibration's static scene, as :func:`~tofcell.app.vision.grid.project`
-    makes it: each pixel's depth normal about its mean depth there with its noise; a
-    pixel within the belt's depth interval ``[d_lo, d_hi]`` counts 0 in its belt cell,
-    one outside it leaves that cell and adds its height to the belt cell its point falls
-    in (taken at its mean depth). Its expected share of that cell's sum is ``m (1 -
-    Phi(z_hi) + Phi(z_lo)) + s (phi(z_hi) - phi(z_lo))`` (m, s: the height of its mean
-    depth and its noise in height; z: the interval's ends in height, standardised), of
-    the counts its chance to be outside. 0 where no pixel is expected.
-    ``grid``: (x0, y0, cell, belt cells (nx, ny))."""
+    config: PipelineConfig,
+) -> EmptyScene:
+    """The :class:`EmptyScene` of a calibration with a static scene, as
+    :func:`~tofcell.app.vision.grid.project` makes an empty frame: each pixel's depth D
+    normal about its mean depth mu there with its noise sigma; within the belt's depth
+    interval ``[d_lo, d_hi]`` it counts 0 in its belt cell, outside it leaves that cell
+    and adds its height ``h(D) = rz D + tz - surface`` to the belt cell its point
+    falls in (taken at mu). With ``a = (d_lo - mu) / sigma``, ``b = (d_hi - mu) /
+    sigma``: it is outside with ``P = Phi(a) + 1 - Phi(b)`` and ``E[D; outside] = mu P
+    + sigma (phi(b) - phi(a))``, so its expected share of the cell's sum is ``rz E[D;
+    outside] + (tz - surface) P`` and of the counts P. A pixel never valid leaves its
+    cell in every frame. ``grid``: (x0, y0, cell, belt cells (nx, ny))."""
     assert cal.static is not None
     st = cal.static
     x0, y0, c, belt_cells = grid
     nx, ny = belt_cells.shape
+    n = nx * ny
     mu = st.mean_m.ravel().astype(np.float64)
     sig = np.nan_to_num(st.noise_m.ravel().astype(np.float64), nan=0.0)
-    p = np.flatnonzero(np.isfinite(mu) & (mu > 0))
+    valid = np.isfinite(mu) & (mu > 0)
+    p = np.flatnonzero(valid)
     r = ray_flat[p].astype(np.float64)
     d = mu[p]
     i = np.floor((d * r[:, 0] + t_belt[0] - x0) / c)
@@ -365,34 +380,35 @@ def _empty_height(
     inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
     cell = np.where(inside, i * ny + j, 0).astype(np.int64)
     lands = inside & belt_cells.ravel()[cell]  # its point at the mean depth: a belt cell
-    rz = r[:, 2]
     s_at = surface.ravel()[cell]
-
-    def height(dd: NDArray[np.float64]) -> NDArray[np.float64]:
-        with np.errstate(invalid="ignore", over="ignore"):
-            return np.asarray(dd * rz + float(t_belt[2]) - s_at)
-
-    m = height(d)
-    s = np.maximum(sig[p] * np.abs(rz), 1e-6)
+    sd = np.maximum(sig[p], 1e-6)
     lo, hi = d_lo[p].astype(np.float64), d_hi[p].astype(np.float64)
-    z_hi = (height(lo) - m) / s  # nearer than d_lo: above this height
-    z_lo = np.where(np.isfinite(hi), (height(np.where(np.isfinite(hi), hi, 0.0)) - m) / s, -np.inf)
-
-    def pdf(z: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.where(np.isfinite(z), np.exp(-0.5 * np.minimum(z * z, 1e4)), 0.0) / math.sqrt(
-            2 * math.pi
-        )
-
-    p_out = 1.0 - _normal_cdf(z_hi) + _normal_cdf(z_lo)
-    share = m * p_out + s * (pdf(z_hi) - pdf(z_lo))
-    n = static_count.size
+    a = (lo - d) / sd
+    b = np.where(np.isfinite(hi), (np.where(np.isfinite(hi), hi, 0.0) - d) / sd, np.inf)
+    p_out = _normal_cdf(a) + 1.0 - _normal_cdf(b)
+    e_depth = d * p_out + sd * (_normal_pdf(b) - _normal_pdf(a))
+    share = r[:, 2] * e_depth + (float(t_belt[2]) - s_at) * p_out
     total = np.bincount(cell[lands], weights=share[lands], minlength=n)
     count = static_count.astype(np.float64)
     home = static_cell[p]
     count -= np.bincount(home[home >= 0], weights=p_out[home >= 0], minlength=n)
     count += np.bincount(cell[lands], weights=p_out[lands], minlength=n)
+    never = static_cell[~valid]
+    count -= np.bincount(never[never >= 0], minlength=n)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(count > 0.5, total / np.maximum(count, 1e-9), 0.0)
+        height = np.where(count > 0.5, total / np.maximum(count, 1e-9), 0.0).reshape(nx, ny)
+    count = np.maximum(count, 0.0).reshape(nx, ny)
+    usable = _thin_usable(cal, static_cell, height, cell_noise_m, belt_cells, config)
+    for arr in (height, count, usable):
+        arr.flags.writeable = False
+    return EmptyScene(height, count, usable)
+
+
+def _normal_pdf(z: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The standard normal's density (0 at +-inf)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        zz = np.where(np.isfinite(z), z, 100.0)
+    return np.asarray(np.exp(-0.5 * np.minimum(zz * zz, 1e4)) / math.sqrt(2.0 * math.pi))
 
 
 def _thin_usable(
@@ -406,8 +422,10 @@ def _thin_usable(
     """(nx, ny) belt cells fit for the thin-object test (see
     :func:`tofcell.app.vision.segment.object_mask`): the empty scene there is the belt
     as its noise model has it. A cell is not fit, nor are its 8 neighbours, where its
-    expected empty height is off the surface model by more than ``mask.high_sigmas``
-    of its noise (a gap beside the belt, the floor seen through it), or where one of
+    expected empty height is off the surface model by more than ``scene.static_sigmas``
+    standard errors of the static scene's mean there (the cell's noise over the root of
+    the calibration's frames: a gap beside the belt, the floor seen through it; the
+    same test as "other than the belt" of :func:`_beside_the_belt`), or where one of
     its belt pixels is unstable: its mean depth in the empty frames further than
     ``UNSTABLE_SIGMAS`` of its noise from the nearest it saw (a mixed pixel that jumps
     between two surfaces; for a steady pixel the gap is about 2 sigma in 20 frames).
@@ -421,7 +439,7 @@ def _thin_usable(
     sig = np.nan_to_num(st.noise_m.ravel().astype(np.float64), nan=0.0)
     on = (static_cell >= 0) & np.isfinite(mu) & np.isfinite(near)
     with np.errstate(invalid="ignore", divide="ignore"):
-        jumpy = on & (mu - near > UNSTABLE_SIGMAS * np.maximum(sig, 1e-6))
+        jumpy = on & (mu - near > UNSTABLE_SIGMAS * np.maximum(sig, QUANTUM_M))
     n_jumpy = np.bincount(static_cell[jumpy], minlength=belt_cells.size).reshape(belt_cells.shape)
     se = config.scene.static_sigmas * cell_noise_m / math.sqrt(max(1, st.n_frames))
     off = (np.abs(empty_height_m) > se) | (n_jumpy > 0)
@@ -432,3 +450,6 @@ def _thin_usable(
 #: a belt pixel whose mean depth in the empty frames is further than this many sigma of
 #: its noise from the nearest it saw jumps between surfaces (see :func:`_thin_usable`)
 UNSTABLE_SIGMAS = 8.0
+#: the least noise a pixel is taken to have (a 16-bit camera's millimetre: a block
+#: whose noise rounded to 0)
+QUANTUM_M = 0.001

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from tofcell.app.vision import _segment
 from tofcell.app.vision.config import LabelConfig, MaskConfig
 from tofcell.app.vision.grid import Foreground, HeightGrid
-from tofcell.app.vision.scene import Scene
+from tofcell.app.vision.scene import EmptyScene, Scene
 
 #: ``touch(parts, n)``: the (n+1, n+1) touch counts of grid parts 1..n (see
 #: :func:`touch_counts`)
@@ -35,8 +35,7 @@ def object_mask(
     cell_noise_m: NDArray[np.float64] | None = None,
     cell_pixels: NDArray[np.int32] | None = None,
     count: NDArray[np.int32] | None = None,
-    empty_height_m: NDArray[np.float64] | None = None,
-    thin_usable: NDArray[np.bool_] | None = None,
+    empty: EmptyScene | None = None,
 ) -> NDArray[np.uint8]:
     """Stage 3: cells that belong to objects (uint8 0/1, same shape as the grid).
 
@@ -57,13 +56,15 @@ def object_mask(
     Where cells hold more (640x480) it is guarded, and takes only the cells that are
     what the empty belt was:
 
-    - the height above the empty scene (``height_m - empty_height_m``: a belt edge the
-      surface model does not follow stands a few mm above it);
+    - the height above the empty scene (``height_m - empty.height_m``, see
+      :class:`~tofcell.app.vision.scene.EmptyScene`: a belt edge the surface model does
+      not follow stands a few mm above it);
     - not found by the per-cell test nor next to such a cell (a tall object's cells
       would lift its neighbours' means: pieces beside tall boxes);
-    - seen by at least half the pixels the empty belt gave them (``count`` of
-      ``cell_pixels``; fewer: in a tall object's shadow, where its mixed pixels fall);
-    - fit for it in the empty scene (``thin_usable``: no gap beside the belt, no pixel
+    - seen by at least half the pixels the empty belt gives them (``count`` of
+      ``empty.count``, without it of ``cell_pixels``; fewer: in a tall object's
+      shadow, where its mixed pixels fall);
+    - fit for it in the empty scene (``empty.usable``: no gap beside the belt, no pixel
       that jumps between surfaces);
 
     and a cell it finds must be such a cell. At one or two pixels a cell (320x240) a
@@ -82,9 +83,7 @@ def object_mask(
         weak = h > low  # NaN (no points) is not
         strong = h > high
     if cell_noise_m is not None and config.smooth_cells > 1:
-        weak_t, strong_t = _thin_test(
-            h, strong, config, cell_noise_m, cell_pixels, count, empty_height_m, thin_usable
-        )
+        weak_t, strong_t = _thin_test(h, strong, config, cell_noise_m, cell_pixels, count, empty)
         weak |= weak_t
         strong |= strong_t
     n, lab = cv2.connectedComponents(weak.astype(np.uint8), connectivity=8)
@@ -103,36 +102,56 @@ def _thin_test(
     cell_noise_m: NDArray[np.float64],
     cell_pixels: NDArray[np.int32] | None,
     count: NDArray[np.int32] | None,
-    empty_height_m: NDArray[np.float64] | None,
-    thin_usable: NDArray[np.bool_] | None,
+    empty: EmptyScene | None,
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """The (weak, strong) cells of the thin-object test of :func:`object_mask`: the
     plain square where cells hold at most ``smooth_max_pixels`` of the empty belt's
     pixels (or without ``cell_pixels``), the guarded one elsewhere."""
     k = config.smooth_cells
     has = np.isfinite(h)
-    plain = np.ones(h.shape, dtype=np.bool_)
-    if cell_pixels is not None:
-        plain = np.asarray(cell_pixels).reshape(h.shape) <= config.smooth_max_pixels
-    use = has & ~plain & ~(cv2.dilate(strong.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
-    if thin_usable is not None:
-        use &= thin_usable
-    if cell_pixels is not None and count is not None:
-        use &= 2 * np.asarray(count).reshape(h.shape) >= np.asarray(cell_pixels).reshape(h.shape)
-    above = h if empty_height_m is None else h - empty_height_m
     weak = np.zeros(h.shape, dtype=np.bool_)
     strong_t = np.zeros(h.shape, dtype=np.bool_)
-    for cells, heights, inputs in ((plain & has, h, has), (use, above, use)):
-        if not cells.any():
-            continue
-        mean, noise = square_mean(np.where(inputs, heights, np.nan), cell_noise_m, k)
+
+    def test(
+        cells: NDArray[np.bool_],
+        heights: NDArray[np.float64],
+        inputs: NDArray[np.bool_],
+        window: tuple[slice, slice],
+    ) -> None:
+        mean, noise = square_mean(
+            np.where(inputs[window], heights[window], np.nan), cell_noise_m[window], k
+        )
+        c = cells[window]
         with np.errstate(invalid="ignore"):
-            weak |= (
-                cells
-                & (heights > 0.0)
+            weak[window] |= (
+                c
+                & (heights[window] > 0.0)
                 & (mean > np.maximum(config.low_m, config.low_sigmas * noise))
             )
-            strong_t |= cells & (mean > np.maximum(config.high_m, config.high_sigmas * noise))
+            strong_t[window] |= c & (mean > np.maximum(config.high_m, config.high_sigmas * noise))
+
+    if cell_pixels is None:
+        test(has, h, has, (slice(None), slice(None)))
+        return weak, strong_t
+    px = np.asarray(cell_pixels).reshape(h.shape)
+    plain = px <= config.smooth_max_pixels
+    if plain.any():  # over the rows and columns of the plain cells and the square's reach
+        rows, cols = np.flatnonzero(plain.any(axis=1)), np.flatnonzero(plain.any(axis=0))
+        r = k // 2
+        window = (
+            slice(max(0, rows[0] - r), rows[-1] + r + 1),
+            slice(max(0, cols[0] - r), cols[-1] + r + 1),
+        )
+        test(plain & has, h, has, window)
+    use = has & ~plain & ~(cv2.dilate(strong.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+    if empty is not None:
+        use &= empty.usable
+    if count is not None:
+        seen = px if empty is None else empty.count
+        use &= 2 * np.asarray(count).reshape(h.shape) >= seen
+    if use.any():
+        above = h if empty is None else h - empty.height_m
+        test(use, above, use, (slice(None), slice(None)))
     return weak, strong_t
 
 
@@ -289,8 +308,7 @@ def segment(
             scene.cell_noise_m,
             scene.static_count,
             grid.count,
-            scene.empty_height_m,
-            scene.thin_usable,
+            scene.empty,
         ),
         c.min_area_m2,
         grid.cell_m,

@@ -271,7 +271,10 @@ class UvcCamera(Camera):
                     )
             intr = self._intrinsics(dev, w, h)
         except BaseException:  # whatever it was, the device is given back to the system
-            dev.close()
+            try:
+                dev.close()
+            except Exception:  # the first error is the one to report
+                log.exception("%s: closing the device after a failed connect", self.uri)
             raise
         if self.intrinsics is not None and intr != self.intrinsics:
             log.warning("%s: the camera's intrinsics changed at reconnect", self.uri)
