@@ -7,7 +7,9 @@ Per development cell and width: the calibration on 20 empty frames (as
 ``benchmarks/robustness.py``), then ``--frames`` other empty frames (another seed).
 Prints
 
-- the belt cells fit for the guarded square (``Scene.empty.usable``);
+- the belt cells fit for the guarded square (``Scene.empty.usable``), the share of
+  belt cells holding more than 2 of the empty belt's pixels (where the square is
+  guarded) and the median noise of a cell's mean height;
 - the expected empty height (``Scene.empty.height_m``, from the static scene alone)
   against the mean height the frames gave, over the belt's outer 3 cm on either side
   and over the rest (median of the cells' means, and the median |difference| per
@@ -56,11 +58,12 @@ def main() -> None:
         f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}"
     )
     print(
-        "| cell | px | fit cells | edge: measured / expected mm, median abs diff | "
+        "| cell | px | fit cells | cells > 2 px | cell noise mm | "
+        "edge: measured / expected mm, median abs diff | "
         "inside: measured / expected mm, median abs diff | mask cells per empty frame: "
         "default / plain square everywhere / per-cell only |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for c in (int(x) for x in a.cells.split(",")):
         if c >= HELD_OUT_FIRST:
             sys.exit(f"empty_scene: cell {c} is held out: development cells only")
@@ -107,9 +110,13 @@ def row(cell_id: int, width: int, n_frames: int) -> str:
         m, e = 1e3 * measured[where], 1e3 * empty_sc.height_m[where]
         parts.append(f"{np.median(m):.1f} / {np.median(e):.1f}, {np.median(np.abs(m - e)):.1f}")
     fit = f"{empty_sc.usable.sum()} of {sc.belt_cells.sum()}"
+    px = sc.static_count.reshape(sc.belt_cells.shape)[sc.belt_cells]
+    assert sc.cell_noise_m is not None
+    dense = f"{np.mean(px > 2):.0%}"
+    noise = f"{1e3 * np.median(sc.cell_noise_m[sc.belt_cells]):.1f}"
     per = masked / n_frames
     return (
-        f"| {cell_id} | {width} | {fit} | {parts[0]} | {parts[1]} | "
+        f"| {cell_id} | {width} | {fit} | {dense} | {noise} | {parts[0]} | {parts[1]} | "
         f"{per[0]:.1f} / {per[1]:.1f} / {per[2]:.1f} |"
     )
 
