@@ -41,7 +41,7 @@ from robustness import empty_calibration
 from tofcell.app.config import CellConfig
 from tofcell.app.vision.grid import project
 from tofcell.app.vision.scene import build_scene
-from tofcell.app.vision.segment import object_mask
+from tofcell.app.vision.segment import object_mask, scene_mask
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.random_cell import HELD_OUT_FIRST, random_cell
 
@@ -87,14 +87,7 @@ def row(cell_id: int, width: int, n_frames: int) -> str:
         g, _ = project(empty.frame(i), sc, None)
         heights.append(g.height_m)
         masked += [
-            object_mask(
-                g.height_m,
-                pc.mask,
-                sc.cell_noise_m,
-                sc.static_count,
-                g.count,
-                sc.empty,
-            ).sum(),
+            scene_mask(g, sc, pc.mask).sum(),
             object_mask(g.height_m, plain, sc.cell_noise_m, sc.static_count).sum(),
             object_mask(g.height_m, per_cell, sc.cell_noise_m).sum(),
         ]

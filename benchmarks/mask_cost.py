@@ -4,8 +4,8 @@ and the per-cell test alone, on the same frames in one process.
     python benchmarks/mask_cost.py [--cell 16] [--width 640] [--frames 30] [--repeat 5]
 
 Frames of a development cell's box stream (``benchmarks/robustness.py``'s, object seed
-1) with boxes in view, projected once; then ``object_mask`` as the pipeline calls it
-(``tofcell.app.vision.segment.segment``) in three variants taking turns within each
+1) with boxes in view, projected once; then the mask as the pipeline runs it
+(``tofcell.app.vision.segment.scene_mask``) in three variants taking turns within each
 pass: the default (guarded square where cells hold more than 2 pixels), the square of
 every cell over every cell, unguarded (no pixel counts: the rule before the pixel
 limit), and the per-cell test alone (``smooth_cells = 1``). Prints each variant's
@@ -33,7 +33,7 @@ from robustness import CAL_FRAMES, empty_calibration, stream, with_stream
 from tofcell.app.config import CellConfig
 from tofcell.app.vision.grid import project
 from tofcell.app.vision.scene import build_scene
-from tofcell.app.vision.segment import object_mask
+from tofcell.app.vision.segment import object_mask, scene_mask
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.random_cell import random_cell
 
@@ -55,14 +55,7 @@ def main() -> None:
     grids = [project(cell.frame(i), sc, None)[0] for i in range(first, first + a.frames)]
     mask = pc.mask
     variants = {
-        "default (guarded)": lambda g: object_mask(
-            g.height_m,
-            mask,
-            sc.cell_noise_m,
-            sc.static_count,
-            g.count,
-            sc.empty,
-        ),
+        "default (guarded)": lambda g: scene_mask(g, sc, mask),
         "plain square everywhere": lambda g: object_mask(g.height_m, mask, sc.cell_noise_m),
         "per-cell test alone": lambda g: object_mask(
             g.height_m, dataclasses.replace(mask, smooth_cells=1), sc.cell_noise_m

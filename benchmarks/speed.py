@@ -59,7 +59,7 @@ from tofcell.app.vision.measure import measure_object
 from tofcell.app.vision.objects import measure_objects
 from tofcell.app.vision.pipeline import Pipeline
 from tofcell.app.vision.scene import Scene
-from tofcell.app.vision.segment import label_objects, object_mask, touch_counts
+from tofcell.app.vision.segment import label_objects, scene_mask, touch_counts
 from tofcell.app.vision.split import split_on_steps
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.frame import Frame
@@ -130,14 +130,7 @@ def stages(pipe: Pipeline, ws: GridWorkspace, f: Frame) -> dict[str, float]:
     t0 = time.perf_counter()
     g, fg = project(f, sc, ws)
     t1 = time.perf_counter()
-    m = object_mask(  # as segment() calls it: noise-scaled, with the thin-object square
-        g.height_m,
-        cfg.mask,
-        sc.cell_noise_m,
-        sc.static_count,
-        g.count,
-        sc.empty,
-    )
+    m = scene_mask(g, sc, cfg.mask)  # as segment() runs it
     t2 = time.perf_counter()
 
     def touch(parts: np.ndarray, n: int, fg: Foreground = fg) -> np.ndarray:

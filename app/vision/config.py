@@ -59,8 +59,8 @@ class MaskConfig(Checked):
     #: objects); 1 = off
     smooth_cells: Annotated[int, Ge(1)] = 5
     #: ... over every cell with points where a cell holds at most this many pixels of the
-    #: empty belt (320x240, far out in a tilted view: a thin plate is at the limit of the
-    #: square there); where cells hold more, guarded: the height above the empty scene,
+    #: empty belt (320x240, far out in a tilted view: as before the guards); where cells
+    #: hold more, guarded: the height above the empty scene,
     #: without the cells found by the per-cell test and their neighbours, cells in a
     #: shadow and cells where the empty scene is not the belt (see
     #: :func:`~tofcell.app.vision.segment.object_mask`; unguarded, the square's mean

@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from tofcell.app.vision.config import PipelineConfig
 from tofcell.calib.calibration import BeltCalibration
+from tofcell.calib.static_scene import StaticScene
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,8 +154,7 @@ def build_scene(cal: BeltCalibration, config: PipelineConfig) -> Scene:
         static_count,
         d_lo,
         d_hi,
-        *(a for a in (cell_noise,) if a is not None),
-    )
+    ) + (() if cell_noise is None else (cell_noise,))
     for a in arrays:
         a.flags.writeable = False
     return Scene(
@@ -398,7 +398,7 @@ def empty_scene(
     with np.errstate(invalid="ignore", divide="ignore"):
         height = np.where(count > 0.5, total / np.maximum(count, 1e-9), 0.0).reshape(nx, ny)
     count = np.maximum(count, 0.0).reshape(nx, ny)
-    usable = _thin_usable(cal, static_cell, height, cell_noise_m, belt_cells, config)
+    usable = _thin_usable(st, mu, sig, static_cell, height, cell_noise_m, belt_cells, config)
     for arr in (height, count, usable):
         arr.flags.writeable = False
     return EmptyScene(height, count, usable)
@@ -412,7 +412,9 @@ def _normal_pdf(z: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def _thin_usable(
-    cal: BeltCalibration,
+    st: StaticScene,
+    mu: NDArray[np.float64],
+    sig: NDArray[np.float64],
     static_cell: NDArray[np.int32],
     empty_height_m: NDArray[np.float64],
     cell_noise_m: NDArray[np.float64],
@@ -431,12 +433,9 @@ def _thin_usable(
     between two surfaces; for a steady pixel the gap is about 2 sigma in 20 frames).
     The per-cell test does not need this: its heights stand above the noise of one
     cell, where a square's mean would show a few millimetres of such a bias as an
-    object."""
-    assert cal.static is not None
-    st = cal.static
-    mu = st.mean_m.ravel().astype(np.float64)
+    object. ``mu``, ``sig``: the static scene's mean depth and noise per pixel (flat,
+    noise 0 where unknown)."""
     near = st.near_m.ravel().astype(np.float64)
-    sig = np.nan_to_num(st.noise_m.ravel().astype(np.float64), nan=0.0)
     on = (static_cell >= 0) & np.isfinite(mu) & np.isfinite(near)
     with np.errstate(invalid="ignore", divide="ignore"):
         jumpy = on & (mu - near > UNSTABLE_SIGMAS * np.maximum(sig, QUANTUM_M))

@@ -67,10 +67,10 @@ def object_mask(
     - fit for it in the empty scene (``empty.usable``: no gap beside the belt, no pixel
       that jumps between surfaces);
 
-    and a cell it finds must be such a cell. At one or two pixels a cell (320x240) a
-    thin plate is at the limit of the square's mean, and every cell the guards leave
-    out raises its noise: the plain square finds more plates there (development cells
-    16 and 100).
+    and a cell it finds must be such a cell. The cells of one or two pixels (320x240)
+    keep the plain square as it was measured (guarding them found the same plates and
+    boxes in development cells 16 and 100, and was not taken so as not to re-measure
+    the held-out 320x240 figures).
     """
     h = np.ascontiguousarray(height_m, dtype=np.float64)
     if cell_noise_m is None:
@@ -288,6 +288,14 @@ def join_touching_in_image(
     return new[parts].astype(np.int32), int(new.max())
 
 
+def scene_mask(grid: HeightGrid, scene: Scene, config: MaskConfig) -> NDArray[np.uint8]:
+    """Stage 3 as the pipeline runs it: :func:`object_mask` of one frame's grid with its
+    scene's noise, empty-belt pixel counts and empty scene (the guarded square)."""
+    return object_mask(
+        grid.height_m, config, scene.cell_noise_m, scene.static_count, grid.count, scene.empty
+    )
+
+
 def segment(
     grid: HeightGrid,
     fg: Foreground,
@@ -302,14 +310,7 @@ def segment(
         return touch_counts(parts, n, fg, scene, c.join_step_m)
 
     return label_objects(
-        object_mask(
-            grid.height_m,
-            mask_config,
-            scene.cell_noise_m,
-            scene.static_count,
-            grid.count,
-            scene.empty,
-        ),
+        scene_mask(grid, scene, mask_config),
         c.min_area_m2,
         grid.cell_m,
         grid.count > 0,
