@@ -15,7 +15,7 @@ from tofcell.app.classify import ClassifyStage, TrackClassifier
 from tofcell.app.config import CellConfig
 from tofcell.app.runner import Runner
 from tofcell.app.sinks.memory import ListSink
-from tofcell.app.vision.measure import ObjectMeasurement, hull_fill, measure_object
+from tofcell.app.vision.measure import ObjectMeasurement, convex_drop, hull_fill, measure_object
 from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.sim.cell import SimCell
@@ -177,3 +177,60 @@ def test_a_lying_pipe_is_not_a_box_at_any_noise(noise_mm: float, seed: int) -> N
     cell_h = np.bincount(inv.ravel(), weights=pts[:, 2]) / np.bincount(inv.ravel())
     m = measure_object(pts, coef, cam_h, (ci + 0.5) * c, cell_h, c, False, uv)
     assert not m.is_box
+
+
+@pytest.mark.parametrize("noise_mm", [4.0, 8.0])
+def test_a_top_falling_to_one_edge_is_not_curved_a_barrel_is(noise_mm: float) -> None:
+    """A 225 x 98 mm top 175 mm above the belt with the top rows of a side face along
+    one long edge (falling 25 mm over 40 mm, within the band of a dark, noisy top, as
+    a tilted camera sees them) falls to one edge only: :func:`convex_drop` stays
+    within two of its pixels' noise. The same top curved across its width (a barrel
+    falling 25 mm to both edges) is curved. Before: the fall to the farther end, 25 mm
+    and more for the flat top, which was then not a box."""
+    rng = np.random.default_rng(int(noise_mm))
+    step = 0.002
+    a, b = np.meshgrid(np.arange(-0.1125, 0.1125, step), np.arange(-0.049, 0.089, step))
+    flat = np.where(b <= 0.049, 0.175, 0.175 - 0.025 * (b - 0.049) / 0.04)
+    barrel = 0.175 - 0.025 * (b / 0.049) ** 2
+    inside = np.abs(b) <= 0.049
+    for name, h, x, y in (
+        ("flat top and a side face", flat, a, b),
+        ("barrel", barrel[inside], a[inside], b[inside]),
+    ):
+        hn = h.ravel() + noise_mm * 1e-3 * rng.standard_normal(h.size)
+        drop = convex_drop(x.ravel(), y.ravel(), hn, 0.0, (0.0, 0.0))
+        if name == "barrel":
+            assert drop > 0.02, name
+        else:
+            assert drop < 2e-3 * noise_mm, f"{name}: falls {1e3 * drop:.1f} mm"
+
+
+def test_dark_narrow_boxes_under_a_tilted_camera_are_boxes_in_their_views() -> None:
+    """Development cell 30 at 640x480 (the box of held-out cells 1014 and 1016 that came
+    out of kind object, issue 21): a dark box 225 x 98 x 175 mm turned 78 deg and one
+    220 x 100 x 200 mm turned 60 deg, every 3rd frame of their transit. Before: 16 of
+    23 and 20 of 26 whole views were boxes, the others curved (the side face's top
+    rows within the band made the top fall 21-29 mm to that edge); now at least 90 %.
+    (On the code before, 15 of the first box's 23 views.)"""
+    s0 = random_cell(30, 640)
+    empty = dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None))
+    cal = calibrate(render_frames(empty, 0, CAL_FRAMES), params=CellConfig().calibration.fit)
+    for size, y, yaw, refl in (
+        ((0.225, 0.098, 0.175), -0.077, 78.0, 0.085),
+        ((0.22, 0.10, 0.20), 0.1, 60.0, 0.1),
+    ):
+        spec = ObjectSpec("box", size_m=size, y_m=y, yaw_deg=yaw, t_enter_s=0.5, reflectivity=refl)
+        s = dataclasses.replace(_scene(s0, spec), duration_s=6.0)
+        sim = SimCell(s, 1)
+        pipe = Pipeline(cal)
+        views = [
+            m
+            for i in range(CAL_FRAMES, s.n_frames, 3)
+            for m in pipe.process(sim.frame(i)).objects
+            if not m.truncated
+        ]
+        assert len(views) >= 15, f"box {size}: {len(views)} whole views"
+        boxes = [m for m in views if m.is_box]
+        assert len(boxes) >= 0.9 * len(views), f"box {size}: {len(boxes)} of {len(views)}"
+        for m in boxes:
+            assert abs(m.height_m - size[2]) < 0.006
