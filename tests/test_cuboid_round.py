@@ -15,7 +15,7 @@ from tofcell.app.classify import ClassifyStage, TrackClassifier
 from tofcell.app.config import CellConfig
 from tofcell.app.runner import Runner
 from tofcell.app.sinks.memory import ListSink
-from tofcell.app.vision.measure import ObjectMeasurement, convex_drop, hull_fill, measure_object
+from tofcell.app.vision.measure import ObjectMeasurement, hull_fill, measure_object
 from tofcell.app.vision.pipeline import Pipeline
 from tofcell.calib.calibration import calibrate
 from tofcell.hw.sim.cell import SimCell
@@ -179,30 +179,33 @@ def test_a_lying_pipe_is_not_a_box_at_any_noise(noise_mm: float, seed: int) -> N
     assert not m.is_box
 
 
-@pytest.mark.parametrize("noise_mm", [4.0, 8.0])
-def test_a_top_falling_to_one_edge_is_not_curved_a_barrel_is(noise_mm: float) -> None:
-    """A 225 x 98 mm top 175 mm above the belt with the top rows of a side face along
-    one long edge (falling 25 mm over 40 mm, within the band of a dark, noisy top, as
-    a tilted camera sees them) falls to one edge only: :func:`convex_drop` stays
-    within two of its pixels' noise. The same top curved across its width (a barrel
-    falling 25 mm to both edges) is curved. Before: the fall to the farther end, 25 mm
-    and more for the flat top, which was then not a box."""
-    rng = np.random.default_rng(int(noise_mm))
-    step = 0.002
-    a, b = np.meshgrid(np.arange(-0.1125, 0.1125, step), np.arange(-0.049, 0.089, step))
-    flat = np.where(b <= 0.049, 0.175, 0.175 - 0.025 * (b - 0.049) / 0.04)
-    barrel = 0.175 - 0.025 * (b / 0.049) ** 2
-    inside = np.abs(b) <= 0.049
-    for name, h, x, y in (
-        ("flat top and a side face", flat, a, b),
-        ("barrel", barrel[inside], a[inside], b[inside]),
-    ):
-        hn = h.ravel() + noise_mm * 1e-3 * rng.standard_normal(h.size)
-        drop = convex_drop(x.ravel(), y.ravel(), hn, 0.0, (0.0, 0.0))
-        if name == "barrel":
-            assert drop > 0.02, name
-        else:
-            assert drop < 2e-3 * noise_mm, f"{name}: falls {1e3 * drop:.1f} mm"
+def test_lying_pipes_in_a_noisy_tilted_cell_are_never_boxes() -> None:
+    """Development cell 100 at 320x240 (camera 1.58 m up, tilted -19 / -12 deg, about
+    10 mm of noise on a pipe's top, whose band then reaches some 30 mm below it):
+    lying pipes of their family, turned and off the belt's middle, are never of kind
+    box. A change that took the curved-top fall to the nearer end of the top made
+    most of their views flat: the far flank, seen obliquely, falls only to its limb
+    (15 mm of a 45 mm radius), under the threshold of two pixel sigmas."""
+    s0 = random_cell(100, 320)
+    empty = dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None))
+    cal = calibrate(render_frames(empty, 0, CAL_FRAMES), params=CellConfig().calibration.fit)
+    specs = tuple(
+        ObjectSpec("pipe", "lying", yaw_deg=yaw, y_m=y, t_enter_s=0.5 + 2.5 * k, variant=k)
+        for k, (yaw, y) in enumerate(((0.0, 0.12), (35.0, -0.12), (70.0, 0.0), (90.0, 0.12)))
+    )
+    s = dataclasses.replace(
+        s0,
+        stream=dataclasses.replace(s0.stream, random=None, objects=specs),
+        duration_s=0.5 + 2.5 * len(specs) + (0.5 - s0.stream.spawn_x_m) / s0.belt.speed_m_s,
+    )
+    out = ListSink()
+    sim = SimCell(s, 2)
+    Runner(cal, classify=ClassifyStage(None), sinks=[out]).run(
+        sim.frame(i) for i in range(CAL_FRAMES, s.n_frames)
+    )
+    kinds = [r.to_dict()["kind"] for r in out.results]
+    assert len(kinds) == len(specs), kinds
+    assert "box" not in kinds, kinds
 
 
 def test_dark_narrow_boxes_under_a_tilted_camera_are_boxes_in_their_views() -> None:

@@ -270,14 +270,11 @@ def _share_within(x, y, c, s, ca, cb, half_a, half_b):
 @njit(cache=True, nogil=True)
 def _parabola_moments(x, y, h, c, s, ca, cb):
     """Sums for the least-squares parabolas of h along the axes a = (c, s) and b =
-    (-s, c) about (ca, cb): out[k] = (sum u^0..u^4, sum h u^0..u^2, min u, max u) for
-    k = 0 (a) and 1 (b). Heights are taken about their first value (conditioning)."""
-    out = np.zeros((2, 10))
+    (-s, c) about (ca, cb): out[k] = (sum u^0..u^4, sum h u^0..u^2, max |u|) for k = 0
+    (a) and 1 (b). Heights are taken about their first value (conditioning)."""
+    out = np.zeros((2, 9))
     n = x.shape[0]
     h0 = h[0] if n else 0.0
-    for k in range(2):
-        out[k, 8] = np.inf
-        out[k, 9] = -np.inf
     for i in range(n):
         a = x[i] * c + y[i] * s - ca
         b = -x[i] * s + y[i] * c - cb
@@ -293,10 +290,8 @@ def _parabola_moments(x, y, h, c, s, ca, cb):
             out[k, 5] += z
             out[k, 6] += z * u
             out[k, 7] += z * u2
-            if u < out[k, 8]:
-                out[k, 8] = u
-            if u > out[k, 9]:
-                out[k, 9] = u
+            if abs(u) > out[k, 8]:
+                out[k, 8] = abs(u)
     return out
 
 
@@ -370,5 +365,5 @@ def height_moments(h: _F) -> tuple[float, float]:
 def parabola_moments(
     x: _F, y: _F, h: _F, c: float, s: float, centre: tuple[float, float]
 ) -> NDArray[np.float64]:
-    """(2, 10) sums and ends of :func:`_parabola_moments` about ``centre`` in the axis frame."""
+    """(2, 9) sums of :func:`_parabola_moments` about ``centre`` in the axis frame."""
     return np.asarray(_parabola_moments(x, y, h, c, s, centre[0], centre[1]))

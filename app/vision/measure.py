@@ -153,33 +153,24 @@ def convex_drop(
     theta: float,
     centre_ab: tuple[float, float],
 ) -> float:
-    """How far a face falls from its crest to *both* its edges (m; <= 0 for a flat or
-    a sagging face), the larger of its two axes: along each axis of the rectangle
-    (angle ``theta``, centre ``centre_ab`` in that axis frame) the least-squares
-    parabola ``p(u) = c0 + c1 u + c2 u^2`` of the points over their extent [lo, hi],
-    its crest ``u*`` (the vertex, within [lo, hi]) and the smaller of ``p(u*) - p(lo)``
-    and ``p(u*) - p(hi)``. A cylinder of radius r seen from above falls to both sides
-    by about the height band it shows; a box's top seen by a tilted camera falls to
-    one edge only, where the top rows of the side face it sees lie within the band
-    of a dark, noisy top (before: the fall to the farther end, 21-29 mm for such a
-    box, which was then curved). The noise of single points averages out."""
+    """How far a face falls from its middle to its edges (m; <= 0 for a flat or a
+    sagging face), the larger of its two axes: along each axis of the rectangle (angle
+    ``theta``, centre ``centre_ab`` in that axis frame) the least-squares parabola
+    ``h = c0 + c1 u + c2 u^2`` of the points, and ``-c2 (half extent)^2`` with the
+    half extent the largest |u|. A cylinder of radius r seen from above falls by
+    about the height band it shows; the noise of single points averages out."""
     if x.shape[0] < 10:
         return 0.0
     m = _measure.parabola_moments(x, y, h, math.cos(theta), math.sin(theta), centre_ab)
     out = -math.inf
     for k in range(2):
-        s0, s1, s2, s3, s4, z0, z1, z2, lo, hi = m[k]
+        s0, s1, s2, s3, s4, z0, z1, z2, half = m[k]
         a = np.array([[s0, s1, s2], [s1, s2, s3], [s2, s3, s4]])
         try:
-            _, c1, c2 = np.linalg.solve(a, np.array([z0, z1, z2]))
+            coef = np.linalg.solve(a, np.array([z0, z1, z2]))
         except np.linalg.LinAlgError:  # all points on a line across this axis
             continue
-        crest = min(max(-c1 / (2.0 * c2), lo), hi) if c2 < 0 else lo
-
-        def p(u: float, c1: float = c1, c2: float = c2) -> float:
-            return float(c1 * u + c2 * u * u)
-
-        out = max(out, min(p(crest) - p(lo), p(crest) - p(hi)))
+        out = max(out, -float(coef[2]) * half * half)
     return out if math.isfinite(out) else 0.0
 
 
@@ -469,8 +460,13 @@ def measure_points(
         L, W, yaw, centre = _area_corrected(*outer, area)
         # a curved top (a lying pipe, a drum on its side) is flat within its band in a
         # noisy cell: it falls away from its crest to both edges, a carton's top does
-        # not (sag and warp within max_top_sigma_m)
-        drop = convex_drop(fx, fy, top_h, outer[2], (outer[3], outer[4]))
+        # not (sag and warp within max_top_sigma_m). On the points where they were
+        # measured, not taken back along their rays: the top rows of the side face a
+        # tilted camera sees lie within the band of a dark, noisy top; measured, they
+        # stand at the top's edge (a vertical face), taken back to the top plane they
+        # spread beyond it as a ramp falling 21-29 mm, which was a curved top
+        # (development cell 30, benchmarks/narrow_boxes.py)
+        drop = convex_drop(top_x, top_y, top_h, outer[2], (outer[3], outer[4]))
         curved = drop > max(
             k.max_top_sigma_m, 2.0 * pixel_noise if math.isfinite(pixel_noise) else 0.0
         )
