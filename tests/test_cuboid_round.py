@@ -211,10 +211,12 @@ def test_lying_pipes_in_a_noisy_tilted_cell_are_never_boxes() -> None:
 def test_dark_narrow_boxes_under_a_tilted_camera_are_boxes_in_their_views() -> None:
     """Development cell 30 at 640x480 (the box of held-out cells 1014 and 1016 that came
     out of kind object, issue 21): a dark box 225 x 98 x 175 mm turned 78 deg and one
-    220 x 100 x 200 mm turned 60 deg, every 3rd frame of their transit. Before: 16 of
-    23 and 20 of 26 whole views were boxes, the others curved (the side face's top
-    rows within the band made the top fall 21-29 mm to that edge); now at least 90 %.
-    (On the code before, 15 of the first box's 23 views.)"""
+    220 x 100 x 200 mm turned 60 deg, each alone on the belt, every 3rd frame of its
+    transit: at least 90 % of the whole views are boxes. Before (30cf691), 15 of the
+    first box's 23 views here, the others curved: the top rows of the side face the
+    camera sees lie within a dark top's band, and taken back along their rays to the
+    top plane they spread beyond its edge as a ramp (the curved-top fall is now taken
+    on the points as measured, where they stand at the edge)."""
     s0 = random_cell(30, 640)
     empty = dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None))
     cal = calibrate(render_frames(empty, 0, CAL_FRAMES), params=CellConfig().calibration.fit)

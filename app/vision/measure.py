@@ -386,8 +386,8 @@ def measure_points(
     (its spread about the level within what its pixels' noise explains, or
     ``max_top_sigma_m``) above the belt, then rectangularity (the top face's outline,
     taken back along the rays to the top plane, must fill its minimum rectangle:
-    :func:`hull_fill`) and not curved (:func:`convex_drop` within
-    ``max_top_sigma_m`` or two pixel sigmas), then the rectangle of the top face
+    :func:`hull_fill`) and not curved (:func:`convex_drop` of the top's points as
+    measured within ``max_top_sigma_m`` or two pixel sigmas), then the rectangle of the top face
     (orientation from the outline, extents from quantiles, edge bias corrected with
     the area), which must cover the object's cells less a
     ring of part-covered edge cells, hold a large share of all points within it and
