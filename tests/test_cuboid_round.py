@@ -17,7 +17,7 @@ from tofcell.app.runner import Runner
 from tofcell.app.sinks.memory import ListSink
 from tofcell.app.vision.measure import ObjectMeasurement, hull_fill, measure_object
 from tofcell.app.vision.pipeline import Pipeline
-from tofcell.calib.calibration import calibrate
+from tofcell.calib.calibration import BeltCalibration, calibrate
 from tofcell.hw.sim.cell import SimCell
 from tofcell.hw.sim.random_cell import random_cell
 from tofcell.hw.sim.scenario import ObjectSpec, Scenario, load_scenario
@@ -37,12 +37,17 @@ def _scene(s: Scenario, spec: ObjectSpec) -> Scenario:
     return dataclasses.replace(s, stream=st)
 
 
+def _empty_calibration(s0: Scenario) -> BeltCalibration:
+    """The cell's calibration from CAL_FRAMES frames of its empty belt."""
+    empty = dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None))
+    return calibrate(render_frames(empty, 0, CAL_FRAMES), params=CellConfig().calibration.fit)
+
+
 def _views(cell: int, kind: str, pose: str, yaw_deg: float) -> list[ObjectMeasurement]:
     """The measurements of one object as its centre passes belt x = -0.1, 0, 0.1 m
     (the nearest frames), in a development cell calibrated on its empty belt."""
     s0 = DEFAULT if cell == 0 else random_cell(cell, 320)
-    empty = dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None))
-    cal = calibrate(render_frames(empty, 0, CAL_FRAMES), params=CellConfig().calibration.fit)
+    cal = _empty_calibration(s0)
     spec = ObjectSpec(kind, pose, yaw_deg=yaw_deg, y_m=0.01, t_enter_s=0.0)
     s = _scene(s0, spec)
     s = dataclasses.replace(s, duration_s=(0.5 - s.stream.spawn_x_m) / s.belt.speed_m_s + 1.0)
@@ -187,8 +192,7 @@ def test_lying_pipes_in_a_noisy_tilted_cell_are_never_boxes() -> None:
     most of their views flat: the far flank, seen obliquely, falls only to its limb
     (15 mm of a 45 mm radius), under the threshold of two pixel sigmas."""
     s0 = random_cell(100, 320)
-    empty = dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None))
-    cal = calibrate(render_frames(empty, 0, CAL_FRAMES), params=CellConfig().calibration.fit)
+    cal = _empty_calibration(s0)
     specs = tuple(
         ObjectSpec("pipe", "lying", yaw_deg=yaw, y_m=y, t_enter_s=0.5 + 2.5 * k, variant=k)
         for k, (yaw, y) in enumerate(((0.0, 0.12), (35.0, -0.12), (70.0, 0.0), (90.0, 0.12)))
@@ -218,8 +222,7 @@ def test_dark_narrow_boxes_under_a_tilted_camera_are_boxes_in_their_views() -> N
     top plane they spread beyond its edge as a ramp (the curved-top fall is now taken
     on the points as measured, where they stand at the edge)."""
     s0 = random_cell(30, 640)
-    empty = dataclasses.replace(s0, stream=dataclasses.replace(s0.stream, random=None))
-    cal = calibrate(render_frames(empty, 0, CAL_FRAMES), params=CellConfig().calibration.fit)
+    cal = _empty_calibration(s0)
     for size, y, yaw, refl in (
         ((0.225, 0.098, 0.175), -0.077, 78.0, 0.085),
         ((0.22, 0.10, 0.20), 0.1, 60.0, 0.1),
