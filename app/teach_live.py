@@ -57,7 +57,7 @@ from tofcell.app.tracking import TrackerConfig, TrackResult
 from tofcell.calib.calibration import BeltCalibration
 from tofcell.hw.files import read_input, write_all
 from tofcell.models.errors import ModelError
-from tofcell.models.features import FEATURE_VERSION, FeatureParams
+from tofcell.models.features import FeatureParams
 from tofcell.models.store import software_version
 
 log = logging.getLogger("tofcell.teach")
@@ -212,7 +212,7 @@ class TeachSession:
             "camera": self.camera_uri,
             "calibration_sha256": calibration_sha256(cal_bytes),
             "features": {
-                "version": FEATURE_VERSION,
+                "version": self.params.version,
                 "digest": self.params.digest(),
                 "params": self.params.to_dict(),
             },
@@ -356,10 +356,10 @@ def load_session(
             f"{SESSION_VERSION}"
         )
     feat = meta.get("features") or {}
-    if feat.get("version") != FEATURE_VERSION or feat.get("digest") != params.digest():
+    if feat.get("version") != params.version or feat.get("digest") != params.digest():
         raise ModelError(
             f"--session {folder}: recorded with features version {feat.get('version')!r} "
-            f"digest {feat.get('digest')!r}, train computes version {FEATURE_VERSION} digest "
+            f"digest {feat.get('digest')!r}, train computes version {params.version} digest "
             f"{params.digest()} (--features and --with-dimensions as at the session?): not taught"
         )
     if meta.get("calibration_sha256") != calibration_sha256(calibration_bytes):

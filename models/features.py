@@ -29,8 +29,11 @@ from tofcell.models.feature_names import DEFAULT_SETS, FEATURE_SETS, LEGACY_SETS
 from tofcell.models.laplacian import laplacian_eigenvalues
 from tofcell.models.profile import N_PROFILE, SupportsRectangle, profile_features
 
-#: bump when a change to the feature code changes the features of the same input
-FEATURE_VERSION = 2
+#: per feature set, bumped when a change to its code changes its features of the same
+#: input (profile 3: the height histogram spread by a kernel). A model's features
+#: version is the highest of its sets' (:attr:`FeatureParams.version`): a model of the
+#: paper's set alone, whose code did not change, still loads
+SET_VERSIONS = {"laplacian": 2, "profile": 3}
 
 
 @dataclass(frozen=True)
@@ -80,9 +83,14 @@ class FeatureParams:
         except (TypeError, ValueError) as e:
             raise ModelError(f"{where}: {e}") from None
 
+    @property
+    def version(self) -> int:
+        """The features version of these sets (:data:`SET_VERSIONS`)."""
+        return max(SET_VERSIONS[s] for s in self.sets)
+
     def digest(self) -> str:
-        """Short digest of the parameters and the feature version (for metadata)."""
-        blob = json.dumps({"v": FEATURE_VERSION, **self.to_dict()}, sort_keys=True)
+        """Short digest of the parameters and the features version (for metadata)."""
+        blob = json.dumps({"v": self.version, **self.to_dict()}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def set_size(self, name: str) -> int:

@@ -13,8 +13,15 @@ squared), so that the top view counts by area however densely the camera sampled
 far below it), as the paper's occupancy grid of heights does. Then, all shares of
 that weight:
 
-- **height histogram** (:data:`HEIGHT_BINS` bins of z): a flat top puts its points
-  in the top bin, a dome spreads them, a U-channel open side up holds two bands;
+- **height histogram** (:data:`HEIGHT_BINS` bins of z, each point's weight spread
+  over the bins by a Gaussian kernel :data:`HEIGHT_KERNEL_BINS` bins wide): a flat
+  top puts its points in the top bins, a dome spreads them, a U-channel open side up
+  holds two bands. The kernel keeps the histogram continuous in the heights: a
+  family's proportions move its faces' relative heights continuously (a U-channel's
+  base lies at 0.17 to 0.36 of its height across a +-15 % family whose walls vary
+  +-22 %), and a hard bin edge turned that into a jump of the whole face's share from
+  one bin to the next, so that one taught member stood for its side of the edge only
+  (``docs/classification.md``, "The height histogram's kernel");
 - **cross-section profiles**: the mean z in :data:`PROFILE_BINS` bins of rb (across)
   and of ra (along): a lying cylinder's arc, a U's walls, a box's flat line;
 - **folded top map**: per cell of a 3 x 3 grid over (ra, rb), the share of the points
@@ -45,6 +52,10 @@ from numpy.typing import NDArray
 from tofcell.models.errors import FeatureError
 
 HEIGHT_BINS = 8
+#: the height histogram's Gaussian kernel (its sigma, in bin widths): one bin, the
+#: histogram's own resolution, so that a face moving by a bin moves its weight by about
+#: half a bin's share, where a hard edge moved all of it
+HEIGHT_KERNEL_BINS = 1.0
 PROFILE_BINS = 5
 MAP_CELLS = 3
 ELLIPSE_RADII = (1.0, 1.1, 1.2)
@@ -77,6 +88,20 @@ def _binned_mean(
     s = np.bincount(idx, weights=w * z, minlength=n)
     c = np.bincount(idx, weights=w, minlength=n)
     return np.asarray(np.where(c > 0, s / np.where(c > 0, c, 1.0), 0.0), dtype=np.float64)
+
+
+def height_histogram(
+    z: NDArray[np.float64], w: NDArray[np.float64], n: int = HEIGHT_BINS
+) -> NDArray[np.float64]:
+    """The weighted histogram (n,) of heights ``z`` in [0, 1] (weights ``w`` summing to
+    1): each point's weight spread over the n bins by a Gaussian of
+    :data:`HEIGHT_KERNEL_BINS` bin widths about its height, normalised over the bins
+    (so the histogram still sums to 1, and a point near the top or the bottom keeps its
+    whole weight); continuous in every z (module docstring)."""
+    centres = (np.arange(n) + 0.5) / n
+    g = np.exp(-0.5 * np.square((z[:, None] - centres[None, :]) * (n / HEIGHT_KERNEL_BINS)))
+    g /= g.sum(axis=1, keepdims=True)
+    return np.asarray(w @ g, dtype=np.float64)
 
 
 def _outside_share(r: float) -> float:
@@ -127,7 +152,7 @@ def profile_features(
     def bins(x: NDArray[np.float64], k: int) -> NDArray[np.int64]:
         return np.minimum((x * k).astype(np.int64), k - 1)
 
-    hist = np.bincount(bins(z, HEIGHT_BINS), weights=w, minlength=HEIGHT_BINS)
+    hist = height_histogram(z, w)
     across = _binned_mean(bins(rb, PROFILE_BINS), z, w, PROFILE_BINS)
     along = _binned_mean(bins(ra, PROFILE_BINS), z, w, PROFILE_BINS)
     m = MAP_CELLS

@@ -41,7 +41,7 @@ from tofcell.models.classifier import (
 )
 from tofcell.models.dimensions import DimsModel
 from tofcell.models.errors import ModelError
-from tofcell.models.features import FEATURE_VERSION, FeatureParams
+from tofcell.models.features import FeatureParams
 
 FORMAT = "tofcell-model"
 #: 2: the per-class dimension model (pose ranges and an open-set margin) instead of
@@ -125,7 +125,7 @@ def save_model(
             *({"id": FIRST_TOOL_ID + i, "name": n} for i, n in enumerate(classifier.class_names)),
         ],
         "features": {
-            "version": FEATURE_VERSION,
+            "version": features.version,
             "digest": features.digest(),
             "params": features.to_dict(),
         },
@@ -186,14 +186,15 @@ def load_model(model_dir: Path | str) -> Model:
             f"this software reads {FORMAT_VERSION}: retrain the model"
         )
     feat = _field(meta, "features", dict, meta_path)
-    if feat.get("version") != FEATURE_VERSION:
-        raise ModelError(
-            f"{meta_path}: field 'features.version' is {feat.get('version')!r}, this software "
-            f"computes features version {FEATURE_VERSION}: retrain the model"
-        )
     params = FeatureParams.from_dict(
         _field(feat, "params", dict, meta_path), f"{meta_path}: field 'features.params'"
     )
+    if feat.get("version") != params.version:
+        raise ModelError(
+            f"{meta_path}: field 'features.version' is {feat.get('version')!r}, this software "
+            f"computes the features of {'+'.join(params.sets)} as version {params.version}: "
+            "retrain the model"
+        )
     if feat.get("digest") != params.digest():
         raise ModelError(f"{meta_path}: field 'features.digest' does not match 'features.params'")
     blob = arr_path.read_bytes()

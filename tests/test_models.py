@@ -10,7 +10,7 @@ import pytest
 
 from tofcell.models.classifier import FIRST_TOOL_ID, UNKNOWN_ID, train
 from tofcell.models.errors import FeatureError, ModelError
-from tofcell.models.features import FEATURE_VERSION, FeatureParams
+from tofcell.models.features import FeatureParams
 from tofcell.models.laplacian import downsample, laplacian_eigenvalues
 from tofcell.models.store import ARRAYS, META, load_model, save_model
 
@@ -177,7 +177,7 @@ def test_an_incompatible_model_is_refused(saved: tuple[Path, np.ndarray, np.ndar
     (d / META).write_text(json.dumps(meta))
     with pytest.raises(ModelError, match=r"features\.version.*retrain"):
         load_model(d)
-    meta["features"]["version"] = FEATURE_VERSION
+    meta["features"]["version"] = FeatureParams.from_dict(meta["features"]["params"], "x").version
     meta["features"]["params"]["k"] = 10  # the digest no longer matches
     (d / META).write_text(json.dumps(meta))
     with pytest.raises(ModelError, match=r"features\.digest"):

@@ -81,7 +81,7 @@ def test_a_round_outline_is_told_from_a_square_one_whatever_its_size() -> None:
         assert np.all(corners_dc < 0.1), (size, corners_dc)
 
 
-def test_a_dome_spreads_its_heights_where_a_flat_top_holds_them_in_one_bin() -> None:
+def test_a_dome_spreads_its_heights_where_a_flat_top_holds_them_in_the_top_bins() -> None:
     r, h = 0.12, 0.10
     dome = grid_points(
         lambda x, y: x * x + y * y <= r * r,
@@ -90,9 +90,35 @@ def test_a_dome_spreads_its_heights_where_a_flat_top_holds_them_in_one_bin() -> 
     )
     d = profile_features(dome, Rect(2 * r, 2 * r, h))
     f = profile_features(disc(2 * r, h), Rect(2 * r, 2 * r, h))
-    assert f[HEIGHT_BINS - 1] == pytest.approx(1.0)
-    assert d[HEIGHT_BINS - 1] < 0.5
+    top = slice(HEIGHT_BINS - 2, HEIGHT_BINS)  # the kernel (one bin) at z = 1
+    assert f[top].sum() > 0.9
+    assert d[top].sum() < 0.6
     assert np.count_nonzero(d[:HEIGHT_BINS] > 0.02) >= 4
+    assert f[:HEIGHT_BINS].sum() == pytest.approx(1.0) == d[:HEIGHT_BINS].sum()
+
+
+def test_the_height_histogram_moves_little_when_a_face_crosses_a_bin_edge() -> None:
+    """Members of one U-channel family, open side up, whose base lies at 15 % to 40 % of
+    the height: the base crosses the bin edge at 25 %. From one member to the next (1 %
+    of the height apart) the histogram moves by a few hundredths; with hard bins the
+    base's whole share (about half the weight) jumped to the next bin at the edge."""
+    length, width, h, wall = 0.40, 0.10, 0.06, 0.015
+
+    def inside(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return (np.abs(x) <= length / 2) & (np.abs(y) <= width / 2)
+
+    hists = []
+    for base in np.arange(0.15, 0.401, 0.01):
+
+        def u_height(x: np.ndarray, y: np.ndarray, b: float = float(base)) -> np.ndarray:
+            return np.where(np.abs(y) > width / 2 - wall, h, b * h)
+
+        p = grid_points(inside, length / 2, u_height)
+        hists.append(profile_features(p, Rect(length, width, h))[:HEIGHT_BINS])
+    steps = np.abs(np.diff(np.array(hists), axis=0)).max(axis=1)
+    assert steps.max() < 0.05, steps
+    # and the histogram still sees where the base is: across the range it moves
+    assert np.abs(hists[-1] - hists[0]).max() > 0.2
 
 
 def test_points_weighed_by_their_area_count_the_top_view_not_the_sampling() -> None:
