@@ -43,6 +43,7 @@ and yaw on the belt; the size itself enters through the proportions and, with
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Protocol
 
@@ -56,6 +57,8 @@ HEIGHT_BINS = 8
 #: histogram's own resolution, so that a face moving by a bin moves its weight by about
 #: half a bin's share, where a hard edge moved all of it
 HEIGHT_KERNEL_BINS = 1.0
+#: the nodes :func:`height_histogram` evaluates its kernel at (over z in [0, 1])
+HEIGHT_NODES = 128
 PROFILE_BINS = 5
 MAP_CELLS = 3
 ELLIPSE_RADII = (1.0, 1.1, 1.2)
@@ -90,6 +93,21 @@ def _binned_mean(
     return np.asarray(np.where(c > 0, s / np.where(c > 0, c, 1.0), 0.0), dtype=np.float64)
 
 
+def _spread(z: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+    """Each height's Gaussian spread over the n bins (len(z), n), rows summing to 1."""
+    centres = (np.arange(n) + 0.5) / n
+    g = np.exp(-0.5 * np.square((z[:, None] - centres[None, :]) * (n / HEIGHT_KERNEL_BINS)))
+    return np.asarray(g / g.sum(axis=1, keepdims=True), dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=8)
+def _node_spread(n: int) -> NDArray[np.float64]:
+    """:func:`_spread` of the :data:`HEIGHT_NODES` + 1 nodes j / HEIGHT_NODES."""
+    out = _spread(np.arange(HEIGHT_NODES + 1) / HEIGHT_NODES, n)
+    out.setflags(write=False)
+    return out
+
+
 def height_histogram(
     z: NDArray[np.float64], w: NDArray[np.float64], n: int = HEIGHT_BINS
 ) -> NDArray[np.float64]:
@@ -97,11 +115,18 @@ def height_histogram(
     1): each point's weight spread over the n bins by a Gaussian of
     :data:`HEIGHT_KERNEL_BINS` bin widths about its height, normalised over the bins
     (so the histogram still sums to 1, and a point near the top or the bottom keeps its
-    whole weight); continuous in every z (module docstring)."""
-    centres = (np.arange(n) + 0.5) / n
-    g = np.exp(-0.5 * np.square((z[:, None] - centres[None, :]) * (n / HEIGHT_KERNEL_BINS)))
-    g /= g.sum(axis=1, keepdims=True)
-    return np.asarray(w @ g, dtype=np.float64)
+    whole weight); continuous in every z (module docstring).
+
+    Evaluated on :data:`HEIGHT_NODES` + 1 nodes: each point's weight is shared between
+    the two nodes about its height in proportion to its nearness (still continuous in
+    z), and each node's weight spread by the kernel: two bincounts and a small product
+    instead of a Gaussian per point and bin (within 1e-4 of the per-point kernel)."""
+    t = np.clip(z, 0.0, 1.0) * HEIGHT_NODES
+    i = np.minimum(t.astype(np.int64), HEIGHT_NODES - 1)
+    f = t - i
+    nodes = np.bincount(i, weights=w * (1.0 - f), minlength=HEIGHT_NODES + 1)
+    nodes += np.bincount(i + 1, weights=w * f, minlength=HEIGHT_NODES + 1)
+    return np.asarray(nodes @ _node_spread(n), dtype=np.float64)
 
 
 def _outside_share(r: float) -> float:

@@ -193,3 +193,22 @@ def test_a_model_written_before_the_sets_existed_still_loads() -> None:
     assert p.sets == ("laplacian",)
     assert p.digest() == "836c791ddf138b75"
     assert "sets" not in p.to_dict()
+
+
+def test_the_height_histogram_is_the_per_point_kernel_evaluated_on_nodes() -> None:
+    """:func:`height_histogram` shares each point between two nodes and spreads the
+    nodes: within 1e-4 of each point spread by the Gaussian itself, and it sums to 1."""
+    from tofcell.models.profile import HEIGHT_KERNEL_BINS, height_histogram
+
+    rng = np.random.default_rng(3)
+    centres = (np.arange(HEIGHT_BINS) + 0.5) / HEIGHT_BINS
+    for n in (16, 300, 4000):
+        z = rng.uniform(0.0, 1.0, n)
+        z[: n // 4] = 1.0  # a flat top, clipped to 1
+        w = rng.uniform(0.0, 1.0, n)
+        w /= w.sum()
+        g = np.exp(-0.5 * ((z[:, None] - centres) * HEIGHT_BINS / HEIGHT_KERNEL_BINS) ** 2)
+        exact = w @ (g / g.sum(axis=1, keepdims=True))
+        got = height_histogram(z, w)
+        np.testing.assert_allclose(got, exact, atol=1e-4)
+        assert got.sum() == pytest.approx(1.0)
