@@ -370,7 +370,8 @@ def test_frames_missed_while_starting_are_counted_from_the_first_frame(
         [slow],
     )
     starting = stats.reasons.get(Reason.STARTING, 0)
-    lost = starting + stats.dropped_frames + stats.bad_frames
+    # on a busy machine the capture queue also drops frames for newer ones (overrun)
+    lost = starting + stats.dropped_frames + stats.bad_frames + stats.overrun_frames
     assert slow.counters and stats.frames == len(slow.counters)
     # the stream's frames 0 .. last: the calibration's 20, the loop's, the lost ones
     assert 20 + stats.frames + lost == slow.counters[-1] + 1
