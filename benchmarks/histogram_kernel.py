@@ -55,20 +55,26 @@ def hard_histogram(z: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np
     return np.bincount(idx, weights=w, minlength=HEIGHT_BINS)
 
 
+def _rect(rect: list[float]) -> SimpleNamespace:
+    """A kept view's rectangle (length, width, height, yaw, centre x, y) as the profile
+    reads it."""
+    length, width, height, yaw, cx, cy = rect
+    return SimpleNamespace(
+        length_m=length, width_m=width, height_m=height, yaw_deg=yaw, centre_m=(cx, cy)
+    )
+
+
 def view_features(
     p: NDArray[np.float32], area: NDArray[np.float32], rect: list[float], variant: str
 ) -> NDArray[np.float64]:
     """One view's profile features (and length, width, height) in ``variant``."""
-    length, width, height, yaw, cx, cy = rect
-    r = SimpleNamespace(
-        length_m=length, width_m=width, height_m=height, yaw_deg=yaw, centre_m=(cx, cy)
-    )
+    r = _rect(rect)
     pts, w = p.astype(np.float64), area.astype(np.float64)
     f = profile_features(pts, r, w)
     if variant == "hard bins":
-        z = np.clip(pts[:, 2] / max(height, 1e-4), 0.0, 1.0)
+        z = np.clip(pts[:, 2] / max(r.height_m, 1e-4), 0.0, 1.0)
         f[:HEIGHT_BINS] = hard_histogram(z, w / w.sum())
-    return np.concatenate([f, [length, width, height]])
+    return np.concatenate([f, [r.length_m, r.width_m, r.height_m]])
 
 
 def load_tracks(path: Path, variant: str) -> tuple[list[TrackFeatures], list[TrackFeatures], Any]:
@@ -111,7 +117,7 @@ def score(path: Path, variant: str, average_frames: int) -> dict[str, Any]:
         teach, TAUGHT, seed=0, dimension_check=True, average_frames=average_frames
     )
     tc = TrackClassifier(Model(clf, PROFILE, {}), average_frames)
-    r: dict[str, Any] = {"right": 0, "taught": meta["missed"], "unknown": 0}
+    r: dict[str, Any] = {"right": 0, "taught": meta["missed"], "unknown": 0, "seeds": meta["seeds"]}
     r.update(untaught=meta["missed_untaught"], round_box=0, round=0, misses=[])
     for t, pose in zip(test, meta["test_pose"], strict=True):
         d = tc.for_track(t.kind, t.features, np.array(t.track_dims), points=t.points)
@@ -148,11 +154,7 @@ def cost_ms(path: Path, max_views: int = 2000) -> dict[str, float]:
     out = {}
     t = time.perf_counter()
     for p, w, rect, _, _ in views:
-        length, width, height, yaw, cx, cy = rect
-        r = SimpleNamespace(
-            length_m=length, width_m=width, height_m=height, yaw_deg=yaw, centre_m=(cx, cy)
-        )
-        profile_features(p, r, w)
+        profile_features(p, _rect(rect), w)
     out["profile"] = 1e3 * (time.perf_counter() - t) / len(views)
     for name, fn in (("kernel", height_histogram), ("hard bins", hard_histogram)):
         t = time.perf_counter()
@@ -183,20 +185,21 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     keys = ("right", "taught", "unknown", "untaught", "round_box", "round")
     total = {v: dict.fromkeys(keys, 0) for v in VARIANTS}
+    found: list[Path] = []
     for w in (int(x) for x in a.widths.split(",")):
         for c in (int(x) for x in a.cells.split(",")):
             path = a.work / f"points-{c}-{w}.npz"
             if not path.exists():
                 print(f"| {c} | {w} | - | (no {path.name}) | | | | |")
                 continue
+            found.append(path)
             for v in VARIANTS:
                 r = score(path, v, average_frames)
                 for k in keys:
                     total[v][k] += r[k]
-                with np.load(path, allow_pickle=False) as z:
-                    seeds = json.loads(bytes(z["meta_json"]).decode())["seeds"]
                 print(
-                    f"| {c} | {w} | {','.join(map(str, seeds))} | {v} | {r['right']}/{r['taught']} "
+                    f"| {c} | {w} | {','.join(map(str, r['seeds']))} | {v} "
+                    f"| {r['right']}/{r['taught']} "
                     f"| {r['unknown']}/{r['untaught']} | {r['round_box']}/{r['round']} "
                     f"| {'; '.join(r['misses']) or '-'} |",
                     flush=True,
@@ -210,16 +213,8 @@ def main() -> None:
             f"unknown {t['unknown']}/{t['untaught']} ({unk:.1f} %), round as box "
             f"{t['round_box']}/{t['round']}"
         )
-    first = next(
-        (
-            a.work / f"points-{c}-{w}.npz"
-            for w in a.widths.split(",")
-            for c in a.cells.split(",")
-            if (a.work / f"points-{c}-{w}.npz").exists()
-        ),
-        None,
-    )
-    if first is not None:
+    if found:
+        first = found[0]
         c = cost_ms(first)
         print(
             f"cost per view ({first.name}, {c['views']:.0f} views of {c['points']:.0f} points on "
